@@ -1,0 +1,139 @@
+"""What every allocator shares: parameters, bounds, fixed or free yaw, the per-sample box,
+input checks and the safe output for invalid input."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rtalloc.allocation_model import evaluate_into
+from rtalloc.bounds import AllocationBounds, per_sample_box
+from rtalloc.inputs import as_vector, is_finite_vector, require_finite
+from rtalloc.params import QuadParams
+
+InvalidInputPolicy = Literal["raise", "hold"]
+
+
+class AllocatorBase:
+    """Common state of the allocators.
+
+    Parameters
+    ----------
+    params : QuadParams
+        Vehicle parameters (mass and g enter eq 10).
+    bounds : AllocationBounds or None
+        Magnitude and per-sample rate bounds (eqs 7-8). ``None`` only for the unsaturated
+        closed form.
+    yaw : float or None
+        Fixed yaw ``psi*`` [rad] (paper scenario 1), or ``None`` for yaw free inside its bounds
+        (scenario 2). A fixed yaw is a parameter, not a decision variable: its rate limit does not
+        apply and it must lie inside the yaw bounds.
+    on_invalid : {"raise", "hold"}
+        What non-finite ``tau`` or ``zeta_prev`` does. ``"raise"`` (default): ``ValueError``.
+        ``"hold"`` (for a running loop): return the safe output of :meth:`safe_zeta` with status
+        ``"invalid_input"``. Wrong shapes always raise.
+    """
+
+    def __init__(
+        self,
+        params: QuadParams,
+        bounds: AllocationBounds | None,
+        yaw: float | None,
+        on_invalid: InvalidInputPolicy = "raise",
+    ) -> None:
+        if on_invalid not in ("raise", "hold"):
+            raise ValueError(f"on_invalid must be 'raise' or 'hold', got {on_invalid!r}")
+        if yaw is not None:
+            yaw = float(yaw)
+            if not math.isfinite(yaw):
+                raise ValueError(f"yaw must be finite, got {yaw}")
+            if bounds is not None and not (bounds.lower[2] <= yaw <= bounds.upper[2]):
+                raise ValueError(
+                    f"fixed yaw {yaw} rad lies outside the yaw bounds "
+                    f"[{bounds.lower[2]}, {bounds.upper[2]}]"
+                )
+        self.params = params
+        self.bounds = bounds
+        self.yaw = yaw
+        self.on_invalid: InvalidInputPolicy = on_invalid
+        self._mass = params.mass
+        self._g = params.g
+        # Per-sample box and scratch buffers, reused on every call.
+        self._lo = np.empty(4)
+        self._hi = np.empty(4)
+        self._B = np.empty(3)
+        self._J = np.empty((3, 4))
+
+    # -- boundary -------------------------------------------------------------------------------
+    def _check_inputs(
+        self, tau: ArrayLike, zeta_prev: ArrayLike | None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None, bool]:
+        """Shapes always checked; returns ``(tau, zeta_prev, valid)``."""
+        tau_arr = as_vector(tau, 3, "tau")
+        prev = None if zeta_prev is None else as_vector(zeta_prev, 4, "zeta_prev")
+        valid = is_finite_vector(tau_arr) and (prev is None or is_finite_vector(prev))
+        if not valid and self.on_invalid == "raise":
+            require_finite(tau_arr, "tau")
+            if prev is not None:
+                require_finite(prev, "zeta_prev")
+        return tau_arr, prev, valid
+
+    def hover_zeta(self) -> NDArray[np.float64]:
+        """Level attitude at hover thrust (yaw ``psi*`` or 0), inside the magnitude bounds."""
+        z = np.array([0.0, 0.0, 0.0 if self.yaw is None else self.yaw, self.params.hover_thrust])
+        if self.bounds is not None:
+            np.clip(z, self.bounds.lower, self.bounds.upper, out=z)
+        return z
+
+    def safe_zeta(self, zeta_prev: NDArray[np.float64] | None) -> tuple[NDArray[np.float64], bool]:
+        """The documented safe output for invalid input: ``zeta_prev`` projected onto this
+        sample's box when it is finite (hold the last reference), else :meth:`hover_zeta`.
+        Returns ``(zeta, box_relaxed)``."""
+        if zeta_prev is None or not is_finite_vector(zeta_prev):
+            return self.hover_zeta(), False
+        if self.bounds is None:
+            return zeta_prev.copy(), False
+        relaxed = self._box(zeta_prev)
+        return np.clip(zeta_prev, self._lo, self._hi), relaxed
+
+    # -- problem pieces -------------------------------------------------------------------------
+    def _box(self, zeta_prev: NDArray[np.float64]) -> bool:
+        """Fill ``self._lo``/``self._hi`` with this sample's box; True if the rate was relaxed."""
+        assert self.bounds is not None
+        relaxed = per_sample_box(self.bounds, zeta_prev, self._lo, self._hi)
+        if self.yaw is not None:
+            self._lo[2] = self._hi[2] = self.yaw
+        return relaxed
+
+    def residual_of(self, tau: NDArray[np.float64], zeta: NDArray[np.float64]) -> float:
+        """``||tau - B(zeta)||`` (eqs 4-6)."""
+        evaluate_into(zeta, self._mass, self._g, self._B, None)
+        d0, d1, d2 = tau[0] - self._B[0], tau[1] - self._B[1], tau[2] - self._B[2]
+        return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
+def box_optimality(
+    zeta: NDArray[np.float64],
+    grad: NDArray[np.float64],
+    lo: NDArray[np.float64],
+    hi: NDArray[np.float64],
+) -> float:
+    """First-order optimality of ``min f`` over the box ``lo <= zeta <= hi``:
+    ``||zeta - clip(zeta - grad, lo, hi)||_inf``.
+
+    Zero exactly at a KKT point: each component either has zero gradient, or sits at a bound
+    with the gradient pointing out of the box (a non-negative multiplier).
+    """
+    worst = 0.0
+    for j in range(4):
+        z = float(zeta[j])
+        step = z - float(grad[j])
+        lo_j, hi_j = float(lo[j]), float(hi[j])
+        proj = lo_j if step < lo_j else (hi_j if step > hi_j else step)
+        gap = abs(z - proj)
+        if gap > worst:
+            worst = gap
+    return worst

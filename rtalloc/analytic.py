@@ -1,0 +1,127 @@
+"""Closed-form reference attitude and thrust (eqs 22-24), exact and saturated.
+
+The paper prints (with world z up and a yaw of zero)::
+
+    U1 = sqrt(mu_X^2 + mu_Y^2 + (mu_Z + g)^2)            (22, per unit mass)
+    theta_r = -arcsin(mu_X / U1)                         (23)
+    phi_r = arcsin(mu_Y / (U1 cos theta_r))               (24)
+
+Those signs belong to a different rotation convention than eq 10 and hold only for psi = 0.
+Derived here from eq 10 itself for any fixed yaw psi*: eq 10 says
+``tau + g e3 = R e3 U1/m`` with ``R = Rz(psi) Ry(theta) Rx(phi)``, so with
+``a = tau + g e3``, ``U1 = m ||a||`` and the unit thrust direction ``n = a / ||a||``;
+rotating by ``-psi*`` gives ``n' = Rz(-psi*) n = Ry(theta) Rx(phi) e3 =
+[sin theta cos phi, -sin phi, cos theta cos phi]``, hence
+
+    phi_r = arcsin(sin psi* n_x - cos psi* n_y)
+    theta_r = atan2(cos psi* n_x + sin psi* n_y, n_z)
+
+which reproduces ``tau`` exactly (``B(zeta) = tau``) whenever nothing is clipped.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rtalloc.allocation_model import evaluate_into
+from rtalloc.allocator_base import AllocatorBase, InvalidInputPolicy, box_optimality
+from rtalloc.bounds import AllocationBounds
+from rtalloc.params import QuadParams
+from rtalloc.result import AllocationResult, AllocationStatus
+
+
+class AnalyticAllocator(AllocatorBase):
+    """Closed-form allocation with a fixed yaw (eqs 22-24, general fixed-yaw form).
+
+    Parameters
+    ----------
+    params : QuadParams
+        Vehicle parameters.
+    yaw : float
+        Fixed yaw ``psi*`` [rad].
+    bounds : AllocationBounds, optional
+        If given, the exact angles and thrust are clipped to the per-sample box (eqs 7-8): the
+        "saturate afterwards" practice the paper's introduction argues against. Without bounds the
+        result is the exact inverse of eq 10.
+    on_invalid : {"raise", "hold"}
+        See :class:`rtalloc.allocator_base.AllocatorBase`.
+
+    Notes
+    -----
+    When ``tau + g e3 = 0`` (free fall commanded) the direction is undefined; the result is then
+    a level attitude with yaw ``psi*`` and zero thrust, which is exact.
+    """
+
+    def __init__(
+        self,
+        params: QuadParams,
+        yaw: float = 0.0,
+        bounds: AllocationBounds | None = None,
+        on_invalid: InvalidInputPolicy = "raise",
+    ) -> None:
+        super().__init__(params, bounds, yaw, on_invalid)
+        self._yaw = float(yaw)
+        self._grad = np.empty(4)
+
+    @property
+    def name(self) -> str:
+        """Short method name used in outputs: ``analytic`` or ``analytic-saturated``."""
+        return "analytic" if self.bounds is None else "analytic-saturated"
+
+    def exact_zeta(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The unclipped closed-form ``zeta`` for ``tau`` (no checks)."""
+        m, g, psi = self._mass, self._g, self._yaw
+        ax, ay, az = float(tau[0]), float(tau[1]), float(tau[2]) + g
+        norm = math.sqrt(ax * ax + ay * ay + az * az)
+        if norm == 0.0:
+            return np.array([0.0, 0.0, psi, 0.0])
+        nx, ny, nz = ax / norm, ay / norm, az / norm
+        sp, cp = math.sin(psi), math.cos(psi)
+        sin_phi = min(1.0, max(-1.0, sp * nx - cp * ny))
+        phi = math.asin(sin_phi)
+        theta = math.atan2(cp * nx + sp * ny, nz)
+        return np.array([phi, theta, psi, m * norm])
+
+    def allocate(self, tau: ArrayLike, zeta_prev: ArrayLike | None = None) -> AllocationResult:
+        """Closed-form ``zeta`` for the desired acceleration ``tau`` (shape (3,), z up).
+
+        ``zeta_prev`` is needed only with bounds (for the rate limits of eq 8).
+        """
+        t0 = time.perf_counter()
+        tau_arr, prev, valid = self._check_inputs(tau, zeta_prev)
+        if self.bounds is not None and prev is None:
+            raise ValueError("the saturated closed form needs zeta_prev for the rate limits")
+        if not valid:
+            zeta, relaxed = self.safe_zeta(prev)
+            # tau is not finite, so the residual is unknown: reported as inf.
+            return AllocationResult(
+                zeta, AllocationStatus.INVALID_INPUT, 0, 0, 0, math.inf, math.inf,
+                time.perf_counter() - t0, relaxed,
+            )
+        zeta = self.exact_zeta(tau_arr)
+        status = AllocationStatus.CONVERGED
+        relaxed = False
+        if self.bounds is not None:
+            assert prev is not None
+            relaxed = self._box(prev)
+            clipped = np.clip(zeta, self._lo, self._hi)
+            if np.any(clipped != zeta):
+                status = AllocationStatus.SATURATED
+            zeta = clipped
+            lo, hi = self._lo, self._hi
+        else:
+            lo = np.array([-np.inf, -np.inf, self._yaw, -np.inf])
+            hi = np.array([np.inf, np.inf, self._yaw, np.inf])
+        residual = self.residual_of(tau_arr, zeta)
+        # Gradient of 1/2 ||tau - B||^2 is -J^T s.
+        evaluate_into(zeta, self._mass, self._g, self._B, self._J)
+        s = tau_arr - self._B
+        np.dot(-s, self._J, out=self._grad)
+        optimality = box_optimality(zeta, self._grad, lo, hi)
+        return AllocationResult(
+            zeta, status, 0, 0, 1, residual, optimality, time.perf_counter() - t0, relaxed
+        )

@@ -1,0 +1,30 @@
+"""QP back ends for the SQP step subproblem ``min 1/2 d'Pd + q'd  s.t.  l <= d <= u``.
+
+One module per back end, each a class with the :class:`~rtalloc.qp.problem.BoxQPSolver`
+interface: :mod:`rtalloc.qp.osqp_solver` (persistent, warm-started OSQP workspace; the default)
+and :mod:`rtalloc.qp.qpsolvers_solver` (any solver that ``qpsolvers`` knows, for comparison).
+"""
+
+from rtalloc.qp.osqp_solver import OSQPBoxSolver, OSQPSettings
+from rtalloc.qp.problem import BoxQPSolution, BoxQPSolver, QPStatus
+from rtalloc.qp.qpsolvers_solver import QPSolversBoxSolver
+
+
+def make_box_qp_solver(spec: str, n: int = 4) -> BoxQPSolver:
+    """A back end from its name: ``"osqp"`` or ``"qpsolvers:<solver>"`` (daqp, quadprog, ...)."""
+    if spec == "osqp":
+        return OSQPBoxSolver(n)
+    if spec.startswith("qpsolvers:"):
+        return QPSolversBoxSolver(spec.split(":", 1)[1], n)
+    raise ValueError(f"unknown QP back end {spec!r}: use 'osqp' or 'qpsolvers:<solver>'")
+
+
+__all__ = [
+    "BoxQPSolution",
+    "BoxQPSolver",
+    "OSQPBoxSolver",
+    "OSQPSettings",
+    "QPSolversBoxSolver",
+    "QPStatus",
+    "make_box_qp_solver",
+]

@@ -11,8 +11,8 @@ so that ``B(zeta) = R(phi, theta, psi) e3 U1/m - g e3`` with ``R = Rz(psi) Ry(th
 The allocation problem (eqs 4-6) is ``min 1/2 ||tau - B(zeta)||^2``; its gradient needs the
 Jacobian ``dB/dzeta`` and its exact Hessian needs ``sum_i s_i d2B_i/dzeta2`` with ``s = tau - B``.
 
-The ``*_into`` functions write into caller-owned arrays and do no allocation (hot path); the
-plain functions allocate and are meant for tests and analysis.
+:func:`evaluate` and :func:`curvature` work on plain floats (the SQP hot path); the numpy
+functions below wrap them for tests, analysis and callers with arrays.
 """
 
 from __future__ import annotations
@@ -25,65 +25,65 @@ from numpy.typing import ArrayLike, NDArray
 from rtalloc.params import QuadParams
 
 
-def evaluate_into(
-    zeta: NDArray[np.float64],
-    mass: float,
-    g: float,
-    B: NDArray[np.float64],
-    J: NDArray[np.float64] | None,
-) -> None:
-    """Write ``B(zeta)`` (shape (3,)) and, if ``J`` is given, ``dB/dzeta`` (shape (3, 4))."""
-    phi, theta, psi, thrust = float(zeta[0]), float(zeta[1]), float(zeta[2]), float(zeta[3])
+def evaluate(
+    phi: float, theta: float, psi: float, thrust: float, mass: float, g: float
+) -> tuple[float, ...]:
+    """``B(zeta)`` and ``dB/dzeta`` as 15 floats: ``B1, B2, B3`` then ``J`` row-major (3 x 4).
+
+    Plain floats: for a 4-variable problem this is several times faster than numpy calls.
+    """
     sf, cf = math.sin(phi), math.cos(phi)
     st, ct = math.sin(theta), math.cos(theta)
     sp, cp = math.sin(psi), math.cos(psi)
     a = thrust / mass
-    # Thrust direction R e3 (unit vector) and its derivatives.
+    inv_m = 1.0 / mass
+    # Unit thrust direction n = R e3 and its partial derivatives.
     nx = sp * sf + cp * st * cf
     ny = -cp * sf + sp * st * cf
     nz = ct * cf
-    B[0] = nx * a
-    B[1] = ny * a
-    B[2] = nz * a - g
-    if J is None:
-        return
-    inv_m = 1.0 / mass
-    # d n / d phi, d n / d theta, d n / d psi
-    J[0, 0] = (sp * cf - cp * st * sf) * a
-    J[0, 1] = cp * ct * cf * a
-    J[0, 2] = (cp * sf - sp * st * cf) * a
-    J[0, 3] = nx * inv_m
-    J[1, 0] = (-cp * cf - sp * st * sf) * a
-    J[1, 1] = sp * ct * cf * a
-    J[1, 2] = nx * a
-    J[1, 3] = ny * inv_m
-    J[2, 0] = -ct * sf * a
-    J[2, 1] = -st * cf * a
-    J[2, 2] = 0.0
-    J[2, 3] = nz * inv_m
+    return (
+        nx * a,
+        ny * a,
+        nz * a - g,
+        (sp * cf - cp * st * sf) * a,  # dB1/dphi
+        cp * ct * cf * a,  # dB1/dtheta
+        (cp * sf - sp * st * cf) * a,  # dB1/dpsi
+        nx * inv_m,  # dB1/dU1
+        (-cp * cf - sp * st * sf) * a,
+        sp * ct * cf * a,
+        nx * a,
+        ny * inv_m,
+        -ct * sf * a,
+        -st * cf * a,
+        0.0,
+        nz * inv_m,
+    )
 
 
-def curvature_into(
-    zeta: NDArray[np.float64],
-    s: NDArray[np.float64],
+def curvature(
+    phi: float,
+    theta: float,
+    psi: float,
+    thrust: float,
     mass: float,
-    out: NDArray[np.float64],
-) -> None:
-    """Write ``C = sum_i s_i d2B_i/dzeta2`` (symmetric, shape (4, 4)) into ``out``.
+    s1: float,
+    s2: float,
+    s3: float,
+) -> tuple[float, ...]:
+    """``C = sum_i s_i d2B_i/dzeta2`` as its upper triangle, row-major (10 floats:
+    C00 C01 C02 C03 C11 C12 C13 C22 C23 C33).
 
     The exact Hessian of ``1/2 ||s||^2`` with ``s = tau - B(zeta)`` is ``J^T J - C``.
     """
-    phi, theta, psi, thrust = float(zeta[0]), float(zeta[1]), float(zeta[2]), float(zeta[3])
     sf, cf = math.sin(phi), math.cos(phi)
     st, ct = math.sin(theta), math.cos(theta)
     sp, cp = math.sin(psi), math.cos(psi)
-    s1, s2, s3 = float(s[0]), float(s[1]), float(s[2])
     a = thrust / mass
     inv_m = 1.0 / mass
     nx = sp * sf + cp * st * cf
     ny = -cp * sf + sp * st * cf
     nz = ct * cf
-    # First derivatives of the unit direction n = R e3 (see evaluate_into).
+    # First derivatives of the unit direction n = R e3 (as in evaluate).
     nx_f, nx_t, nx_p = sp * cf - cp * st * sf, cp * ct * cf, cp * sf - sp * st * cf
     ny_f, ny_t, ny_p = -cp * cf - sp * st * sf, sp * ct * cf, nx
     nz_f, nz_t = -ct * sf, -st * cf
@@ -93,26 +93,37 @@ def curvature_into(
     ny_ff, ny_tt, ny_pp = -ny, -sp * st * cf, -ny
     ny_ft, ny_fp, ny_tp = -sp * ct * sf, sp * cf - cp * st * sf, cp * ct * cf
     nz_ff, nz_tt, nz_ft = -nz, -nz, st * sf
-    c_ff = a * (s1 * nx_ff + s2 * ny_ff + s3 * nz_ff)
-    c_tt = a * (s1 * nx_tt + s2 * ny_tt + s3 * nz_tt)
-    c_pp = a * (s1 * nx_pp + s2 * ny_pp)
-    c_ft = a * (s1 * nx_ft + s2 * ny_ft + s3 * nz_ft)
-    c_fp = a * (s1 * nx_fp + s2 * ny_fp)
-    c_tp = a * (s1 * nx_tp + s2 * ny_tp)
-    # B is linear in U1, so d2B/dU1^2 = 0 and the mixed terms are dn/dx / m.
-    c_fu = inv_m * (s1 * nx_f + s2 * ny_f + s3 * nz_f)
-    c_tu = inv_m * (s1 * nx_t + s2 * ny_t + s3 * nz_t)
-    c_pu = inv_m * (s1 * nx_p + s2 * ny_p)
-    out[0, 0] = c_ff
-    out[1, 1] = c_tt
-    out[2, 2] = c_pp
-    out[3, 3] = 0.0
-    out[0, 1] = out[1, 0] = c_ft
-    out[0, 2] = out[2, 0] = c_fp
-    out[1, 2] = out[2, 1] = c_tp
-    out[0, 3] = out[3, 0] = c_fu
-    out[1, 3] = out[3, 1] = c_tu
-    out[2, 3] = out[3, 2] = c_pu
+    # B is linear in U1: d2B/dU1^2 = 0 and the mixed terms are (dn/dx) / m.
+    return (
+        a * (s1 * nx_ff + s2 * ny_ff + s3 * nz_ff),
+        a * (s1 * nx_ft + s2 * ny_ft + s3 * nz_ft),
+        a * (s1 * nx_fp + s2 * ny_fp),
+        inv_m * (s1 * nx_f + s2 * ny_f + s3 * nz_f),
+        a * (s1 * nx_tt + s2 * ny_tt + s3 * nz_tt),
+        a * (s1 * nx_tp + s2 * ny_tp),
+        inv_m * (s1 * nx_t + s2 * ny_t + s3 * nz_t),
+        a * (s1 * nx_pp + s2 * ny_pp),
+        inv_m * (s1 * nx_p + s2 * ny_p),
+        0.0,
+    )
+
+
+#: (row, column) of the 10 upper-triangle entries in the order :func:`curvature` returns them.
+UPPER_TRIANGLE = tuple((i, j) for i in range(4) for j in range(i, 4))
+
+
+def evaluate_into(
+    zeta: NDArray[np.float64],
+    mass: float,
+    g: float,
+    B: NDArray[np.float64],
+    J: NDArray[np.float64] | None,
+) -> None:
+    """Write ``B(zeta)`` (shape (3,)) and, if ``J`` is given, ``dB/dzeta`` (shape (3, 4))."""
+    vals = evaluate(float(zeta[0]), float(zeta[1]), float(zeta[2]), float(zeta[3]), mass, g)
+    B[:] = vals[:3]
+    if J is not None:
+        J.reshape(12)[:] = vals[3:]
 
 
 def virtual_control(zeta: ArrayLike, params: QuadParams) -> NDArray[np.float64]:
@@ -134,8 +145,10 @@ def jacobian(zeta: ArrayLike, params: QuadParams) -> NDArray[np.float64]:
 
 def residual_curvature(zeta: ArrayLike, s: ArrayLike, params: QuadParams) -> NDArray[np.float64]:
     """``sum_i s_i d2B_i/dzeta2``, shape (4, 4): the second-order term of the exact Hessian."""
+    z = np.asarray(zeta, dtype=np.float64)
+    r = np.asarray(s, dtype=np.float64)
+    upper = curvature(*(float(v) for v in z), params.mass, *(float(v) for v in r))
     out = np.empty((4, 4))
-    curvature_into(
-        np.asarray(zeta, dtype=np.float64), np.asarray(s, dtype=np.float64), params.mass, out
-    )
+    for (i, j), value in zip(UPPER_TRIANGLE, upper, strict=True):
+        out[i, j] = out[j, i] = value
     return out

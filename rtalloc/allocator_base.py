@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rtalloc.allocation_model import evaluate_into
-from rtalloc.bounds import AllocationBounds, per_sample_box
+from rtalloc.bounds import AllocationBounds, per_sample_box_values
 from rtalloc.inputs import as_vector, is_finite_vector, require_finite
 from rtalloc.params import QuadParams
 
@@ -61,6 +61,10 @@ class AllocatorBase:
         self.on_invalid: InvalidInputPolicy = on_invalid
         self._mass = params.mass
         self._g = params.g
+        if bounds is not None:
+            self._lower: list[float] = bounds.lower.tolist()
+            self._upper: list[float] = bounds.upper.tolist()
+            self._rate: list[float] = bounds.rate.tolist()
         # Per-sample box and scratch buffers, reused on every call.
         self._lo = np.empty(4)
         self._hi = np.empty(4)
@@ -74,7 +78,10 @@ class AllocatorBase:
         """Shapes always checked; returns ``(tau, zeta_prev, valid)``."""
         tau_arr = as_vector(tau, 3, "tau")
         prev = None if zeta_prev is None else as_vector(zeta_prev, 4, "zeta_prev")
-        valid = is_finite_vector(tau_arr) and (prev is None or is_finite_vector(prev))
+        # math.isfinite on a list is cheaper than np.isfinite(...).all() for 3-4 entries.
+        valid = all(map(math.isfinite, tau_arr.tolist())) and (
+            prev is None or all(map(math.isfinite, prev.tolist()))
+        )
         if not valid and self.on_invalid == "raise":
             require_finite(tau_arr, "tau")
             if prev is not None:
@@ -100,12 +107,18 @@ class AllocatorBase:
         return np.clip(zeta_prev, self._lo, self._hi), relaxed
 
     # -- problem pieces -------------------------------------------------------------------------
+    def _box_values(self, zeta_prev: list[float]) -> tuple[list[float], list[float], bool]:
+        """This sample's box ``(lo, hi, relaxed)`` as plain floats (fixed yaw: a point)."""
+        lo, hi, relaxed = per_sample_box_values(self._lower, self._upper, self._rate, zeta_prev)
+        if self.yaw is not None:
+            lo[2] = hi[2] = self.yaw
+        return lo, hi, relaxed
+
     def _box(self, zeta_prev: NDArray[np.float64]) -> bool:
         """Fill ``self._lo``/``self._hi`` with this sample's box; True if the rate was relaxed."""
-        assert self.bounds is not None
-        relaxed = per_sample_box(self.bounds, zeta_prev, self._lo, self._hi)
-        if self.yaw is not None:
-            self._lo[2] = self._hi[2] = self.yaw
+        lo, hi, relaxed = self._box_values(zeta_prev.tolist())
+        self._lo[:] = lo
+        self._hi[:] = hi
         return relaxed
 
     def residual_of(self, tau: NDArray[np.float64], zeta: NDArray[np.float64]) -> float:

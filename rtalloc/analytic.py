@@ -99,8 +99,15 @@ class AnalyticAllocator(AllocatorBase):
             zeta, relaxed = self.safe_zeta(prev)
             # tau is not finite, so the residual is unknown: reported as inf.
             return AllocationResult(
-                zeta, AllocationStatus.INVALID_INPUT, 0, 0, 0, math.inf, math.inf,
-                time.perf_counter() - t0, relaxed,
+                zeta,
+                AllocationStatus.INVALID_INPUT,
+                0,
+                0,
+                0,
+                math.inf,
+                math.inf,
+                time.perf_counter() - t0,
+                relaxed,
             )
         zeta = self.exact_zeta(tau_arr)
         status = AllocationStatus.CONVERGED

@@ -94,6 +94,27 @@ class AllocationBounds:
         return bool(np.all(z >= self.lower - tol) and np.all(z <= self.upper + tol))
 
 
+def per_sample_box_values(
+    lower: list[float], upper: list[float], rate: list[float], zeta_prev: list[float]
+) -> tuple[list[float], list[float], bool]:
+    """Plain-float core of :func:`per_sample_box`: ``(lo, hi, relaxed)``."""
+    lo = [0.0] * 4
+    hi = [0.0] * 4
+    relaxed = False
+    for j in range(4):
+        p = zeta_prev[j]
+        a = max(lower[j], p - rate[j])
+        b = min(upper[j], p + rate[j])
+        if not a <= b:
+            # zeta_prev is more than one rate step outside the bounds: the magnitude bound
+            # nearest to it wins and the rate limit is relaxed for this component.
+            a = b = min(max(p, lower[j]), upper[j])
+            relaxed = True
+        lo[j] = a
+        hi[j] = b
+    return lo, hi, relaxed
+
+
 def per_sample_box(
     bounds: AllocationBounds,
     zeta_prev: NDArray[np.float64],
@@ -112,14 +133,9 @@ def per_sample_box(
     that callers can flag the rate relaxation. The box is therefore never empty and always inside
     ``[lower, upper]``.
     """
-    np.subtract(zeta_prev, bounds.rate, out=lo)
-    np.maximum(lo, bounds.lower, out=lo)
-    np.add(zeta_prev, bounds.rate, out=hi)
-    np.minimum(hi, bounds.upper, out=hi)
-    if np.all(lo <= hi):
-        return False
-    bad = lo > hi
-    nearest = np.clip(zeta_prev, bounds.lower, bounds.upper)
-    lo[bad] = nearest[bad]
-    hi[bad] = nearest[bad]
-    return True
+    lo_v, hi_v, relaxed = per_sample_box_values(
+        bounds.lower.tolist(), bounds.upper.tolist(), bounds.rate.tolist(), zeta_prev.tolist()
+    )
+    lo[:] = lo_v
+    hi[:] = hi_v
+    return relaxed

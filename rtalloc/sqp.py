@@ -26,8 +26,10 @@ Hessians (``SQPSettings.hessian``):
     iterate. Bounds are linear, so the multiplier terms of eq 13 cancel and ``q_k`` is the change
     of ``grad f``; the positive-definiteness safeguard is Powell's damping of ``q_k``.
 ``"exact"``
-    ``J'J - sum_i s_i d2B_i/dzeta2 + W``; where it is not PD (large residual), it is repaired as in
-    projected Newton methods (see ``SQPAllocator._make_positive_definite``).
+    ``J'J - sum_i s_i d2B_i/dzeta2 + W``; where it is not PD (large residual, or the flat
+    direction of free yaw), components held at a bound are decoupled as in projected Newton
+    methods, else the iteration falls back to Gauss-Newton
+    (``SQPAllocator._make_positive_definite``).
 
 Tie-break: with free yaw, eq 10 has 3 equations for 4 unknowns, so minimisers form a curve and
 ``J'J`` is singular. The weights ``w = tie_break * [g^2, g^2, g^2, 1/m^2]`` (the hover diagonal of
@@ -57,14 +59,15 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-from rtalloc.allocation_model import curvature_into, evaluate_into
-from rtalloc.allocator_base import AllocatorBase, InvalidInputPolicy, box_optimality
+from rtalloc.allocation_model import UPPER_TRIANGLE, curvature, evaluate
+from rtalloc.allocator_base import AllocatorBase, InvalidInputPolicy
 from rtalloc.bounds import AllocationBounds
 from rtalloc.params import QuadParams
 from rtalloc.qp import BoxQPSolver, make_box_qp_solver
 from rtalloc.result import AllocationResult, AllocationStatus
+from rtalloc.small_linalg import cholesky4, cholesky4_solve
 
 log = logging.getLogger(__name__)
 
@@ -148,14 +151,6 @@ class SQPSettings:
         return replace(base, **overrides)  # type: ignore[arg-type]
 
 
-def _is_positive_definite(H: NDArray[np.float64]) -> bool:
-    try:
-        np.linalg.cholesky(H)
-    except np.linalg.LinAlgError:
-        return False
-    return True
-
-
 class SQPAllocator(AllocatorBase):
     """Reference attitude and thrust by SQP with OSQP (or another back end) subproblems.
 
@@ -177,6 +172,11 @@ class SQPAllocator(AllocatorBase):
         Non-finite input: ``ValueError``, or the safe output flagged ``"invalid_input"``.
     clock : callable, optional
         Time source for ``solve_time`` and deadlines (``time.perf_counter``); injectable for tests.
+
+    Notes
+    -----
+    The iteration works on plain Python floats (4 variables: numpy's per-call overhead would
+    dominate); numpy arrays are used only to hand the QP to its back end.
     """
 
     def __init__(
@@ -196,22 +196,14 @@ class SQPAllocator(AllocatorBase):
         self.qp: BoxQPSolver = make_box_qp_solver(qp) if isinstance(qp, str) else qp
         self.clock = clock
         g2 = params.g * params.g
-        self._w = self.settings.tie_break * np.array([g2, g2, g2, 1.0 / params.mass**2])
-        # Preallocated work arrays (hot path: no per-iteration allocation beyond numpy scalars).
-        self._z = np.empty(4)
-        self._z0 = np.empty(4)
-        self._zt = np.empty(4)
-        self._d = np.empty(4)
+        self._w = [self.settings.tie_break * v for v in (g2, g2, g2, 1.0 / params.mass**2)]
+        self._w_min = min(self._w)
+        # Arrays handed to the QP back end, allocated once.
+        self._Hqp = np.empty((4, 4))
+        self._Hqp_flat = self._Hqp.reshape(16)
+        self._gqp = np.empty(4)
         self._dl = np.empty(4)
         self._du = np.empty(4)
-        self._s = np.empty(3)
-        self._grad = np.empty(4)
-        self._grad_t = np.empty(4)
-        self._Bt = np.empty(3)
-        self._Jt = np.empty((3, 4))
-        self._H = np.empty((4, 4))
-        self._C = np.empty((4, 4))
-        self._Hbfgs = np.empty((4, 4))
 
     @property
     def name(self) -> str:
@@ -220,77 +212,123 @@ class SQPAllocator(AllocatorBase):
         return f"sqp-{backend}-{self.settings.hessian}"
 
     # -- objective ------------------------------------------------------------------------------
-    def _objective(
-        self,
-        tau: NDArray[np.float64],
-        z: NDArray[np.float64],
-        B: NDArray[np.float64],
-        J: NDArray[np.float64],
-        grad: NDArray[np.float64],
-    ) -> float:
-        """f(z); fills B(z), J(z) and grad f(z)."""
-        evaluate_into(z, self._mass, self._g, B, J)
-        s = self._s
-        np.subtract(tau, B, out=s)
-        dz = z - self._z0
-        wdz = self._w * dz
-        np.dot(s, J, out=grad)
-        np.subtract(wdz, grad, out=grad)
-        return 0.5 * (float(s @ s) + float(wdz @ dz))
+    def _evaluate(
+        self, tau: tuple[float, float, float], z: list[float], z0: list[float]
+    ) -> tuple[float, tuple[float, ...], list[float]]:
+        """``f(z)``, ``(s1, s2, s3, J row-major...)`` and ``grad f(z)``."""
+        v = evaluate(z[0], z[1], z[2], z[3], self._mass, self._g)
+        s1, s2, s3 = tau[0] - v[0], tau[1] - v[1], tau[2] - v[2]
+        w = self._w
+        d0, d1, d2, d3 = z[0] - z0[0], z[1] - z0[1], z[2] - z0[2], z[3] - z0[3]
+        grad = [
+            w[0] * d0 - (s1 * v[3] + s2 * v[7] + s3 * v[11]),
+            w[1] * d1 - (s1 * v[4] + s2 * v[8] + s3 * v[12]),
+            w[2] * d2 - (s1 * v[5] + s2 * v[9] + s3 * v[13]),
+            w[3] * d3 - (s1 * v[6] + s2 * v[10] + s3 * v[14]),
+        ]
+        f = 0.5 * (
+            s1 * s1
+            + s2 * s2
+            + s3 * s3
+            + w[0] * d0 * d0
+            + w[1] * d1 * d1
+            + w[2] * d2 * d2
+            + w[3] * d3 * d3
+        )
+        return f, (s1, s2, s3, *v[3:]), grad
 
-    def _hessian(self, J: NDArray[np.float64], z: NDArray[np.float64]) -> NDArray[np.float64]:
-        H = self._H
+    def _gauss_newton(self, sj: tuple[float, ...]) -> list[float]:
+        """``J'J + W`` row-major (``sj`` as returned by :meth:`_evaluate`)."""
+        _, _, _, a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3 = sj
+        w0, w1, w2, w3 = self._w
+        h01 = a0 * a1 + b0 * b1 + c0 * c1
+        h02 = a0 * a2 + b0 * b2 + c0 * c2
+        h03 = a0 * a3 + b0 * b3 + c0 * c3
+        h12 = a1 * a2 + b1 * b2 + c1 * c2
+        h13 = a1 * a3 + b1 * b3 + c1 * c3
+        h23 = a2 * a3 + b2 * b3 + c2 * c3
+        return [
+            a0 * a0 + b0 * b0 + c0 * c0 + w0, h01, h02, h03,
+            h01, a1 * a1 + b1 * b1 + c1 * c1 + w1, h12, h13,
+            h02, h12, a2 * a2 + b2 * b2 + c2 * c2 + w2, h23,
+            h03, h13, h23, a3 * a3 + b3 * b3 + c3 * c3 + w3,
+        ]  # fmt: skip
+
+    def _hessian(
+        self,
+        z: list[float],
+        sj: tuple[float, ...],
+        grad: list[float],
+        lo: list[float],
+        hi: list[float],
+        bfgs: list[float],
+    ) -> tuple[list[float], list[float] | None]:
+        """The QP Hessian and its Cholesky factor (``None`` if not computed)."""
         kind = self.settings.hessian
         if kind == "bfgs":
-            H[:] = self._Hbfgs
-            return H
-        np.dot(J.T, J, out=H)
-        H[np.diag_indices(4)] += self._w
-        if kind == "exact":
-            curvature_into(z, self._s, self._mass, self._C)
-            H -= self._C
-            if not _is_positive_definite(H):
-                self._make_positive_definite(H, z)
-        return H
+            return bfgs, cholesky4(bfgs)
+        H = self._gauss_newton(sj)
+        if kind == "gauss-newton":
+            return H, cholesky4(H)
+        C = curvature(z[0], z[1], z[2], z[3], self._mass, sj[0], sj[1], sj[2])
+        for (i, j), c in zip(UPPER_TRIANGLE, C, strict=True):
+            H[4 * i + j] -= c
+            if i != j:
+                H[4 * j + i] -= c
+        L = cholesky4(H)
+        if L is None:
+            H = self._make_positive_definite(H, z, sj, grad, lo, hi)
+            L = cholesky4(H)
+        return H, L
 
-    def _make_positive_definite(self, H: NDArray[np.float64], z: NDArray[np.float64]) -> None:
-        """Projected-Newton repair of an indefinite exact Hessian (large residual).
+    def _make_positive_definite(
+        self,
+        H: list[float],
+        z: list[float],
+        sj: tuple[float, ...],
+        grad: list[float],
+        lo: list[float],
+        hi: list[float],
+    ) -> list[float]:
+        """Repair an indefinite exact Hessian (large residual, or free yaw's flat direction).
 
         Components at a bound whose gradient pushes outwards stay there in the QP whatever their
-        curvature, so they are decoupled (Gauss-Newton diagonal only) and the exact curvature is
-        kept for the free components, where it gives the fast local convergence. If the free
-        block is still indefinite, its eigenvalues are replaced by their absolute values
-        (floored at the smallest tie-break weight).
+        curvature, so they are decoupled and keep only their Gauss-Newton diagonal (as in
+        projected Newton methods); the free components keep their exact curvature, which is
+        what gives fast local convergence with a large residual. If the free block is still
+        indefinite, this iteration uses the Gauss-Newton matrix, which is always PD.
         """
-        g, lo, hi = self._grad, self._lo, self._hi
-        binding = ((z <= lo) & (g > 0.0)) | ((z >= hi) & (g < 0.0))
-        if binding.any():
-            gn_diag = np.einsum("ij,ij->j", self._J, self._J) + self._w
-            H[binding, :] = 0.0
-            H[:, binding] = 0.0
-            H[binding, binding] = gn_diag[binding]
-            if _is_positive_definite(H):
-                return
-        free = ~binding
-        block = H[np.ix_(free, free)]
-        eigval, eigvec = np.linalg.eigh(block)
-        eigval = np.maximum(np.abs(eigval), self._w.min())
-        H[np.ix_(free, free)] = (eigvec * eigval) @ eigvec.T
+        gn = self._gauss_newton(sj)
+        binding = [
+            (z[j] <= lo[j] and grad[j] > 0.0) or (z[j] >= hi[j] and grad[j] < 0.0) for j in range(4)
+        ]
+        if any(binding):
+            Hd = H[:]
+            for j in range(4):
+                if binding[j]:
+                    for k in range(4):
+                        Hd[4 * j + k] = Hd[4 * k + j] = 0.0
+                    Hd[5 * j] = gn[5 * j]
+            if cholesky4(Hd) is not None:
+                return Hd
+        return gn
 
-    def _bfgs_update(self, step: NDArray[np.float64], dgrad: NDArray[np.float64]) -> None:
-        """Eq 12 with Powell's damping, which keeps ``H`` PD when ``q'l`` is not positive."""
-        H = self._Hbfgs
-        Hl = H @ step
-        lHl = float(step @ Hl)
-        if lHl <= 1e-300:
+    @staticmethod
+    def _bfgs_update(H: list[float], step: list[float], dgrad: list[float]) -> None:
+        """Eq 12 in place, with Powell's damping keeping ``H`` PD when ``q'l`` is not positive."""
+        Hl = [sum(H[4 * i + k] * step[k] for k in range(4)) for i in range(4)]
+        lHl = sum(step[i] * Hl[i] for i in range(4))
+        if not lHl > 1e-300:
             return
-        ql = float(dgrad @ step)
         q = dgrad
+        ql = sum(q[i] * step[i] for i in range(4))
         if ql < 0.2 * lHl:
             theta = 0.8 * lHl / (lHl - ql)
-            q = theta * dgrad + (1.0 - theta) * Hl
-            ql = float(q @ step)
-        H += np.outer(q, q) / ql - np.outer(Hl, Hl) / lHl
+            q = [theta * q[i] + (1.0 - theta) * Hl[i] for i in range(4)]
+            ql = sum(q[i] * step[i] for i in range(4))
+        for i in range(4):
+            for j in range(4):
+                H[4 * i + j] += q[i] * q[j] / ql - Hl[i] * Hl[j] / lHl
 
     # -- main entry -----------------------------------------------------------------------------
     def allocate(
@@ -330,30 +368,31 @@ class SQPAllocator(AllocatorBase):
             zeta, relaxed = self.safe_zeta(prev)
             log.warning("non-finite allocator input; holding the previous reference")
             return AllocationResult(
-                zeta, AllocationStatus.INVALID_INPUT, 0, 0, 0, math.inf, math.inf,
-                clock() - t0, relaxed,
+                zeta,
+                AllocationStatus.INVALID_INPUT,
+                0,
+                0,
+                0,
+                math.inf,
+                math.inf,
+                clock() - t0,
+                relaxed,
             )
         cfg = self.settings
-        relaxed = self._box(prev)
-        lo, hi = self._lo, self._hi
-        z, z0, zt, d = self._z, self._z0, self._zt, self._d
-        np.clip(prev, lo, hi, out=z0)
-        z[:] = z0
-        B, J, grad = self._B, self._J, self._grad
-        f = self._objective(tau_arr, z, B, J, grad)
+        prev_l: list[float] = prev.tolist()
+        lo, hi, relaxed = self._box_values(prev_l)
+        t1, t2, t3 = tau_arr.tolist()
+        tau_t = (t1, t2, t3)
+        z0 = [min(max(p, a), b) for p, a, b in zip(prev_l, lo, hi, strict=True)]
+        z = z0[:]
+        f, sj, grad = self._evaluate(tau_t, z, z0)
         f_start = f
         nfev = 1
-        qp_iters = 0
-        qp_failures = 0
-        interior_steps = 0
-        stalls = 0
+        qp_iters = qp_failures = stalls = iteration = 0
         last_step = math.inf
-        if cfg.hessian == "bfgs":
-            np.dot(J.T, J, out=self._Hbfgs)
-            self._Hbfgs[np.diag_indices(4)] += self._w
+        bfgs = self._gauss_newton(sj) if cfg.hessian == "bfgs" else []
         status = AllocationStatus.MAX_ITERATIONS
-        iteration = 0
-        optimality = box_optimality(z, grad, lo, hi)
+        optimality = _box_optimality(z, grad, lo, hi)
         while True:
             if optimality <= cfg.optimality_tolerance:
                 status = AllocationStatus.CONVERGED
@@ -377,48 +416,61 @@ class SQPAllocator(AllocatorBase):
                     status = AllocationStatus.DEADLINE
                     break
             iteration += 1
-            # QP subproblem (eq 15) on the step's box.
-            H = self._hessian(J, z)
-            np.subtract(lo, z, out=self._dl)
-            np.subtract(hi, z, out=self._du)
-            usable = False
-            if cfg.interior_step:
+            H, L = self._hessian(z, sj, grad, lo, hi, bfgs)
+            z_0, z_1, z_2, z_3 = z
+            dl = [lo[0] - z_0, lo[1] - z_1, lo[2] - z_2, lo[3] - z_3]
+            du = [hi[0] - z_0, hi[1] - z_1, hi[2] - z_2, hi[3] - z_3]
+            d: list[float] | None = None
+            if cfg.interior_step and L is not None:
                 # If the Newton step -H^-1 g lies strictly inside the step box, it is the QP's
                 # exact solution (no bound active) and the back end is not needed.
-                newton = np.linalg.solve(H, grad)
-                np.negative(newton, out=d)
-                usable = bool(np.all(d > self._dl) and np.all(d < self._du))
-                interior_steps += usable
-            if not usable:
-                sol = self.qp.solve(H, grad, self._dl, self._du, time_left)
+                n0, n1, n2, n3 = cholesky4_solve(L, [-grad[0], -grad[1], -grad[2], -grad[3]])
+                if (
+                    dl[0] < n0 < du[0]
+                    and dl[1] < n1 < du[1]
+                    and dl[2] < n2 < du[2]
+                    and dl[3] < n3 < du[3]
+                ):
+                    d = [n0, n1, n2, n3]
+            if d is None:
+                # QP subproblem (eq 15) on the step's box.
+                self._Hqp_flat[:] = H
+                self._gqp[:] = grad
+                self._dl[:] = dl
+                self._du[:] = du
+                sol = self.qp.solve(self._Hqp, self._gqp, self._dl, self._du, time_left)
                 qp_iters += sol.iterations
-                usable = sol.status.usable and bool(
-                    np.all(sol.x >= self._dl - cfg.constraint_tolerance)
-                    and np.all(sol.x <= self._du + cfg.constraint_tolerance)
-                )
-                if usable:
-                    np.clip(sol.x, self._dl, self._du, out=d)
-            if usable:
-                slope = float(grad @ d)
-            if not usable or slope >= 0.0:
+                x = sol.x.tolist() if sol.status.usable else None
+                tol = cfg.constraint_tolerance
+                if x is not None and all(dl[j] - tol <= x[j] <= du[j] + tol for j in range(4)):
+                    d = [min(max(x[j], dl[j]), du[j]) for j in range(4)]
+                else:
+                    qp_failures += 1
+            slope = (
+                0.0
+                if d is None
+                else grad[0] * d[0] + grad[1] * d[1] + grad[2] * d[2] + grad[3] * d[3]
+            )
+            if d is None or not slope < 0.0:
                 # Never trust a failed or non-descent QP step: take the projected gradient
                 # step, scaled by the largest curvature, which is a descent direction.
-                qp_failures += 0 if usable else 1
-                scale = 1.0 / max(float(np.abs(H).max()), 1e-12)
-                np.clip(z - scale * grad, lo, hi, out=d)
-                d -= z
-                slope = float(grad @ d)
-                if slope >= 0.0:
+                scale = 1.0 / max(max(abs(h) for h in H), 1e-12)
+                d = [min(max(-scale * grad[j], dl[j]), du[j]) for j in range(4)]
+                slope = sum(grad[j] * d[j] for j in range(4))
+                if not slope < 0.0:
                     status = AllocationStatus.STEP_TOLERANCE
                     break
-            # Armijo backtracking (eq 17).
+            # Armijo backtracking (eq 17); trial points stay in the box because it is convex.
             alpha = 1.0
             accepted = False
             while nfev < cfg.max_function_evaluations:
-                np.multiply(d, alpha, out=zt)
-                zt += z
-                np.clip(zt, lo, hi, out=zt)
-                f_t = self._objective(tau_arr, zt, self._Bt, self._Jt, self._grad_t)
+                zt = [
+                    min(max(z_0 + alpha * d[0], lo[0]), hi[0]),
+                    min(max(z_1 + alpha * d[1], lo[1]), hi[1]),
+                    min(max(z_2 + alpha * d[2], lo[2]), hi[2]),
+                    min(max(z_3 + alpha * d[3], lo[3]), hi[3]),
+                ]
+                f_t, sj_t, grad_t = self._evaluate(tau_t, zt, z0)
                 nfev += 1
                 if f_t <= f + cfg.armijo * alpha * slope:
                     accepted = True
@@ -427,17 +479,14 @@ class SQPAllocator(AllocatorBase):
             if not accepted:
                 status = AllocationStatus.MAX_FUNCTION_EVALUATIONS
                 break
-            last_step = alpha * float(np.abs(d).max())
+            last_step = max(abs(zt[0] - z_0), abs(zt[1] - z_1), abs(zt[2] - z_2), abs(zt[3] - z_3))
             if cfg.hessian == "bfgs":
-                self._bfgs_update(zt - z, self._grad_t - grad)
+                self._bfgs_update(
+                    bfgs, [zt[j] - z[j] for j in range(4)], [grad_t[j] - grad[j] for j in range(4)]
+                )
             f_prev, opt_prev = f, optimality
-            f = f_t
-            z[:] = zt
-            B[:] = self._Bt
-            J[:] = self._Jt
-            grad[:] = self._grad_t
-            np.subtract(tau_arr, B, out=self._s)
-            optimality = box_optimality(z, grad, lo, hi)
+            f, z, sj, grad = f_t, zt, sj_t, grad_t
+            optimality = _box_optimality(z, grad, lo, hi)
             # A stall: neither the objective nor the optimality measure is still improving.
             small_change = abs(f_prev - f) <= cfg.function_tolerance * max(1.0, f_prev)
             stalls = stalls + 1 if small_change and optimality > 0.5 * opt_prev else 0
@@ -445,9 +494,26 @@ class SQPAllocator(AllocatorBase):
             status = AllocationStatus.FALLBACK
         elif qp_failures and status is not AllocationStatus.CONVERGED:
             status = AllocationStatus.QP_FAILED
-        residual = float(np.sqrt(self._s @ self._s))
+        residual = math.sqrt(sj[0] * sj[0] + sj[1] * sj[1] + sj[2] * sj[2])
         return AllocationResult(
-            z.copy(), status, iteration, qp_iters, nfev, residual, optimality,
-            clock() - t0, relaxed,
+            np.array(z),
+            status,
+            iteration,
+            qp_iters,
+            nfev,
+            residual,
+            optimality,
+            clock() - t0,
+            relaxed,
         )
 
+
+def _box_optimality(z: list[float], grad: list[float], lo: list[float], hi: list[float]) -> float:
+    """``||z - clip(z - grad, lo, hi)||_inf`` on plain floats (see ``box_optimality``)."""
+    z0, z1, z2, z3 = z
+    return max(
+        abs(z0 - min(max(z0 - grad[0], lo[0]), hi[0])),
+        abs(z1 - min(max(z1 - grad[1], lo[1]), hi[1])),
+        abs(z2 - min(max(z2 - grad[2], lo[2]), hi[2])),
+        abs(z3 - min(max(z3 - grad[3], lo[3]), hi[3])),
+    )

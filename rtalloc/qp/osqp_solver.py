@@ -22,6 +22,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from rtalloc.qp.problem import BoxQPSolution, QPStatus
+from rtalloc.small_linalg import solve_spd
 
 log = logging.getLogger(__name__)
 
@@ -102,28 +103,40 @@ def refine_active_set(
     multiplier of the right sign (to ``tol``); otherwise ``None`` and the caller keeps ``x``.
     Returns ``(x, y)`` with ``y = -(P x + q)`` on active bounds and 0 on free ones.
     """
-    lower = (x - l) < -y
-    upper = ((u - x) < y) & ~lower
-    fixed = lower | upper
-    xr = np.where(lower, l, np.where(upper, u, x))
-    free = ~fixed
-    if free.any():
-        rhs = q[free] + P[np.ix_(free, fixed)] @ xr[fixed]
-        try:
-            xr[free] = np.linalg.solve(P[np.ix_(free, free)], -rhs)
-        except np.linalg.LinAlgError:
+    n = len(q)
+    Pl: list[list[float]] = P.tolist()
+    ql, ll, ul, xl, yl = q.tolist(), l.tolist(), u.tolist(), x.tolist(), y.tolist()
+    side = [0] * n  # -1 lower active, +1 upper active, 0 free
+    for i in range(n):
+        if xl[i] - ll[i] < -yl[i]:
+            side[i] = -1
+        elif ul[i] - xl[i] < yl[i]:
+            side[i] = 1
+    xr = [ll[i] if side[i] < 0 else (ul[i] if side[i] > 0 else xl[i]) for i in range(n)]
+    free = [i for i in range(n) if side[i] == 0]
+    if free:
+        fixed = [j for j in range(n) if side[j] != 0]
+        rhs = [-(ql[i] + sum(Pl[i][j] * xr[j] for j in fixed)) for i in free]
+        sol = solve_spd([[Pl[i][j] for j in free] for i in free], rhs)
+        if sol is None:
             return None
-    if np.any(xr < l - tol) or np.any(xr > u + tol) or not np.isfinite(xr).all():
-        return None
-    grad = P @ xr + q
-    # At a lower bound the objective must not decrease inwards (grad >= 0), at an upper bound
-    # not decrease outwards (grad <= 0); free components have grad = 0 by construction.
-    if np.any(grad[lower] < -tol * (1.0 + np.abs(q[lower]))) or np.any(
-        grad[upper] > tol * (1.0 + np.abs(q[upper]))
-    ):
-        return None
-    np.clip(xr, l, u, out=xr)
-    return xr, np.where(fixed, -grad, 0.0)
+        for i, v in zip(free, sol, strict=True):
+            xr[i] = v
+    for i in range(n):
+        if not (ll[i] - tol <= xr[i] <= ul[i] + tol):  # also rejects NaN
+            return None
+    yr = [0.0] * n
+    for i in range(n):
+        if side[i] == 0:
+            continue
+        grad = sum(Pl[i][j] * xr[j] for j in range(n)) + ql[i]
+        # At a lower bound the objective must not decrease inwards (grad >= 0), at an upper
+        # bound not decrease outwards (grad <= 0).
+        if side[i] * grad > tol * (1.0 + abs(ql[i])):
+            return None
+        yr[i] = -grad
+        xr[i] = ll[i] if side[i] < 0 else ul[i]
+    return np.array(xr), np.array(yr)
 
 
 def _upper_triangle_csc_indices(n: int) -> NDArray[np.intp]:
@@ -219,5 +232,3 @@ class OSQPBoxSolver:
 def osqp_version() -> str:
     """Version of the installed ``osqp`` package."""
     return str(getattr(osqp, "__version__", "unknown"))
-
-

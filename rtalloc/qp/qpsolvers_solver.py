@@ -67,10 +67,15 @@ class QPSolversBoxSolver:
         x = sol.x
         if not sol.found or x is None or not np.isfinite(x).all():
             self._x_prev = None
-            return BoxQPSolution(np.zeros(self.n), np.zeros(self.n), QPStatus.FAILED, 0, "not found")
+            return BoxQPSolution(
+                np.zeros(self.n), np.zeros(self.n), QPStatus.FAILED, 0, "not found"
+            )
         y = sol.z_box if sol.z_box is not None else np.zeros(self.n)
         self._x_prev = np.array(x, dtype=np.float64)
         return BoxQPSolution(
-            self._x_prev.copy(), np.asarray(y, dtype=np.float64), QPStatus.SOLVED,
-            _iterations(sol.extras or {}), "found",
+            self._x_prev.copy(),
+            np.asarray(y, dtype=np.float64),
+            QPStatus.SOLVED,
+            _iterations(sol.extras or {}),
+            "found",
         )

@@ -1,0 +1,75 @@
+"""Dense linear algebra for 4x4 and smaller symmetric systems on plain Python floats.
+
+For matrices this small, numpy's per-call overhead (argument checks, dispatch; ~10 us for
+``np.linalg.cholesky`` on a 4x4 here) is larger than the arithmetic, so the SQP hot path
+uses these unrolled or tiny-loop versions instead.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def cholesky4(H: list[float]) -> list[float] | None:
+    """Cholesky factor of a symmetric row-major 4x4 ``H`` (only its lower triangle is read), as
+    the 10 entries ``l00 l10 l11 l20 l21 l22 l30 l31 l32 l33``; ``None`` if ``H`` is not
+    positive definite. Unrolled plain floats: several times cheaper than numpy for 4x4."""
+    a = H[0]
+    if not a > 0.0:  # also catches NaN
+        return None
+    l00 = math.sqrt(a)
+    l10 = H[4] / l00
+    l20 = H[8] / l00
+    l30 = H[12] / l00
+    a = H[5] - l10 * l10
+    if not a > 0.0:
+        return None
+    l11 = math.sqrt(a)
+    l21 = (H[9] - l20 * l10) / l11
+    l31 = (H[13] - l30 * l10) / l11
+    a = H[10] - l20 * l20 - l21 * l21
+    if not a > 0.0:
+        return None
+    l22 = math.sqrt(a)
+    l32 = (H[14] - l30 * l20 - l31 * l21) / l22
+    a = H[15] - l30 * l30 - l31 * l31 - l32 * l32
+    if not a > 0.0:
+        return None
+    return [l00, l10, l11, l20, l21, l22, l30, l31, l32, math.sqrt(a)]
+
+
+def cholesky4_solve(L: list[float], b: list[float]) -> list[float]:
+    """Solve ``L L' x = b`` for the factor returned by :func:`cholesky4`."""
+    l00, l10, l11, l20, l21, l22, l30, l31, l32, l33 = L
+    y0 = b[0] / l00
+    y1 = (b[1] - l10 * y0) / l11
+    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
+    y3 = (b[3] - l30 * y0 - l31 * y1 - l32 * y2) / l33
+    x3 = y3 / l33
+    x2 = (y2 - l32 * x3) / l22
+    x1 = (y1 - l21 * x2 - l31 * x3) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2 - l30 * x3) / l00
+    return [x0, x1, x2, x3]
+
+
+def solve_spd(A: list[list[float]], b: list[float]) -> list[float] | None:
+    """Solve ``A x = b`` for a small symmetric positive definite ``A`` (list of rows) by
+    Cholesky; ``None`` if ``A`` is not positive definite."""
+    n = len(b)
+    L = [[0.0] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = A[i][j] - sum(L[i][k] * L[j][k] for k in range(j))
+            if i == j:
+                if not acc > 0.0:
+                    return None
+                L[i][i] = math.sqrt(acc)
+            else:
+                L[i][j] = acc / L[j][j]
+    y = [0.0] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+    x = [0.0] * n
+    for i in range(n - 1, -1, -1):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return x

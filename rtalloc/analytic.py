@@ -6,7 +6,9 @@ The paper prints (with world z up and a yaw of zero)::
     theta_r = -arcsin(mu_X / U1)                         (23)
     phi_r = arcsin(mu_Y / (U1 cos theta_r))               (24)
 
-Those signs belong to a different rotation convention than eq 10 and hold only for psi = 0.
+Those formulas belong to another Euler convention than eq 10 (thrust direction
+``[-sin theta, sin phi cos theta, ...]``, i.e. the other rotation order and signs) and hold only for
+psi = 0; they point the thrust the same way but give different angles.
 Derived here from eq 10 itself for any fixed yaw psi*: eq 10 says
 ``tau + g e3 = R e3 U1/m`` with ``R = Rz(psi) Ry(theta) Rx(phi)``, so with
 ``a = tau + g e3``, ``U1 = m ||a||`` and the unit thrust direction ``n = a / ||a||``;

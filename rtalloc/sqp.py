@@ -24,7 +24,9 @@ Hessians (``SQPSettings.hessian``):
 ``"bfgs"``
     The paper's update (eq 12), started from the Gauss-Newton matrix at the sample's first
     iterate. Bounds are linear, so the multiplier terms of eq 13 cancel and ``q_k`` is the change
-    of ``grad f``; the positive-definiteness safeguard is Powell's damping of ``q_k``.
+    of ``grad f``; the positive-definiteness safeguard is Powell's damping of ``q_k``. With free
+    yaw the updates blur the tiny curvature of the flat direction and the iteration can stall;
+    a stalled BFGS iteration restarts from Gauss-Newton (at most 3 times per sample).
 ``"exact"``
     ``J'J - sum_i s_i d2B_i/dzeta2 + W``; where it is not PD (large residual, or the flat
     direction of free yaw), components held at a bound are decoupled as in projected Newton
@@ -41,7 +43,8 @@ Stopping rules (defaults = Table I): first-order optimality ``||zeta - P(zeta - 
 ``optimality_tolerance`` ("converged"); at most ``max_iterations`` iterations and
 ``max_function_evaluations`` evaluations of ``B``; a step shorter than ``step_tolerance``
 ("step_tolerance"); a stall, where in ``stall_iterations`` consecutive iterations the objective
-changed by less than ``function_tolerance * max(1, f)`` and the optimality measure did not halve
+changed by less than ``function_tolerance * max(1, f)`` and the optimality measure fell by less
+than 1 %
 ("function_tolerance": Table I's function tolerance; requiring no progress in optimality too keeps
 it from stopping a slow but converging iteration when ``f`` is large). Iterates are feasible by
 construction, so ``constraint_tolerance`` is the largest bound violation accepted from a QP
@@ -67,11 +70,13 @@ from rtalloc.bounds import AllocationBounds
 from rtalloc.params import QuadParams
 from rtalloc.qp import BoxQPSolver, make_box_qp_solver
 from rtalloc.result import AllocationResult, AllocationStatus
-from rtalloc.small_linalg import cholesky4, cholesky4_solve
+from rtalloc.small_linalg import cholesky4, cholesky4_solve, solve_spd
 
 log = logging.getLogger(__name__)
 
 HessianKind = Literal["gauss-newton", "bfgs", "exact"]
+#: Times a stalled BFGS iteration is restarted from the Gauss-Newton matrix per sample.
+_MAX_BFGS_RESTARTS = 3
 _HESSIANS = ("gauss-newton", "bfgs", "exact")
 
 
@@ -313,6 +318,38 @@ class SQPAllocator(AllocatorBase):
                 return Hd
         return gn
 
+    def _negative_curvature(
+        self, z: list[float], sj: tuple[float, ...], lo: list[float], hi: list[float]
+    ) -> list[float] | None:
+        """Second-order check at a first-order point: a direction of negative curvature of the
+        exact Hessian among the components strictly inside the box, or ``None``.
+
+        A first-order point can be a saddle: from hover with free yaw and a pure x command,
+        roll = yaw = 0 has zero gradient in both, but tilting and yawing together reduces the
+        residual once pitch saturates. Only curvature below ``-1e-6 * (1 + max |H_ii|)`` counts,
+        so free yaw's numerically flat direction is not mistaken for one.
+        """
+        free = [j for j in range(4) if lo[j] < z[j] < hi[j]]
+        if len(free) < 2:
+            return None
+        H = self._gauss_newton(sj)
+        C = curvature(z[0], z[1], z[2], z[3], self._mass, sj[0], sj[1], sj[2])
+        for (i, j), c in zip(UPPER_TRIANGLE, C, strict=True):
+            H[4 * i + j] -= c
+            if i != j:
+                H[4 * j + i] -= c
+        shift = 1e-6 * (1.0 + max(abs(H[5 * j]) for j in free))
+        block = [[H[4 * i + j] + (shift if i == j else 0.0) for j in free] for i in free]
+        if solve_spd(block, [0.0] * len(free)) is not None:
+            return None
+        eigval, eigvec = np.linalg.eigh(np.array(block))
+        if not eigval[0] < 0.0:
+            return None
+        direction = [0.0] * 4
+        for k, j in enumerate(free):
+            direction[j] = float(eigvec[k, 0])
+        return direction
+
     @staticmethod
     def _bfgs_update(H: list[float], step: list[float], dgrad: list[float]) -> None:
         """Eq 12 in place, with Powell's damping keeping ``H`` PD when ``q'l`` is not positive."""
@@ -388,21 +425,41 @@ class SQPAllocator(AllocatorBase):
         f, sj, grad = self._evaluate(tau_t, z, z0)
         f_start = f
         nfev = 1
-        qp_iters = qp_failures = stalls = iteration = 0
+        qp_iters = qp_failures = stalls = iteration = restarts = 0
         last_step = math.inf
         bfgs = self._gauss_newton(sj) if cfg.hessian == "bfgs" else []
         status = AllocationStatus.MAX_ITERATIONS
         optimality = _box_optimality(z, grad, lo, hi)
         while True:
+            d: list[float] | None = None
             if optimality <= cfg.optimality_tolerance:
-                status = AllocationStatus.CONVERGED
-                break
+                escape = self._negative_curvature(z, sj, lo, hi)
+                if escape is None or iteration >= cfg.max_iterations:
+                    status = AllocationStatus.CONVERGED
+                    break
+                # Saddle point: leave it along the negative-curvature direction, scaled to the
+                # box, in the sign that does not increase f to first order.
+                sign = -1.0 if sum(g * e for g, e in zip(grad, escape, strict=True)) > 0 else 1.0
+                reach = min(
+                    (hi[j] - z[j]) / (sign * e) if sign * e > 0 else (lo[j] - z[j]) / (sign * e)
+                    for j, e in enumerate(escape)
+                    if e != 0.0
+                )
+                d = [sign * e * min(reach, 1.0) for e in escape]
+            escaping = d is not None
             if last_step <= cfg.step_tolerance:
                 status = AllocationStatus.STEP_TOLERANCE
                 break
             if stalls >= cfg.stall_iterations:
-                status = AllocationStatus.FUNCTION_TOLERANCE
-                break
+                if cfg.hessian == "bfgs" and restarts < _MAX_BFGS_RESTARTS:
+                    # Quasi-Newton restart: the update has lost the curvature along free yaw's
+                    # nearly flat direction; start again from Gauss-Newton at this point.
+                    bfgs = self._gauss_newton(sj)
+                    restarts += 1
+                    stalls = 0
+                else:
+                    status = AllocationStatus.FUNCTION_TOLERANCE
+                    break
             if iteration >= cfg.max_iterations:
                 status = AllocationStatus.MAX_ITERATIONS
                 break
@@ -420,8 +477,9 @@ class SQPAllocator(AllocatorBase):
             z_0, z_1, z_2, z_3 = z
             dl = [lo[0] - z_0, lo[1] - z_1, lo[2] - z_2, lo[3] - z_3]
             du = [hi[0] - z_0, hi[1] - z_1, hi[2] - z_2, hi[3] - z_3]
-            d: list[float] | None = None
-            if cfg.interior_step and L is not None:
+            if d is not None:
+                pass  # negative-curvature step chosen above
+            elif cfg.interior_step and L is not None:
                 # If the Newton step -H^-1 g lies strictly inside the step box, it is the QP's
                 # exact solution (no bound active) and the back end is not needed.
                 n0, n1, n2, n3 = cholesky4_solve(L, [-grad[0], -grad[1], -grad[2], -grad[3]])
@@ -451,7 +509,9 @@ class SQPAllocator(AllocatorBase):
                 if d is None
                 else grad[0] * d[0] + grad[1] * d[1] + grad[2] * d[2] + grad[3] * d[3]
             )
-            if d is None or not slope < 0.0:
+            if escaping:
+                slope = min(slope, 0.0)  # escape step: accept any decrease of f
+            elif d is None or not slope < 0.0:
                 # Never trust a failed or non-descent QP step: take the projected gradient
                 # step, scaled by the largest curvature, which is a descent direction.
                 scale = 1.0 / max(max(abs(h) for h in H), 1e-12)
@@ -472,12 +532,18 @@ class SQPAllocator(AllocatorBase):
                 ]
                 f_t, sj_t, grad_t = self._evaluate(tau_t, zt, z0)
                 nfev += 1
-                if f_t <= f + cfg.armijo * alpha * slope:
+                if f_t <= f + cfg.armijo * alpha * slope and (slope < 0.0 or f_t < f):
                     accepted = True
                     break
                 alpha *= cfg.backtrack
             if not accepted:
-                status = AllocationStatus.MAX_FUNCTION_EVALUATIONS
+                # No decrease along a negative-curvature direction: a local minimum after all.
+                escaping_failed = escaping and nfev < cfg.max_function_evaluations
+                status = (
+                    AllocationStatus.CONVERGED
+                    if escaping_failed
+                    else AllocationStatus.MAX_FUNCTION_EVALUATIONS
+                )
                 break
             last_step = max(abs(zt[0] - z_0), abs(zt[1] - z_1), abs(zt[2] - z_2), abs(zt[3] - z_3))
             if cfg.hessian == "bfgs":
@@ -489,7 +555,7 @@ class SQPAllocator(AllocatorBase):
             optimality = _box_optimality(z, grad, lo, hi)
             # A stall: neither the objective nor the optimality measure is still improving.
             small_change = abs(f_prev - f) <= cfg.function_tolerance * max(1.0, f_prev)
-            stalls = stalls + 1 if small_change and optimality > 0.5 * opt_prev else 0
+            stalls = stalls + 1 if small_change and optimality > 0.99 * opt_prev else 0
         if status is AllocationStatus.DEADLINE and not f < f_start:
             status = AllocationStatus.FALLBACK
         elif qp_failures and status is not AllocationStatus.CONVERGED:

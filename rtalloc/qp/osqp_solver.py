@@ -43,8 +43,10 @@ class OSQPSettings:
     Attributes
     ----------
     eps_abs, eps_rel : float
-        ADMM termination tolerances. Polishing makes the final ``x`` exact for the identified
-        active set, so these only need to identify it.
+        ADMM termination tolerances. The active-set refinement makes the final ``x`` exact, so
+        ADMM only has to identify the active set. Measured over a smooth saturating sequence
+        (400 samples, every step through OSQP): 1e-4 needs 9185 ADMM iterations warm vs 11510
+        cold; 1e-5 needs more (16535) and warm starting then stops paying off.
     max_iter : int
         ADMM iteration cap per QP (bounds the worst case).
     polishing : bool
@@ -67,8 +69,8 @@ class OSQPSettings:
         Feasibility and multiplier-sign tolerance when checking the refined solution.
     """
 
-    eps_abs: float = 1e-5
-    eps_rel: float = 1e-5
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
     max_iter: int = 400
     polishing: bool = False
     adaptive_rho: bool = True

@@ -30,6 +30,12 @@ def _iterations(extras: dict[str, object]) -> int:
     return 0
 
 
+_TIGHT_OPTIONS: dict[str, dict[str, float]] = {
+    "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
+    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9},
+}
+
+
 class QPSolversBoxSolver:
     """``min 1/2 x'Px + q'x  s.t.  l <= x <= u`` solved by ``qpsolvers.solve_problem``."""
 
@@ -43,6 +49,9 @@ class QPSolversBoxSolver:
         self.name = f"qpsolvers:{solver}"
         self.n = n
         self._x_prev: NDArray[np.float64] | None = None
+        # Iterative back ends default to ~1e-5 accuracy, coarser than the SQP's 1e-6
+        # constraint tolerance; active-set ones (daqp, quadprog) are exact.
+        self.options: dict[str, float] = dict(_TIGHT_OPTIONS.get(solver, {}))
 
     def reset(self) -> None:
         self._x_prev = None
@@ -60,7 +69,9 @@ class QPSolversBoxSolver:
         if self._x_prev is not None:
             x0 = np.clip(self._x_prev, l, u)
         try:
-            sol = qpsolvers.solve_problem(problem, solver=self.solver, initvals=x0)
+            sol = qpsolvers.solve_problem(
+                problem, solver=self.solver, initvals=x0, **self.options
+            )
         except Exception as exc:  # back ends raise their own types on bad problems
             log.debug("qpsolvers %s raised %r", self.solver, exc)
             return BoxQPSolution(np.zeros(self.n), np.zeros(self.n), QPStatus.FAILED, 0, repr(exc))

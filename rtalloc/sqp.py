@@ -281,6 +281,7 @@ class SQPAllocator(AllocatorBase):
             if i != j:
                 H[4 * j + i] -= c
         L = cholesky4(H)
+        self._exact_pd = L is not None
         if L is None:
             H = self._make_positive_definite(H, z, sj, grad, lo, hi)
             L = cholesky4(H)
@@ -428,12 +429,14 @@ class SQPAllocator(AllocatorBase):
         qp_iters = qp_failures = stalls = iteration = restarts = 0
         last_step = math.inf
         bfgs = self._gauss_newton(sj) if cfg.hessian == "bfgs" else []
+        self._exact_pd = exact_pd = False
         status = AllocationStatus.MAX_ITERATIONS
         optimality = _box_optimality(z, grad, lo, hi)
         while True:
             d: list[float] | None = None
             if optimality <= cfg.optimality_tolerance:
-                escape = self._negative_curvature(z, sj, lo, hi)
+                # The exact Hessian was PD one step ago: no saddle here, skip the check.
+                escape = None if exact_pd else self._negative_curvature(z, sj, lo, hi)
                 if escape is None or iteration >= cfg.max_iterations:
                     status = AllocationStatus.CONVERGED
                     break
@@ -474,6 +477,7 @@ class SQPAllocator(AllocatorBase):
                     break
             iteration += 1
             H, L = self._hessian(z, sj, grad, lo, hi, bfgs)
+            exact_pd = self._exact_pd
             z_0, z_1, z_2, z_3 = z
             dl = [lo[0] - z_0, lo[1] - z_1, lo[2] - z_2, lo[3] - z_3]
             du = [hi[0] - z_0, hi[1] - z_1, hi[2] - z_2, hi[3] - z_3]

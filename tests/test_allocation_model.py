@@ -45,8 +45,9 @@ def test_curvature_matches_finite_differences_of_jacobian(seed: int, params: Qua
 
 def test_hover_and_thrust_invariants(params: QuadParams) -> None:
     # Level at hover thrust: zero acceleration (eq 10).
-    np.testing.assert_allclose(virtual_control([0, 0, 0.3, params.hover_thrust], params), 0.0,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        virtual_control([0, 0, 0.3, params.hover_thrust], params), 0.0, atol=1e-12
+    )
     # |B + g e3| = U1/m for any attitude: the thrust magnitude does not depend on the angles.
     rng = np.random.default_rng(7)
     for _ in range(50):

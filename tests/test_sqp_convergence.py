@@ -27,6 +27,8 @@ def _settings(hessian: str) -> SQPSettings:
     if hessian == "gauss-newton":
         return SQPSettings(hessian=hessian, max_function_evaluations=1000)
     return SQPSettings(hessian=hessian)
+
+
 YAW = np.deg2rad(3.5)
 
 
@@ -59,7 +61,10 @@ def _reference_residual(tau, lo, hi, params, starts) -> float:
             return 0.5 * float(r @ r)
 
         res = minimize(
-            cost, x0[free], method="L-BFGS-B", jac="3-point",
+            cost,
+            x0[free],
+            method="L-BFGS-B",
+            jac="3-point",
             bounds=list(zip(lo[free], hi[free], strict=True)),
             options={"ftol": 1e-16, "gtol": 1e-12, "maxiter": 5000},
         )
@@ -103,8 +108,14 @@ def _constrained_cases(params: QuadParams, bounds: AllocationBounds):
     tilted = np.array([0.1, -0.12, 0.05, 9.0])
     tight = AllocationBounds(bounds.lower, bounds.upper, [0.01, 0.01, 0.005, 0.5])
     taus = [
-        [6.0, 0.0, 0.0], [0.0, -6.0, 2.0], [5.0, 5.0, 0.0], [3.0, 4.0, -2.0],
-        [20.0, -20.0, 30.0], [-8.0, 3.0, -9.0], [0.0, 0.0, 25.0], [1.0, -1.0, -9.81],
+        [6.0, 0.0, 0.0],
+        [0.0, -6.0, 2.0],
+        [5.0, 5.0, 0.0],
+        [3.0, 4.0, -2.0],
+        [20.0, -20.0, 30.0],
+        [-8.0, 3.0, -9.0],
+        [0.0, 0.0, 25.0],
+        [1.0, -1.0, -9.81],
     ]
     for tau in taus:
         yield np.array(tau), hover, bounds

@@ -31,9 +31,7 @@ def bounds_strategy(draw) -> AllocationBounds:
     c, d = sorted(draw(st.lists(st.floats(-1.5, 1.5), min_size=2, max_size=2)))
     e, f = sorted(draw(st.lists(st.floats(-3.0, 3.0), min_size=2, max_size=2)))
     u0, u1 = sorted(draw(st.lists(st.floats(0.0, 40.0), min_size=2, max_size=2)))
-    rate = draw(
-        st.lists(st.one_of(st.floats(0.0, 2.0), st.just(np.inf)), min_size=4, max_size=4)
-    )
+    rate = draw(st.lists(st.one_of(st.floats(0.0, 2.0), st.just(np.inf)), min_size=4, max_size=4))
     return AllocationBounds([a, c, e, u0], [b, d, f, u1], rate)
 
 
@@ -105,9 +103,7 @@ def test_warm_start_reduces_osqp_iterations(bounds) -> None:
     counts = {}
     for warm in (True, False):
         qp = OSQPBoxSolver(4, OSQPSettings(warm_starting=warm))
-        alloc = SQPAllocator(
-            PARAMS, bounds, settings=SQPSettings(interior_step=False), qp=qp
-        )
+        alloc = SQPAllocator(PARAMS, bounds, settings=SQPSettings(interior_step=False), qp=qp)
         prev = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
         total = 0
         for tau in _smooth_taus():

@@ -69,9 +69,7 @@ class QPSolversBoxSolver:
         if self._x_prev is not None:
             x0 = np.clip(self._x_prev, l, u)
         try:
-            sol = qpsolvers.solve_problem(
-                problem, solver=self.solver, initvals=x0, **self.options
-            )
+            sol = qpsolvers.solve_problem(problem, solver=self.solver, initvals=x0, **self.options)
         except Exception as exc:  # back ends raise their own types on bad problems
             log.debug("qpsolvers %s raised %r", self.solver, exc)
             return BoxQPSolution(np.zeros(self.n), np.zeros(self.n), QPStatus.FAILED, 0, repr(exc))

@@ -26,7 +26,7 @@ def test_same_thrust_direction_as_paper_formulas_at_zero_yaw(params: QuadParams)
     # phi = asin(mu_y/(U1 cos theta)). They use another rotation order and signs, so the angles
     # differ, but both must point the thrust along mu + g e3 with the same magnitude.
     mu = np.array([0.8, -0.5, 0.3])
-    u = np.linalg.norm(mu + [0, 0, params.g])
+    u = np.linalg.norm(mu + np.array([0.0, 0.0, params.g]))
     theta_p = -np.arcsin(mu[0] / u)
     phi_p = np.arcsin(mu[1] / (u * np.cos(theta_p)))
     paper_direction_xy = np.array([-np.sin(theta_p), np.sin(phi_p) * np.cos(theta_p)])

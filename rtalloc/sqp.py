@@ -259,6 +259,16 @@ class SQPAllocator(AllocatorBase):
             h03, h13, h23, a3 * a3 + b3 * b3 + c3 * c3 + w3,
         ]  # fmt: skip
 
+    def _exact_hessian(self, z: list[float], sj: tuple[float, ...]) -> list[float]:
+        """``J'J + W - sum_i s_i d2B_i/dzeta2`` row-major: the exact Hessian of ``f``."""
+        H = self._gauss_newton(sj)
+        C = curvature(z[0], z[1], z[2], z[3], self._mass, sj[0], sj[1], sj[2])
+        for (i, j), c in zip(UPPER_TRIANGLE, C, strict=True):
+            H[4 * i + j] -= c
+            if i != j:
+                H[4 * j + i] -= c
+        return H
+
     def _hessian(
         self,
         z: list[float],
@@ -272,14 +282,10 @@ class SQPAllocator(AllocatorBase):
         kind = self.settings.hessian
         if kind == "bfgs":
             return bfgs, cholesky4(bfgs)
-        H = self._gauss_newton(sj)
         if kind == "gauss-newton":
+            H = self._gauss_newton(sj)
             return H, cholesky4(H)
-        C = curvature(z[0], z[1], z[2], z[3], self._mass, sj[0], sj[1], sj[2])
-        for (i, j), c in zip(UPPER_TRIANGLE, C, strict=True):
-            H[4 * i + j] -= c
-            if i != j:
-                H[4 * j + i] -= c
+        H = self._exact_hessian(z, sj)
         L = cholesky4(H)
         self._exact_pd = L is not None
         if L is None:
@@ -333,12 +339,7 @@ class SQPAllocator(AllocatorBase):
         free = [j for j in range(4) if lo[j] < z[j] < hi[j]]
         if len(free) < 2:
             return None
-        H = self._gauss_newton(sj)
-        C = curvature(z[0], z[1], z[2], z[3], self._mass, sj[0], sj[1], sj[2])
-        for (i, j), c in zip(UPPER_TRIANGLE, C, strict=True):
-            H[4 * i + j] -= c
-            if i != j:
-                H[4 * j + i] -= c
+        H = self._exact_hessian(z, sj)
         shift = 1e-6 * (1.0 + max(abs(H[5 * j]) for j in free))
         block = [[H[4 * i + j] + (shift if i == j else 0.0) for j in free] for i in free]
         if solve_spd(block, [0.0] * len(free)) is not None:

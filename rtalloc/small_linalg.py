@@ -56,20 +56,33 @@ def solve_spd(A: list[list[float]], b: list[float]) -> list[float] | None:
     """Solve ``A x = b`` for a small symmetric positive definite ``A`` (list of rows) by
     Cholesky; ``None`` if ``A`` is not positive definite."""
     n = len(b)
+    if n == 4:
+        L4 = cholesky4([v for row in A for v in row])
+        return None if L4 is None else cholesky4_solve(L4, b)
     L = [[0.0] * n for _ in range(n)]
     for i in range(n):
+        Li = L[i]
         for j in range(i + 1):
-            acc = A[i][j] - sum(L[i][k] * L[j][k] for k in range(j))
+            Lj = L[j]
+            acc = A[i][j]
+            for k in range(j):
+                acc -= Li[k] * Lj[k]
             if i == j:
-                if not acc > 0.0:
+                if not acc > 0.0:  # also catches NaN
                     return None
-                L[i][i] = math.sqrt(acc)
+                Li[i] = math.sqrt(acc)
             else:
-                L[i][j] = acc / L[j][j]
+                Li[j] = acc / Lj[j]
     y = [0.0] * n
     for i in range(n):
-        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+        acc = b[i]
+        for k in range(i):
+            acc -= L[i][k] * y[k]
+        y[i] = acc / L[i][i]
     x = [0.0] * n
     for i in range(n - 1, -1, -1):
-        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc -= L[k][i] * x[k]
+        x[i] = acc / L[i][i]
     return x

@@ -68,3 +68,18 @@ def test_params_validation() -> None:
     p = QuadParams()
     assert 0.0 < p.hover_thrust < 20.0
     assert p.max_thrust == pytest.approx(20.03, abs=0.01)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_small_spd_solve_matches_numpy(n: int) -> None:
+    from rtalloc.small_linalg import solve_spd
+
+    rng = np.random.default_rng(n)
+    M = rng.normal(size=(n, n))
+    A = M @ M.T + 0.1 * np.eye(n)
+    b = rng.normal(size=n)
+    x = solve_spd(A.tolist(), b.tolist())
+    assert x is not None
+    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
+    indefinite = A - 10.0 * np.abs(A).max() * np.eye(n)
+    assert solve_spd(indefinite.tolist(), b.tolist()) is None

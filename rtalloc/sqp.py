@@ -202,7 +202,6 @@ class SQPAllocator(AllocatorBase):
         self.clock = clock
         g2 = params.g * params.g
         self._w = [self.settings.tie_break * v for v in (g2, g2, g2, 1.0 / params.mass**2)]
-        self._w_min = min(self._w)
         # Arrays handed to the QP back end, allocated once.
         self._Hqp = np.empty((4, 4))
         self._Hqp_flat = self._Hqp.reshape(16)

@@ -229,8 +229,3 @@ class OSQPBoxSolver:
             # A failed solve can leave a poisoned iterate as the next warm start.
             self.reset()
         return BoxQPSolution(x, y, status, iterations, str(detail))
-
-
-def osqp_version() -> str:
-    """Version of the installed ``osqp`` package."""
-    return str(getattr(osqp, "__version__", "unknown"))

@@ -280,11 +280,20 @@ class SQPAllocator(AllocatorBase):
         """The QP Hessian and its Cholesky factor (``None`` if not computed)."""
         kind = self.settings.hessian
         if kind == "bfgs":
+            if self.yaw is not None:
+                _decouple(bfgs, 2, bfgs[10])
             return bfgs, cholesky4(bfgs)
         if kind == "gauss-newton":
             H = self._gauss_newton(sj)
+            if self.yaw is not None:
+                _decouple(H, 2, H[10])
             return H, cholesky4(H)
         H = self._exact_hessian(z, sj)
+        if self.yaw is not None:
+            # A fixed yaw's step is 0, so its Hessian row and column do not change the QP
+            # solution; decoupling them (GN diagonal) keeps the reduced problem's curvature
+            # and lets the interior Newton step apply.
+            _decouple(H, 2, sj[5] * sj[5] + sj[9] * sj[9] + sj[13] * sj[13] + self._w[2])
         L = cholesky4(H)
         self._exact_pd = L is not None
         if L is None:
@@ -317,9 +326,7 @@ class SQPAllocator(AllocatorBase):
             Hd = H[:]
             for j in range(4):
                 if binding[j]:
-                    for k in range(4):
-                        Hd[4 * j + k] = Hd[4 * k + j] = 0.0
-                    Hd[5 * j] = gn[5 * j]
+                    _decouple(Hd, j, gn[5 * j])
             if cholesky4(Hd) is not None:
                 return Hd
         return gn
@@ -417,6 +424,7 @@ class SQPAllocator(AllocatorBase):
                 relaxed,
             )
         cfg = self.settings
+        fixed_yaw = self.yaw is not None
         prev_l: list[float] = prev.tolist()
         lo, hi, relaxed = self._box_values(prev_l)
         t1, t2, t3 = tau_arr.tolist()
@@ -486,11 +494,13 @@ class SQPAllocator(AllocatorBase):
             elif cfg.interior_step and L is not None:
                 # If the Newton step -H^-1 g lies strictly inside the step box, it is the QP's
                 # exact solution (no bound active) and the back end is not needed.
-                n0, n1, n2, n3 = cholesky4_solve(L, [-grad[0], -grad[1], -grad[2], -grad[3]])
+                # A fixed yaw is decoupled in H; its zero gradient entry gives a zero step.
+                g2 = 0.0 if fixed_yaw else -grad[2]
+                n0, n1, n2, n3 = cholesky4_solve(L, [-grad[0], -grad[1], g2, -grad[3]])
                 if (
                     dl[0] < n0 < du[0]
                     and dl[1] < n1 < du[1]
-                    and dl[2] < n2 < du[2]
+                    and (fixed_yaw or dl[2] < n2 < du[2])
                     and dl[3] < n3 < du[3]
                 ):
                     d = [n0, n1, n2, n3]
@@ -576,6 +586,13 @@ class SQPAllocator(AllocatorBase):
             clock() - t0,
             relaxed,
         )
+
+
+def _decouple(H: list[float], j: int, diagonal: float) -> None:
+    """Zero row and column ``j`` of the row-major 4x4 ``H`` in place, then set ``H[j, j]``."""
+    for k in range(4):
+        H[4 * j + k] = H[4 * k + j] = 0.0
+    H[5 * j] = diagonal
 
 
 def _box_optimality(z: list[float], grad: list[float], lo: list[float], hi: list[float]) -> float:

@@ -1,0 +1,206 @@
+"""The two PID layers of the paper's hierarchy (Fig. 2): position (eq 21) and attitude (eq 28).
+
+Both run on plain floats at fixed periods. Anti-windup is the same in both: the integral is
+clamped to a limit and, while the layer below reports saturation, it is not allowed to grow in
+magnitude (conditional integration).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from rtalloc.params import QuadParams
+
+
+def _triple(name: str, value: tuple[float, float, float], allow_inf: bool = False) -> None:
+    if len(value) != 3:
+        raise ValueError(f"{name} needs 3 entries, got {value!r}")
+    for v in value:
+        if math.isnan(v) or v < 0.0 or (not allow_inf and math.isinf(v)):
+            raise ValueError(f"{name} entries must be finite and >= 0, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class PIDGains:
+    """Gains of three decoupled PID channels (x, y, z or roll, pitch, yaw).
+
+    Attributes
+    ----------
+    kp, ki, kd : tuple of 3 floats
+        Proportional [1/s^2], integral [1/s^3] and derivative [1/s] gains, >= 0.
+    integral_limit : tuple of 3 floats
+        Bound on ``|integral of e dt|`` (error units times s); ``inf`` disables it.
+    """
+
+    kp: tuple[float, float, float]
+    ki: tuple[float, float, float]
+    kd: tuple[float, float, float]
+    integral_limit: tuple[float, float, float] = (math.inf, math.inf, math.inf)
+
+    def __post_init__(self) -> None:
+        _triple("kp", self.kp)
+        _triple("ki", self.ki)
+        _triple("kd", self.kd)
+        _triple("integral_limit", self.integral_limit, allow_inf=True)
+
+
+def default_position_gains() -> PIDGains:
+    """Position loop: closed-loop poles near ``-1.4, -1.4 +- 0.9j`` rad/s per axis, well below
+    the attitude loop; the integral is limited to 1 m s (0.6 m/s^2 at the 0.6 s^-3 gain)."""
+    return PIDGains(
+        kp=(3.0, 3.0, 4.0), ki=(0.6, 0.6, 1.0), kd=(3.0, 3.0, 3.5), integral_limit=(1.0, 1.0, 1.0)
+    )
+
+
+def default_attitude_gains() -> PIDGains:
+    """Attitude loop (eq 28, per unit inertia): natural frequency about 14 rad/s, damping 0.8,
+    a small integral limited to 0.05 rad s."""
+    return PIDGains(
+        kp=(200.0, 200.0, 120.0),
+        ki=(20.0, 20.0, 10.0),
+        kd=(22.0, 22.0, 18.0),
+        integral_limit=(0.05, 0.05, 0.05),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerConfig:
+    """Gains and periods of the two loops.
+
+    Attributes
+    ----------
+    position, attitude : PIDGains
+        Gains of eq 21 and eq 28.
+    saturation_tolerance : float
+        Allocation residual ``||tau - B(zeta)||`` [m/s^2] above which the position loop treats
+        its command as saturated and stops its integrators from growing.
+    """
+
+    position: PIDGains = field(default_factory=default_position_gains)
+    attitude: PIDGains = field(default_factory=default_attitude_gains)
+    saturation_tolerance: float = 1e-3
+
+
+class _Integrator:
+    """Three clamped integrals with conditional integration."""
+
+    __slots__ = ("limit", "value")
+
+    def __init__(self, limit: tuple[float, float, float]) -> None:
+        self.limit = limit
+        self.value = [0.0, 0.0, 0.0]
+
+    def update(self, e0: float, e1: float, e2: float, dt: float, saturated: bool) -> None:
+        v = self.value
+        for i, e in enumerate((e0, e1, e2)):
+            new = v[i] + e * dt
+            if saturated and abs(new) > abs(v[i]):
+                continue  # anti-windup: do not grow while the command cannot be realised
+            lim = self.limit[i]
+            v[i] = lim if new > lim else (-lim if new < -lim else new)
+
+    def reset(self) -> None:
+        self.value = [0.0, 0.0, 0.0]
+
+
+class PositionController:
+    """Eq 21: ``mu = a_r + Kp e + Kd e' + Ki int(e)`` with ``e = p_r - p``, per axis.
+
+    The reference velocity and acceleration come from the trajectory analytically, so ``e'``
+    is ``v_r - v`` and has no kick. The output ``mu`` is the virtual control ``tau`` handed to
+    the allocator.
+    """
+
+    def __init__(self, gains: PIDGains, period: float) -> None:
+        if not (math.isfinite(period) and period > 0.0):
+            raise ValueError(f"period must be finite and > 0, got {period!r}")
+        self.gains = gains
+        self.period = float(period)
+        self._int = _Integrator(gains.integral_limit)
+
+    def reset(self) -> None:
+        self._int.reset()
+
+    @property
+    def integral(self) -> list[float]:
+        return list(self._int.value)
+
+    def update(
+        self,
+        ref: tuple[float, ...],
+        pos: tuple[float, ...] | list[float],
+        vel: tuple[float, ...] | list[float],
+        saturated: bool = False,
+    ) -> tuple[float, float, float]:
+        """``tau`` from the reference sample ``ref = (p_r, v_r, a_r)`` (9 floats) and the
+        measured position and velocity. ``saturated``: the previous command was not realised."""
+        g = self.gains
+        e = (ref[0] - pos[0], ref[1] - pos[1], ref[2] - pos[2])
+        self._int.update(*e, self.period, saturated)
+        i = self._int.value
+        out = []
+        for k in range(3):
+            out.append(
+                ref[6 + k] + g.kp[k] * e[k] + g.kd[k] * (ref[3 + k] - vel[k]) + g.ki[k] * i[k]
+            )
+        return out[0], out[1], out[2]
+
+
+def euler_rates(
+    phi: float, theta: float, p: float, q: float, r: float
+) -> tuple[float, float, float]:
+    """Euler angle rates from body rates (eq 3)."""
+    sf, cf = math.sin(phi), math.cos(phi)
+    ct = math.cos(theta)
+    e = sf * q + cf * r
+    return p + e * math.sin(theta) / ct, cf * q - sf * r, e / ct
+
+
+def wrap_angle(a: float) -> float:
+    """``a`` wrapped to ``[-pi, pi)``."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class AttitudeController:
+    """Eq 28: ``U2 = Ixx (phi_r'' + Kp e + Kd e' + Ki int(e))`` and likewise ``U3, U4``.
+
+    The references change in steps at the allocation rate, so their derivatives are impulses.
+    The derivative acts on the measurement (``e' = -phi'``, the measured Euler rate) and the
+    feed-forward ``phi_r''`` is taken as zero: no derivative kick on a reference step. The yaw
+    error is wrapped to ``[-pi, pi)``.
+    """
+
+    def __init__(self, gains: PIDGains, params: QuadParams, period: float) -> None:
+        if not (math.isfinite(period) and period > 0.0):
+            raise ValueError(f"period must be finite and > 0, got {period!r}")
+        self.gains = gains
+        self.period = float(period)
+        self._inertia = (params.Ixx, params.Iyy, params.Izz)
+        self._int = _Integrator(gains.integral_limit)
+
+    def reset(self) -> None:
+        self._int.reset()
+
+    def update(
+        self,
+        ref_angles: tuple[float, float, float] | list[float],
+        attitude: tuple[float, ...] | list[float],
+        body_rates: tuple[float, ...] | list[float],
+        saturated: bool = False,
+    ) -> tuple[float, float, float]:
+        """Torques ``U2, U3, U4`` [N m] for reference angles ``[phi_r, theta_r, psi_r]``, the
+        measured Euler angles and body rates ``p, q, r``; ``saturated``: rotors were clipped."""
+        phi, theta = attitude[0], attitude[1]
+        rates = euler_rates(phi, theta, body_rates[0], body_rates[1], body_rates[2])
+        e = (
+            ref_angles[0] - phi,
+            ref_angles[1] - theta,
+            wrap_angle(ref_angles[2] - attitude[2]),
+        )
+        self._int.update(*e, self.period, saturated)
+        g, i, inertia = self.gains, self._int.value, self._inertia
+        out = []
+        for k in range(3):
+            out.append(inertia[k] * (g.kp[k] * e[k] - g.kd[k] * rates[k] + g.ki[k] * i[k]))
+        return out[0], out[1], out[2]

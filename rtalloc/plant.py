@@ -1,0 +1,349 @@
+"""The internal 6-DOF quadrotor plant: eqs 1-3 of the paper, integrated by fixed-step RK4.
+
+State (world frame z up, the paper's frame; angles in rad)::
+
+    x, y, z, vx, vy, vz, phi, theta, psi, p, q, r, w1, w2, w3, w4
+
+with ``p, q, r`` the body rates and ``w1..w4`` the speeds of the front, right, rear and left
+rotors [rad/s]. The equations:
+
+* translation, eq 1 rows 1-3: ``a = R(phi, theta, psi) e3 U1/m - g e3`` with
+  ``R = Rz(psi) Ry(theta) Rx(phi)`` (the same map as the allocator's ``B``);
+* rotation, eq 1 rows 4-6 in the standard form of Bouabdallah & Siegwart (IROS 2007, eq 5),
+  where the gyroscopic term carries the body rate and the rotor speed sum that the paper's
+  print drops::
+
+      p' = ((Iyy - Izz) q r - J_r q W + U2) / Ixx
+      q' = ((Izz - Ixx) p r + J_r p W + U3) / Iyy
+      r' = ((Ixx - Iyy) p q + U4) / Izz,      W = -w1 + w2 - w3 + w4
+
+* eq 2 maps rotor speeds to ``U1..U4``; :meth:`QuadrotorPlant.rotor_command` inverts it and
+  saturates each rotor to the motor limits (the wrench actually applied is recomputed from the
+  saturated speeds);
+* eq 3 maps body rates to Euler rates, not linearised:
+  ``phi' = p + sin(phi) tan(theta) q + cos(phi) tan(theta) r``,
+  ``theta' = cos(phi) q - sin(phi) r``, ``psi' = (sin(phi) q + cos(phi) r) / cos(theta)``;
+* optional first-order motor lag ``w_i' = (w_cmd_i - w_i) / T_m`` (``motor_time_constant``).
+
+Ground contact: the vehicle starts landed at ``z = 0`` and cannot sink below it. While the thrust
+cannot lift it (vertical thrust below the weight) it rests on its legs: level, with zero
+velocity and zero roll and pitch rate; yaw may still turn. A touchdown is inelastic.
+
+The hot path works on plain floats: for a 16-state system this is several times faster here than
+numpy calls, and the plant is advanced at a kilohertz in the simulations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rtalloc.params import QuadParams
+
+#: Number of state entries.
+STATE_SIZE = 16
+#: Index ranges into the state vector.
+POSITION = slice(0, 3)
+VELOCITY = slice(3, 6)
+ATTITUDE = slice(6, 9)
+BODY_RATES = slice(9, 12)
+ROTOR_SPEEDS = slice(12, 16)
+
+
+@dataclass(frozen=True, slots=True)
+class PlantConfig:
+    """Integration and actuator options of :class:`QuadrotorPlant`.
+
+    Attributes
+    ----------
+    physics_dt : float
+        RK4 step [s]. Independent of the control period; the default 1 ms is ten steps per
+        100 Hz control sample.
+    motor_time_constant : float
+        First-order rotor speed lag ``T_m`` [s]; 0 (default, as in the paper) makes the rotors
+        follow their command instantly.
+    ground : bool
+        Enforce the ground plane ``z >= 0`` (default True).
+    """
+
+    physics_dt: float = 1e-3
+    motor_time_constant: float = 0.0
+    ground: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.physics_dt) and self.physics_dt > 0.0):
+            raise ValueError(f"physics_dt must be finite and > 0, got {self.physics_dt!r}")
+        if not (math.isfinite(self.motor_time_constant) and self.motor_time_constant >= 0.0):
+            raise ValueError(
+                f"motor_time_constant must be finite and >= 0, got {self.motor_time_constant!r}"
+            )
+
+
+class QuadrotorPlant:
+    """Nonlinear quadrotor dynamics (eqs 1-3) with rotor saturation and ground contact.
+
+    Parameters
+    ----------
+    params : QuadParams
+        Vehicle parameters.
+    config : PlantConfig, optional
+        Step size, motor lag and ground contact.
+    state : array_like, shape (12,) or (16,), optional
+        Initial state; default landed at the origin, level, rotors stopped. A 12-entry state
+        takes rotor speeds of zero.
+
+    Notes
+    -----
+    Use :meth:`set_command` to set the wrench ``U1..U4`` (held over the following steps, as a
+    zero-order hold from the controller), then :meth:`step` or :meth:`advance`.
+    """
+
+    def __init__(
+        self,
+        params: QuadParams,
+        config: PlantConfig | None = None,
+        state: ArrayLike | None = None,
+    ) -> None:
+        self.params = params
+        self.config = config if config is not None else PlantConfig()
+        p = params
+        self._m = p.mass
+        self._g = p.g
+        self._b = p.thrust_factor
+        self._lb = p.arm_length * p.thrust_factor
+        self._d = p.drag_factor
+        self._Ixx, self._Iyy, self._Izz = p.Ixx, p.Iyy, p.Izz
+        self._Jr = p.rotor_inertia
+        self._w2_min = p.rotor_speed_min**2
+        self._w2_max = p.rotor_speed_max**2
+        tm = self.config.motor_time_constant
+        self._inv_tm = 0.0 if tm == 0.0 else 1.0 / tm
+        self._cmd = [0.0, 0.0, 0.0, 0.0]
+        self._saturated = False
+        self.time = 0.0
+        self._x: list[float] = [0.0] * STATE_SIZE
+        if state is not None:
+            self.reset(state)
+        self._update_contact()
+
+    # -- state ----------------------------------------------------------------------------------
+    def reset(self, state: ArrayLike | None = None, time: float = 0.0) -> None:
+        """Set the state (default: landed at the origin) and the clock."""
+        if state is None:
+            values = [0.0] * STATE_SIZE
+        else:
+            arr = np.asarray(state, dtype=np.float64).reshape(-1)
+            if arr.shape not in ((12,), (STATE_SIZE,)):
+                raise ValueError(f"plant state must have 12 or 16 entries, got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError("plant state must be finite")
+            values = arr.tolist() + [0.0] * (STATE_SIZE - arr.size)
+            if self.config.ground and values[2] < 0.0:
+                raise ValueError(f"initial z = {values[2]} m is below the ground")
+        self._x = values
+        self.time = float(time)
+        self._update_contact()
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        """A copy of the 16-entry state."""
+        return np.array(self._x)
+
+    def state_values(self) -> list[float]:
+        """The state as a plain list (live; do not modify)."""
+        return self._x
+
+    @property
+    def on_ground(self) -> bool:
+        """True while the vehicle rests on the ground."""
+        return self._landed
+
+    @property
+    def rotors_saturated(self) -> bool:
+        """True when the last command needed a rotor speed outside the motor limits."""
+        return self._saturated
+
+    # -- actuators (eq 2) -----------------------------------------------------------------------
+    def rotor_command(self, u1: float, u2: float, u3: float, u4: float) -> tuple[float, ...]:
+        """Rotor speeds [rad/s] for the wrench ``U1..U4`` (eq 2 inverted), saturated to the
+        motor limits. Returns ``(w1, w2, w3, w4, saturated)`` with ``saturated`` 1.0 or 0.0."""
+        t = u1 / (4.0 * self._b)
+        r = u2 / (2.0 * self._lb)
+        s = u3 / (2.0 * self._lb)
+        y = u4 / (4.0 * self._d)
+        lo, hi = self._w2_min, self._w2_max
+        out = []
+        sat = 0.0
+        for w2 in (t - s - y, t - r + y, t + s - y, t + r + y):
+            if not w2 >= lo:  # also catches NaN: a NaN command stops the rotor at its minimum
+                w2 = lo
+                sat = 1.0
+            elif w2 > hi:
+                w2 = hi
+                sat = 1.0
+            out.append(math.sqrt(w2))
+        out.append(sat)
+        return tuple(out)
+
+    def wrench(
+        self, w1: float, w2: float, w3: float, w4: float
+    ) -> tuple[float, float, float, float]:
+        """``U1..U4`` produced by rotor speeds (eq 2)."""
+        a, b, c, d = w1 * w1, w2 * w2, w3 * w3, w4 * w4
+        return (
+            self._b * (a + b + c + d),
+            self._lb * (d - b),
+            self._lb * (c - a),
+            self._d * (b - a + d - c),
+        )
+
+    def set_command(self, u1: float, u2: float, u3: float, u4: float) -> None:
+        """Hold the wrench ``U1..U4`` until the next call (rotor-saturated per eq 2)."""
+        w1, w2, w3, w4, sat = self.rotor_command(u1, u2, u3, u4)
+        self._cmd = [w1, w2, w3, w4]
+        self._saturated = sat > 0.0
+        if self._inv_tm == 0.0:
+            x = self._x
+            x[12], x[13], x[14], x[15] = w1, w2, w3, w4
+        self._update_contact()
+
+    def applied_wrench(self) -> tuple[float, float, float, float]:
+        """``U1..U4`` from the current rotor speeds."""
+        x = self._x
+        return self.wrench(x[12], x[13], x[14], x[15])
+
+    # -- dynamics (eqs 1-3) ---------------------------------------------------------------------
+    def _rigid_body(
+        self, x: list[float], f: float, t2: float, t3: float, t4: float, w_sum: float
+    ) -> list[float]:
+        """Derivative of the first 12 states for specific thrust ``f = U1/m``, torques
+        ``t2..t4 = U2..U4`` and rotor speed sum ``w_sum`` held over the stage."""
+        phi, theta, psi, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
+        sf, cf = math.sin(phi), math.cos(phi)
+        st, ct = math.sin(theta), math.cos(theta)
+        sp, cp = math.sin(psi), math.cos(psi)
+        Ixx, Iyy, Izz, Jr = self._Ixx, self._Iyy, self._Izz, self._Jr
+        e = sf * q + cf * r
+        return [
+            x[3],
+            x[4],
+            x[5],
+            (sp * sf + cp * st * cf) * f,  # eq 1, row 1
+            (-cp * sf + sp * st * cf) * f,  # eq 1, row 2
+            ct * cf * f - self._g,  # eq 1, row 3
+            p + e * st / ct,  # eq 3
+            cf * q - sf * r,
+            e / ct,
+            ((Iyy - Izz) * q * r - Jr * q * w_sum + t2) / Ixx,  # eq 1, rows 4-6 (standard form)
+            ((Izz - Ixx) * p * r + Jr * p * w_sum + t3) / Iyy,
+            ((Ixx - Iyy) * p * q + t4) / Izz,
+        ]
+
+    def _rotor_terms(self, x: list[float]) -> tuple[float, float, float, float, float]:
+        """``U1/m, U2, U3, U4`` (eq 2) and the rotor speed sum from the rotor speeds in ``x``."""
+        w1, w2, w3, w4 = x[12], x[13], x[14], x[15]
+        a1, a2, a3, a4 = w1 * w1, w2 * w2, w3 * w3, w4 * w4
+        return (
+            self._b * (a1 + a2 + a3 + a4) / self._m,
+            self._lb * (a4 - a2),
+            self._lb * (a3 - a1),
+            self._d * (a2 + a4 - a1 - a3),
+            w2 + w4 - w1 - w3,
+        )
+
+    def derivative(self, x: list[float]) -> list[float]:
+        """Time derivative of the 16-entry state ``x`` (airborne; ground is handled by ``step``)."""
+        d = self._rigid_body(x, *self._rotor_terms(x))
+        if self._inv_tm == 0.0:
+            d += [0.0, 0.0, 0.0, 0.0]
+        else:
+            k, c = self._inv_tm, self._cmd
+            d += [(c[i] - x[12 + i]) * k for i in range(4)]
+        return d
+
+    def step(self) -> None:
+        """Advance one RK4 step of ``config.physics_dt``."""
+        h = self.config.physics_dt
+        if self._landed:
+            self._rest_step(h)
+            return
+        x = self._x
+        if self._inv_tm == 0.0:
+            # Rotor speeds are constant over the step: the wrench is evaluated once.
+            args = self._rotor_terms(x)
+            f = self._rigid_body
+            k1 = f(x, *args)
+            hh = 0.5 * h
+            k2 = f([xi + hh * ki for xi, ki in zip(x, k1)], *args)  # noqa: B905 (len 16 vs 12)
+            k3 = f([xi + hh * ki for xi, ki in zip(x, k2)], *args)  # noqa: B905
+            k4 = f([xi + h * ki for xi, ki in zip(x, k3)], *args)  # noqa: B905
+            h6 = h / 6.0
+            new = [
+                xi + h6 * (a + 2.0 * (b + c) + d)
+                for xi, a, b, c, d in zip(x, k1, k2, k3, k4)  # noqa: B905
+            ]
+            new += x[12:]
+        else:
+            g = self.derivative
+            k1 = g(x)
+            hh = 0.5 * h
+            k2 = g([xi + hh * ki for xi, ki in zip(x, k1, strict=True)])
+            k3 = g([xi + hh * ki for xi, ki in zip(x, k2, strict=True)])
+            k4 = g([xi + h * ki for xi, ki in zip(x, k3, strict=True)])
+            h6 = h / 6.0
+            new = [
+                xi + h6 * (a + 2.0 * (b + c) + d)
+                for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
+            ]
+        self._x = new
+        self.time += h
+        if self.config.ground and new[2] <= 0.0:
+            self._touch_down()
+
+    def advance(self, duration: float) -> None:
+        """Advance by ``duration`` seconds: ``round(duration / physics_dt)`` steps (at least 1)."""
+        for _ in range(max(1, round(duration / self.config.physics_dt))):
+            self.step()
+
+    # -- ground contact -------------------------------------------------------------------------
+    def _lift_exceeds_weight(self) -> bool:
+        x = self._x
+        u1 = self.wrench(x[12], x[13], x[14], x[15])[0]
+        return u1 * math.cos(x[6]) * math.cos(x[7]) > self._m * self._g
+
+    def _update_contact(self) -> None:
+        x = self._x
+        self._landed = (
+            self.config.ground and x[2] <= 0.0 and x[5] <= 0.0 and not self._lift_exceeds_weight()
+        )
+
+    def _touch_down(self) -> None:
+        x = self._x
+        x[2] = 0.0
+        if x[5] < 0.0:
+            x[5] = 0.0  # inelastic impact
+        self._update_contact()
+        if self._landed:
+            self._settle()
+
+    def _settle(self) -> None:
+        x = self._x
+        x[3] = x[4] = x[5] = 0.0
+        x[6] = x[7] = 0.0
+        x[9] = x[10] = 0.0
+
+    def _rest_step(self, h: float) -> None:
+        """On the ground: only yaw (about the contact normal) and the motors evolve."""
+        x = self._x
+        self._settle()
+        d = self.derivative(x)
+        # Yaw: r' from eq 1 with p = q = 0, Euler rate psi' = r when level (eq 3).
+        x[11] += h * d[11]
+        x[8] += h * x[11]
+        for i in range(12, 16):
+            x[i] += h * d[i]
+        self.time += h
+        self._update_contact()

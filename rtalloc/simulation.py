@@ -1,0 +1,273 @@
+"""The closed loop of the paper's Fig. 2 on the internal plant, at three fixed rates.
+
+Per control sample (default 100 Hz): the trajectory gives ``p_r, v_r, a_r``; the position PID
+(eq 21) turns the error into ``tau``; the allocator turns ``tau`` into
+``zeta = [phi_r, theta_r, psi_r, U1]`` starting from the previous sample's ``zeta``. Per attitude
+sample (default 500 Hz) the attitude PID (eq 28) turns the angle errors into ``U2..U4``; the
+wrench ``U1..U4`` is held over the physics steps (default 1 kHz RK4) of the plant (eqs 1-3).
+
+:class:`ClosedLoop` holds that state and advances one control sample at a time, so the same code
+runs as fast as possible here (:func:`simulate`) and against the wall clock in a real-time loop.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rtalloc.allocator_base import AllocatorBase
+from rtalloc.control import AttitudeController, ControllerConfig, PositionController
+from rtalloc.params import QuadParams
+from rtalloc.plant import PlantConfig, QuadrotorPlant
+from rtalloc.result import AllocationResult
+from rtalloc.trajectory import Trajectory
+
+
+def _ratio(name: str, outer: float, inner: float) -> int:
+    n = round(outer / inner)
+    if n < 1 or abs(n * inner - outer) > 1e-9 * outer:
+        raise ValueError(f"{name}: {outer} s is not a whole multiple of {inner} s")
+    return n
+
+
+@dataclass(frozen=True, slots=True)
+class SimulationConfig:
+    """Rates and sub-configurations of the closed loop.
+
+    Attributes
+    ----------
+    control_period : float
+        Position loop and allocation period [s] (default 0.01 s, the period Table II's
+        per-sample rates refer to).
+    attitude_period : float
+        Attitude loop period [s]; a whole fraction of ``control_period``.
+    plant : PlantConfig
+        Physics step (a whole fraction of ``attitude_period``), motor lag, ground.
+    controller : ControllerConfig
+        PID gains.
+    """
+
+    control_period: float = 0.01
+    attitude_period: float = 0.002
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("control_period", "attitude_period"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        _ratio("control_period / attitude_period", self.control_period, self.attitude_period)
+        _ratio("attitude_period / physics_dt", self.attitude_period, self.plant.physics_dt)
+
+
+#: Names and trailing shapes of the per-sample arrays of a :class:`SimulationLog`.
+LOG_FIELDS: dict[str, tuple[int, ...]] = {
+    "t": (),
+    "position": (3,),
+    "velocity": (3,),
+    "position_ref": (3,),
+    "velocity_ref": (3,),
+    "attitude": (3,),
+    "body_rates": (3,),
+    "zeta": (4,),
+    "tau": (3,),
+    "controls": (4,),
+    "rotor_speeds": (4,),
+    "residual": (),
+    "solve_time": (),
+    "iterations": (),
+    "qp_iterations": (),
+}
+
+
+@dataclass
+class SimulationLog:
+    """Per control sample arrays of one closed-loop run (SI units, radians, world z up).
+
+    ``t`` (n,); ``position``, ``velocity``, ``position_ref``, ``velocity_ref``, ``attitude``
+    (measured phi, theta, psi), ``body_rates`` (p, q, r), ``tau`` (n, 3); ``zeta`` (the
+    allocator's ``[phi_r, theta_r, psi_r, U1]``), ``controls`` (``U1..U4`` applied at the end of
+    the sample, after rotor saturation), ``rotor_speeds`` (n, 4); ``residual``, ``solve_time``
+    [s], ``iterations``, ``qp_iterations`` (n,); ``status`` (n,) strings; ``fallback`` (n,) bool.
+    Row ``k`` holds the state measured at ``t[k]`` and the commands computed from it.
+    """
+
+    arrays: dict[str, NDArray]
+    method: str
+
+    def __getitem__(self, name: str) -> NDArray:
+        return self.arrays[name]
+
+    @property
+    def n(self) -> int:
+        return int(self.arrays["t"].shape[0])
+
+
+class ClosedLoop:
+    """Trajectory, position PID, allocator, attitude PID and plant, one control sample a step.
+
+    Parameters
+    ----------
+    allocator : AllocatorBase
+        Any allocator with ``allocate(tau, zeta_prev)`` (closed form, saturated, SQP).
+    trajectory : Trajectory
+        Reference path.
+    params : QuadParams
+        Vehicle parameters of the plant and the controllers.
+    config : SimulationConfig, optional
+        Rates and gains.
+    allocate_kwargs : callable, optional
+        Returns extra keyword arguments for each ``allocate`` call (a real-time loop passes its
+        deadline here).
+
+    Notes
+    -----
+    The allocator starts from its level hover reference (``allocator.hover_zeta()``), the plant
+    landed at the trajectory's start point.
+    """
+
+    def __init__(
+        self,
+        allocator: AllocatorBase,
+        trajectory: Trajectory,
+        params: QuadParams,
+        config: SimulationConfig | None = None,
+    ) -> None:
+        self.config = config if config is not None else SimulationConfig()
+        cfg = self.config
+        self.allocator = allocator
+        self.trajectory = trajectory
+        self.params = params
+        self.plant = QuadrotorPlant(params, cfg.plant)
+        start = trajectory.sample(0.0)
+        self.plant.reset([start[0], start[1], max(start[2], 0.0)] + [0.0] * 9)
+        self.position_controller = PositionController(cfg.controller.position, cfg.control_period)
+        self.attitude_controller = AttitudeController(
+            cfg.controller.attitude, params, cfg.attitude_period
+        )
+        self._n_att = _ratio("attitude", cfg.control_period, cfg.attitude_period)
+        self._n_phys = _ratio("physics", cfg.attitude_period, cfg.plant.physics_dt)
+        self._sat_tol = cfg.controller.saturation_tolerance
+        self.zeta = allocator.hover_zeta()
+        self._saturated = False
+        self.k = 0
+        self.last_result: AllocationResult | None = None
+        self.last_tau: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.last_ref: tuple[float, ...] = start
+
+    @property
+    def time(self) -> float:
+        """Time of the next control sample [s]."""
+        return self.k * self.config.control_period
+
+    def step(self, **allocate_kwargs: object) -> AllocationResult:
+        """One control sample: measure, control, allocate, then fly to the next sample."""
+        t = self.time
+        x = self.plant.state_values()
+        ref = self.trajectory.sample(t)
+        tau = self.position_controller.update(ref, x[0:3], x[3:6], self._saturated)
+        result = self.allocator.allocate(tau, self.zeta, **allocate_kwargs)
+        zeta = result.zeta
+        self._saturated = result.residual > self._sat_tol
+        self.zeta = zeta
+        angles = zeta[:3].tolist()
+        u1 = float(zeta[3])
+        plant, att = self.plant, self.attitude_controller
+        for _ in range(self._n_att):
+            x = plant.state_values()
+            u2, u3, u4 = att.update(angles, x[6:9], x[9:12], plant.rotors_saturated)
+            plant.set_command(u1, u2, u3, u4)
+            for _ in range(self._n_phys):
+                plant.step()
+        self.k += 1
+        self.last_result = result
+        self.last_tau = tau
+        self.last_ref = ref
+        return result
+
+
+class LogRecorder:
+    """Preallocated per-sample arrays for a :class:`ClosedLoop`, filled by :meth:`record`."""
+
+    def __init__(self, n: int) -> None:
+        self.arrays: dict[str, NDArray] = {
+            name: np.zeros((n, *shape)) for name, shape in LOG_FIELDS.items()
+        }
+        self.arrays["status"] = np.empty(n, dtype="<U24")
+        self.arrays["fallback"] = np.zeros(n, dtype=bool)
+        self.n = 0
+
+    def record(self, loop: ClosedLoop, x_before: list[float], t: float) -> None:
+        """Row for the sample just stepped: state ``x_before`` at time ``t`` and its commands."""
+        a, k = self.arrays, self.n
+        r = loop.last_result
+        assert r is not None
+        ref = loop.last_ref
+        a["t"][k] = t
+        a["position"][k] = x_before[0:3]
+        a["velocity"][k] = x_before[3:6]
+        a["attitude"][k] = x_before[6:9]
+        a["body_rates"][k] = x_before[9:12]
+        a["rotor_speeds"][k] = x_before[12:16]
+        a["position_ref"][k] = ref[0:3]
+        a["velocity_ref"][k] = ref[3:6]
+        a["tau"][k] = loop.last_tau
+        a["zeta"][k] = r.zeta
+        a["controls"][k] = loop.plant.applied_wrench()
+        a["residual"][k] = r.residual
+        a["solve_time"][k] = r.solve_time
+        a["iterations"][k] = r.iterations
+        a["qp_iterations"][k] = r.qp_iterations
+        a["status"][k] = r.status.value
+        a["fallback"][k] = r.is_fallback
+        self.n = k + 1
+
+    def log(self, method: str) -> SimulationLog:
+        return SimulationLog({k: v[: self.n] for k, v in self.arrays.items()}, method)
+
+
+def simulate(
+    allocator: AllocatorBase,
+    trajectory: Trajectory,
+    params: QuadParams,
+    config: SimulationConfig | None = None,
+    duration: float | None = None,
+    method: str = "",
+    progress: Callable[[int, int], None] | None = None,
+) -> SimulationLog:
+    """Fly ``trajectory`` in closed loop with ``allocator`` as fast as possible.
+
+    Parameters
+    ----------
+    duration : float, optional
+        Simulated time [s]; default the trajectory's duration.
+    method : str
+        Name stored in the log.
+    progress : callable, optional
+        Called as ``progress(done, total)`` about a hundred times.
+
+    Returns
+    -------
+    SimulationLog
+        ``round(duration / control_period) + 1`` samples, from ``t = 0`` to ``duration``.
+    """
+    loop = ClosedLoop(allocator, trajectory, params, config)
+    T = trajectory.duration if duration is None else float(duration)
+    if not (math.isfinite(T) and T >= 0.0):
+        raise ValueError(f"duration must be finite and >= 0, got {duration!r}")
+    n = round(T / loop.config.control_period) + 1
+    rec = LogRecorder(n)
+    every = max(1, n // 100)
+    for k in range(n):
+        x_before = list(loop.plant.state_values())
+        t = loop.time
+        loop.step()
+        rec.record(loop, x_before, t)
+        if progress is not None and (k % every == 0 or k == n - 1):
+            progress(k + 1, n)
+    return rec.log(method or getattr(allocator, "name", type(allocator).__name__))

@@ -1,0 +1,371 @@
+"""Reference trajectories: position, velocity and acceleration, analytic in time.
+
+Every trajectory answers :meth:`Trajectory.sample` with nine floats
+``(x, y, z, vx, vy, vz, ax, ay, az)`` (world frame, z up): the position PID (eq 21) needs the
+reference velocity for its derivative term and the reference acceleration as feed-forward, so all
+three must be continuous.
+
+* :func:`paper_trajectory`: the path of the paper's Fig. 3 (take-off, hover, straight flight along
+  x, one circular loop, more straight flight, landing), built from rest-to-rest segments whose
+  speed profile has continuous acceleration (:class:`SmoothProfile`), so position, velocity and
+  acceleration are continuous everywhere, including at the junctions.
+* :class:`WaypointTrajectory`: a user path through timed waypoints, a C2 cubic spline with zero
+  velocity at both ends; :func:`load_waypoints` reads it from TOML or CSV.
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import math
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import CubicSpline
+
+Sample = tuple[float, float, float, float, float, float, float, float, float]
+
+
+class Trajectory(Protocol):
+    """A reference path: ``sample(t)`` for ``0 <= t <= duration`` (held constant outside)."""
+
+    @property
+    def duration(self) -> float: ...
+
+    def sample(self, t: float) -> Sample: ...
+
+
+def sample_many(trajectory: Trajectory, times: ArrayLike) -> NDArray[np.float64]:
+    """``trajectory.sample`` at each time: an (n, 9) array of position, velocity, acceleration."""
+    return np.array([trajectory.sample(float(t)) for t in np.asarray(times).reshape(-1)])
+
+
+@dataclass(frozen=True, slots=True)
+class SmoothProfile:
+    """Rest-to-rest progress ``s(t)`` along a path of length ``length`` in time ``duration``.
+
+    The speed rises from 0 to a cruise value ``v_c`` over ``blend_time`` along the smoothstep
+    ``h(u) = 3u^2 - 2u^3`` (so the acceleration ``v_c h'(u) / blend_time`` starts and ends at
+    zero), cruises, and falls back the same way. Hence ``v_c = length / (duration - blend_time)``
+    and the peak acceleration is ``1.5 v_c / blend_time``.
+    """
+
+    length: float
+    duration: float
+    blend_time: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.length) and self.length >= 0.0):
+            raise ValueError(f"profile length must be finite and >= 0, got {self.length!r}")
+        if not (math.isfinite(self.duration) and self.duration > 0.0):
+            raise ValueError(f"profile duration must be finite and > 0, got {self.duration!r}")
+        if not (0.0 < self.blend_time <= 0.5 * self.duration):
+            raise ValueError(
+                f"blend_time must lie in (0, duration/2], got {self.blend_time!r} "
+                f"for duration {self.duration!r}"
+            )
+
+    @property
+    def cruise_speed(self) -> float:
+        return self.length / (self.duration - self.blend_time)
+
+    @property
+    def peak_acceleration(self) -> float:
+        return 1.5 * self.cruise_speed / self.blend_time
+
+    def evaluate(self, t: float) -> tuple[float, float, float]:
+        """``(s, ds/dt, d2s/dt2)`` at time ``t`` from the start (clamped to the segment)."""
+        T, Tb, v = self.duration, self.blend_time, self.cruise_speed
+        if t <= 0.0:
+            return 0.0, 0.0, 0.0
+        if t >= T:
+            return self.length, 0.0, 0.0
+        if t < Tb:
+            u = t / Tb
+            return (
+                v * Tb * (u**3 - 0.5 * u**4),
+                v * (3.0 - 2.0 * u) * u * u,
+                6.0 * v * u * (1 - u) / Tb,
+            )
+        if t > T - Tb:
+            u = (T - t) / Tb
+            return (
+                self.length - v * Tb * (u**3 - 0.5 * u**4),
+                v * (3.0 - 2.0 * u) * u * u,
+                -6.0 * v * u * (1 - u) / Tb,
+            )
+        return v * (0.5 * Tb + (t - Tb)), v, 0.0
+
+
+class Segment(Protocol):
+    """One piece of a :class:`PiecewiseTrajectory`, in its own time ``0 <= t <= duration``."""
+
+    @property
+    def duration(self) -> float: ...
+
+    def sample(self, t: float) -> Sample: ...
+
+
+def _vec3(name: str, value: ArrayLike) -> tuple[float, float, float]:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+    return float(arr[0]), float(arr[1]), float(arr[2])
+
+
+class Hold:
+    """Stay at ``point`` for ``duration`` seconds."""
+
+    def __init__(self, point: ArrayLike, duration: float) -> None:
+        self.point = _vec3("point", point)
+        if not (math.isfinite(duration) and duration > 0.0):
+            raise ValueError(f"hold duration must be finite and > 0, got {duration!r}")
+        self.duration = float(duration)
+        self.end = self.point
+
+    def sample(self, t: float) -> Sample:
+        x, y, z = self.point
+        return (x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+class Line:
+    """Straight rest-to-rest move from ``start`` to ``end`` with a :class:`SmoothProfile`."""
+
+    def __init__(
+        self, start: ArrayLike, end: ArrayLike, duration: float, blend_time: float
+    ) -> None:
+        self.start = _vec3("start", start)
+        self.end = _vec3("end", end)
+        delta = [e - s for s, e in zip(self.start, self.end, strict=True)]
+        length = math.sqrt(sum(d * d for d in delta))
+        self.profile = SmoothProfile(length, float(duration), float(blend_time))
+        self.duration = self.profile.duration
+        self._unit = [d / length for d in delta] if length > 0.0 else [0.0, 0.0, 0.0]
+
+    def sample(self, t: float) -> Sample:
+        s, v, a = self.profile.evaluate(t)
+        (x0, y0, z0), (ux, uy, uz) = self.start, self._unit
+        return (
+            x0 + s * ux,
+            y0 + s * uy,
+            z0 + s * uz,
+            v * ux,
+            v * uy,
+            v * uz,
+            a * ux,
+            a * uy,
+            a * uz,
+        )
+
+
+class Circle:
+    """Rest-to-rest arc in the horizontal plane ``z = center[2]``.
+
+    Parameters
+    ----------
+    center : (3,) array_like
+        Centre of the circle [m].
+    radius : float
+        Radius [m], > 0.
+    start_angle : float
+        Polar angle of the start point about the centre [rad] (0: +x side).
+    sweep : float
+        Signed angle travelled [rad]: ``2 pi`` is one counter-clockwise loop.
+    duration, blend_time : float
+        As for :class:`SmoothProfile`.
+    """
+
+    def __init__(
+        self,
+        center: ArrayLike,
+        radius: float,
+        start_angle: float,
+        sweep: float,
+        duration: float,
+        blend_time: float,
+    ) -> None:
+        self.center = _vec3("center", center)
+        if not (math.isfinite(radius) and radius > 0.0):
+            raise ValueError(f"radius must be finite and > 0, got {radius!r}")
+        if not (math.isfinite(start_angle) and math.isfinite(sweep)):
+            raise ValueError("start_angle and sweep must be finite")
+        self.radius = float(radius)
+        self.start_angle = float(start_angle)
+        self._dir = 1.0 if sweep >= 0.0 else -1.0
+        self.profile = SmoothProfile(abs(sweep) * radius, float(duration), float(blend_time))
+        self.duration = self.profile.duration
+        self.end = self.sample(self.duration)[:3]
+
+    def sample(self, t: float) -> Sample:
+        s, v, a = self.profile.evaluate(t)
+        R, k = self.radius, self._dir
+        ang = self.start_angle + k * s / R
+        c, sn = math.cos(ang), math.sin(ang)
+        w = k * v / R  # angular rate
+        al = k * a / R  # angular acceleration
+        cx, cy, cz = self.center
+        return (
+            cx + R * c,
+            cy + R * sn,
+            cz,
+            -R * sn * w,
+            R * c * w,
+            0.0,
+            -R * (c * w * w + sn * al),
+            R * (-sn * w * w + c * al),
+            0.0,
+        )
+
+
+class PiecewiseTrajectory:
+    """Segments flown one after another; each must start where the previous one ended."""
+
+    def __init__(self, start: ArrayLike, segments: Sequence[Hold | Line | Circle]) -> None:
+        if not segments:
+            raise ValueError("a trajectory needs at least one segment")
+        self.start = _vec3("start", start)
+        point = self.start
+        self.segments = list(segments)
+        self._t0: list[float] = []
+        t = 0.0
+        for i, seg in enumerate(self.segments):
+            first = seg.sample(0.0)[:3]
+            if max(abs(a - b) for a, b in zip(first, point, strict=True)) > 1e-9:
+                raise ValueError(f"segment {i} starts at {first}, not at {point}")
+            self._t0.append(t)
+            t += seg.duration
+            point = seg.sample(seg.duration)[:3]
+        self._duration = t
+
+    @property
+    def duration(self) -> float:
+        return self._duration
+
+    def sample(self, t: float) -> Sample:
+        i = max(0, bisect.bisect_right(self._t0, t) - 1)
+        return self.segments[i].sample(t - self._t0[i])
+
+
+def paper_trajectory(
+    altitude: float = 5.0,
+    straight_length: float = 24.0,
+    radius: float = 6.0,
+) -> PiecewiseTrajectory:
+    """The trajectory of the paper's Fig. 3, 100 s long.
+
+    Timeline: 2 s landed; take-off to ``altitude`` (10 s); hover (3 s); straight flight of
+    ``straight_length`` along +x (12 s, peak acceleration 2.8 m/s^2 with the defaults, about a
+    16 deg tilt: beyond Table II's 14 deg, so the hover-to-straight transitions exercise the
+    bounds as in the paper's Fig. 6); one counter-clockwise circular loop of ``radius`` entered
+    and left at the same point (36 s); hover (2 s); straight flight of ``straight_length``
+    along +x (12 s); hover (8 s); landing at ``(2 straight_length, 0, 0)`` (12 s); 3 s landed.
+    Each moving segment is rest-to-rest with a continuous-acceleration speed profile.
+    """
+    if not (altitude > 0.0 and straight_length > 0.0 and radius > 0.0):
+        raise ValueError("altitude, straight_length and radius must be > 0")
+    h, L = float(altitude), float(straight_length)
+    ground = (0.0, 0.0, 0.0)
+    top = (0.0, 0.0, h)
+    a = (L, 0.0, h)
+    b = (2 * L, 0.0, h)
+    segments: list[Hold | Line | Circle] = [
+        Hold(ground, 2.0),
+        Line(ground, top, 10.0, 2.5),
+        Hold(top, 3.0),
+        Line(top, a, 12.0, 1.2),
+        Circle((L, radius, h), radius, -0.5 * math.pi, 2.0 * math.pi, 36.0, 4.0),
+        Hold(a, 2.0),
+        Line(a, b, 12.0, 1.2),
+        Hold(b, 8.0),
+        Line(b, (2 * L, 0.0, 0.0), 12.0, 3.0),
+        Hold((2 * L, 0.0, 0.0), 3.0),
+    ]
+    return PiecewiseTrajectory(ground, segments)
+
+
+class WaypointTrajectory:
+    """C2 cubic spline through timed waypoints, at rest at the first and the last one.
+
+    Parameters
+    ----------
+    times : (n,) array_like
+        Strictly increasing times [s], n >= 2; the first is shifted to 0.
+    points : (n, 3) array_like
+        Positions [m], world frame z up.
+
+    Notes
+    -----
+    A clamped cubic spline has continuous position, velocity and acceleration (jerk is piecewise
+    constant) and passes through every waypoint, but may overshoot between waypoints that are
+    close in time; space them to suit the vehicle.
+    """
+
+    def __init__(self, times: ArrayLike, points: ArrayLike) -> None:
+        t = np.asarray(times, dtype=np.float64).reshape(-1)
+        p = np.asarray(points, dtype=np.float64)
+        if t.size < 2 or p.shape != (t.size, 3):
+            raise ValueError(
+                f"need n >= 2 times and an (n, 3) array of points, got {t.shape} and {p.shape}"
+            )
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+            raise ValueError("waypoint times and positions must be finite")
+        if np.any(np.diff(t) <= 0.0):
+            raise ValueError("waypoint times must be strictly increasing")
+        self.times = t - t[0]
+        self.points = p
+        self._spline = CubicSpline(self.times, p, bc_type="clamped")
+        self._d1 = self._spline.derivative(1)
+        self._d2 = self._spline.derivative(2)
+        self._duration = float(self.times[-1])
+
+    @property
+    def duration(self) -> float:
+        return self._duration
+
+    def sample(self, t: float) -> Sample:
+        tc = min(max(t, 0.0), self._duration)
+        pos = self._spline(tc).tolist()
+        if t < 0.0 or t > self._duration:
+            return (*pos, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return (*pos, *self._d1(tc).tolist(), *self._d2(tc).tolist())
+
+
+def load_waypoints(path: str | Path) -> WaypointTrajectory:
+    """Read timed waypoints from a TOML or CSV file.
+
+    TOML: an array of tables ``[[waypoint]]`` with ``t`` [s] and ``position = [x, y, z]`` [m].
+    CSV: a header row with the columns ``t, x, y, z`` (other columns are ignored).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".toml":
+            with path.open("rb") as fh:
+                data = tomllib.load(fh)
+            rows = data.get("waypoint")
+            if not isinstance(rows, list) or not rows:
+                raise ValueError("expected one or more [[waypoint]] tables")
+            times = [float(row["t"]) for row in rows]
+            points = [[float(v) for v in row["position"]] for row in rows]
+        elif suffix == ".csv":
+            with path.open(newline="") as fh:
+                reader = csv.DictReader(fh)
+                fields = {name.strip(): name for name in reader.fieldnames or []}
+                missing = {"t", "x", "y", "z"} - fields.keys()
+                if missing:
+                    raise ValueError(f"missing CSV columns {sorted(missing)}")
+                table = [[float(row[fields[c]]) for c in ("t", "x", "y", "z")] for row in reader]
+            times = [r[0] for r in table]
+            points = [r[1:] for r in table]
+        else:
+            raise ValueError("waypoint files must end in .toml or .csv")
+    except (KeyError, TypeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"cannot read waypoints from {path}: {exc!r}") from exc
+    except ValueError as exc:
+        raise ValueError(f"cannot read waypoints from {path}: {exc}") from exc
+    return WaypointTrajectory(times, points)

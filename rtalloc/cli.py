@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -45,6 +47,108 @@ def _allocate(args: argparse.Namespace) -> int:
             f"{r.solve_time * 1e6:9.0f}"
         )
     print(f"angles in degrees; bounds: Table II at a sample time of {bounds.sample_time} s")
+    return 0
+
+
+class ProgressBar:
+    """A one-line progress bar on an interactive stderr; silent otherwise."""
+
+    def __init__(self, enabled: bool | None = None, width: int = 30) -> None:
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.width = width
+
+    def __call__(self, label: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        filled = self.width * done // max(total, 1)
+        bar = "#" * filled + "." * (self.width - filled)
+        end = "\n" if done >= total else ""
+        sys.stderr.write(f"\r[{bar}] {100 * done // max(total, 1):3d}% {label:<20}{end}")
+        sys.stderr.flush()
+
+
+def fresh_directory(base: Path, stem: str) -> Path:
+    """A new directory ``base/stem-YYYYmmdd-HHMMSS`` (suffixed ``-2``, ``-3``... if taken)."""
+    name = f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    path = base / name
+    n = 2
+    while path.exists():
+        path = base / f"{name}-{n}"
+        n += 1
+    return path
+
+
+def summary_table(runs: dict) -> str:
+    """One line per method: tracking, bounds, smoothness and cost."""
+    head = (
+        f"{'method':<20} {'rms err':>8} {'max err':>8} {'land':>6} {'max ang':>19} "
+        f"{'out/rate':>8} {'TV trans':>9} {'alloc p50/p99':>14} {'its':>7} {'x RT':>6}"
+    )
+    lines = [head, "-" * len(head)]
+    for m, r in runs.items():
+        x = r.metrics
+        ang = "/".join(f"{a:.1f}" for a in x["max_abs_reference_angle_deg"])
+        tv = sum(x["transitions"]["total_variation_deg"][:2])
+        at = x["allocation_time_us"]
+        it = x["sqp_iterations"]
+        lines.append(
+            f"{m:<20} {x['rms_position_error_norm_m']:8.3f} "
+            f"{max(x['max_abs_position_error_m']):8.3f} {x['landing_error_m']:6.3f} "
+            f"{ang:>19} {x['samples_outside_bounds']:>3}/{x['samples_over_rate_limit']:<4} "
+            f"{tv:9.1f} {at['p50']:6.0f}/{at['p99']:<7.0f} "
+            f"{it['p50']:3.0f}/{it['max']:<3d} {x.get('real_time_factor', math.nan):6.1f}"
+        )
+    lines.append(
+        "errors in m (norm); max ang = max |phi_r|/|theta_r|/|psi_r| in deg; out/rate = samples "
+        "outside Table II / over its rate limits; TV trans = total variation of phi_r + theta_r "
+        "in the hover-straight transitions [deg]; alloc in us; its = SQP iterations p50/max; "
+        "x RT = simulated seconds per wall second"
+    )
+    return "\n".join(lines)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from rtalloc.plant import PlantConfig
+    from rtalloc.scenarios import run_scenarios
+    from rtalloc.simulation import SimulationConfig
+    from rtalloc.trajectory import load_waypoints
+
+    try:
+        trajectory = load_waypoints(args.waypoints) if args.waypoints else None
+        config = SimulationConfig(
+            control_period=1.0 / args.control_rate,
+            attitude_period=1.0 / args.attitude_rate,
+            plant=PlantConfig(
+                physics_dt=1.0 / args.physics_rate, motor_time_constant=args.motor_lag
+            ),
+        )
+        settings = SQPSettings(hessian=args.hessian)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else fresh_directory(Path.cwd(), "rtalloc-sim")
+    progress = ProgressBar(None if not args.quiet else False)
+    try:
+        runs = run_scenarios(
+            args.scenario,
+            out,
+            trajectory=trajectory,
+            config=config,
+            settings=settings,
+            qp=args.qp,
+            duration=args.duration,
+            figures=not args.no_figures,
+            progress=progress,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(summary_table(runs))
+    print(
+        f"outputs in {out}/ (<method>.npz, metrics.json"
+        + ("" if args.no_figures else ", fig*.png")
+        + ")"
+    )
     return 0
 
 
@@ -95,10 +199,38 @@ def build_parser() -> argparse.ArgumentParser:
         help="control period [s] the per-sample rate limits refer to",
     )
     a.set_defaults(func=_allocate)
+
+    s = sub.add_parser(
+        "simulate",
+        help="fly the paper's scenarios on the internal plant (the default command)",
+        description="Fly the closed loop (position PID, allocator, attitude PID, 6-DOF plant) on "
+        "the paper's trajectory or your waypoints, and write <method>.npz, metrics.json and "
+        "Figs 3-9 to --out.",
+    )
+    s.add_argument("--scenario", choices=["fixed-yaw", "bounded-yaw", "all"], default="all")
+    s.add_argument("--out", default=None, help="output folder (default: a fresh ./rtalloc-sim-*)")
+    s.add_argument(
+        "--waypoints", default=None, help="TOML or CSV waypoint file instead of the paper path"
+    )
+    s.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    s.add_argument(
+        "--control-rate", type=float, default=100.0, help="position/allocation rate [Hz]"
+    )
+    s.add_argument("--attitude-rate", type=float, default=500.0, help="attitude loop rate [Hz]")
+    s.add_argument("--physics-rate", type=float, default=1000.0, help="RK4 rate [Hz]")
+    s.add_argument("--motor-lag", type=float, default=0.0, help="motor time constant [s] (0: none)")
+    s.add_argument("--hessian", choices=["exact", "bfgs", "gauss-newton"], default="exact")
+    s.add_argument("--qp", default="osqp", help="QP back end: osqp or qpsolvers:<name>")
+    s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_simulate)
     return ap
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv:
+        argv = ["simulate"]  # the main job: everything with defaults
     args = build_parser().parse_args(argv)
     return int(args.func(args))
 

@@ -1,0 +1,142 @@
+"""Numbers that compare closed-loop runs: tracking, boundedness, smoothness and cost.
+
+Angles are reported in degrees here (this is an output edge, read by people); everything else is
+SI. Rates of the references are per control sample (the unit of Table II) unless named ``_per_s``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rtalloc.bounds import AllocationBounds
+from rtalloc.simulation import SimulationLog
+
+#: Slack for "outside the bounds" checks: floating-point rounding of a value clipped to a bound.
+BOUND_SLACK = 1e-9
+
+
+def _percentiles(x: NDArray[np.float64]) -> dict[str, float]:
+    if x.size == 0:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    return {
+        "p50": float(np.percentile(x, 50)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(np.max(x)),
+    }
+
+
+def bound_violations(
+    zeta: NDArray[np.float64], bounds: AllocationBounds, fixed_yaw: bool = False
+) -> tuple[int, int]:
+    """Samples with ``zeta`` outside the magnitude bounds (eq 7), and sample-to-sample changes
+    beyond the rate bounds (eq 8). With ``fixed_yaw`` the yaw is a parameter, not bounded by rate.
+
+    The first sample's change is measured from its predecessor in the log only, so ``n - 1``
+    changes are checked.
+    """
+    outside = (zeta < bounds.lower - BOUND_SLACK) | (zeta > bounds.upper + BOUND_SLACK)
+    steps = np.abs(np.diff(zeta, axis=0)) > bounds.rate + BOUND_SLACK
+    if fixed_yaw:
+        steps[:, 2] = False
+    return int(np.count_nonzero(outside.any(axis=1))), int(np.count_nonzero(steps.any(axis=1)))
+
+
+def window_mask(t: NDArray[np.float64], windows: Sequence[tuple[float, float]]) -> NDArray:
+    """Boolean mask of the samples with ``a <= t <= b`` for any window ``(a, b)``."""
+    mask = np.zeros(t.shape, dtype=bool)
+    for a, b in windows:
+        mask |= (t >= a) & (t <= b)
+    return mask
+
+
+def smoothness(
+    t: NDArray[np.float64],
+    angles: NDArray[np.float64],
+    windows: Sequence[tuple[float, float]] | None = None,
+) -> dict[str, list[float]]:
+    """Total variation ``sum |delta angle|`` [deg] and the largest per-sample change [deg] of each
+    reference angle, over the whole run or only inside ``windows``."""
+    d = np.abs(np.diff(np.rad2deg(angles), axis=0))
+    if windows is not None:
+        d = d[window_mask(t[1:], windows)]
+    if d.shape[0] == 0:
+        zero = [0.0] * angles.shape[1]
+        return {"total_variation_deg": zero, "max_step_deg": zero}
+    return {
+        "total_variation_deg": d.sum(axis=0).tolist(),
+        "max_step_deg": d.max(axis=0).tolist(),
+    }
+
+
+def compute_metrics(
+    log: SimulationLog,
+    bounds: AllocationBounds,
+    fixed_yaw: bool = False,
+    transitions: Sequence[tuple[float, float]] = (),
+    wall_time: float | None = None,
+) -> dict[str, Any]:
+    """Metrics of one run, as JSON-ready Python values.
+
+    Parameters
+    ----------
+    log : SimulationLog
+        The run.
+    bounds : AllocationBounds
+        The bounds the references are judged against (Table II in the paper's scenarios), also
+        for allocators that do not enforce them.
+    fixed_yaw : bool
+        Whether the method held the yaw fixed (its yaw then has no rate limit).
+    transitions : sequence of (start, end)
+        Time windows [s] (hover-to-straight transitions) for the windowed smoothness numbers.
+    wall_time : float, optional
+        Wall time of the run [s], to report the speed against real time.
+    """
+    t = log["t"]
+    err = log["position_ref"] - log["position"]
+    zeta = log["zeta"]
+    angles = zeta[:, :3]
+    dt = float(t[1] - t[0]) if t.size > 1 else math.nan
+    steps = np.abs(np.diff(zeta, axis=0))
+    outside, over_rate = bound_violations(zeta, bounds, fixed_yaw)
+    iters = log["iterations"]
+    status, counts = np.unique(log["status"], return_counts=True)
+    final = log["position"][-1]
+    final_ref = log["position_ref"][-1]
+    out: dict[str, Any] = {
+        "samples": int(t.size),
+        "duration_s": float(t[-1]) if t.size else 0.0,
+        "rms_position_error_m": np.sqrt(np.mean(err**2, axis=0)).tolist(),
+        "max_abs_position_error_m": np.max(np.abs(err), axis=0).tolist(),
+        "rms_position_error_norm_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
+        "landing_error_m": float(np.linalg.norm(final - final_ref)),
+        "max_abs_reference_angle_deg": np.rad2deg(np.max(np.abs(angles), axis=0)).tolist(),
+        "max_abs_reference_rate_deg_per_sample": np.rad2deg(steps[:, :3].max(axis=0)).tolist()
+        if steps.size
+        else [0.0, 0.0, 0.0],
+        "max_abs_reference_rate_deg_per_s": (np.rad2deg(steps[:, :3].max(axis=0)) / dt).tolist()
+        if steps.size
+        else [0.0, 0.0, 0.0],
+        "max_abs_thrust_rate_N_per_sample": float(steps[:, 3].max()) if steps.size else 0.0,
+        "thrust_range_N": [float(zeta[:, 3].min()), float(zeta[:, 3].max())],
+        "samples_outside_bounds": outside,
+        "samples_over_rate_limit": over_rate,
+        "total_variation_deg": smoothness(t, angles)["total_variation_deg"],
+        "transitions": {
+            "windows_s": [list(w) for w in transitions],
+            **smoothness(t, angles, transitions),
+        },
+        "allocation_time_us": {k: v * 1e6 for k, v in _percentiles(log["solve_time"]).items()},
+        "sqp_iterations": {"p50": float(np.median(iters)), "max": int(iters.max())},
+        "status_counts": {str(s): int(c) for s, c in zip(status, counts, strict=True)},
+        "fallback_samples": int(np.count_nonzero(log["fallback"])),
+        "max_rotor_speed_rad_s": float(log["rotor_speeds"].max()),
+    }
+    if wall_time is not None:
+        out["wall_time_s"] = float(wall_time)
+        out["real_time_factor"] = float(t[-1] / wall_time) if wall_time > 0 else math.inf
+    return out

@@ -1,0 +1,170 @@
+"""The paper's Section V scenarios: which allocators fly, with which bounds, and where the
+results go.
+
+* ``fixed-yaw`` (scenario 1): yaw fixed at 3.5 deg; the closed form (eqs 22-24), the same angles
+  saturated to Table II afterwards (the practice the paper argues against), and SQP with
+  Table II on roll, pitch and thrust (``analytic``, ``analytic-saturated``, ``sqp-fixed-yaw``).
+* ``bounded-yaw`` (scenario 2): SQP with every reference bounded by Table II, yaw free inside
+  its bounds (``sqp-bounded-yaw``).
+
+:func:`run_scenarios` flies them on the internal plant and writes ``<method>.npz``,
+``metrics.json`` and the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtalloc.allocator_base import AllocatorBase
+from rtalloc.analytic import AnalyticAllocator
+from rtalloc.bounds import AllocationBounds
+from rtalloc.metrics import compute_metrics
+from rtalloc.params import QuadParams
+from rtalloc.simulation import SimulationConfig, SimulationLog, simulate
+from rtalloc.sqp import SQPAllocator, SQPSettings
+from rtalloc.trajectory import Trajectory, paper_trajectory
+
+#: The paper's fixed yaw of scenario 1 [rad].
+PAPER_FIXED_YAW = math.radians(3.5)
+
+#: Methods flown by each scenario, in order.
+SCENARIOS: dict[str, tuple[str, ...]] = {
+    "fixed-yaw": ("analytic", "analytic-saturated", "sqp-fixed-yaw"),
+    "bounded-yaw": ("sqp-bounded-yaw",),
+}
+#: Every method.
+METHODS: tuple[str, ...] = tuple(m for ms in SCENARIOS.values() for m in ms)
+
+#: Hover-to-straight and straight-to-hover transitions of :func:`paper_trajectory` [s]: the
+#: straight legs start at 15 s and 65 s and end at 27 s and 77 s; landing starts at 85 s.
+PAPER_TRANSITIONS: tuple[tuple[float, float], ...] = (
+    (14.0, 20.0),
+    (25.0, 30.0),
+    (64.0, 70.0),
+    (75.0, 80.0),
+)
+
+
+def scenario_methods(scenario: str) -> tuple[str, ...]:
+    """Methods of ``scenario`` (``fixed-yaw``, ``bounded-yaw`` or ``all``)."""
+    if scenario == "all":
+        return METHODS
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose from {[*SCENARIOS, 'all']}")
+    return SCENARIOS[scenario]
+
+
+def is_fixed_yaw(method: str) -> bool:
+    return method != "sqp-bounded-yaw"
+
+
+def make_allocator(
+    method: str,
+    params: QuadParams,
+    bounds: AllocationBounds,
+    settings: SQPSettings | None = None,
+    qp: str = "osqp",
+    yaw: float = PAPER_FIXED_YAW,
+) -> AllocatorBase:
+    """The allocator behind a method name (see the module docstring)."""
+    if method == "analytic":
+        return AnalyticAllocator(params, yaw)
+    if method == "analytic-saturated":
+        return AnalyticAllocator(params, yaw, bounds)
+    if method == "sqp-fixed-yaw":
+        return SQPAllocator(params, bounds, yaw=yaw, settings=settings, qp=qp, on_invalid="hold")
+    if method == "sqp-bounded-yaw":
+        return SQPAllocator(params, bounds, settings=settings, qp=qp, on_invalid="hold")
+    raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
+
+
+@dataclass
+class MethodRun:
+    """One method's log, metrics and wall time."""
+
+    method: str
+    log: SimulationLog
+    metrics: dict[str, Any]
+    wall_time: float
+
+
+def save_log(log: SimulationLog, path: Path) -> None:
+    """Write the log's arrays to ``path`` (``.npz``, loadable without pickle)."""
+    np.savez(path, **log.arrays)
+
+
+def run_scenarios(
+    scenario: str = "all",
+    out_dir: Path | None = None,
+    params: QuadParams | None = None,
+    bounds: AllocationBounds | None = None,
+    trajectory: Trajectory | None = None,
+    config: SimulationConfig | None = None,
+    settings: SQPSettings | None = None,
+    qp: str = "osqp",
+    duration: float | None = None,
+    methods: Sequence[str] | None = None,
+    figures: bool = True,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, MethodRun]:
+    """Fly the methods of ``scenario`` and, with ``out_dir``, write the outputs.
+
+    Defaults: OS4 parameters, Table II bounds at the control period, :func:`paper_trajectory`,
+    the default :class:`SimulationConfig` and SQP settings (Table I). ``transitions`` metrics use
+    :data:`PAPER_TRANSITIONS` for the paper trajectory and are empty for other paths.
+    """
+    params = params or QuadParams()
+    config = config or SimulationConfig()
+    bounds = bounds or AllocationBounds.paper().rescaled(config.control_period)
+    is_paper = trajectory is None
+    trajectory = trajectory or paper_trajectory()
+    chosen = tuple(methods) if methods is not None else scenario_methods(scenario)
+    runs: dict[str, MethodRun] = {}
+    for method in chosen:
+        alloc = make_allocator(method, params, bounds, settings, qp)
+        cb = None if progress is None else (lambda k, n, m=method: progress(m, k, n))
+        t0 = time.perf_counter()
+        log = simulate(alloc, trajectory, params, config, duration, method, cb)
+        wall = time.perf_counter() - t0
+        metrics = compute_metrics(
+            log,
+            bounds,
+            fixed_yaw=is_fixed_yaw(method),
+            transitions=PAPER_TRANSITIONS if is_paper else (),
+            wall_time=wall,
+        )
+        runs[method] = MethodRun(method, log, metrics, wall)
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for run in runs.values():
+            save_log(run.log, out_dir / f"{run.method}.npz")
+        summary = {
+            "scenario": scenario,
+            "trajectory": "paper" if is_paper else type(trajectory).__name__,
+            "control_period_s": config.control_period,
+            "attitude_period_s": config.attitude_period,
+            "physics_dt_s": config.plant.physics_dt,
+            "motor_time_constant_s": config.plant.motor_time_constant,
+            "bounds": {
+                "lower": bounds.lower.tolist(),
+                "upper": bounds.upper.tolist(),
+                "rate_per_sample": bounds.rate.tolist(),
+                "sample_time_s": bounds.sample_time,
+            },
+            "methods": {m: r.metrics for m, r in runs.items()},
+        }
+        (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if figures:
+            from rtalloc.figures import write_figures
+
+            write_figures({m: r.log for m, r in runs.items()}, bounds, params, out_dir)
+    return runs

@@ -19,13 +19,12 @@ import argparse
 import gc
 import json
 import math
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from machine_info import machine
 from scipy.optimize import minimize
 
 from rtalloc import (
@@ -122,7 +121,7 @@ def methods(params: QuadParams, bounds: AllocationBounds, quick: bool):
     yield "closed form, saturated", wrap(AnalyticAllocator(params, 0.0, bounds))
     for h in ("exact", "bfgs", "gauss-newton"):
         yield f"SQP+OSQP {h}", wrap(SQPAllocator(params, bounds, settings=SQPSettings(hessian=h)))
-    all_qp = SQPSettings(interior_step=False)
+    all_qp = SQPSettings(interior_step=False, active_set_guess=False)
     yield "SQP+OSQP exact, every step a QP", wrap(SQPAllocator(params, bounds, settings=all_qp))
     if not quick:
         for solver in ("daqp", "quadprog", "proxqp"):
@@ -199,19 +198,6 @@ def markdown(rows: list[dict]) -> str:
         for r in rows
     ]
     return head + "\n".join(lines)
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def main(argv: list[str] | None = None) -> int:

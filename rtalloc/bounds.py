@@ -102,13 +102,18 @@ def per_sample_box_values(
     hi = [0.0] * 4
     relaxed = False
     for j in range(4):
-        p = zeta_prev[j]
-        a = max(lower[j], p - rate[j])
-        b = min(upper[j], p + rate[j])
+        # Comparisons, not min/max calls: this runs on every allocation.
+        p, r, lw, up = zeta_prev[j], rate[j], lower[j], upper[j]
+        a = p - r
+        if a < lw:
+            a = lw
+        b = p + r
+        if b > up:
+            b = up
         if not a <= b:
             # zeta_prev is more than one rate step outside the bounds: the magnitude bound
             # nearest to it wins and the rate limit is relaxed for this component.
-            a = b = min(max(p, lower[j]), upper[j])
+            a = b = lw if p < lw else (up if p > up else p)
             relaxed = True
         lo[j] = a
         hi[j] = b

@@ -57,18 +57,19 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from rtalloc.allocation_model import UPPER_TRIANGLE, curvature, evaluate
+from rtalloc.allocation_model import curvature, evaluate
 from rtalloc.allocator_base import AllocatorBase, InvalidInputPolicy
 from rtalloc.bounds import AllocationBounds
 from rtalloc.params import QuadParams
 from rtalloc.qp import BoxQPSolver, make_box_qp_solver
+from rtalloc.qp.active_set import solve_on_active_set
 from rtalloc.result import AllocationResult, AllocationStatus
 from rtalloc.small_linalg import cholesky4, cholesky4_solve, solve_spd
 
@@ -114,6 +115,12 @@ class SQPSettings:
         inside the step box (then no bound is active and that point is the QP solution); the back
         end is called only for steps that touch a bound. Off: every step goes to the back end
         (used to compare back ends on identical work).
+    active_set_guess : bool
+        Before calling the back end, try the active set of the previous QP step (carried across
+        iterations and samples) and the bounds binding at the current iterate: solve the QP
+        exactly on that guess and keep it only if it satisfies the QP's KKT conditions, so the
+        answer is the QP solution either way. In a saturated stretch the same bounds stay
+        active from sample to sample and the back end is skipped. Off: as ``interior_step``.
     """
 
     max_iterations: int = 400
@@ -128,6 +135,7 @@ class SQPSettings:
     armijo: float = 1e-4
     backtrack: float = 0.5
     interior_step: bool = True
+    active_set_guess: bool = True
 
     def __post_init__(self) -> None:
         if self.hessian not in _HESSIANS:
@@ -208,6 +216,8 @@ class SQPAllocator(AllocatorBase):
         self._gqp = np.empty(4)
         self._dl = np.empty(4)
         self._du = np.empty(4)
+        # Active set of the last QP step (-1 lower, +1 upper, 0 free), the next first guess.
+        self._side: list[int] = [0, 0, 0, 0]
 
     @property
     def name(self) -> str:
@@ -259,14 +269,27 @@ class SQPAllocator(AllocatorBase):
         ]  # fmt: skip
 
     def _exact_hessian(self, z: list[float], sj: tuple[float, ...]) -> list[float]:
-        """``J'J + W - sum_i s_i d2B_i/dzeta2`` row-major: the exact Hessian of ``f``."""
-        H = self._gauss_newton(sj)
-        C = curvature(z[0], z[1], z[2], z[3], self._mass, sj[0], sj[1], sj[2])
-        for (i, j), c in zip(UPPER_TRIANGLE, C, strict=True):
-            H[4 * i + j] -= c
-            if i != j:
-                H[4 * j + i] -= c
-        return H
+        """``J'J + W - sum_i s_i d2B_i/dzeta2`` row-major: the exact Hessian of ``f``.
+
+        Unrolled (the Gauss-Newton part of :meth:`_gauss_newton` minus the curvature): this runs
+        once per SQP iteration and a loop over the triangle costs twice as much here."""
+        _, _, _, a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3 = sj
+        w0, w1, w2, w3 = self._w
+        k00, k01, k02, k03, k11, k12, k13, k22, k23, k33 = curvature(
+            z[0], z[1], z[2], z[3], self._mass, sj[0], sj[1], sj[2]
+        )
+        h01 = a0 * a1 + b0 * b1 + c0 * c1 - k01
+        h02 = a0 * a2 + b0 * b2 + c0 * c2 - k02
+        h03 = a0 * a3 + b0 * b3 + c0 * c3 - k03
+        h12 = a1 * a2 + b1 * b2 + c1 * c2 - k12
+        h13 = a1 * a3 + b1 * b3 + c1 * c3 - k13
+        h23 = a2 * a3 + b2 * b3 + c2 * c3 - k23
+        return [
+            a0 * a0 + b0 * b0 + c0 * c0 + w0 - k00, h01, h02, h03,
+            h01, a1 * a1 + b1 * b1 + c1 * c1 + w1 - k11, h12, h13,
+            h02, h12, a2 * a2 + b2 * b2 + c2 * c2 + w2 - k22, h23,
+            h03, h13, h23, a3 * a3 + b3 * b3 + c3 * c3 + w3 - k33,
+        ]  # fmt: skip
 
     def _hessian(
         self,
@@ -295,11 +318,54 @@ class SQPAllocator(AllocatorBase):
             # and lets the interior Newton step apply.
             _decouple(H, 2, sj[5] * sj[5] + sj[9] * sj[9] + sj[13] * sj[13] + self._w[2])
         L = cholesky4(H)
-        self._exact_pd = L is not None
         if L is None:
+            # No curvature below the second-order check's threshold (see _negative_curvature)
+            # also counts as PD for skipping that check: free yaw's flat direction is often a
+            # hair negative, which is not a saddle.
+            shift = _curvature_threshold(H, range(4))
+            Hs = H[:]
+            Hs[0] += shift
+            Hs[5] += shift
+            Hs[10] += shift
+            Hs[15] += shift
+            self._exact_pd = cholesky4(Hs) is not None
             H = self._make_positive_definite(H, z, sj, grad, lo, hi)
             L = cholesky4(H)
+        else:
+            self._exact_pd = True
         return H, L
+
+    def _guess_active_set(
+        self,
+        H: list[float],
+        grad: list[float],
+        dl: list[float],
+        du: list[float],
+        z: list[float],
+        lo: list[float],
+        hi: list[float],
+    ) -> list[float] | None:
+        """The QP step from a guessed active set, if KKT-verified (see ``active_set_guess``)."""
+        binding = [
+            -1
+            if (z[j] <= lo[j] and grad[j] > 0.0)
+            else (1 if (z[j] >= hi[j] and grad[j] < 0.0) else 0)
+            for j in range(4)
+        ]
+        if self.yaw is not None:
+            binding[2] = -1  # the fixed yaw's step box is the point 0
+        rows = [H[0:4], H[4:8], H[8:12], H[12:16]]
+        tol = self.settings.constraint_tolerance
+        for side in (self._side, binding):
+            if not any(side):
+                continue
+            sol = solve_on_active_set(rows, grad, dl, du, side, tol)
+            if sol is not None:
+                self._side = side
+                return [min(max(v, a), b) for v, a, b in zip(sol[0], dl, du, strict=True)]
+            if side == binding:
+                break
+        return None
 
     def _make_positive_definite(
         self,
@@ -346,7 +412,7 @@ class SQPAllocator(AllocatorBase):
         if len(free) < 2:
             return None
         H = self._exact_hessian(z, sj)
-        shift = 1e-6 * (1.0 + max(abs(H[5 * j]) for j in free))
+        shift = _curvature_threshold(H, free)
         block = [[H[4 * i + j] + (shift if i == j else 0.0) for j in free] for i in free]
         if solve_spd(block, [0.0] * len(free)) is not None:
             return None
@@ -429,7 +495,7 @@ class SQPAllocator(AllocatorBase):
         lo, hi, relaxed = self._box_values(prev_l)
         t1, t2, t3 = tau_arr.tolist()
         tau_t = (t1, t2, t3)
-        z0 = [min(max(p, a), b) for p, a, b in zip(prev_l, lo, hi, strict=True)]
+        z0 = [a if p < a else (b if p > b else p) for p, a, b in zip(prev_l, lo, hi, strict=True)]
         z = z0[:]
         f, sj, grad = self._evaluate(tau_t, z, z0)
         f_start = f
@@ -504,6 +570,8 @@ class SQPAllocator(AllocatorBase):
                     and dl[3] < n3 < du[3]
                 ):
                     d = [n0, n1, n2, n3]
+            if d is None and cfg.active_set_guess:
+                d = self._guess_active_set(H, grad, dl, du, z, lo, hi)
             if d is None:
                 # QP subproblem (eq 15) on the step's box.
                 self._Hqp_flat[:] = H
@@ -516,6 +584,9 @@ class SQPAllocator(AllocatorBase):
                 tol = cfg.constraint_tolerance
                 if x is not None and all(dl[j] - tol <= x[j] <= du[j] + tol for j in range(4)):
                     d = [min(max(x[j], dl[j]), du[j]) for j in range(4)]
+                    self._side = [
+                        -1 if d[j] <= dl[j] else (1 if d[j] >= du[j] else 0) for j in range(4)
+                    ]
                 else:
                     qp_failures += 1
             slope = (
@@ -539,11 +610,16 @@ class SQPAllocator(AllocatorBase):
             accepted = False
             while nfev < cfg.max_function_evaluations:
                 zt = [
-                    min(max(z_0 + alpha * d[0], lo[0]), hi[0]),
-                    min(max(z_1 + alpha * d[1], lo[1]), hi[1]),
-                    min(max(z_2 + alpha * d[2], lo[2]), hi[2]),
-                    min(max(z_3 + alpha * d[3], lo[3]), hi[3]),
+                    z_0 + alpha * d[0],
+                    z_1 + alpha * d[1],
+                    z_2 + alpha * d[2],
+                    z_3 + alpha * d[3],
                 ]
+                for j in range(4):  # guard against rounding past a bound
+                    if zt[j] < lo[j]:
+                        zt[j] = lo[j]
+                    elif zt[j] > hi[j]:
+                        zt[j] = hi[j]
                 f_t, sj_t, grad_t = self._evaluate(tau_t, zt, z0)
                 nfev += 1
                 if f_t <= f + cfg.armijo * alpha * slope and (slope < 0.0 or f_t < f):
@@ -588,6 +664,12 @@ class SQPAllocator(AllocatorBase):
         )
 
 
+def _curvature_threshold(H: list[float], indices: Iterable[int]) -> float:
+    """Curvature magnitude below which negative curvature is treated as numerically flat:
+    ``1e-6 * (1 + max |H_jj|)`` over ``indices``."""
+    return 1e-6 * (1.0 + max(abs(H[5 * j]) for j in indices))
+
+
 def _decouple(H: list[float], j: int, diagonal: float) -> None:
     """Zero row and column ``j`` of the row-major 4x4 ``H`` in place, then set ``H[j, j]``."""
     for k in range(4):
@@ -596,11 +678,17 @@ def _decouple(H: list[float], j: int, diagonal: float) -> None:
 
 
 def _box_optimality(z: list[float], grad: list[float], lo: list[float], hi: list[float]) -> float:
-    """``||z - clip(z - grad, lo, hi)||_inf`` on plain floats (see ``box_optimality``)."""
-    z0, z1, z2, z3 = z
-    return max(
-        abs(z0 - min(max(z0 - grad[0], lo[0]), hi[0])),
-        abs(z1 - min(max(z1 - grad[1], lo[1]), hi[1])),
-        abs(z2 - min(max(z2 - grad[2], lo[2]), hi[2])),
-        abs(z3 - min(max(z3 - grad[3], lo[3]), hi[3])),
-    )
+    """``||z - clip(z - grad, lo, hi)||_inf`` on plain floats (see ``box_optimality``).
+
+    Written with comparisons rather than ``min``/``max`` calls: it runs once per iteration and
+    the builtin calls cost more than the arithmetic."""
+    worst = 0.0
+    for j in range(4):
+        v = z[j] - grad[j]
+        a, b = lo[j], hi[j]
+        gap = z[j] - (a if v < a else (b if v > b else v))
+        if gap < 0.0:
+            gap = -gap
+        if gap > worst:
+            worst = gap
+    return worst

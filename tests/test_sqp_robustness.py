@@ -103,7 +103,9 @@ def test_warm_start_reduces_osqp_iterations(bounds) -> None:
     counts = {}
     for warm in (True, False):
         qp = OSQPBoxSolver(4, OSQPSettings(warm_starting=warm))
-        alloc = SQPAllocator(PARAMS, bounds, settings=SQPSettings(interior_step=False), qp=qp)
+        alloc = SQPAllocator(
+            PARAMS, bounds, settings=SQPSettings(interior_step=False, active_set_guess=False), qp=qp
+        )
         prev = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
         total = 0
         for tau in _smooth_taus():
@@ -120,7 +122,7 @@ def test_qpsolvers_back_ends_agree_with_osqp(backend, bounds) -> None:
     cases = [[6.0, 0.0, 0.0], [3.0, 4.0, -2.0], [0.5, -0.3, 0.2], [-8.0, 3.0, -9.0]]
     hover = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
     for interior in (True, False):
-        cfg = SQPSettings(interior_step=interior)
+        cfg = SQPSettings(interior_step=interior, active_set_guess=interior)
         ref = SQPAllocator(PARAMS, bounds, settings=cfg)
         other = SQPAllocator(PARAMS, bounds, settings=cfg, qp=backend)
         for tau in cases:
@@ -136,7 +138,9 @@ def test_qpsolvers_back_ends_agree_with_osqp(backend, bounds) -> None:
 
 def test_osqp_is_silent(bounds, capfd) -> None:
     """OSQP prints from C in some settings (polishing); the allocator must not."""
-    alloc = SQPAllocator(PARAMS, bounds, settings=SQPSettings(interior_step=False))
+    alloc = SQPAllocator(
+        PARAMS, bounds, settings=SQPSettings(interior_step=False, active_set_guess=False)
+    )
     prev = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
     for tau in _smooth_taus(200):
         prev = alloc.allocate(tau, prev).zeta

@@ -21,8 +21,8 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from rtalloc.qp.active_set import solve_on_active_set
 from rtalloc.qp.problem import BoxQPSolution, QPStatus
-from rtalloc.small_linalg import solve_spd
 
 log = logging.getLogger(__name__)
 
@@ -105,40 +105,17 @@ def refine_active_set(
     multiplier of the right sign (to ``tol``); otherwise ``None`` and the caller keeps ``x``.
     Returns ``(x, y)`` with ``y = -(P x + q)`` on active bounds and 0 on free ones.
     """
-    n = len(q)
-    Pl: list[list[float]] = P.tolist()
     ql, ll, ul, xl, yl = q.tolist(), l.tolist(), u.tolist(), x.tolist(), y.tolist()
-    side = [0] * n  # -1 lower active, +1 upper active, 0 free
-    for i in range(n):
+    side = [0] * len(ql)  # -1 lower active, +1 upper active, 0 free
+    for i in range(len(ql)):
         if xl[i] - ll[i] < -yl[i]:
             side[i] = -1
         elif ul[i] - xl[i] < yl[i]:
             side[i] = 1
-    xr = [ll[i] if side[i] < 0 else (ul[i] if side[i] > 0 else xl[i]) for i in range(n)]
-    free = [i for i in range(n) if side[i] == 0]
-    if free:
-        fixed = [j for j in range(n) if side[j] != 0]
-        rhs = [-(ql[i] + sum(Pl[i][j] * xr[j] for j in fixed)) for i in free]
-        sol = solve_spd([[Pl[i][j] for j in free] for i in free], rhs)
-        if sol is None:
-            return None
-        for i, v in zip(free, sol, strict=True):
-            xr[i] = v
-    for i in range(n):
-        if not (ll[i] - tol <= xr[i] <= ul[i] + tol):  # also rejects NaN
-            return None
-    yr = [0.0] * n
-    for i in range(n):
-        if side[i] == 0:
-            continue
-        grad = sum(Pl[i][j] * xr[j] for j in range(n)) + ql[i]
-        # At a lower bound the objective must not decrease inwards (grad >= 0), at an upper
-        # bound not decrease outwards (grad <= 0).
-        if side[i] * grad > tol * (1.0 + abs(ql[i])):
-            return None
-        yr[i] = -grad
-        xr[i] = ll[i] if side[i] < 0 else ul[i]
-    return np.array(xr), np.array(yr)
+    sol = solve_on_active_set(P.tolist(), ql, ll, ul, side, tol)
+    if sol is None:
+        return None
+    return np.array(sol[0]), np.array(sol[1])
 
 
 def _upper_triangle_csc_indices(n: int) -> NDArray[np.intp]:

@@ -1,0 +1,50 @@
+"""Exact solution of a small box QP on a guessed active set, verified by its KKT conditions.
+
+For ``min 1/2 x'Px + q'x  s.t.  l <= x <= u`` with ``P`` positive definite, fix each component
+of the guess ``side`` at its bound (-1 lower, +1 upper, 0 free) and solve the free ones from
+``P_FF x_F = -(q_F + P_FA x_A)``. The result is the QP's unique solution exactly when it is a KKT
+point: the free components inside the box, and every fixed component's gradient pointing out of
+the box (a multiplier of the right sign). Used by the OSQP back end to polish its ADMM answer and
+by the SQP to reuse the previous step's active set before calling a QP solver at all.
+"""
+
+from __future__ import annotations
+
+from rtalloc.small_linalg import solve_spd
+
+
+def solve_on_active_set(
+    P: list[list[float]],
+    q: list[float],
+    l: list[float],  # noqa: E741
+    u: list[float],
+    side: list[int],
+    tol: float,
+) -> tuple[list[float], list[float]] | None:
+    """``(x, y)`` solving the box QP with the bounds in ``side`` active, or ``None`` if that
+    guess is not the solution (to ``tol``). ``y = -(P x + q)`` on active bounds, 0 elsewhere.
+    A component with ``l == u`` is an equality: any multiplier sign is accepted."""
+    n = len(q)
+    x = [l[i] if side[i] < 0 else (u[i] if side[i] > 0 else 0.0) for i in range(n)]
+    free = [i for i in range(n) if side[i] == 0]
+    if free:
+        fixed = [j for j in range(n) if side[j] != 0]
+        rhs = [-(q[i] + sum(P[i][j] * x[j] for j in fixed)) for i in free]
+        sol = solve_spd([[P[i][j] for j in free] for i in free], rhs)
+        if sol is None:
+            return None
+        for i, v in zip(free, sol, strict=True):
+            if not (l[i] - tol <= v <= u[i] + tol):  # also rejects NaN
+                return None
+            x[i] = v
+    y = [0.0] * n
+    for i in range(n):
+        if side[i] == 0:
+            continue
+        grad = sum(P[i][j] * x[j] for j in range(n)) + q[i]
+        # At a lower bound the objective must not decrease inwards (grad >= 0), at an upper
+        # bound not decrease outwards (grad <= 0).
+        if l[i] != u[i] and side[i] * grad > tol * (1.0 + abs(q[i])):
+            return None
+        y[i] = -grad
+    return x, y

@@ -174,3 +174,38 @@ def test_deadline_with_fake_clock_stops_with_best_iterate(bounds) -> None:
         [20.0, -20.0, 30.0], [0, 0, 0, PARAMS.hover_thrust], budget=0.0
     )
     assert r.residual < start.residual
+
+
+def test_active_set_guess_gives_the_same_answers_with_fewer_qp_calls(bounds) -> None:
+    """The guessed active set is kept only when KKT-verified, so results match OSQP's."""
+    runs = {}
+    for guess in (True, False):
+        alloc = SQPAllocator(PARAMS, bounds, settings=SQPSettings(active_set_guess=guess))
+        prev = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
+        out = []
+        for tau in _smooth_taus():
+            r = alloc.allocate(tau, prev)
+            assert r.status == "converged"
+            out.append((r.residual, virtual_control(r.zeta, PARAMS), r.qp_iterations))
+            prev = r.zeta
+        runs[guess] = out
+    for (ra, ba, _), (rb, bb, _) in zip(runs[True], runs[False], strict=True):
+        assert abs(ra - rb) < 1e-6
+        np.testing.assert_allclose(ba, bb, atol=1e-5)
+    qp_with = sum(x[2] for x in runs[True])
+    qp_without = sum(x[2] for x in runs[False])
+    assert qp_with < 0.5 * qp_without, (qp_with, qp_without)
+
+
+def test_solve_on_active_set_verifies_kkt() -> None:
+    from rtalloc.qp.active_set import solve_on_active_set
+
+    P = [[2.0, 0.5], [0.5, 1.0]]
+    q = [-4.0, 1.0]  # unconstrained minimiser (2.43, -2.21)
+    lo, hi = [-1.0, -1.0], [1.0, 1.0]
+    x, y = solve_on_active_set(P, q, lo, hi, [1, -1], 1e-12)  # the true active set
+    assert x == [1.0, -1.0] and y[0] > 0 and y[1] < 0
+    assert solve_on_active_set(P, q, lo, hi, [0, -1], 1e-12) is None  # x0 would leave the box
+    assert solve_on_active_set(P, q, lo, hi, [1, 1], 1e-12) is None  # wrong multiplier sign
+    # An equality (l == u) accepts either multiplier sign.
+    assert solve_on_active_set(P, q, [-1.0, 0.5], [1.0, 0.5], [1, 1], 1e-12) is not None

@@ -46,16 +46,19 @@ class PIDGains:
 
 
 def default_position_gains() -> PIDGains:
-    """Position loop: closed-loop poles near ``-1.4, -1.4 +- 0.9j`` rad/s per axis, well below
-    the attitude loop; the integral is limited to 1 m s (0.6 m/s^2 at the 0.6 s^-3 gain)."""
+    """Position loop, per axis a double integrator with PID: closed-loop poles (roots of
+    ``s^3 + kd s^2 + kp s + ki``) at ``-1.37 +- 0.64j, -0.26`` rad/s for x and y and
+    ``-1.58 +- 0.65j, -0.34`` for z, a decade below the attitude loop; the integral is limited
+    to 1 m s (0.6 m/s^2 of command at the x/y gain)."""
     return PIDGains(
         kp=(3.0, 3.0, 4.0), ki=(0.6, 0.6, 1.0), kd=(3.0, 3.0, 3.5), integral_limit=(1.0, 1.0, 1.0)
     )
 
 
 def default_attitude_gains() -> PIDGains:
-    """Attitude loop (eq 28, per unit inertia): natural frequency about 14 rad/s, damping 0.8,
-    a small integral limited to 0.05 rad s."""
+    """Attitude loop (eq 28, per unit inertia): roll and pitch poles at ``-10.9 +- 8.8j``
+    (natural frequency 14 rad/s, damping 0.78) and ``-0.10``; yaw at ``-9.0 +- 6.2j, -0.08``;
+    the integral is limited to 0.05 rad s."""
     return PIDGains(
         kp=(200.0, 200.0, 120.0),
         ki=(20.0, 20.0, 10.0),

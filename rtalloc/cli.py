@@ -8,10 +8,14 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rtalloc import AllocationBounds, AnalyticAllocator, QuadParams, SQPAllocator, SQPSettings
+
+if TYPE_CHECKING:
+    from rtalloc.realtime import LoopStats
 
 
 def _allocate(args: argparse.Namespace) -> int:
@@ -152,6 +156,71 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _live_line(stats: LoopStats) -> None:
+    import numpy as np
+
+    lat = np.percentile(stats.lateness, 99) * 1e6 if stats.lateness.size else float("nan")
+    comp = np.percentile(stats.compute, 99) * 1e6 if stats.compute.size else float("nan")
+    sys.stderr.write(
+        f"\r{stats.steps:8d} steps  missed {stats.missed:5d}  skipped {stats.skipped:5d}  "
+        f"last 1 s: lateness p99 {lat:7.1f} us  compute p99 {comp:7.1f} us   "
+    )
+    sys.stderr.flush()
+
+
+def _run(args: argparse.Namespace) -> int:
+    from rtalloc.realtime_sim import run_realtime
+    from rtalloc.trajectory import load_waypoints
+
+    method = (
+        args.method
+        or {"fixed-yaw": "sqp-fixed-yaw", "bounded-yaw": "sqp-bounded-yaw"}[args.scenario]
+    )
+    try:
+        trajectory = load_waypoints(args.waypoints) if args.waypoints else None
+        if not (args.rate > 0 and args.duration > 0):
+            raise ValueError("--rate and --duration must be > 0")
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else fresh_directory(Path.cwd(), "rtalloc-run")
+    live = sys.stderr.isatty() and not args.quiet
+    print(
+        f"flying {method} in real time at {args.rate:g} Hz for {args.duration:g} s "
+        "(Ctrl-C stops and still writes the outputs)"
+    )
+    run = run_realtime(
+        method,
+        args.rate,
+        args.duration,
+        out,
+        trajectory=trajectory,
+        realtime_priority=args.rt_priority,
+        cpu=args.cpu,
+        figures=not args.no_figures,
+        on_tick=_live_line if live else None,
+    )
+    if live:
+        sys.stderr.write("\n")
+    s = run.stats.summary()
+    lat, comp = s["lateness_us"], s["compute_us"]
+    print(
+        f"{s['steps']} steps in {s['wall_time_s']:.1f} s"
+        + (" (interrupted)" if s["interrupted"] else "")
+        + f"; missed {s['missed']} ({100 * s['miss_rate']:.3f} %), skipped {s['skipped']}\n"
+        f"lateness p50/p99/max {lat['p50']:.1f} / {lat['p99']:.1f} / {lat['max']:.1f} us; "
+        f"compute p50/p99/max {comp['p50']:.1f} / {comp['p99']:.1f} / {comp['max']:.1f} us\n"
+        f"scheduler {s['realtime']['scheduler']}, affinity {s['realtime']['affinity']}"
+    )
+    print(summary_table({method: run}))
+    print(
+        f"outputs in {out}/ ({method}.npz, metrics.json, loop.json"
+        + ("" if args.no_figures else ", fig*.png")
+        + ")"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="rtalloc",
@@ -224,6 +293,40 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_simulate)
+
+    r = sub.add_parser(
+        "run",
+        help="fly the closed loop in real time against the internal plant",
+        description="Run the position loop and allocator at a fixed rate against the wall clock "
+        "(absolute deadlines, sleep-then-spin, skip-ahead on overruns), the plant advanced inside "
+        "the loop; live loop statistics; writes the simulate outputs plus loop.json.",
+    )
+    r.add_argument("--rate", type=float, default=500.0, help="control loop rate [Hz]")
+    r.add_argument("--duration", type=float, default=60.0, help="wall time [s]")
+    r.add_argument(
+        "--scenario",
+        choices=["fixed-yaw", "bounded-yaw"],
+        default="bounded-yaw",
+        help="which SQP allocator flies (sqp-fixed-yaw or sqp-bounded-yaw)",
+    )
+    r.add_argument(
+        "--method",
+        choices=["analytic", "analytic-saturated", "sqp-fixed-yaw", "sqp-bounded-yaw"],
+        default=None,
+        help="any method instead (overrides --scenario)",
+    )
+    r.add_argument("--out", default=None, help="output folder (default: a fresh ./rtalloc-run-*)")
+    r.add_argument("--waypoints", default=None, help="TOML or CSV waypoint file")
+    r.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        help="request SCHED_FIFO at this priority (warns if refused)",
+    )
+    r.add_argument("--cpu", type=int, default=None, help="pin to this CPU (warns if refused)")
+    r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    r.add_argument("--quiet", action="store_true", help="no live statistics")
+    r.set_defaults(func=_run)
     return ap
 
 

@@ -121,9 +121,6 @@ class ClosedLoop:
         Vehicle parameters of the plant and the controllers.
     config : SimulationConfig, optional
         Rates and gains.
-    allocate_kwargs : callable, optional
-        Returns extra keyword arguments for each ``allocate`` call (a real-time loop passes its
-        deadline here).
 
     Notes
     -----
@@ -166,29 +163,35 @@ class ClosedLoop:
         return self.k * self.config.control_period
 
     def step(self, **allocate_kwargs: object) -> AllocationResult:
-        """One control sample: measure, control, allocate, then fly to the next sample."""
+        """One control sample: measure, control, allocate, then fly to the next sample.
+        ``allocate_kwargs`` go to ``allocator.allocate`` (a real-time loop passes a deadline)."""
         t = self.time
         x = self.plant.state_values()
         ref = self.trajectory.sample(t)
         tau = self.position_controller.update(ref, x[0:3], x[3:6], self._saturated)
         result = self.allocator.allocate(tau, self.zeta, **allocate_kwargs)
-        zeta = result.zeta
         self._saturated = result.residual > self._sat_tol
-        self.zeta = zeta
-        angles = zeta[:3].tolist()
-        u1 = float(zeta[3])
+        self.zeta = result.zeta
+        self.hold(1)
+        self.last_result = result
+        self.last_tau = tau
+        self.last_ref = ref
+        return result
+
+    def hold(self, samples: int) -> None:
+        """Fly ``samples`` control periods on the current references without a new allocation
+        (the inner loop keeps running, as an autopilot's does): used when a real-time loop
+        skips ticks, so that the plant stays in step with the wall clock."""
+        angles = self.zeta[:3].tolist()
+        u1 = float(self.zeta[3])
         plant, att = self.plant, self.attitude_controller
-        for _ in range(self._n_att):
+        for _ in range(samples * self._n_att):
             x = plant.state_values()
             u2, u3, u4 = att.update(angles, x[6:9], x[9:12], plant.rotors_saturated)
             plant.set_command(u1, u2, u3, u4)
             for _ in range(self._n_phys):
                 plant.step()
-        self.k += 1
-        self.last_result = result
-        self.last_tau = tau
-        self.last_ref = ref
-        return result
+        self.k += samples
 
 
 class LogRecorder:

@@ -1,0 +1,320 @@
+"""A fixed-rate loop against the wall clock, for running the allocator in a hard loop.
+
+:class:`FixedRateLoop` calls a step function at ``t0 + k T`` (absolute deadlines, so timing
+errors do not accumulate as drift). Waiting is hybrid: ``sleep`` until ``spin_threshold`` before
+the deadline (the OS wakes a sleeping thread late by tens of microseconds), then a busy spin on
+the clock for the rest.
+
+Overrun policy: a step that ends after the next deadline has missed it. The miss is counted, and
+the schedule skips ahead to the first deadline still in the future (the skipped ticks are
+counted too) instead of running late steps back to back to catch up: a control loop wants the
+newest state, not a burst of stale steps.
+
+Garbage collection: by default the heap that exists before the loop is frozen (``gc.freeze``)
+and automatic collection is disabled while the loop runs, so no collection can start inside a
+step; the young generation is collected in slack time (when at least half a period remains
+before the next deadline, at most once per ``gc_interval`` seconds), and everything is restored
+afterwards.
+
+Real-time scheduling (``SCHED_FIFO``) and CPU affinity are optional requests; where the system
+refuses (no privileges, another OS) the loop carries on with a warning.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+
+#: A step returns ``False`` to stop the loop; anything else (``None``) continues.
+StepFunction = Callable[[int, float], bool | None]
+
+
+def _percentiles(values: NDArray[np.float64]) -> dict[str, float]:
+    if values.size == 0:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    return {
+        "p50": float(np.percentile(values, 50)),
+        "p99": float(np.percentile(values, 99)),
+        "max": float(values.max()),
+    }
+
+
+@dataclass
+class LoopStats:
+    """What a :class:`FixedRateLoop` run measured.
+
+    Attributes
+    ----------
+    rate : float
+        Requested rate [Hz].
+    steps : int
+        Steps run.
+    missed : int
+        Steps that ended after the next step's deadline.
+    skipped : int
+        Deadlines passed over by the overrun policy (no step ran for them).
+    lateness, compute : ndarray
+        Per step (the last ``capacity`` steps if more ran): wake-up lateness (start of the step
+        minus its deadline) and compute time (end minus start of the step) [s].
+    lateness_max, compute_max : float
+        Exact maxima over every step, also beyond ``capacity``.
+    gc_collections : int
+        Young-generation collections run in slack time.
+    wall_time : float
+        Wall time of the run [s].
+    realtime : dict
+        What was requested and granted: ``{"scheduler": ..., "affinity": ...}``.
+    interrupted : bool
+        True when the loop ended on KeyboardInterrupt.
+    """
+
+    rate: float
+    steps: int = 0
+    missed: int = 0
+    skipped: int = 0
+    lateness: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+    compute: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+    lateness_max: float = 0.0
+    compute_max: float = 0.0
+    gc_collections: int = 0
+    wall_time: float = 0.0
+    realtime: dict[str, Any] = field(default_factory=dict)
+    interrupted: bool = False
+
+    @property
+    def miss_rate(self) -> float:
+        """Missed steps per step run."""
+        return self.missed / self.steps if self.steps else 0.0
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready numbers: percentiles in microseconds, counts and rates."""
+        lat = _percentiles(self.lateness)
+        comp = _percentiles(self.compute)
+        lat["max"] = self.lateness_max
+        comp["max"] = self.compute_max
+        return {
+            "rate_hz": self.rate,
+            "steps": self.steps,
+            "missed": self.missed,
+            "skipped": self.skipped,
+            "miss_rate": self.miss_rate,
+            "lateness_us": {k: v * 1e6 for k, v in lat.items()},
+            "compute_us": {k: v * 1e6 for k, v in comp.items()},
+            "gc_collections": self.gc_collections,
+            "wall_time_s": self.wall_time,
+            "realtime": self.realtime,
+            "interrupted": self.interrupted,
+        }
+
+
+def request_realtime(priority: int | None, cpu: int | None) -> dict[str, Any]:
+    """Ask for ``SCHED_FIFO`` at ``priority`` and pinning to ``cpu``; warn and carry on where
+    the system refuses. Returns what was granted."""
+    granted: dict[str, Any] = {"scheduler": "default", "affinity": None}
+    if priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+            granted["scheduler"] = f"SCHED_FIFO:{int(priority)}"
+        except (AttributeError, OSError, ValueError) as exc:
+            warnings.warn(
+                f"real-time scheduling refused ({exc}); running at normal priority",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {int(cpu)})
+            granted["affinity"] = int(cpu)
+        except (AttributeError, OSError, ValueError) as exc:
+            warnings.warn(
+                f"CPU affinity {cpu} refused ({exc}); running unpinned",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+    return granted
+
+
+class FixedRateLoop:
+    """Run ``step(k, deadline)`` at a fixed rate with absolute deadlines.
+
+    Parameters
+    ----------
+    rate : float
+        Steps per second [Hz], > 0.
+    step : callable
+        ``step(k, deadline) -> bool | None``: ``k`` is the tick index (skipped ticks included)
+        and ``deadline`` the absolute clock time by which the step should end (the next tick).
+        Returning ``False`` stops the loop.
+    clock, sleep : callable
+        Time source [s] and sleep function; injectable for deterministic tests.
+    spin_threshold : float
+        Sleep until this long before a deadline, then spin [s]. 0 disables spinning.
+    capacity : int
+        Per-step samples kept for the percentiles (a ring buffer; maxima and counts are exact
+        beyond it).
+    gc_mode : {"freeze", "off"}
+        ``"freeze"`` (default): no automatic collection during the loop, young generation
+        collected in slack time. ``"off"``: leave the garbage collector alone.
+    gc_interval : float
+        Minimum time between slack-time collections [s].
+    realtime_priority, cpu : int, optional
+        Request ``SCHED_FIFO`` at this priority and pinning to this CPU (see
+        :func:`request_realtime`).
+    on_tick : callable, optional
+        Called as ``on_tick(stats)`` about once per second, in slack time (live statistics).
+    """
+
+    def __init__(
+        self,
+        rate: float,
+        step: StepFunction,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+        spin_threshold: float = 200e-6,
+        capacity: int = 1_000_000,
+        gc_mode: str = "freeze",
+        gc_interval: float = 1.0,
+        realtime_priority: int | None = None,
+        cpu: int | None = None,
+        on_tick: Callable[[LoopStats], None] | None = None,
+    ) -> None:
+        if not (math.isfinite(rate) and rate > 0.0):
+            raise ValueError(f"rate must be finite and > 0, got {rate!r}")
+        if not (spin_threshold >= 0.0 and math.isfinite(spin_threshold)):
+            raise ValueError(f"spin_threshold must be finite and >= 0, got {spin_threshold!r}")
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+        if gc_mode not in ("freeze", "off"):
+            raise ValueError(f"gc_mode must be 'freeze' or 'off', got {gc_mode!r}")
+        self.rate = float(rate)
+        self.period = 1.0 / self.rate
+        self.step = step
+        self.clock = clock
+        self.sleep = sleep
+        self.spin_threshold = float(spin_threshold)
+        self.capacity = int(capacity)
+        self.gc_mode = gc_mode
+        self.gc_interval = float(gc_interval)
+        self.realtime_priority = realtime_priority
+        self.cpu = cpu
+        self.on_tick = on_tick
+
+    def _wait_until(self, target: float) -> float:
+        clock = self.clock
+        now = clock()
+        remaining = target - now
+        if remaining > self.spin_threshold:
+            self.sleep(remaining - self.spin_threshold)
+            now = clock()
+        while now < target:
+            now = clock()
+        return now
+
+    def run(self, duration: float | None = None, max_steps: int | None = None) -> LoopStats:
+        """Run until ``duration`` seconds have passed, ``max_steps`` steps ran, the step
+        returned ``False`` or KeyboardInterrupt (which ends the loop cleanly, flagged in the
+        statistics). At least one bound or a step that stops is expected."""
+        stats = LoopStats(rate=self.rate)
+        stats.realtime = request_realtime(self.realtime_priority, self.cpu)
+        n_cap = self.capacity
+        if max_steps is not None:
+            n_cap = min(n_cap, max(int(max_steps), 1))
+        elif duration is not None:
+            n_cap = min(n_cap, max(int(duration * self.rate) + 2, 1))
+        lateness = np.zeros(n_cap)
+        compute = np.zeros(n_cap)
+        gc_was_enabled = gc.isenabled()
+        if self.gc_mode == "freeze":
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        clock, period, step = self.clock, self.period, self.step
+        t_start = clock()
+        t0 = t_start + period  # first deadline one period out: time to settle
+        end = math.inf if duration is None else t0 + float(duration)
+        limit = math.inf if max_steps is None else int(max_steps)
+        k = 0
+        n = 0
+        last_gc = last_tick = t_start
+        lat_max = comp_max = 0.0
+        try:
+            while n < limit:
+                target = t0 + k * period
+                if target >= end:
+                    break
+                wake = self._wait_until(target)
+                next_deadline = target + period
+                result = step(k, next_deadline)
+                done = clock()
+                late = wake - target
+                used = done - wake
+                i = n % n_cap
+                lateness[i] = late
+                compute[i] = used
+                if late > lat_max:
+                    lat_max = late
+                if used > comp_max:
+                    comp_max = used
+                n += 1
+                if result is False:
+                    break
+                if done > next_deadline:
+                    stats.missed += 1
+                    # Skip ahead to the first deadline still in the future; never burst.
+                    k_next = math.ceil((done - t0) / period)
+                    stats.skipped += k_next - (k + 1)
+                    k = k_next
+                else:
+                    k += 1
+                    slack = next_deadline - done
+                    if self.gc_mode == "freeze" and slack > 0.5 * period:
+                        if done - last_gc >= self.gc_interval:
+                            gc.collect(0)
+                            stats.gc_collections += 1
+                            last_gc = clock()
+                    if self.on_tick is not None and done - last_tick >= 1.0:
+                        # Live view: counts, maxima and the newest samples (views, no copy).
+                        last_tick = done
+                        lo = max(0, i + 1 - int(self.rate))
+                        stats.steps, stats.lateness_max, stats.compute_max = n, lat_max, comp_max
+                        stats.lateness, stats.compute = lateness[lo : i + 1], compute[lo : i + 1]
+                        self.on_tick(stats)
+        except KeyboardInterrupt:
+            stats.interrupted = True
+        finally:
+            if self.gc_mode == "freeze":
+                gc.unfreeze()
+                if gc_was_enabled:
+                    gc.enable()
+        stats.wall_time = clock() - t_start
+        self._fill(stats, lateness, compute, n, n_cap, lat_max, comp_max)
+        return stats
+
+    @staticmethod
+    def _fill(
+        stats: LoopStats,
+        lateness: NDArray[np.float64],
+        compute: NDArray[np.float64],
+        n: int,
+        n_cap: int,
+        lat_max: float,
+        comp_max: float,
+    ) -> None:
+        kept = min(n, n_cap)
+        stats.steps = n
+        stats.lateness = lateness[:kept].copy()
+        stats.compute = compute[:kept].copy()
+        stats.lateness_max = lat_max
+        stats.compute_max = comp_max

@@ -1,0 +1,145 @@
+"""The closed loop flown in real time: :class:`~rtalloc.simulation.ClosedLoop` inside a
+:class:`~rtalloc.realtime.FixedRateLoop`, the plant advanced one control period per tick.
+
+Each tick measures the plant, runs the position PID and the allocator with a deadline, then
+advances the plant (attitude PID and physics) to the next tick. When the loop skips ticks after an
+overrun, the plant is flown through them on the held references, so simulated time stays equal
+to wall time. This is ``rtalloc run``; the outputs are those of ``rtalloc simulate`` plus
+``loop.json`` with the loop statistics.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rtalloc.bounds import AllocationBounds
+from rtalloc.metrics import compute_metrics
+from rtalloc.params import QuadParams
+from rtalloc.plant import PlantConfig
+from rtalloc.realtime import FixedRateLoop, LoopStats
+from rtalloc.scenarios import PAPER_TRANSITIONS, is_fixed_yaw, make_allocator, save_log
+from rtalloc.simulation import ClosedLoop, LogRecorder, SimulationConfig, SimulationLog
+from rtalloc.sqp import SQPAllocator, SQPSettings
+from rtalloc.trajectory import Trajectory, paper_trajectory
+
+
+def loop_config(rate: float, motor_time_constant: float = 0.0) -> SimulationConfig:
+    """Rates for a control loop at ``rate`` Hz: attitude at 500 Hz or the control rate if
+    faster, physics at 1 kHz or the attitude rate if faster (whole ratios)."""
+    if not rate > 0.0:
+        raise ValueError(f"rate must be > 0, got {rate!r}")
+    control = 1.0 / rate
+    attitude = control / max(1, round(control / 0.002))
+    physics = attitude / max(1, round(attitude / 0.001))
+    plant = PlantConfig(physics_dt=physics, motor_time_constant=motor_time_constant)
+    return SimulationConfig(control_period=control, attitude_period=attitude, plant=plant)
+
+
+@dataclass
+class RealTimeRun:
+    """Outcome of :func:`run_realtime`."""
+
+    method: str
+    log: SimulationLog
+    stats: LoopStats
+    metrics: dict[str, Any]
+
+
+def run_realtime(
+    method: str = "sqp-bounded-yaw",
+    rate: float = 500.0,
+    duration: float = 60.0,
+    out_dir: Path | None = None,
+    params: QuadParams | None = None,
+    trajectory: Trajectory | None = None,
+    settings: SQPSettings | None = None,
+    allocation_fraction: float = 0.5,
+    realtime_priority: int | None = None,
+    cpu: int | None = None,
+    figures: bool = True,
+    on_tick: Callable[[LoopStats], None] | None = None,
+    spin_threshold: float = 200e-6,
+) -> RealTimeRun:
+    """Fly ``method`` on the internal plant at ``rate`` Hz for ``duration`` seconds of wall time.
+
+    ``allocation_fraction`` of each period is the SQP's deadline (the rest is for the plant,
+    the attitude loop and logging); the real-time SQP profile (:meth:`SQPSettings.realtime`) is
+    the default. KeyboardInterrupt ends the run early and the outputs are still written.
+    """
+    if not 0.0 < allocation_fraction <= 1.0:
+        raise ValueError(f"allocation_fraction must be in (0, 1], got {allocation_fraction!r}")
+    params = params or QuadParams()
+    config = loop_config(rate)
+    bounds = AllocationBounds.paper().rescaled(config.control_period)
+    is_paper = trajectory is None
+    trajectory = trajectory or paper_trajectory()
+    allocator = make_allocator(method, params, bounds, settings or SQPSettings.realtime())
+    closed = ClosedLoop(allocator, trajectory, params, config)
+    rec = LogRecorder(int(duration * rate) + 2)
+    budget = allocation_fraction * config.control_period
+    uses_deadline = isinstance(allocator, SQPAllocator)
+    period = config.control_period
+
+    def step(k: int, deadline: float) -> bool | None:
+        if k > closed.k:
+            closed.hold(k - closed.k)  # ticks skipped after an overrun
+        x_before = list(closed.plant.state_values())
+        t = closed.time
+        if uses_deadline:
+            closed.step(deadline=deadline - period + budget)
+        else:
+            closed.step()
+        rec.record(closed, x_before, t)
+        return rec.n < rec.arrays["t"].shape[0]
+
+    loop = FixedRateLoop(
+        rate,
+        step,
+        spin_threshold=spin_threshold,
+        realtime_priority=realtime_priority,
+        cpu=cpu,
+        on_tick=on_tick,
+    )
+    stats = loop.run(duration=duration)
+    log = rec.log(method)
+    metrics = compute_metrics(
+        log,
+        bounds,
+        fixed_yaw=is_fixed_yaw(method),
+        transitions=PAPER_TRANSITIONS if is_paper else (),
+        wall_time=stats.wall_time,
+    )
+    run = RealTimeRun(method, log, stats, metrics)
+    if out_dir is not None:
+        write_outputs(run, Path(out_dir), bounds, params, config, figures)
+    return run
+
+
+def write_outputs(
+    run: RealTimeRun,
+    out_dir: Path,
+    bounds: AllocationBounds,
+    params: QuadParams,
+    config: SimulationConfig,
+    figures: bool = True,
+) -> None:
+    """``<method>.npz``, ``metrics.json``, ``loop.json`` and the figures that apply."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_log(run.log, out_dir / f"{run.method}.npz")
+    summary = {
+        "mode": "real-time",
+        "control_period_s": config.control_period,
+        "attitude_period_s": config.attitude_period,
+        "physics_dt_s": config.plant.physics_dt,
+        "methods": {run.method: run.metrics},
+    }
+    (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out_dir / "loop.json").write_text(json.dumps(run.stats.summary(), indent=2) + "\n")
+    if figures and run.log.n > 1:
+        from rtalloc.figures import write_figures
+
+        write_figures({run.method: run.log}, bounds, params, out_dir)

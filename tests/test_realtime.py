@@ -1,0 +1,259 @@
+"""The fixed-rate loop (fake clock), the deadline-aware SQP in it, memory, and a real smoke run."""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings
+from rtalloc.cli import main
+from rtalloc.qp import OSQPBoxSolver
+from rtalloc.realtime import FixedRateLoop, request_realtime
+from rtalloc.realtime_sim import loop_config, run_realtime
+from rtalloc.scenarios import make_allocator
+from rtalloc.simulation import ClosedLoop, LogRecorder
+from rtalloc.trajectory import WaypointTrajectory
+
+
+class FakeClock:
+    """A clock that moves only when slept on or when a step says it worked."""
+
+    def __init__(self, oversleep: float = 0.0) -> None:
+        self.now = 100.0
+        self.oversleep = oversleep
+        self.sleeps: list[float] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        self.sleeps.append(dt)
+        self.now += dt + self.oversleep
+
+
+def make_loop(clock: FakeClock, step, rate: float = 100.0, **kw) -> FixedRateLoop:
+    return FixedRateLoop(rate, step, clock=clock, sleep=clock.sleep, spin_threshold=0.0, **kw)
+
+
+def test_absolute_deadlines_do_not_drift() -> None:
+    clock = FakeClock()
+    starts, deadlines = [], []
+
+    def step(k: int, deadline: float) -> None:
+        starts.append(clock.now)
+        deadlines.append(deadline)
+        clock.now += 0.003  # 3 ms of work in a 10 ms period
+
+    stats = make_loop(clock, step).run(max_steps=50)
+    t0 = starts[0]
+    np.testing.assert_allclose(np.diff(starts), 0.01, atol=1e-12)
+    assert starts[-1] == pytest.approx(t0 + 49 * 0.01, abs=1e-9)  # no accumulated drift
+    np.testing.assert_allclose(np.array(deadlines) - np.array(starts), 0.01, atol=1e-12)
+    assert stats.steps == 50 and stats.missed == 0 and stats.skipped == 0
+    np.testing.assert_allclose(stats.compute, 0.003, atol=1e-12)
+    assert stats.lateness_max == pytest.approx(0.0, abs=1e-12)
+
+
+def test_overrun_is_counted_and_skips_ahead_without_burst() -> None:
+    clock = FakeClock()
+    ticks, starts = [], []
+
+    def step(k: int, deadline: float) -> None:
+        ticks.append(k)
+        starts.append(clock.now)
+        clock.now += 0.025 if k == 3 else 0.001  # tick 3 overruns by 1.5 periods
+
+    stats = make_loop(clock, step).run(max_steps=8)
+    assert ticks == [0, 1, 2, 3, 6, 7, 8, 9]  # 4 and 5 skipped, 6 on its own deadline
+    assert stats.missed == 1 and stats.skipped == 2
+    assert starts[4] - starts[0] == pytest.approx(0.06, abs=1e-9)
+    assert min(np.diff(starts)) > 0.009  # never two steps back to back
+
+
+def test_statistics_from_a_late_waking_sleep() -> None:
+    clock = FakeClock(oversleep=50e-6)  # the OS wakes us 50 us late, no spin to correct it
+
+    def step(k: int, deadline: float) -> None:
+        clock.now += 0.0001 * (1 + k % 10)  # 0.1 .. 1.0 ms
+
+    stats = make_loop(clock, step, rate=500.0).run(max_steps=1000)
+    s = stats.summary()
+    assert s["lateness_us"]["p50"] == pytest.approx(50.0, abs=1e-3)
+    assert s["compute_us"]["max"] == pytest.approx(1000.0, abs=1e-3)
+    assert s["compute_us"]["p50"] == pytest.approx(550.0, abs=60.0)
+    assert s["steps"] == 1000 and s["missed"] == 0 and s["miss_rate"] == 0.0
+
+
+def test_spin_absorbs_sleep_lateness() -> None:
+    clock = FakeClock(oversleep=50e-6)
+    calls = {"n": 0}
+
+    def ticking_clock() -> float:
+        calls["n"] += 1
+        clock.now += 1e-6  # every read costs a microsecond: the spin terminates
+        return clock.now
+
+    loop = FixedRateLoop(
+        100.0, lambda k, d: None, clock=ticking_clock, sleep=clock.sleep, spin_threshold=200e-6
+    )
+    stats = loop.run(max_steps=20)
+    # Slept to 200 us before the deadline (woken 50 us late, still early), then spun.
+    assert all(s > 0.009 for s in clock.sleeps[1:])
+    assert stats.lateness_max < 5e-6
+
+
+def test_duration_and_stop_by_step() -> None:
+    clock = FakeClock()
+    stats = make_loop(clock, lambda k, d: None).run(duration=1.0)
+    assert stats.steps == 100
+    clock = FakeClock()
+    stats = make_loop(clock, lambda k, d: k < 4).run(duration=10.0)
+    assert stats.steps == 5  # the step returning False is the last
+
+
+def test_keyboard_interrupt_ends_cleanly() -> None:
+    clock = FakeClock()
+
+    def step(k: int, deadline: float) -> None:
+        if k == 7:
+            raise KeyboardInterrupt
+
+    stats = make_loop(clock, step).run(duration=10.0)
+    assert stats.interrupted and stats.steps == 7
+    assert gc.isenabled()
+
+
+def test_gc_frozen_inside_steps_and_restored() -> None:
+    clock = FakeClock()
+    seen = []
+
+    def step(k: int, deadline: float) -> None:
+        seen.append(gc.isenabled())
+        clock.now += 0.001
+
+    was = gc.isenabled()
+    stats = make_loop(clock, step, gc_interval=0.05).run(max_steps=30)
+    assert not any(seen)
+    assert gc.isenabled() == was
+    assert stats.gc_collections >= 4  # in slack time, every 50 ms of a 300 ms run
+    seen.clear()
+    make_loop(clock, step, gc_mode="off").run(max_steps=3)
+    assert all(seen) == was
+
+
+def test_refused_realtime_requests_warn_and_carry_on(monkeypatch) -> None:
+    def refuse(*args):
+        raise PermissionError("Operation not permitted")
+
+    monkeypatch.setattr("os.sched_setscheduler", refuse)
+    monkeypatch.setattr("os.sched_setaffinity", refuse)
+    with pytest.warns(RuntimeWarning, match="refused"):
+        granted = request_realtime(50, 0)
+    assert granted == {"scheduler": "default", "affinity": None}
+    clock = FakeClock()
+    with pytest.warns(RuntimeWarning):
+        stats = make_loop(clock, lambda k, d: None, realtime_priority=50).run(max_steps=3)
+    assert stats.steps == 3
+
+
+def test_bad_loop_arguments() -> None:
+    with pytest.raises(ValueError, match="rate"):
+        FixedRateLoop(0.0, lambda k, d: None)
+    with pytest.raises(ValueError, match="gc_mode"):
+        FixedRateLoop(10.0, lambda k, d: None, gc_mode="sometimes")
+
+
+class RecordingQP:
+    """Wraps the OSQP back end and records the time limit it is given."""
+
+    name = "osqp"
+
+    def __init__(self) -> None:
+        self.inner = OSQPBoxSolver(4)
+        self.limits: list[float | None] = []
+
+    def solve(self, P, q, l, u, time_limit=None):  # noqa: E741
+        self.limits.append(time_limit)
+        return self.inner.solve(P, q, l, u, time_limit)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+
+def test_osqp_time_limit_follows_the_remaining_budget(bounds: AllocationBounds) -> None:
+    t = {"now": 0.0}
+
+    def clock() -> float:
+        t["now"] += 1e-5  # each read: 10 us
+        return t["now"]
+
+    qp = RecordingQP()
+    settings = SQPSettings(interior_step=False, active_set_guess=False)
+    alloc = SQPAllocator(QuadParams(), bounds, settings=settings, qp=qp, clock=clock)
+    r = alloc.allocate([6.0, 0.0, 0.0], [0, 0, 0, 6.4], budget=1e-3)
+    assert qp.limits and all(lim is not None for lim in qp.limits)
+    assert all(0.0 < lim <= 1e-3 for lim in qp.limits)
+    assert qp.limits == sorted(qp.limits, reverse=True)  # shrinking with the budget
+    assert r.status in ("converged", "deadline")
+    unbounded = SQPAllocator(QuadParams(), bounds, settings=settings, qp=RecordingQP())
+    unbounded.allocate([6.0, 0.0, 0.0], [0, 0, 0, 6.4])
+    assert set(unbounded.qp.limits) == {None}
+
+
+def test_closed_loop_allocates_nothing_per_step() -> None:
+    """tracemalloc over 3,000 control steps at 1 kHz of an aggressive, saturating path: memory
+    in use does not grow (bench/bench_loop.py measures 10,000 steps of the paper path)."""
+    params = QuadParams()
+    config = loop_config(1000.0)
+    bounds = AllocationBounds.paper().rescaled(config.control_period)
+    alloc = make_allocator("sqp-bounded-yaw", params, bounds, SQPSettings.realtime())
+    dash = WaypointTrajectory([0.0, 1.0, 2.5, 4.0], [[0, 0, 0], [0, 0, 1], [4, 3, 1], [4, 3, 1]])
+    loop = ClosedLoop(alloc, dash, params, config)
+    rec = LogRecorder(3_000)
+    tracemalloc.start()
+    try:
+        for i in range(3_000):
+            x = list(loop.plant.state_values())
+            t = loop.time
+            loop.step(deadline=math.inf)
+            rec.record(loop, x, t)
+            if i == 499:
+                mid, _ = tracemalloc.get_traced_memory()
+                tracemalloc.reset_peak()
+        end, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert np.abs(rec.arrays["zeta"][:, 1]).max() == pytest.approx(bounds.upper[1])  # saturated
+    assert end - mid < 4096, (mid, end)  # flat
+    assert peak - mid < 64 * 1024, (mid, peak)  # transient objects only
+
+
+def test_real_time_smoke_run(tmp_path: Path) -> None:
+    run = run_realtime(rate=250.0, duration=2.0, out_dir=tmp_path, figures=False)
+    s = run.stats.summary()
+    assert 490 <= s["steps"] <= 500
+    assert s["wall_time_s"] == pytest.approx(2.0, abs=0.1)
+    assert 0.0 <= s["lateness_us"]["p50"] <= s["lateness_us"]["max"]
+    assert 0.0 < s["compute_us"]["p50"] <= s["compute_us"]["max"]
+    assert s["missed"] + s["skipped"] < s["steps"]
+    assert run.log.n == s["steps"]
+    # Take-off has begun and the references stayed bounded.
+    assert np.all(np.abs(run.log["zeta"][:, :3]) <= AllocationBounds.paper().upper[:3] + 1e-12)
+    loop = json.loads((tmp_path / "loop.json").read_text())
+    assert loop["steps"] == s["steps"]
+    assert (tmp_path / "sqp-bounded-yaw.npz").exists() and (tmp_path / "metrics.json").exists()
+
+
+def test_run_command(tmp_path: Path, capsys) -> None:
+    code = main(["run", "--rate", "200", "--duration", "1", "--out", str(tmp_path),
+                 "--quiet", "--no-figures", "--scenario", "fixed-yaw"])  # fmt: skip
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "lateness p50/p99/max" in out and "sqp-fixed-yaw" in out
+    assert main(["run", "--rate", "-5", "--quiet"]) == 2

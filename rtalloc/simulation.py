@@ -13,7 +13,7 @@ runs as fast as possible here (:func:`simulate`) and against the wall clock in a
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -194,6 +194,9 @@ class ClosedLoop:
         self.k += samples
 
 
+_NAN4 = (math.nan, math.nan, math.nan, math.nan)
+
+
 class LogRecorder:
     """Preallocated per-sample arrays for a :class:`ClosedLoop`, filled by :meth:`record`."""
 
@@ -207,27 +210,44 @@ class LogRecorder:
 
     def record(self, loop: ClosedLoop, x_before: list[float], t: float) -> None:
         """Row for the sample just stepped: state ``x_before`` at time ``t`` and its commands."""
-        a, k = self.arrays, self.n
         r = loop.last_result
         assert r is not None
-        ref = loop.last_ref
+        self.record_values(
+            t, x_before, loop.last_ref, loop.last_tau, r, loop.plant.applied_wrench()
+        )
+
+    def record_values(
+        self,
+        t: float,
+        state: Sequence[float],
+        ref: Sequence[float],
+        tau: Sequence[float],
+        result: AllocationResult,
+        controls: Sequence[float],
+    ) -> None:
+        """Row from plain values: ``state`` as the plant's (12 or 16 entries; missing rotor
+        speeds are NaN), ``ref`` the trajectory sample, ``controls`` U1..U4 (NaN if unknown).
+        When the arrays are full the row is dropped (``n`` stays at the capacity)."""
+        a, k = self.arrays, self.n
+        if k >= a["t"].shape[0]:
+            return
         a["t"][k] = t
-        a["position"][k] = x_before[0:3]
-        a["velocity"][k] = x_before[3:6]
-        a["attitude"][k] = x_before[6:9]
-        a["body_rates"][k] = x_before[9:12]
-        a["rotor_speeds"][k] = x_before[12:16]
+        a["position"][k] = state[0:3]
+        a["velocity"][k] = state[3:6]
+        a["attitude"][k] = state[6:9]
+        a["body_rates"][k] = state[9:12]
+        a["rotor_speeds"][k] = state[12:16] if len(state) >= 16 else _NAN4
         a["position_ref"][k] = ref[0:3]
         a["velocity_ref"][k] = ref[3:6]
-        a["tau"][k] = loop.last_tau
-        a["zeta"][k] = r.zeta
-        a["controls"][k] = loop.plant.applied_wrench()
-        a["residual"][k] = r.residual
-        a["solve_time"][k] = r.solve_time
-        a["iterations"][k] = r.iterations
-        a["qp_iterations"][k] = r.qp_iterations
-        a["status"][k] = r.status.value
-        a["fallback"][k] = r.is_fallback
+        a["tau"][k] = tau
+        a["zeta"][k] = result.zeta
+        a["controls"][k] = controls
+        a["residual"][k] = result.residual
+        a["solve_time"][k] = result.solve_time
+        a["iterations"][k] = result.iterations
+        a["qp_iterations"][k] = result.qp_iterations
+        a["status"][k] = result.status.value
+        a["fallback"][k] = result.is_fallback
         self.n = k + 1
 
     def log(self, method: str) -> SimulationLog:

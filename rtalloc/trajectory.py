@@ -369,3 +369,32 @@ def load_waypoints(path: str | Path) -> WaypointTrajectory:
     except ValueError as exc:
         raise ValueError(f"cannot read waypoints from {path}: {exc}") from exc
     return WaypointTrajectory(times, points)
+
+
+class ScaledTrajectory:
+    """``trajectory`` flown ``time_scale`` times as fast and ``space_scale`` times as large:
+    ``p(t) = s P(t k)``, ``v = s k V``, ``a = s k^2 A`` with ``k = time_scale``, ``s =
+    space_scale``. ``space_scale = 1 / time_scale^2`` keeps the accelerations (and so the
+    attitudes) of the original, e.g. the paper path in 20 s at 1/25 of its size."""
+
+    def __init__(self, trajectory: Trajectory, time_scale: float, space_scale: float = 1.0):
+        if not (time_scale > 0.0 and math.isfinite(time_scale)):
+            raise ValueError(f"time_scale must be finite and > 0, got {time_scale!r}")
+        if not (space_scale > 0.0 and math.isfinite(space_scale)):
+            raise ValueError(f"space_scale must be finite and > 0, got {space_scale!r}")
+        self.trajectory = trajectory
+        self.k = float(time_scale)
+        self.s = float(space_scale)
+
+    @property
+    def duration(self) -> float:
+        return self.trajectory.duration / self.k
+
+    def sample(self, t: float) -> Sample:
+        r = self.trajectory.sample(t * self.k)
+        s, sv, sa = self.s, self.s * self.k, self.s * self.k * self.k
+        return (
+            s * r[0], s * r[1], s * r[2],
+            sv * r[3], sv * r[4], sv * r[5],
+            sa * r[6], sa * r[7], sa * r[8],
+        )  # fmt: skip

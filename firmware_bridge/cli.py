@@ -1,0 +1,180 @@
+"""``firmware-bridge``: the SITL-style peer (``sitl``) and the bridge daemon (``run``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+CONNECTIONS = """connection strings (pymavlink/MAVProxy syntax):
+  udpin:HOST:PORT    listen for UDP datagrams on HOST:PORT; reply to every sender of valid MAVLink
+  udpout:HOST:PORT   send UDP to HOST:PORT and receive the replies
+  tcp:HOST:PORT      connect to a TCP server (e.g. ArduPilot SITL: tcp:127.0.0.1:5760)
+  tcpin:HOST:PORT    accept one TCP client
+  /dev/ttyUSB0       a serial device (with --baud)
+
+flavors:
+  px4        PX4 conventions: OFFBOARD mode (custom_mode 0x60000), normalised thrust,
+             setpoints pre-streamed before the switch, COM_OF_LOSS_T 1 s
+  ardupilot  ArduPilot Copter: GUIDED_NOGPS (20) / GUIDED (4), raw thrust via GUID_OPTIONS bit 3
+             (climb-rate thrust otherwise), GUID_TIMEOUT 3 s
+"""
+
+
+def _key(path: str | None) -> bytes | None:
+    from firmware_bridge.link import load_signing_key
+
+    return None if path is None else load_signing_key(path)
+
+
+def _sitl(args: argparse.Namespace) -> int:
+    from firmware_bridge.flavors import get_flavor
+    from firmware_bridge.sitl import SitlConfig, SitlPeer
+
+    try:
+        cfg = SitlConfig(
+            rate=args.rate, signing_key=_key(args.signing_key), motor_time_constant=args.motor_lag
+        )
+        peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"SITL peer ({args.flavor}) on {', '.join(args.connect)}; Ctrl-C stops", flush=True)
+    peer.run(duration=args.duration)
+    print(json.dumps({"counters": peer.counters(), "targets": peer.targets_received}), flush=True)
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from firmware_bridge.daemon import BridgeConfig, BridgeDaemon
+    from firmware_bridge.flavors import get_flavor
+    from rtalloc.trajectory import ScaledTrajectory, load_waypoints, paper_trajectory
+
+    try:
+        overrides = {"rate": args.rate}
+        cfg = (
+            BridgeConfig.from_toml(args.config, **overrides)
+            if args.config
+            else BridgeConfig(**{k: v for k, v in overrides.items() if v is not None})
+        )
+        traj = None
+        if args.setpoints is None or args.trajectory != "paper":
+            traj = (
+                paper_trajectory()
+                if args.trajectory == "paper"
+                else load_waypoints(args.trajectory)
+            )
+        if traj is not None and args.time_scale != 1.0:
+            traj = ScaledTrajectory(traj, args.time_scale, 1.0 / args.time_scale**2)
+        out = Path(args.log_dir) if args.log_dir else None
+        daemon = BridgeDaemon(
+            args.connect,
+            get_flavor(args.flavor),
+            traj,
+            cfg,
+            setpoints_url=args.setpoints,
+            signing_key=_key(args.signing_key),
+            log_dir=out,
+        )
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    code = daemon.run(duration=args.duration)
+    stats = daemon.loop_stats.summary() if daemon.loop_stats else {}
+    print(
+        f"outcome: {daemon.outcome}; setpoints sent {daemon.counts['setpoints_sent']}, "
+        f"unsafe {daemon.counts['unsafe_setpoints']}; link {dict(daemon.link.counters)}"
+    )
+    if stats:
+        lat, comp = stats["lateness_us"], stats["compute_us"]
+        print(
+            f"loop: {stats['steps']} steps, missed {stats['missed']}; lateness p99 "
+            f"{lat['p99']:.0f} us, compute p99 {comp['p99']:.0f} us"
+        )
+    if out:
+        print(f"logs in {out}/ (bridge.tlog, bridge.npz, bridge.json)")
+    return code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="firmware-bridge",
+        description="Fly a MAVLink vehicle with rtalloc (run), or simulate one (sitl).",
+        epilog=CONNECTIONS,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    sub = ap.add_subparsers(dest="command", required=True)
+    s = sub.add_parser(
+        "sitl",
+        help="a simulated autopilot around rtalloc's plant",
+        description="Run the internal 6-DOF plant in real time behind MAVLink, as a PX4- or "
+        "ArduPilot-flavoured autopilot (sysid 1, compid 1) that MAVSDK, MAVProxy and the bridge "
+        "can arm, switch to offboard/guided and fly with SET_ATTITUDE_TARGET.",
+        epilog=CONNECTIONS,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    s.add_argument(
+        "--connect",
+        action="append",
+        required=True,
+        metavar="URL",
+        help="a link (repeat for several, like an autopilot's GCS and companion ports)",
+    )
+    s.add_argument("--flavor", choices=["px4", "ardupilot"], default="px4")
+    s.add_argument("--rate", type=float, default=250.0, help="inner loop rate [Hz]")
+    s.add_argument("--motor-lag", type=float, default=0.0, help="motor time constant [s]")
+    s.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
+    s.add_argument("--duration", type=float, default=None, help="stop after this long [s]")
+    s.set_defaults(func=_sitl)
+    r = sub.add_parser(
+        "run",
+        help="the bridge daemon: fly a trajectory with SET_ATTITUDE_TARGET",
+        description="Connect, set up, arm, switch to offboard/guided and fly a trajectory "
+        "relative to the start position: position PID, SQP allocation under Table II, "
+        "SET_ATTITUDE_TARGET at --rate. Failsafes on stale state and lost heartbeat; SIGINT/"
+        "SIGTERM stop streaming and ask for LAND.",
+        epilog=CONNECTIONS,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    r.add_argument("--connect", required=True, metavar="URL", help="the vehicle link")
+    r.add_argument("--flavor", choices=["px4", "ardupilot"], default="px4")
+    r.add_argument("--trajectory", default="paper", help="'paper' or a TOML/CSV waypoint file")
+    r.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="fly the trajectory this many times faster, scaled down by its square "
+        "(same accelerations)",
+    )
+    r.add_argument("--rate", type=float, default=None, help="setpoint rate [Hz] (default 50)")
+    r.add_argument("--config", default=None, help="TOML file with [bridge] options")
+    r.add_argument(
+        "--setpoints",
+        default=None,
+        metavar="URL",
+        help="service mode: acceleration setpoints (SET_POSITION_TARGET_LOCAL_NED) "
+        "from an upstream planner on this link",
+    )
+    r.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
+    r.add_argument("--log-dir", default=None, help="folder for bridge.tlog/.npz/.json")
+    r.add_argument("--duration", type=float, default=None, help="flight time limit [s]")
+    r.set_defaults(func=_run)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,218 @@
+"""firmware_bridge: frame conventions, the robust link (fuzz), signing and the tlog."""
+
+from __future__ import annotations
+
+import math
+import random
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from firmware_bridge import frames
+from firmware_bridge.link import MavLink, load_signing_key, mavlink2
+from rtalloc import QuadParams, virtual_control
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pair(key_a: bytes | None = None, key_b: bytes | None = None, tlog: Path | None = None):
+    port = free_port()
+    rx = MavLink(f"udpin:127.0.0.1:{port}", 1, 1, signing_key=key_a, tlog=tlog)
+    tx = MavLink(f"udpout:127.0.0.1:{port}", 1, 191, signing_key=key_b)
+    return rx, tx, port
+
+
+def drain(link: MavLink, expect: int, timeout: float = 2.0) -> list:
+    got: list = []
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and len(got) < expect:
+        got.extend(link.poll())
+        time.sleep(0.001)
+    got.extend(link.poll())
+    return got
+
+
+def test_frames_thrust_direction_matches_the_paper_model() -> None:
+    rng = np.random.default_rng(3)
+    p = QuadParams()
+    for _ in range(20):
+        phi, theta, psi = rng.uniform(-0.6, 0.6, 3)
+        u1 = 9.0
+        # rtalloc: world acceleration from eq 10 (NWU, z up).
+        acc_world = virtual_control([phi, theta, psi, u1], p) + np.array([0.0, 0.0, p.g])
+        # MAVLink: thrust along -z of FRD, rotated into NED by the quaternion we would send.
+        w, x, y, z = frames.attitude_quaternion_ned(phi, theta, psi)
+        R = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ])  # fmt: skip
+        acc_ned = R @ [0.0, 0.0, -u1 / p.mass]
+        np.testing.assert_allclose(frames.ned_to_world(*acc_ned), acc_world, atol=1e-12)
+        back = frames.world_euler_from_ned_quaternion((w, x, y, z))
+        np.testing.assert_allclose(back, (phi, theta, psi), atol=1e-12)
+        assert math.isclose(w * w + x * x + y * y + z * z, 1.0, rel_tol=1e-12)
+
+
+def test_thrust_model_is_safe() -> None:
+    m = frames.ThrustModel(6.38, 0.32)
+    assert m.to_normalised(6.38) == pytest.approx(0.32)
+    assert m.to_newton(0.32) == pytest.approx(6.38)
+    assert m.to_normalised(math.nan) == 0.0 and m.to_normalised(1e9) == 1.0
+    assert m.to_normalised(-3.0) == 0.0
+    with pytest.raises(ValueError):
+        frames.ThrustModel(6.38, 1.2)
+
+
+def valid_frames(mav, n: int) -> list[bytes]:
+    out = []
+    for i in range(n):
+        msg = mav.named_value_float_encode(i, b"seq", float(i))
+        out.append(bytes(msg.pack(mav)))
+        mav.seq = (mav.seq + 1) % 256
+    return out
+
+
+def test_garbage_datagrams_cost_no_valid_message() -> None:
+    rx, tx, port = pair()
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender = mavlink2.MAVLink(None, 7, 1)
+    good = valid_frames(sender, 60)
+    other = mavlink2.MAVLink(None, 9, 1)
+    cmd_other = bytes(other.command_long_encode(42, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(other))
+    unknown = bytearray(good[0])
+    unknown[7:10] = (0x39, 0x30, 0x00)  # message id 12345: unknown
+    bad_crc = bytearray(good[1])
+    bad_crc[-1] ^= 0xFF
+    junk = [b"\xfd", b"\xfe\x09", good[2][:7], bytes(bad_crc), bytes(unknown), cmd_other,
+            bytes(random.Random(1).randbytes(300)), b"\xfd" * 40, b""]  # fmt: skip
+    for i, frame in enumerate(good):
+        raw.sendto(junk[i % len(junk)] or b"\x00", ("127.0.0.1", port))
+        raw.sendto(frame, ("127.0.0.1", port))
+        if i % 10 == 3:
+            raw.sendto(frame, ("127.0.0.1", port))  # exact duplicate
+    got = drain(rx, len(good))
+    values = [int(m.value) for m in got if m.get_type() == "NAMED_VALUE_FLOAT"]
+    assert values == list(range(60))  # none lost, none doubled, in order
+    c = rx.counters
+    assert c["bad_frame"] >= 30 and c["unknown_id"] >= 1 and c["other_target"] >= 1
+    assert c["duplicate"] >= 6  # the deliberate copies (and repeats of the same junk frame)
+    rx.close(), tx.close(), raw.close()
+
+
+def test_reordered_state_is_dropped_once_newer_arrived() -> None:
+    rx, tx, port = pair()
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    good = valid_frames(mavlink2.MAVLink(None, 7, 1), 10)
+    for f in (good[0], good[1], good[5], good[3], good[6]):
+        raw.sendto(f, ("127.0.0.1", port))
+    got = drain(rx, 4)
+    assert [int(m.value) for m in got] == [0, 1, 5, 6]
+    assert rx.counters["reordered"] == 1
+    rx.close(), tx.close(), raw.close()
+
+
+def test_several_frames_in_one_datagram_and_stream_resync() -> None:
+    rx, tx, _ = pair()
+    good = valid_frames(mavlink2.MAVLink(None, 7, 1), 6)
+    blob = b"\x01\x02" + good[0] + b"\xfd\x00" + good[1] + good[2][:-3] + good[3]
+    msgs, used = rx._scan(blob, final=True)
+    assert [int(m.value) for m in msgs] == [0, 1, 3]
+    # Stream mode keeps an incomplete tail for the next read.
+    msgs, used = rx._scan(good[4] + good[5][:10], final=False)
+    assert [int(m.value) for m in msgs] == [4] and used == len(good[4])
+    rx.close(), tx.close()
+
+
+def test_fuzz_random_and_mutated_datagrams() -> None:
+    """Random bytes and bit-flipped copies of valid frames between valid frames."""
+    rx, tx, port = pair()
+    rng = random.Random(7)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    good = valid_frames(mavlink2.MAVLink(None, 7, 1), 200)
+    for frame in good:
+        for _ in range(3):
+            kind = rng.random()
+            if kind < 0.4:
+                junk = rng.randbytes(rng.randint(1, 400))
+            else:
+                junk = bytearray(rng.choice(good))
+                for _ in range(rng.randint(1, 4)):
+                    junk[rng.randrange(len(junk))] = rng.randrange(256)
+                if rng.random() < 0.3:
+                    junk = junk[: rng.randrange(1, len(junk))]
+                junk = bytes(junk)
+            raw.sendto(junk, ("127.0.0.1", port))
+        raw.sendto(frame, ("127.0.0.1", port))
+        if rng.random() < 0.2:
+            got_some = rx.poll()  # keep the socket buffer from overflowing
+            rx._pending = getattr(rx, "_pending", []) + got_some
+    got = getattr(rx, "_pending", []) + drain(rx, 200)
+    values = [int(m.value) for m in got if m.get_type() == "NAMED_VALUE_FLOAT"]
+    # A mutated copy can only pass the CRC with negligible probability; every valid frame counts.
+    assert values[: len(good)] == list(range(200))
+    assert rx.counters["bad_frame"] > 100
+    rx.close(), tx.close(), raw.close()
+
+
+def test_signing_accepts_keyed_and_drops_unsigned(tmp_path: Path) -> None:
+    key_file = tmp_path / "key.txt"
+    key_file.write_text("correct horse battery staple\n")
+    key = load_signing_key(key_file)
+    assert len(key) == 32
+    rx, tx, port = pair(key, key)
+    tx.mav.heartbeat_send(2, 12, 0, 0, 3)
+    assert [m.get_type() for m in drain(rx, 1)] == ["HEARTBEAT"]
+    unsigned = MavLink(f"udpout:127.0.0.1:{port}", 1, 190)
+    unsigned.mav.command_long_send(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)
+    wrong = MavLink(f"udpout:127.0.0.1:{port}", 1, 192, signing_key=b"x" * 32)
+    wrong.mav.command_long_send(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)
+    time.sleep(0.05)
+    assert drain(rx, 1, timeout=0.2) == []
+    assert rx.counters["bad_signature"] == 2
+    # Replay of a signed frame is refused too.
+    tx.mav.heartbeat_send(2, 12, 0, 0, 3)
+    frame = None
+    for m in drain(rx, 1):
+        frame = m.get_msgbuf()
+    assert frame is not None
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.sendto(frame, ("127.0.0.1", port))
+    time.sleep(0.05)
+    assert drain(rx, 1, timeout=0.2) == []
+    for link in (rx, tx, unsigned, wrong):
+        link.close()
+    raw.close()
+
+
+def test_signing_off_accepts_signed_and_unsigned() -> None:
+    rx, tx, _ = pair(None, b"k" * 32)
+    tx.mav.heartbeat_send(2, 12, 0, 0, 3)
+    assert len(drain(rx, 1)) == 1
+    rx.close(), tx.close()
+
+
+def test_tlog_is_readable_by_pymavlink(tmp_path: Path) -> None:
+    path = tmp_path / "x.tlog"
+    rx, tx, _ = pair(tlog=path)
+    for i in range(5):
+        tx.mav.named_value_float_send(i, b"v", float(i))
+    drain(rx, 5)
+    tx.mav.heartbeat_send(2, 12, 0, 0, 3)
+    drain(rx, 1)
+    rx.mav.heartbeat_send(2, 12, 0, 0, 3)  # sent by rx (to its one client): logged too
+    rx.close(), tx.close()
+    log = mavutil.mavlink_connection(str(path))
+    types = []
+    while (m := log.recv_match()) is not None:
+        if m.get_type() != "BAD_DATA":
+            types.append(m.get_type())
+    assert types.count("NAMED_VALUE_FLOAT") == 5 and types.count("HEARTBEAT") == 2

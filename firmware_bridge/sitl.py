@@ -33,7 +33,7 @@ import logging
 import math
 import signal
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -74,6 +74,8 @@ DEFAULT_INTERVALS: dict[int, float] = {
 HOME_LAT, HOME_LON, HOME_ALT = 473977420, 85455940, 488000  # degE7, degE7, mm
 #: Tilt limit of the autopilot's own position hold [rad].
 _HOLD_TILT = math.radians(20.0)
+#: Horizontal acceleration limit of the autopilot's own position hold [m/s^2].
+_HOLD_ACCEL = 3.0
 
 
 @dataclass
@@ -122,7 +124,13 @@ def _param_table(flavor: Flavor, hover: float) -> dict[str, tuple[float, int]]:
 class SitlPeer:
     """The simulated autopilot (see the module docstring)."""
 
-    def __init__(self, urls: Sequence[str], flavor: Flavor, config: SitlConfig | None = None):
+    def __init__(
+        self,
+        urls: Sequence[str],
+        flavor: Flavor,
+        config: SitlConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         if not urls:
             raise ValueError("the SITL peer needs at least one --connect URL")
         self.config = config or SitlConfig()
@@ -147,7 +155,8 @@ class SitlPeer:
         self.hold_allocator = AnalyticAllocator(self.params, 0.0)
         self.armed = False
         self.custom_mode = flavor.initial_mode
-        self.t_boot = time.monotonic()
+        self.clock = clock
+        self.t_boot = clock()
         self.intervals = dict(DEFAULT_INTERVALS)
         self._next_due = dict.fromkeys(self.intervals, 0.0)
         # Last attitude target: world-frame angles, thrust 0..1, time received, type_mask.
@@ -167,7 +176,8 @@ class SitlPeer:
 
     # -- helpers --------------------------------------------------------------------------------
     def now(self) -> float:
-        return time.monotonic() - self.t_boot
+        """Seconds since boot on the peer's clock (wall time; injectable for tests)."""
+        return self.clock() - self.t_boot
 
     def time_boot_ms(self) -> int:
         return int(self.now() * 1000) & 0xFFFFFFFF
@@ -429,8 +439,14 @@ class SitlPeer:
             hz = max(z0 - 0.7 * (now - t0), -0.5)  # a little below ground: firm touchdown
             vz_ref = -0.7 if hz > 0.0 else 0.0
         ref = (hx, hy, hz, 0.0, 0.0, vz_ref, 0.0, 0.0, 0.0)
-        tau = self.position.update(ref, x[0:3], x[3:6])
-        phi, theta, psi, u1 = self.hold_allocator.allocate(tau).zeta.tolist()
+        ax, ay, az = self.position.update(ref, x[0:3], x[3:6])
+        # Like an autopilot's position controller: bounded horizontal demand, and never more
+        # downward acceleration than a reduced thrust gives (no flipping over to push down).
+        h = math.hypot(ax, ay)
+        if h > _HOLD_ACCEL:
+            ax, ay = ax * _HOLD_ACCEL / h, ay * _HOLD_ACCEL / h
+        az = min(max(az, -0.7 * self.params.g), 2.0 * _HOLD_ACCEL)
+        phi, theta, psi, u1 = self.hold_allocator.allocate((ax, ay, az)).zeta.tolist()
         lim = _HOLD_TILT
         return (min(max(phi, -lim), lim), min(max(theta, -lim), lim), psi), u1
 
@@ -466,14 +482,16 @@ class SitlPeer:
                 u1 = self.thrust_model.to_newton(self.target_thrust)
             else:
                 u1 = self._climb_rate_thrust(self.target_thrust, x, angles)
-        elif self.in_offboard() and self.target_time > -math.inf and f.name == "ardupilot":
+        elif self.in_offboard() and f.name == "ardupilot" and self.target_time > -math.inf:
             # GUID_TIMEOUT: level, keep yaw, climb rate 0, stay in the mode.
             angles = (0.0, 0.0, self.target[2])
             u1 = self._climb_rate_thrust(0.5, x, angles)
         else:
-            if self.in_offboard():  # PX4 offboard loss (or never started): failsafe to land
+            if self.in_offboard() and f.name == "px4":
+                # COM_OF_LOSS_T without setpoints: PX4's failsafe lands.
                 log.warning("offboard setpoints lost; switching to %s", f.mode_name(f.land_mode))
                 self._enter_mode(f.land_mode)
+            # Autopilot modes, and GUIDED before the first target: hold, take off or land.
             angles, u1 = self._hold_references(now, x)
         u1 = min(max(u1, 0.0), self.params.max_thrust)
         self._ref, self._u1 = angles, u1

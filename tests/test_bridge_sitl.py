@@ -1,0 +1,228 @@
+"""The SITL peer in-process: modes, arming, thrust semantics, timeouts, parameters, messages.
+
+The peer's loop is driven tick by tick on a simulated clock (each tick is 4 ms of plant time and
+of peer time), so these tests run faster than real time and do not depend on machine load.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+
+import pytest
+
+from firmware_bridge import frames
+from firmware_bridge.flavors import ARDUPILOT, PX4, px4_custom_mode
+from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.sitl import SitlPeer
+
+M = mavlink2
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Rig:
+    def __init__(self, flavor) -> None:
+        port = free_port()
+        self.k = 0
+        self.peer = SitlPeer([f"udpin:127.0.0.1:{port}"], flavor, clock=self.clock)
+        self.gcs = MavLink(f"udpout:127.0.0.1:{port}", 1, 191)
+        self.inbox: list = []
+
+    def clock(self) -> float:
+        return self.k * 0.004
+
+    def tick(self, n: int = 1) -> None:
+        for _ in range(n):
+            time.sleep(0.0002)  # let datagrams arrive
+            self.peer.tick(self.k, 0.0)
+            self.k += 1
+            self.inbox.extend(self.gcs.poll())
+
+    def take(self, kind: str) -> list:
+        found = [m for m in self.inbox if m.get_type() == kind]
+        self.inbox = [m for m in self.inbox if m.get_type() != kind]
+        return found
+
+    def command(self, cmd: int, *p: float) -> int:
+        params = [*p, 0, 0, 0, 0, 0, 0, 0][:7]
+        self.take("COMMAND_ACK")
+        self.gcs.mav.command_long_send(1, 1, cmd, 0, *params)
+        for _ in range(50):
+            self.tick()
+            acks = [a for a in self.take("COMMAND_ACK") if a.command == cmd]
+            if acks:
+                return int(acks[-1].result)
+        raise AssertionError(f"no ACK for {cmd}")
+
+    def attitude(self, phi: float, theta: float, psi: float, thrust: float, mask: int = 7):
+        q = frames.attitude_quaternion_ned(phi, theta, psi)
+        self.gcs.mav.set_attitude_target_send(0, 1, 1, mask, list(q), 0, 0, 0, thrust)
+
+    def fly(self, seconds: float, thrust: float, angles=(0.0, 0.0, 0.0)) -> None:
+        for _ in range(round(seconds / self.peer.period)):
+            self.attitude(*angles, thrust)
+            self.tick()
+
+    def close(self) -> None:
+        for link in self.peer.links:
+            link.close()
+        self.gcs.close()
+
+
+@pytest.fixture
+def px4():
+    rig = Rig(PX4)
+    yield rig
+    rig.close()
+
+
+@pytest.fixture
+def apm():
+    rig = Rig(ARDUPILOT)
+    yield rig
+    rig.close()
+
+
+def test_heartbeat_identity_and_mode_encoding(px4: Rig) -> None:
+    px4.gcs.mav.heartbeat_send(18, 8, 0, 0, 4)  # say hello so the peer knows where we are
+    px4.tick(300)  # 1.2 s: the heartbeat is due at once, then at 1 Hz
+    hb = px4.take("HEARTBEAT")
+    assert hb, "no heartbeat"
+    h = hb[-1]
+    assert (h.get_srcSystem(), h.get_srcComponent()) == (1, 1)
+    assert h.type == M.MAV_TYPE_QUADROTOR and h.autopilot == M.MAV_AUTOPILOT_PX4
+    assert h.custom_mode == px4_custom_mode(3) and not h.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    for kind in ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "EXTENDED_SYS_STATE"):
+        assert px4.take(kind), kind
+
+
+def test_px4_offboard_needs_prestream_then_follows_targets(px4: Rig) -> None:
+    assert px4.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    p1, p2, p3 = PX4.set_mode_params(PX4.offboard_mode)
+    assert px4.command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3) == M.MAV_RESULT_DENIED
+    px4.fly(0.2, 0.0)  # pre-stream
+    assert px4.command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3) == M.MAV_RESULT_ACCEPTED
+    assert px4.peer.custom_mode == 0x60000 and px4.peer.in_offboard()
+    hover = px4.peer.param_values["MPC_THR_HOVER"][0]
+    px4.fly(2.0, hover + 0.1)
+    z = px4.peer.plant.state_values()[2]
+    assert z > 0.5  # climbs with thrust above hover
+    # A 10 deg roll target is followed (world frame: phi = roll).
+    px4.fly(1.0, hover, (math.radians(10.0), 0.0, 0.0))
+    assert px4.peer.plant.state_values()[6] == pytest.approx(math.radians(10.0), abs=0.02)
+
+
+def test_targets_ignored_unless_armed_and_offboard(px4: Rig) -> None:
+    px4.fly(0.5, 0.9)
+    assert px4.peer.plant.state_values()[2] == 0.0  # disarmed: nothing happens
+    px4.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    px4.fly(0.5, 0.9)
+    assert px4.peer.plant.state_values()[2] < 0.05  # armed in POSCTL: holds on the ground
+
+
+def test_non_unit_quaternion_is_rejected(px4: Rig) -> None:
+    px4.gcs.mav.set_attitude_target_send(0, 1, 1, 7, [0.9, 0.1, 0.0, 0.0], 0, 0, 0, 0.5)
+    px4.tick(5)
+    assert px4.peer.rejected_targets == 1 and px4.peer.targets_received == 0
+
+
+def test_px4_offboard_loss_lands(px4: Rig) -> None:
+    px4.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    px4.fly(0.2, 0.0)
+    p = PX4.set_mode_params(PX4.offboard_mode)
+    px4.command(M.MAV_CMD_DO_SET_MODE, *p)
+    hover = px4.peer.param_values["MPC_THR_HOVER"][0]
+    px4.fly(1.0, hover + 0.05)
+    px4.fly(1.0, hover)
+    assert px4.peer.plant.state_values()[2] > 0.3
+    px4.tick(round(0.9 / 0.004))
+    assert px4.peer.custom_mode == PX4.offboard_mode
+    px4.tick(round(0.15 / 0.004))  # COM_OF_LOSS_T = 1 s without a target
+    assert px4.peer.custom_mode == PX4.land_mode
+    px4.tick(round(15 / 0.004))  # descends at 0.7 m/s and disarms
+    assert px4.peer.plant.on_ground and not px4.peer.armed
+
+
+def test_ardupilot_thrust_semantics(apm: Rig) -> None:
+    apm.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    p = ARDUPILOT.set_mode_params(ARDUPILOT.offboard_mode)
+    assert apm.command(M.MAV_CMD_DO_SET_MODE, *p) == M.MAV_RESULT_ACCEPTED  # no pre-stream
+    # Default: thrust is a climb rate; 0.75 climbs at 1.25 m/s (half of WPNAV_SPEED_UP).
+    apm.fly(3.0, 0.75)
+    vz = apm.peer.plant.state_values()[5]
+    assert vz == pytest.approx(1.25, abs=0.1)
+    apm.fly(2.0, 0.5)
+    assert abs(apm.peer.plant.state_values()[5]) < 0.1  # 0.5 holds altitude
+    # GUID_OPTIONS bit 3: raw thrust. Hover throttle holds, more climbs.
+    apm.gcs.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8, M.MAV_PARAM_TYPE_INT32)
+    apm.tick(3)
+    assert apm.take("PARAM_VALUE")[-1].param_value == 8
+    hover = apm.peer.param_values["MOT_THST_HOVER"][0]
+    apm.fly(2.0, hover)
+    assert abs(apm.peer.plant.state_values()[5]) < 0.3
+    apm.fly(1.0, hover + 0.1)
+    assert apm.peer.plant.state_values()[5] > 1.0
+
+
+def test_ardupilot_guid_timeout_levels_and_holds(apm: Rig) -> None:
+    apm.gcs.mav.param_set_send(1, 1, b"GUID_TIMEOUT", 0.3, M.MAV_PARAM_TYPE_REAL32)
+    apm.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    apm.command(M.MAV_CMD_DO_SET_MODE, *ARDUPILOT.set_mode_params(ARDUPILOT.offboard_mode))
+    apm.fly(2.0, 0.8)
+    apm.fly(0.5, 0.5, (math.radians(8.0), 0.0, math.radians(5.0)))
+    apm.tick(600)  # 2.4 s without targets, timeout 0.3 s
+    x = apm.peer.plant.state_values()
+    assert apm.peer.custom_mode == ARDUPILOT.offboard_mode  # stays in GUIDED_NOGPS
+    assert abs(x[6]) < math.radians(1.0) and abs(x[7]) < math.radians(1.0)  # levelled
+    assert x[8] == pytest.approx(math.radians(5.0), abs=math.radians(1.0))  # yaw kept
+    assert abs(x[5]) < 0.15 and x[2] > 0.5  # climb rate 0, still flying
+
+
+def test_parameters_and_requested_messages(apm: Rig) -> None:
+    apm.gcs.mav.param_request_list_send(1, 1)
+    apm.tick(3)
+    values = apm.take("PARAM_VALUE")
+    names = {str(v.param_id) for v in values}
+    assert {"GUID_OPTIONS", "MOT_THST_HOVER", "GUID_TIMEOUT"} <= names
+    assert all(v.param_count == len(apm.peer.param_values) for v in values)
+    apm.gcs.mav.param_request_read_send(1, 1, b"MOT_THST_HOVER", -1)
+    apm.tick(3)
+    (v,) = apm.take("PARAM_VALUE")
+    assert v.param_value == pytest.approx(apm.peer.params.hover_thrust / apm.peer.params.max_thrust)
+    assert apm.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == 0
+    assert apm.take("AUTOPILOT_VERSION")
+    assert apm.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == 0
+    assert apm.take("HOME_POSITION")
+    assert apm.command(M.MAV_CMD_REQUEST_MESSAGE, 9999) == M.MAV_RESULT_UNSUPPORTED
+    assert apm.command(12345) == M.MAV_RESULT_UNSUPPORTED
+
+
+def test_set_message_interval(px4: Rig) -> None:
+    px4.gcs.mav.heartbeat_send(18, 8, 0, 0, 4)
+    lpn = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    assert px4.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, -1) == 0
+    px4.take("LOCAL_POSITION_NED")
+    px4.tick(100)
+    assert px4.take("LOCAL_POSITION_NED") == []
+    assert px4.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 4000) == 0  # 250 Hz
+    px4.take("LOCAL_POSITION_NED")
+    px4.tick(50)
+    assert len(px4.take("LOCAL_POSITION_NED")) >= 45  # one per tick (the last few in flight)
+
+
+def test_takeoff_and_land_commands(px4: Rig) -> None:
+    assert px4.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0) == M.MAV_RESULT_DENIED
+    px4.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert px4.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0) == 0
+    px4.tick(2500)
+    assert px4.peer.plant.state_values()[2] == pytest.approx(2.0, abs=0.1)
+    assert px4.command(M.MAV_CMD_NAV_LAND) == 0
+    assert px4.peer.custom_mode == PX4.land_mode
+    px4.tick(2500)
+    assert px4.peer.plant.on_ground and not px4.peer.armed

@@ -233,8 +233,10 @@ class FixedRateLoop:
             n_cap = min(n_cap, max(int(max_steps), 1))
         elif duration is not None:
             n_cap = min(n_cap, max(int(duration * self.rate) + 2, 1))
-        lateness = np.zeros(n_cap)
-        compute = np.zeros(n_cap)
+        # Written now, not lazily: np.zeros maps pages on first touch, and RSS would then grow
+        # through the run as the buffers fill (measured: +9.6 MB over 10 min at 1 kHz).
+        lateness = np.full(n_cap, 0.0)
+        compute = np.full(n_cap, 0.0)
         gc_was_enabled = gc.isenabled()
         if self.gc_mode == "freeze":
             gc.collect()

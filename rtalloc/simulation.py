@@ -201,8 +201,9 @@ class LogRecorder:
     """Preallocated per-sample arrays for a :class:`ClosedLoop`, filled by :meth:`record`."""
 
     def __init__(self, n: int) -> None:
+        # np.full writes every page now (np.zeros would commit them lazily as the log fills).
         self.arrays: dict[str, NDArray] = {
-            name: np.zeros((n, *shape)) for name, shape in LOG_FIELDS.items()
+            name: np.full((n, *shape), 0.0) for name, shape in LOG_FIELDS.items()
         }
         self.arrays["status"] = np.empty(n, dtype="<U24")
         self.arrays["fallback"] = np.zeros(n, dtype=bool)

@@ -205,7 +205,7 @@ class LogRecorder:
         self.arrays: dict[str, NDArray] = {
             name: np.full((n, *shape), 0.0) for name, shape in LOG_FIELDS.items()
         }
-        self.arrays["status"] = np.empty(n, dtype="<U24")
+        self.arrays["status"] = np.full(n, "", dtype="<U24")
         self.arrays["fallback"] = np.zeros(n, dtype=bool)
         self.n = 0
 

@@ -1,0 +1,358 @@
+"""End to end over loopback: the SITL peer and the bridge daemon as separate processes.
+
+Each test starts ``python -m firmware_bridge sitl`` and ``... run`` and watches the vehicle
+through a third, monitoring link to the peer, as a ground station would.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from firmware_bridge import frames
+from firmware_bridge.flavors import ARDUPILOT, PX4
+from firmware_bridge.link import MavLink, mavlink2
+
+M = mavlink2
+DEG = math.pi / 180
+HOP = "t,x,y,z\n0,0,0,0\n2,0,0,1\n5,1,0,1\n8,1,0,0\n"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "firmware_bridge", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+class Monitor:
+    """A ground-station-like link to the peer's second port."""
+
+    def __init__(self, port: int, key: bytes | None = None) -> None:
+        self.link = MavLink(f"udpout:127.0.0.1:{port}", 1, 190, signing_key=key)
+        self.last: dict[str, object] = {}
+        self.modes: list[int] = []
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.link.mav.heartbeat_send(M.MAV_TYPE_GCS, 8, 0, 0, 4)
+            for m in self.link.poll():
+                self.last[m.get_type()] = m
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    self.modes.append(int(m.custom_mode))
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        self.link.close()
+
+
+@pytest.fixture
+def rig(tmp_path: Path):
+    procs: list[subprocess.Popen] = []
+    monitors: list[Monitor] = []
+
+    def peer(flavor: str, *extra: str, key: Path | None = None, daemon_in: int | None = None):
+        p1, p2 = free_port(), free_port()
+        first = f"udpout:127.0.0.1:{daemon_in}" if daemon_in else f"udpin:127.0.0.1:{p1}"
+        args = ["sitl", "--connect", first, "--connect", f"udpin:127.0.0.1:{p2}",
+                "--flavor", flavor, *extra]  # fmt: skip
+        if key:
+            args += ["--signing-key", str(key)]
+        proc = spawn(*args)
+        procs.append(proc)
+        assert "SITL peer" in proc.stdout.readline()
+        return proc, p1, p2
+
+    def daemon(flavor: str, url: str, *extra: str) -> subprocess.Popen:
+        proc = spawn("run", "--connect", url, "--flavor", flavor, "--log-dir",
+                     str(tmp_path / "logs"), *extra)  # fmt: skip
+        procs.append(proc)
+        return proc
+
+    def monitor(port: int, key: bytes | None = None) -> Monitor:
+        m = Monitor(port, key)
+        monitors.append(m)
+        return m
+
+    yield peer, daemon, monitor, tmp_path
+    for m in monitors:
+        m.close()
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def finish(proc: subprocess.Popen, timeout: float = 90.0) -> tuple[int, str]:
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out + err
+
+
+def read_tlog(path: Path) -> list:
+    log = mavutil.mavlink_connection(str(path))
+    msgs = []
+    while (m := log.recv_match()) is not None:
+        if m.get_type() != "BAD_DATA":
+            msgs.append(m)
+    return msgs
+
+
+def check_setpoints(msgs: list, bounds_deg=(14.0, 14.0, 7.0)) -> int:
+    """Every SET_ATTITUDE_TARGET: unit quaternion, thrust in [0, 1], angles inside Table II."""
+    n = 0
+    for m in msgs:
+        if m.get_type() != "SET_ATTITUDE_TARGET":
+            continue
+        n += 1
+        q = list(m.q)
+        assert abs(math.sqrt(sum(v * v for v in q)) - 1.0) < 1e-6
+        assert 0.0 <= m.thrust <= 1.0 and math.isfinite(m.thrust)
+        angles = frames.world_euler_from_ned_quaternion(q)
+        for a, b in zip(angles, bounds_deg, strict=True):
+            assert abs(a) <= b * DEG + 1e-6
+    return n
+
+
+def test_px4_flies_the_time_scaled_paper_trajectory(rig) -> None:
+    peer, daemon, _, tmp = rig
+    _, port, _ = peer("px4")
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--time-scale", "5")
+    code, out = finish(d)
+    assert code == 0, out
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["outcome"] == "trajectory done"
+    assert summary["hover_fraction"] == pytest.approx(0.3186, abs=1e-3)
+    log = np.load(tmp / "logs" / "bridge.npz")
+    err = log["position_ref"] - log["position"]
+    # Measured here: RMS 0.017 m in x on the 1/25-size path (peak acceleration unchanged).
+    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.06
+    assert np.max(np.abs(err)) < 0.2
+    assert np.abs(log["zeta"][:, 1]).max() == pytest.approx(14 * DEG)  # the bound was active
+    msgs = read_tlog(tmp / "logs" / "bridge.tlog")
+    assert check_setpoints(msgs) > 900
+    assert any(m.get_type() == "COMMAND_LONG" and m.command == 21 for m in msgs)  # LAND
+
+
+def test_ardupilot_sets_raw_thrust_and_flies(rig) -> None:
+    peer, daemon, _, tmp = rig
+    _, port, _ = peer("ardupilot")
+    d = daemon("ardupilot", f"udpout:127.0.0.1:{port}", "--time-scale", "10")
+    code, out = finish(d)
+    assert code == 0, out
+    msgs = read_tlog(tmp / "logs" / "bridge.tlog")
+    sets = [m for m in msgs if m.get_type() == "PARAM_SET"]
+    assert sets and str(sets[0].param_id) == "GUID_OPTIONS" and int(sets[0].param_value) & 8
+    modes = [m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == 176]
+    assert modes and int(modes[0].param2) == 20  # GUIDED_NOGPS
+    assert check_setpoints(msgs) > 400
+    log = np.load(tmp / "logs" / "bridge.npz")
+    err = log["position_ref"] - log["position"]
+    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.06
+
+
+def test_daemon_killed_px4_peer_lands(rig) -> None:
+    peer, daemon, monitor, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    _, port, mport = peer("px4")
+    mon = monitor(mport)
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
+    for _ in range(200):
+        mon.pump(0.1)
+        lp = mon.last.get("LOCAL_POSITION_NED")
+        if mon.modes and mon.modes[-1] == PX4.offboard_mode and lp is not None and lp.z < -0.5:
+            break
+    assert mon.modes[-1] == PX4.offboard_mode
+    d.kill()
+    mon.modes.clear()
+    mon.pump(2.5)  # COM_OF_LOSS_T is 1 s
+    assert mon.modes[-1] == PX4.land_mode
+    mon.pump(4.0)
+    hb = mon.last["HEARTBEAT"]
+    assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED  # landed and disarmed
+    assert mon.last["EXTENDED_SYS_STATE"].landed_state == M.MAV_LANDED_STATE_ON_GROUND
+
+
+def test_daemon_killed_ardupilot_peer_levels_and_holds(rig) -> None:
+    peer, daemon, monitor, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    _, port, mport = peer("ardupilot")
+    mon = monitor(mport)
+    d = daemon("ardupilot", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
+    for _ in range(200):
+        mon.pump(0.1)
+        lp = mon.last.get("LOCAL_POSITION_NED")
+        if lp is not None and lp.z < -0.8:
+            break
+    d.kill()
+    mon.pump(4.5)  # GUID_TIMEOUT is 3 s
+    att = mon.last["ATTITUDE"]
+    assert mon.modes[-1] == ARDUPILOT.offboard_mode  # stays in GUIDED_NOGPS
+    assert abs(att.roll) < 1 * DEG and abs(att.pitch) < 1 * DEG
+    assert abs(mon.last["LOCAL_POSITION_NED"].vz) < 0.2 and mon.last["LOCAL_POSITION_NED"].z < -0.3
+
+
+def test_position_stream_stopped_triggers_the_daemon_failsafe(rig) -> None:
+    peer, daemon, monitor, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    _, port, mport = peer("px4")
+    mon = monitor(mport)
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
+    for _ in range(200):
+        mon.pump(0.1)
+        if mon.modes and mon.modes[-1] == PX4.offboard_mode:
+            break
+    mon.pump(1.0)
+    lpn = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    mon.link.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, lpn, -1, 0, 0, 0, 0, 0)
+    code, out = finish(d, 30)
+    assert code == 0, out
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["outcome"] == "failsafe"
+    assert any("state stale" in e for _, e in summary["events"])
+    mon.pump(1.5)
+    assert mon.modes[-1] == PX4.land_mode  # handed over to the autopilot's LAND
+
+
+def test_sigterm_stops_streaming_lands_and_exits_cleanly(rig) -> None:
+    peer, daemon, monitor, tmp = rig
+    _, port, mport = peer("px4")
+    mon = monitor(mport)
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--time-scale", "5")
+    for _ in range(200):
+        mon.pump(0.1)
+        if mon.modes and mon.modes[-1] == PX4.offboard_mode:
+            break
+    mon.pump(2.0)
+    d.send_signal(signal.SIGTERM)
+    code, out = finish(d, 10)
+    assert code == 0, out
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["outcome"] == "signal"
+    msgs = read_tlog(tmp / "logs" / "bridge.tlog")
+    assert msgs and any(m.get_type() == "COMMAND_LONG" and m.command == 21 for m in msgs)
+    assert np.load(tmp / "logs" / "bridge.npz")["t"].size > 50
+    mon.pump(1.5)  # the mode shows in the next 1 Hz heartbeat
+    assert mon.modes[-1] == PX4.land_mode
+
+
+def fuzzer(ports: list[int], stop: threading.Event, seed: int) -> None:
+    rng = random.Random(seed)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = M.MAVLink(None, 1, 1)
+    valid = bytes(mav.heartbeat_encode(2, 12, 0, 0, 3).pack(mav))
+    while not stop.is_set():
+        for port in ports:
+            if rng.random() < 0.5:
+                junk = rng.randbytes(rng.randint(1, 300))
+            else:
+                b = bytearray(valid)
+                b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+                junk = bytes(b)
+            sock.sendto(junk, ("127.0.0.1", port))
+        time.sleep(0.002)
+    sock.close()
+
+
+def test_fuzzed_links_do_not_disturb_the_flight(rig) -> None:
+    peer, daemon, _, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    dport = free_port()
+    d = daemon("px4", f"udpin:127.0.0.1:{dport}", "--trajectory", str(tmp / "hop.csv"))
+    time.sleep(0.5)
+    p, _, mport = peer("px4", daemon_in=dport)
+    stop = threading.Event()
+    t = threading.Thread(target=fuzzer, args=([dport, mport], stop, 5), daemon=True)
+    t.start()
+    try:
+        code, out = finish(d)
+    finally:
+        stop.set()
+        t.join()
+    assert code == 0, out
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["outcome"] == "trajectory done"
+    assert summary["link"]["bad_frame"] > 100
+    log = np.load(tmp / "logs" / "bridge.npz")
+    err = log["position_ref"] - log["position"]
+    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.1
+    p.send_signal(signal.SIGINT)
+    _, pout = finish(p, 10)
+    counters = json.loads(pout.strip().splitlines()[-1])["counters"]
+    assert counters["bad_frame"] > 100 and counters.get("received", 0) > 100
+
+
+def test_signing_on_both_ends_ignores_unsigned_commands(rig) -> None:
+    peer, daemon, monitor, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    key = tmp / "key"
+    key.write_text("rtalloc test key\n")
+    p, port, mport = peer("px4", key=key)
+    unsigned = monitor(mport)
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"),
+               "--signing-key", str(key))  # fmt: skip
+    time.sleep(4.0)
+    for _ in range(5):  # an unsigned DISARM (forced) must be ignored
+        unsigned.link.mav.command_long_send(1, 1, 400, 0, 0, 21196, 0, 0, 0, 0, 0)
+        unsigned.pump(0.2)
+    assert "HEARTBEAT" not in unsigned.last  # the peer ignores the unsigned link entirely
+    code, out = finish(d)
+    assert code == 0, out
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["outcome"] == "trajectory done"
+    assert summary["link"]["received"] > 100 and summary["link"].get("bad_signature", 0) == 0
+    p.send_signal(signal.SIGINT)
+    _, pout = finish(p, 10)
+    counters = json.loads(pout.strip().splitlines()[-1])["counters"]
+    assert counters["bad_signature"] >= 5
+
+
+def test_service_mode_allocates_upstream_accelerations(rig) -> None:
+    peer, daemon, monitor, tmp = rig
+    _, port, mport = peer("px4")
+    mon = monitor(mport)
+    sport = free_port()
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--setpoints", f"udpin:127.0.0.1:{sport}",
+               "--duration", "6")  # fmt: skip
+    planner = MavLink(f"udpout:127.0.0.1:{sport}", 1, 195)
+    for _ in range(200):
+        mon.pump(0.05)
+        if mon.modes and mon.modes[-1] == PX4.offboard_mode:
+            break
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 3.0:
+        up = -1.0 if time.monotonic() - t0 < 1.5 else 1.0  # NED: up, then brake
+        send = planner.mav.set_position_target_local_ned_send
+        send(0, 1, 191, M.MAV_FRAME_LOCAL_NED, 0xC3F, 0, 0, 0, 0, 0, 0, 0, 0, up, 0, 0)
+        send(0, 1, 191, M.MAV_FRAME_LOCAL_NED, 0x0, 0, 0, 0, 0, 0, 0, 0, 0, 5, 0, 0)  # refused
+        mon.pump(0.02)
+    z_up = -mon.last["LOCAL_POSITION_NED"].z
+    code, out = finish(d, 30)
+    planner.close()
+    assert code == 0, out
+    assert z_up > 0.5  # 1.5 s at 1 m/s^2 up, then braking: about 1.1 m
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["counts"]["rejected_setpoints"] > 50  # the mask-0 setpoints

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -221,6 +222,53 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _codegen(args: argparse.Namespace) -> int:
+    from rtalloc.codegen import generate, reference_settings, write_replay
+
+    yaw = None if args.yaw is None else math.radians(args.yaw)
+    bounds = AllocationBounds.paper(sample_time=args.sample_time)
+    out = Path(args.out)
+    try:
+        result = generate(
+            out, bounds=bounds, yaw=yaw, single_precision=args.float, c_library=args.c
+        )
+    except (OSError, ValueError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    fp = result.footprint
+    print(f"generated and built in {out}/")
+    print(f"  QP back end: {result.shared_library} (SQPAllocator(..., qp='osqp-codegen:{out}'))")
+    if args.c:
+        print(
+            f"  C library: {result.static_library} (header {out}/rtalloc_embedded.h, "
+            f"parameters {out}/rtalloc_params.h)"
+        )
+        print(
+            f"  static RAM {fp['static_ram_bytes']} B (data {fp['data_bytes']} + bss "
+            f"{fp['bss_bytes']}), code {fp['text_bytes']} B"
+        )
+        if not args.float:
+            # Replay a smooth sequence through Python and C and compare.
+            params = QuadParams()
+            py = SQPAllocator(params, bounds, yaw=yaw, settings=reference_settings())
+            t = np.arange(500) * args.sample_time
+            taus = np.column_stack([3 * np.sin(0.8 * t), 2.5 * np.cos(0.6 * t), np.sin(1.1 * t)])
+            prev = py.hover_zeta()
+            prevs, zetas = [], []
+            for tau in taus:
+                prevs.append(prev)
+                prev = py.allocate(tau, prev).zeta
+                zetas.append(prev)
+            csv = out / "replay.csv"
+            write_replay(csv, taus, prevs, zetas)
+            assert result.replay is not None
+            proc = subprocess.run([str(result.replay), str(csv)], capture_output=True, text=True)
+            print(f"  replay of 500 Python samples: {proc.stdout.strip()}")
+            if proc.returncode != 0:
+                return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="rtalloc",
@@ -327,6 +375,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no live statistics")
     r.set_defaults(func=_run)
+
+    g = sub.add_parser(
+        "codegen",
+        help="generate and build the embedded allocator (OSQP codegen + C SQP)",
+        description="Generate OSQP's embedded workspace for the 4-variable QP step and build it "
+        "(the 'osqp-codegen' QP back end); with --c also the standalone C allocator "
+        "(rtalloc_allocate), its CMake build and the replay test harness.",
+    )
+    g.add_argument("--out", required=True, help="output folder")
+    g.add_argument("--c", action="store_true", help="also the standalone C allocator")
+    g.add_argument("--yaw", type=float, default=None, help="fixed yaw [deg]; default free")
+    g.add_argument("--sample-time", type=float, default=0.01, help="period of the rate limits [s]")
+    g.add_argument("--float", action="store_true", help="single precision")
+    g.set_defaults(func=_codegen)
     return ap
 
 

@@ -115,6 +115,10 @@ class SQPSettings:
         inside the step box (then no bound is active and that point is the QP solution); the back
         end is called only for steps that touch a bound. Off: every step goes to the back end
         (used to compare back ends on identical work).
+    second_order : bool
+        At a first-order point, check the exact Hessian for negative curvature and leave a
+        saddle along it (see ``_negative_curvature``). Off: stop at any first-order point (what
+        the generated C allocator does).
     active_set_guess : bool
         Before calling the back end, try the active set of the previous QP step (carried across
         iterations and samples) and the bounds binding at the current iterate: solve the QP
@@ -136,6 +140,7 @@ class SQPSettings:
     backtrack: float = 0.5
     interior_step: bool = True
     active_set_guess: bool = True
+    second_order: bool = True
 
     def __post_init__(self) -> None:
         if self.hessian not in _HESSIANS:
@@ -510,7 +515,8 @@ class SQPAllocator(AllocatorBase):
             d: list[float] | None = None
             if optimality <= cfg.optimality_tolerance:
                 # The exact Hessian was PD one step ago: no saddle here, skip the check.
-                escape = None if exact_pd else self._negative_curvature(z, sj, lo, hi)
+                skip = exact_pd or not cfg.second_order
+                escape = None if skip else self._negative_curvature(z, sj, lo, hi)
                 if escape is None or iteration >= cfg.max_iterations:
                     status = AllocationStatus.CONVERGED
                     break

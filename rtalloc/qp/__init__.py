@@ -11,12 +11,21 @@ from rtalloc.qp.qpsolvers_solver import QPSolversBoxSolver
 
 
 def make_box_qp_solver(spec: str, n: int = 4) -> BoxQPSolver:
-    """A back end from its name: ``"osqp"`` or ``"qpsolvers:<solver>"`` (daqp, quadprog, ...)."""
+    """A back end from its name: ``"osqp"``, ``"osqp-codegen[:DIR]"`` (the generated workspace
+    of ``rtalloc codegen``) or ``"qpsolvers:<solver>"`` (daqp, quadprog, ...)."""
     if spec == "osqp":
         return OSQPBoxSolver(n)
+    if spec == "osqp-codegen" or spec.startswith("osqp-codegen:"):
+        from rtalloc.qp.osqp_codegen_solver import OSQPCodegenBoxSolver
+
+        if n != 4:
+            raise ValueError("the generated OSQP workspace is for n = 4")
+        return OSQPCodegenBoxSolver(spec.split(":", 1)[1] if ":" in spec else None)
     if spec.startswith("qpsolvers:"):
         return QPSolversBoxSolver(spec.split(":", 1)[1], n)
-    raise ValueError(f"unknown QP back end {spec!r}: use 'osqp' or 'qpsolvers:<solver>'")
+    raise ValueError(
+        f"unknown QP back end {spec!r}: use 'osqp', 'osqp-codegen[:DIR]' or 'qpsolvers:<solver>'"
+    )
 
 
 __all__ = [

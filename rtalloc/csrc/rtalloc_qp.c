@@ -1,0 +1,35 @@
+/*
+ * The 4-variable box QP through the generated OSQP workspace (embedded mode 2: P's values are
+ * updated in place, the sparsity is fixed; A = I). Used by the C SQP and, through ctypes, as the
+ * "osqp-codegen" QP back end of the Python SQP.
+ */
+#include "osqp.h"
+#include "workspace.h"
+#include "rtalloc_embedded.h"
+
+void rtalloc_qp_reset(void) {
+  OSQPFloat zero[4] = {0, 0, 0, 0};
+  osqp_warm_start(&solver, zero, zero);
+}
+
+int rtalloc_qp_solve(const rt_real P_upper[10], const rt_real q[4], const rt_real l[4],
+                     const rt_real u[4], rt_real x[4], rt_real y[4], int *iterations) {
+  OSQPFloat Px[10], qq[4], ll[4], uu[4];
+  int j;
+  for (j = 0; j < 10; ++j) Px[j] = (OSQPFloat)P_upper[j];
+  for (j = 0; j < 4; ++j) {
+    qq[j] = (OSQPFloat)q[j];
+    ll[j] = (OSQPFloat)l[j];
+    uu[j] = (OSQPFloat)u[j];
+  }
+  osqp_update_data_mat(&solver, Px, OSQP_NULL, 10, OSQP_NULL, OSQP_NULL, 0);
+  osqp_update_data_vec(&solver, qq, ll, uu);
+  osqp_solve(&solver);
+  for (j = 0; j < 4; ++j) {
+    x[j] = (rt_real)solver.solution->x[j];
+    y[j] = (rt_real)solver.solution->y[j];
+  }
+  *iterations = (int)solver.info->iter;
+  return (int)solver.info->status_val;
+}
+

@@ -231,7 +231,10 @@ class BridgeDaemon:
     def poll(self) -> None:
         """Receive and digest everything waiting on the links."""
         for msg in self.link.poll():
-            self._digest(msg)
+            try:
+                self._digest(msg)
+            except (ValueError, TypeError, OverflowError, ArithmeticError):
+                self.counts["bad_content"] = self.counts.get("bad_content", 0) + 1
         if self.setpoint_link is not None:
             for msg in self.setpoint_link.poll():
                 if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":

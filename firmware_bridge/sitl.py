@@ -234,8 +234,15 @@ class SitlPeer:
     def handle(self, link: MavLink, msg: Any) -> None:
         t = msg.get_type()
         handler = getattr(self, "_on_" + t.lower(), None)
-        if handler is not None:
+        if handler is None:
+            return
+        try:
             handler(link, msg)
+        except (ValueError, TypeError, OverflowError, ArithmeticError) as exc:
+            # A well-formed message with absurd content (NaN where an integer belongs...) must
+            # not stop the autopilot: drop it and count it.
+            link.counters["bad_content"] += 1
+            log.warning("ignored %s: %s", t, exc)
 
     def _on_set_attitude_target(self, link: MavLink, msg: Any) -> None:
         mask = int(msg.type_mask)
@@ -271,17 +278,19 @@ class SitlPeer:
         cmd = int(msg.command)
         result = UNSUPPORTED
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            result = self._arm(msg.param1 > 0.5, force=int(msg.param2) == 21196)
+            result = self._arm(msg.param1 > 0.5, force=_as_int(msg.param2) == 21196)
         elif cmd == M.MAV_CMD_DO_SET_MODE:
-            result = self._set_mode(self.flavor.custom_mode_from_command(msg.param2, msg.param3))
+            result = self._set_mode(
+                self.flavor.custom_mode_from_command(_as_int(msg.param2), _as_int(msg.param3))
+            )
         elif cmd == M.MAV_CMD_NAV_TAKEOFF:
             result = self._takeoff(msg.param7)
         elif cmd == M.MAV_CMD_NAV_LAND:
             result = self._set_mode(self.flavor.land_mode)
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._set_interval(int(msg.param1), msg.param2)
+            result = self._set_interval(_as_int(msg.param1), msg.param2)
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
-            result = ACCEPTED if self._send_message(int(msg.param1), [link]) else UNSUPPORTED
+            result = ACCEPTED if self._send_message(_as_int(msg.param1), [link]) else UNSUPPORTED
         elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             result = (
                 ACCEPTED
@@ -310,7 +319,7 @@ class SitlPeer:
         return ACCEPTED
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
-        if msg_id not in DEFAULT_INTERVALS:
+        if msg_id not in DEFAULT_INTERVALS or not math.isfinite(interval_us):
             return UNSUPPORTED
         if interval_us < 0:
             self.intervals.pop(msg_id, None)
@@ -328,7 +337,11 @@ class SitlPeer:
     def _on_param_request_read(self, link: MavLink, msg: Any) -> None:
         names = list(self.param_values)
         name = _param_name(msg.param_id)
-        if int(msg.param_index) >= 0 and int(msg.param_index) < len(names):
+        if (
+            0 <= int(msg.param_index) < len(names)
+            and int(msg.param_index) >= 0
+            and int(msg.param_index) < len(names)
+        ):
             name = names[int(msg.param_index)]
         if name in self.param_values:
             self._send_param(link, name, names.index(name))
@@ -556,6 +569,11 @@ class SitlPeer:
             for k, v in link.counters.items():
                 total[k] = total.get(k, 0) + v
         return total
+
+
+def _as_int(v: float) -> int:
+    """A COMMAND_LONG parameter as an integer; NaN (MAVSDK's "unused") and inf give 0."""
+    return int(v) if math.isfinite(v) else 0
 
 
 def _param_name(raw: Any) -> str:

@@ -226,3 +226,16 @@ def test_takeoff_and_land_commands(px4: Rig) -> None:
     assert px4.peer.custom_mode == PX4.land_mode
     px4.tick(2500)
     assert px4.peer.plant.on_ground and not px4.peer.armed
+
+
+def test_nan_command_parameters_do_not_stop_the_peer(px4: Rig) -> None:
+    """MAVSDK sends NaN in unused COMMAND_LONG parameters; absurd content is never a crash."""
+    nan = float("nan")
+    px4.gcs.mav.command_long_send(
+        1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, nan, nan, nan, nan, nan, nan
+    )
+    px4.gcs.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, nan, nan, 0, 0, 0, 0, 0)
+    px4.gcs.mav.param_request_read_send(1, 1, b"\xff\xfe", 32000)
+    px4.tick(10)
+    assert px4.peer.armed
+    assert px4.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == 0

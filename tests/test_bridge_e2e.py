@@ -63,8 +63,33 @@ class Monitor:
                     self.modes.append(int(m.custom_mode))
             time.sleep(0.05)
 
+    def wait_until(self, predicate, timeout: float = 20.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.pump(0.1)
+            if predicate(self):
+                return True
+        return False
+
+    def in_mode(self, mode: int) -> bool:
+        return bool(self.modes) and self.modes[-1] == mode
+
+    def altitude(self) -> float:
+        lp = self.last.get("LOCAL_POSITION_NED")
+        return -lp.z if lp is not None else 0.0
+
     def close(self) -> None:
         self.link.close()
+
+
+def start_hop(rig, flavor: str):
+    """Peer, monitor and daemon flying the short HOP path; returns (daemon, monitor, tmp)."""
+    peer, daemon, monitor, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    _, port, mport = peer(flavor)
+    mon = monitor(mport)
+    d = daemon(flavor, f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
+    return d, mon, tmp
 
 
 @pytest.fixture
@@ -175,17 +200,8 @@ def test_ardupilot_sets_raw_thrust_and_flies(rig) -> None:
 
 
 def test_daemon_killed_px4_peer_lands(rig) -> None:
-    peer, daemon, monitor, tmp = rig
-    (tmp / "hop.csv").write_text(HOP)
-    _, port, mport = peer("px4")
-    mon = monitor(mport)
-    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
-    for _ in range(200):
-        mon.pump(0.1)
-        lp = mon.last.get("LOCAL_POSITION_NED")
-        if mon.modes and mon.modes[-1] == PX4.offboard_mode and lp is not None and lp.z < -0.5:
-            break
-    assert mon.modes[-1] == PX4.offboard_mode
+    d, mon, _ = start_hop(rig, "px4")
+    assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode) and m.altitude() > 0.5)
     d.kill()
     mon.modes.clear()
     mon.pump(2.5)  # COM_OF_LOSS_T is 1 s
@@ -197,34 +213,19 @@ def test_daemon_killed_px4_peer_lands(rig) -> None:
 
 
 def test_daemon_killed_ardupilot_peer_levels_and_holds(rig) -> None:
-    peer, daemon, monitor, tmp = rig
-    (tmp / "hop.csv").write_text(HOP)
-    _, port, mport = peer("ardupilot")
-    mon = monitor(mport)
-    d = daemon("ardupilot", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
-    for _ in range(200):
-        mon.pump(0.1)
-        lp = mon.last.get("LOCAL_POSITION_NED")
-        if lp is not None and lp.z < -0.8:
-            break
+    d, mon, _ = start_hop(rig, "ardupilot")
+    assert mon.wait_until(lambda m: m.altitude() > 0.8)
     d.kill()
     mon.pump(4.5)  # GUID_TIMEOUT is 3 s
     att = mon.last["ATTITUDE"]
     assert mon.modes[-1] == ARDUPILOT.offboard_mode  # stays in GUIDED_NOGPS
     assert abs(att.roll) < 1 * DEG and abs(att.pitch) < 1 * DEG
-    assert abs(mon.last["LOCAL_POSITION_NED"].vz) < 0.2 and mon.last["LOCAL_POSITION_NED"].z < -0.3
+    assert abs(mon.last["LOCAL_POSITION_NED"].vz) < 0.2 and mon.altitude() > 0.3
 
 
 def test_position_stream_stopped_triggers_the_daemon_failsafe(rig) -> None:
-    peer, daemon, monitor, tmp = rig
-    (tmp / "hop.csv").write_text(HOP)
-    _, port, mport = peer("px4")
-    mon = monitor(mport)
-    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
-    for _ in range(200):
-        mon.pump(0.1)
-        if mon.modes and mon.modes[-1] == PX4.offboard_mode:
-            break
+    d, mon, tmp = start_hop(rig, "px4")
+    assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
     mon.pump(1.0)
     lpn = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
     mon.link.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, lpn, -1, 0, 0, 0, 0, 0)
@@ -242,10 +243,7 @@ def test_sigterm_stops_streaming_lands_and_exits_cleanly(rig) -> None:
     _, port, mport = peer("px4")
     mon = monitor(mport)
     d = daemon("px4", f"udpout:127.0.0.1:{port}", "--time-scale", "5")
-    for _ in range(200):
-        mon.pump(0.1)
-        if mon.modes and mon.modes[-1] == PX4.offboard_mode:
-            break
+    assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
     mon.pump(2.0)
     d.send_signal(signal.SIGTERM)
     code, out = finish(d, 10)
@@ -338,10 +336,7 @@ def test_service_mode_allocates_upstream_accelerations(rig) -> None:
     d = daemon("px4", f"udpout:127.0.0.1:{port}", "--setpoints", f"udpin:127.0.0.1:{sport}",
                "--duration", "6")  # fmt: skip
     planner = MavLink(f"udpout:127.0.0.1:{sport}", 1, 195)
-    for _ in range(200):
-        mon.pump(0.05)
-        if mon.modes and mon.modes[-1] == PX4.offboard_mode:
-            break
+    assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
     t0 = time.monotonic()
     while time.monotonic() - t0 < 3.0:
         up = -1.0 if time.monotonic() - t0 < 1.5 else 1.0  # NED: up, then brake

@@ -17,13 +17,12 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from rtalloc.qp.osqp_solver import refine_active_set
+from rtalloc.qp.osqp_solver import osqp_solution
 from rtalloc.qp.problem import BoxQPSolution, QPStatus
 
 #: Where ``qp="osqp-codegen"`` looks for the build (``qp="osqp-codegen:DIR"`` overrides).
 DEFAULT_DIR_ENV = "RTALLOC_CODEGEN_DIR"
 DEFAULT_DIR = "rtalloc-codegen"
-_SOLVED, _INACCURATE = 1, {2, 7, 8}  # OSQP_SOLVED; SOLVED_INACCURATE, MAX_ITER, TIME_LIMIT
 #: Flat indices of P's upper triangle in CSC order.
 _TRIU = np.array([i * 4 + j for j in range(4) for i in range(j + 1)], dtype=np.intp)
 
@@ -70,20 +69,18 @@ class OSQPCodegenBoxSolver:
         self._l[:] = l
         self._u[:] = u
         status_val = self.lib.rtalloc_qp_solve(*self._args)
-        x, y = self._x.copy(), self._y.copy()
-        if status_val == _SOLVED:
-            status = QPStatus.SOLVED
-        elif status_val in _INACCURATE:
-            status = QPStatus.INACCURATE
-        else:
-            status = QPStatus.FAILED
-        if status.usable and not (np.isfinite(x).all() and np.isfinite(y).all()):
-            status = QPStatus.FAILED
-        if status.usable:
-            refined = refine_active_set(P, q, l, u, x, y, self.refine_tolerance)
-            if refined is not None:
-                x, y = refined
-                status = QPStatus.SOLVED
-        if status is QPStatus.FAILED:
+        sol = osqp_solution(
+            status_val,
+            self._x.copy(),
+            self._y.copy(),
+            int(self._it.value),
+            f"status_val {status_val}",
+            P,
+            q,
+            l,
+            u,
+            self.refine_tolerance,
+        )
+        if sol.status is QPStatus.FAILED:
             self.reset()
-        return BoxQPSolution(x, y, status, int(self._it.value), f"status_val {status_val}")
+        return sol

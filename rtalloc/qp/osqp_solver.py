@@ -118,6 +118,38 @@ def refine_active_set(
     return np.array(sol[0]), np.array(sol[1])
 
 
+def osqp_solution(
+    status_val: int,
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    iterations: int,
+    detail: str,
+    P: NDArray[np.float64],
+    q: NDArray[np.float64],
+    l: NDArray[np.float64],  # noqa: E741
+    u: NDArray[np.float64],
+    refine_tolerance: float,
+) -> BoxQPSolution:
+    """Classify OSQP's ``status_val`` and never trust ``x`` blindly: solved, or inaccurate
+    (inaccurate, iteration or time limit) with a finite iterate, is usable and is then refined
+    exactly on its active set (:func:`refine_active_set`); anything else (infeasible, non-convex,
+    non-finite) is FAILED. Shared by the Python-interface and the generated-code back ends."""
+    if status_val == _SOLVED:
+        status = QPStatus.SOLVED
+    elif status_val in _INACCURATE:
+        status = QPStatus.INACCURATE
+    else:
+        status = QPStatus.FAILED
+    if status.usable and not (np.isfinite(x).all() and np.isfinite(y).all()):
+        status = QPStatus.FAILED
+    if status.usable:
+        refined = refine_active_set(P, q, l, u, x, y, refine_tolerance)
+        if refined is not None:
+            x, y = refined
+            status = QPStatus.SOLVED
+    return BoxQPSolution(x, y, status, iterations, detail)
+
+
 def _upper_triangle_csc_indices(n: int) -> NDArray[np.intp]:
     """Flat indices into an (n, n) C-ordered array of the upper triangle, in CSC order."""
     return np.array([i * n + j for j in range(n) for i in range(j + 1)], dtype=np.intp)
@@ -188,21 +220,11 @@ class OSQPBoxSolver:
             status_val = int(res.info.status_val)
             iterations = int(res.info.iter)
             x, y, detail = res.x, res.y, res.info.status
-        if status_val == _SOLVED:
-            status = QPStatus.SOLVED
-        elif status_val in _INACCURATE:
-            status = QPStatus.INACCURATE
-        else:
-            status = QPStatus.FAILED
-        if status.usable and not (np.isfinite(x).all() and np.isfinite(y).all()):
-            status = QPStatus.FAILED
-        if status.usable:
-            refined = refine_active_set(P, q, l, u, x, y, self.settings.refine_tolerance)
-            if refined is not None:
-                x, y = refined
-                status = QPStatus.SOLVED
-        if status is QPStatus.FAILED:
+        sol = osqp_solution(
+            status_val, x, y, iterations, str(detail), P, q, l, u, self.settings.refine_tolerance
+        )
+        if sol.status is QPStatus.FAILED:
             log.debug("OSQP returned %s after %d iterations", detail, iterations)
             # A failed solve can leave a poisoned iterate as the next warm start.
             self.reset()
-        return BoxQPSolution(x, y, status, iterations, str(detail))
+        return sol

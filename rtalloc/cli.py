@@ -223,7 +223,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _codegen(args: argparse.Namespace) -> int:
-    from rtalloc.codegen import generate, reference_settings, write_replay
+    from rtalloc.codegen import generate, record_replay, reference_settings
 
     yaw = None if args.yaw is None else math.radians(args.yaw)
     bounds = AllocationBounds.paper(sample_time=args.sample_time)
@@ -253,14 +253,8 @@ def _codegen(args: argparse.Namespace) -> int:
             py = SQPAllocator(params, bounds, yaw=yaw, settings=reference_settings())
             t = np.arange(500) * args.sample_time
             taus = np.column_stack([3 * np.sin(0.8 * t), 2.5 * np.cos(0.6 * t), np.sin(1.1 * t)])
-            prev = py.hover_zeta()
-            prevs, zetas = [], []
-            for tau in taus:
-                prevs.append(prev)
-                prev = py.allocate(tau, prev).zeta
-                zetas.append(prev)
             csv = out / "replay.csv"
-            write_replay(csv, taus, prevs, zetas)
+            record_replay(csv, py, taus)
             assert result.replay is not None
             proc = subprocess.run([str(result.replay), str(csv)], capture_output=True, text=True)
             print(f"  replay of 500 Python samples: {proc.stdout.strip()}")

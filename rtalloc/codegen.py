@@ -43,7 +43,7 @@ from rtalloc.bounds import AllocationBounds
 from rtalloc.params import QuadParams
 from rtalloc.qp.osqp_solver import OSQPSettings
 from rtalloc.result import AllocationStatus
-from rtalloc.sqp import SQPSettings
+from rtalloc.sqp import SQPAllocator, SQPSettings
 
 #: Always written: the QP back end.
 QP_SOURCES = ("rtalloc_embedded.h", "rtalloc_qp.c", "CMakeLists.txt")
@@ -243,6 +243,19 @@ def generate(
     static = build_dir / STATIC_LIBRARY
     replay = build_dir / "rtalloc_replay" if c_library else None
     return CodegenResult(folder, build_dir / SHARED_LIBRARY, static, replay, footprint(static))
+
+
+def record_replay(path: str | Path, allocator: SQPAllocator, taus: ArrayLike) -> None:
+    """Run ``allocator`` over ``taus`` (each sample starting from the previous answer, from
+    level hover) and write the ``rtalloc_replay`` input with its inputs and results."""
+    taus = np.asarray(taus, dtype=np.float64)
+    prev = allocator.hover_zeta()
+    prevs, zetas = [], []
+    for tau in taus:
+        prevs.append(prev)
+        prev = allocator.allocate(tau, prev).zeta
+        zetas.append(prev)
+    write_replay(path, taus, prevs, zetas)
 
 
 def write_replay(path: str | Path, taus: ArrayLike, prevs: ArrayLike, zetas: ArrayLike) -> None:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, virtual_control
-from rtalloc.codegen import CAllocator, generate, reference_settings, write_replay
+from rtalloc.codegen import CAllocator, generate, record_replay, reference_settings, write_replay
 from rtalloc.result import AllocationStatus
 
 P = QuadParams()
@@ -91,15 +91,8 @@ def test_c_matches_python_case_by_case(free_build, fixed_build, tau, what) -> No
 
 
 def test_replay_harness_agrees_and_reports_worst_case(free_build, tmp_path: Path) -> None:
-    py = SQPAllocator(P, B, settings=reference_settings())
-    taus, prevs, zetas = smooth(), [], []
-    prev = py.hover_zeta()
-    for tau in taus:
-        prevs.append(prev)
-        prev = py.allocate(tau, prev).zeta
-        zetas.append(prev)
     csv = tmp_path / "replay.csv"
-    write_replay(csv, taus, prevs, zetas)
+    record_replay(csv, SQPAllocator(P, B, settings=reference_settings()), smooth())
     out = subprocess.run([str(free_build / "build" / "rtalloc_replay"), str(csv)],
                          capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
@@ -147,14 +140,7 @@ def test_footprint_and_single_precision_build(free_build, tmp_path: Path) -> Non
     assert "#define RTALLOC_OPTIMALITY_TOLERANCE 0.0001" in header
     # The float build tracks the double Python allocator to float accuracy on a flown path
     # (fixed yaw: with free yaw the looser tolerance leaves yaw anywhere along its flat valley).
-    py = SQPAllocator(P, B, yaw=YAW, settings=reference_settings())
-    taus, prevs, zetas = smooth(200), [], []
-    prev = py.hover_zeta()
-    for tau in taus:
-        prevs.append(prev)
-        prev = py.allocate(tau, prev).zeta
-        zetas.append(prev)
     csv = tmp_path / "replay.csv"
-    write_replay(csv, taus, prevs, zetas)
+    record_replay(csv, SQPAllocator(P, B, yaw=YAW, settings=reference_settings()), smooth(200))
     out = subprocess.run([str(r.replay), str(csv), "1e-3"], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout

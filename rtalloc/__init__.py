@@ -11,8 +11,12 @@ from rtalloc.allocation_model import jacobian, residual_curvature, virtual_contr
 from rtalloc.analytic import AnalyticAllocator
 from rtalloc.bounds import AllocationBounds, per_sample_box
 from rtalloc.params import QuadParams
+from rtalloc.plant import PlantConfig, QuadrotorPlant
+from rtalloc.realtime import FixedRateLoop, LoopStats
 from rtalloc.result import AllocationResult, AllocationStatus
+from rtalloc.simulation import ClosedLoop, SimulationConfig, SimulationLog, simulate
 from rtalloc.sqp import SQPAllocator, SQPSettings
+from rtalloc.trajectory import WaypointTrajectory, load_waypoints, paper_trajectory
 
 __version__ = "0.1.0"
 
@@ -21,12 +25,23 @@ __all__ = [
     "AllocationResult",
     "AllocationStatus",
     "AnalyticAllocator",
+    "ClosedLoop",
+    "FixedRateLoop",
+    "LoopStats",
+    "PlantConfig",
     "QuadParams",
+    "QuadrotorPlant",
     "SQPAllocator",
     "SQPSettings",
+    "SimulationConfig",
+    "SimulationLog",
+    "WaypointTrajectory",
     "__version__",
     "jacobian",
+    "load_waypoints",
+    "paper_trajectory",
     "per_sample_box",
     "residual_curvature",
+    "simulate",
     "virtual_control",
 ]

@@ -14,20 +14,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rtalloc.bounds import AllocationBounds
+from rtalloc.realtime import percentile_summary
 from rtalloc.simulation import SimulationLog
 
 #: Slack for "outside the bounds" checks: floating-point rounding of a value clipped to a bound.
 BOUND_SLACK = 1e-9
-
-
-def _percentiles(x: NDArray[np.float64]) -> dict[str, float]:
-    if x.size == 0:
-        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {
-        "p50": float(np.percentile(x, 50)),
-        "p99": float(np.percentile(x, 99)),
-        "max": float(np.max(x)),
-    }
 
 
 def bound_violations(
@@ -130,7 +121,9 @@ def compute_metrics(
             "windows_s": [list(w) for w in transitions],
             **smoothness(t, angles, transitions),
         },
-        "allocation_time_us": {k: v * 1e6 for k, v in _percentiles(log["solve_time"]).items()},
+        "allocation_time_us": {
+            k: v * 1e6 for k, v in percentile_summary(log["solve_time"]).items()
+        },
         "sqp_iterations": {"p50": float(np.median(iters)), "max": int(iters.max())},
         "status_counts": {str(s): int(c) for s, c in zip(status, counts, strict=True)},
         "fallback_samples": int(np.count_nonzero(log["fallback"])),

@@ -41,7 +41,9 @@ log = logging.getLogger(__name__)
 StepFunction = Callable[[int, float], bool | None]
 
 
-def _percentiles(values: NDArray[np.float64]) -> dict[str, float]:
+def percentile_summary(values: NDArray[np.float64]) -> dict[str, float]:
+    """``{"p50", "p99", "max"}`` of ``values`` (NaN for none): the statistics every timing
+    report here uses."""
     if values.size == 0:
         return {"p50": math.nan, "p99": math.nan, "max": math.nan}
     return {
@@ -100,8 +102,8 @@ class LoopStats:
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready numbers: percentiles in microseconds, counts and rates."""
-        lat = _percentiles(self.lateness)
-        comp = _percentiles(self.compute)
+        lat = percentile_summary(self.lateness)
+        comp = percentile_summary(self.compute)
         lat["max"] = self.lateness_max
         comp["max"] = self.compute_max
         return {

@@ -47,7 +47,7 @@ from firmware_bridge import frames
 from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, Flavor
 from firmware_bridge.link import MavLink, mavlink2
 from rtalloc.bounds import AllocationBounds
-from rtalloc.control import PositionController, default_position_gains
+from rtalloc.control import ControllerConfig, PositionController, default_position_gains
 from rtalloc.params import QuadParams
 from rtalloc.realtime import FixedRateLoop, LoopStats
 from rtalloc.scenarios import save_log
@@ -475,6 +475,8 @@ class BridgeDaemon:
         zeta = np.array([0.0, 0.0, self.state.attitude[2], self.params.hover_thrust])
         zeta = np.clip(zeta, self.bounds.lower, self.bounds.upper)
         zeta_prev = [zeta]
+        saturated = [False]  # the last allocation could not realise tau: anti-windup (eq 21)
+        sat_tol = ControllerConfig().saturation_tolerance
         failsafe: dict[str, float] = {}
         t_start = self.now()
         budget = self.config.allocation_fraction * self.period
@@ -520,7 +522,7 @@ class BridgeDaemon:
                     *r[3:],
                 )
                 assert st.position is not None
-                tau = self.position_controller.update(ref, st.position, st.velocity)
+                tau = self.position_controller.update(ref, st.position, st.velocity, saturated[0])
             else:
                 fresh = now - self.setpoint_time < 0.5 and self.setpoint_accel is not None
                 tau = self.setpoint_accel if fresh else (0.0, 0.0, 0.0)
@@ -531,6 +533,7 @@ class BridgeDaemon:
             z = result.zeta.tolist()
             self.send_attitude(z[0], z[1], z[2], z[3])
             zeta_prev[0] = result.zeta
+            saturated[0] = result.residual > sat_tol
             state = (*(st.position or (math.nan,) * 3), *st.velocity, *st.attitude, *st.body_rates)
             rec.record_values(t, state, ref, tau, result, (z[3], math.nan, math.nan, math.nan))
             return None

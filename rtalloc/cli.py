@@ -228,9 +228,24 @@ def _codegen(args: argparse.Namespace) -> int:
     yaw = None if args.yaw is None else math.radians(args.yaw)
     bounds = AllocationBounds.paper(sample_time=args.sample_time)
     out = Path(args.out)
+    settings = None
+    if args.realtime:
+        limits: dict[str, float] = {"max_iterations": 10, "max_function_evaluations": 30}
+        if args.float:
+            limits |= {
+                "optimality_tolerance": 1e-4,
+                "constraint_tolerance": 1e-4,
+                "function_tolerance": 1e-5,
+            }
+        settings = reference_settings(**limits)
     try:
         result = generate(
-            out, bounds=bounds, yaw=yaw, single_precision=args.float, c_library=args.c
+            out,
+            bounds=bounds,
+            yaw=yaw,
+            settings=settings,
+            single_precision=args.float,
+            c_library=args.c,
         )
     except (OSError, ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -250,7 +265,7 @@ def _codegen(args: argparse.Namespace) -> int:
         if not args.float:
             # Replay a smooth sequence through Python and C and compare.
             params = QuadParams()
-            py = SQPAllocator(params, bounds, yaw=yaw, settings=reference_settings())
+            py = SQPAllocator(params, bounds, yaw=yaw, settings=settings or reference_settings())
             t = np.arange(500) * args.sample_time
             taus = np.column_stack([3 * np.sin(0.8 * t), 2.5 * np.cos(0.6 * t), np.sin(1.1 * t)])
             csv = out / "replay.csv"
@@ -382,6 +397,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--yaw", type=float, default=None, help="fixed yaw [deg]; default free")
     g.add_argument("--sample-time", type=float, default=0.01, help="period of the rate limits [s]")
     g.add_argument("--float", action="store_true", help="single precision")
+    g.add_argument(
+        "--realtime",
+        action="store_true",
+        help="bake the real-time limits (10 iterations, 30 evaluations of B) "
+        "instead of Table I's (400, 100)",
+    )
     g.set_defaults(func=_codegen)
     return ap
 

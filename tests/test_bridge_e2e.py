@@ -351,3 +351,26 @@ def test_service_mode_allocates_upstream_accelerations(rig) -> None:
     assert z_up > 0.5  # 1.5 s at 1 m/s^2 up, then braking: about 1.1 m
     summary = json.loads((tmp / "logs" / "bridge.json").read_text())
     assert summary["counts"]["rejected_setpoints"] > 50  # the mask-0 setpoints
+
+
+def test_tcp_link_as_ardupilot_sitl_offers(rig, tmp_path: Path) -> None:
+    """ArduPilot SITL's serial 0 is a TCP server; the daemon connects with tcp:HOST:PORT."""
+    _, daemon, _, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    port = free_port()
+    p = spawn(
+        "sitl", "--connect", f"tcpin:127.0.0.1:{port}", "--flavor", "ardupilot", "--duration", "30"
+    )
+    try:
+        assert "SITL peer" in p.stdout.readline()
+        d = daemon("ardupilot", f"tcp:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
+        code, out = finish(d, 40)
+    finally:
+        p.send_signal(signal.SIGINT)
+        finish(p, 10)
+    assert code == 0, out
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["outcome"] == "trajectory done"
+    log = np.load(tmp / "logs" / "bridge.npz")
+    err = log["position_ref"] - log["position"]
+    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.06

@@ -144,3 +144,14 @@ def test_footprint_and_single_precision_build(free_build, tmp_path: Path) -> Non
     record_replay(csv, SQPAllocator(P, B, yaw=YAW, settings=reference_settings()), smooth(200))
     out = subprocess.run([str(r.replay), str(csv), "1e-3"], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout
+
+
+def test_codegen_command_with_realtime_limits(tmp_path: Path, capsys) -> None:
+    from rtalloc.cli import main
+
+    assert main(["codegen", "--c", "--realtime", "--out", str(tmp_path / "rt")]) == 0
+    out = capsys.readouterr().out
+    assert "mismatches 0" in out and "bounds: 10 iterations, 30 evaluations" in out
+    header = (tmp_path / "rt" / "rtalloc_params.h").read_text()
+    assert "#define RTALLOC_MAX_ITERATIONS 10" in header
+    assert main(["codegen", "--out", str(tmp_path / "bad"), "--yaw", "30"]) == 2  # outside +-7

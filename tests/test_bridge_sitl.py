@@ -44,6 +44,13 @@ class Rig:
             self.k += 1
             self.inbox.extend(self.gcs.poll())
 
+    def settle(self, seconds: float = 0.1) -> None:
+        """Receive what is still in flight, without advancing the peer."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.inbox.extend(self.gcs.poll())
+            time.sleep(0.005)
+
     def take(self, kind: str) -> list:
         found = [m for m in self.inbox if m.get_type() == kind]
         self.inbox = [m for m in self.inbox if m.get_type() != kind]
@@ -213,7 +220,8 @@ def test_set_message_interval(px4: Rig) -> None:
     assert px4.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 4000) == 0  # 250 Hz
     px4.take("LOCAL_POSITION_NED")
     px4.tick(50)
-    assert len(px4.take("LOCAL_POSITION_NED")) >= 45  # one per tick (the last few in flight)
+    px4.settle()
+    assert len(px4.take("LOCAL_POSITION_NED")) >= 49  # one per tick
 
 
 def test_takeoff_and_land_commands(px4: Rig) -> None:

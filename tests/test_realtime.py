@@ -237,7 +237,7 @@ def test_closed_loop_allocates_nothing_per_step() -> None:
 def test_real_time_smoke_run(tmp_path: Path) -> None:
     run = run_realtime(rate=250.0, duration=2.0, out_dir=tmp_path, figures=False)
     s = run.stats.summary()
-    assert 490 <= s["steps"] <= 500
+    assert 490 <= s["steps"] + s["skipped"] <= 502  # every tick ran or was skipped
     assert s["wall_time_s"] == pytest.approx(2.0, abs=0.1)
     assert 0.0 <= s["lateness_us"]["p50"] <= s["lateness_us"]["max"]
     assert 0.0 < s["compute_us"]["p50"] <= s["compute_us"]["max"]

@@ -369,10 +369,16 @@ class SitlPeer:
         return True
 
     def _telemetry(self, now: float) -> None:
+        # Due times advance by the interval from the previous due time (no drift), and a message
+        # goes out at the tick nearest to its due time: an interval equal to the loop period
+        # then means every tick despite rounding. A stream that fell behind restarts from now.
+        half = 0.5 * self.period
         for msg_id, interval in self.intervals.items():
-            if now >= self._next_due.get(msg_id, 0.0):
+            due = self._next_due.get(msg_id, 0.0)
+            if now >= due - half:
                 self._send_message(msg_id, self.links)
-                self._next_due[msg_id] = now + interval
+                due += interval
+                self._next_due[msg_id] = due if due > now - half else now + interval
 
     def heartbeat(self, mav: Any) -> None:
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

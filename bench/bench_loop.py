@@ -25,7 +25,7 @@ from machine_info import machine
 
 from rtalloc import AllocationBounds, QuadParams, SQPSettings
 from rtalloc.realtime import FixedRateLoop
-from rtalloc.realtime_sim import loop_config
+from rtalloc.realtime_sim import RealTimeStep, loop_config
 from rtalloc.scenarios import make_allocator
 from rtalloc.simulation import ClosedLoop, LogRecorder
 from rtalloc.trajectory import paper_trajectory
@@ -43,39 +43,27 @@ def rss_kib() -> int:
 
 
 class LoopUnderTest:
-    """The step function of ``rtalloc run``, restarting the trajectory when it ends."""
+    """The step of ``rtalloc run`` (:class:`RealTimeStep`), restarting the trajectory when it
+    ends and keeping a one-row log (the logging work without keeping the whole flight)."""
 
-    def __init__(self, rate: float, log_capacity: int = 1) -> None:
+    def __init__(self, rate: float) -> None:
         self.params = QuadParams()
         self.config = loop_config(rate)
-        self.bounds = AllocationBounds.paper().rescaled(self.config.control_period)
-        self.alloc = make_allocator(
-            "sqp-bounded-yaw", self.params, self.bounds, SQPSettings.realtime()
-        )
+        bounds = AllocationBounds.paper().rescaled(self.config.control_period)
+        self.alloc = make_allocator("sqp-bounded-yaw", self.params, bounds, SQPSettings.realtime())
         self.traj = paper_trajectory()
-        self.period = self.config.control_period
-        self.budget = 0.5 * self.period
-        self.rec = LogRecorder(log_capacity)
-        self._new_flight()
-        self.offset = 0
-        self.rss: list[tuple[float, int]] = []
+        self.step = RealTimeStep(self._new_flight(), LogRecorder(1))
         self.t_start = time.perf_counter()
 
-    def _new_flight(self) -> None:
-        self.loop = ClosedLoop(self.alloc, self.traj, self.params, self.config)
+    def _new_flight(self) -> ClosedLoop:
+        return ClosedLoop(self.alloc, self.traj, self.params, self.config)
 
     def __call__(self, k: int, deadline: float) -> None:
-        loop = self.loop
-        if k - self.offset > loop.k:
-            loop.hold(k - self.offset - loop.k)
-        x = list(loop.plant.state_values())
-        t = loop.time
-        loop.step(deadline=deadline - self.period + self.budget)
-        self.rec.n = 0  # one-row ring: the logging work without keeping the flight
-        self.rec.record(loop, x, t)
-        if loop.time >= self.traj.duration:
-            self.offset = k + 1
-            self._new_flight()
+        self.step.recorder.n = 0
+        self.step(k, deadline)
+        if self.step.closed.time >= self.traj.duration:
+            self.step.closed = self._new_flight()
+            self.step.offset = k + 1
 
 
 def run_rate(rate: float, seconds: float, sample_rss: bool = False) -> dict:

@@ -39,12 +39,22 @@ class Flavor:
     land_mode: int
     hold_mode: int
     initial_mode: int
+    #: custom_mode of an automatic take-off, or None where take-off happens in ``hold_mode``.
+    takeoff_mode: int | None
     #: Seconds without a target before the autopilot's own failsafe.
     target_timeout: float
     #: Parameter holding the hover throttle.
     hover_param: str
     #: Whether setpoints must be streaming before the offboard switch is accepted.
     needs_prestream: bool
+
+    def known_modes(self) -> set[int]:
+        """The custom modes this flavor's SITL peer implements."""
+        modes = {self.offboard_mode, self.land_mode, self.hold_mode, self.initial_mode}
+        modes.update(self.offboard_modes)
+        if self.takeoff_mode is not None:
+            modes.add(self.takeoff_mode)
+        return modes
 
     def mode_name(self, custom_mode: int) -> str:
         names = _PX4_NAMES if self.name == "px4" else _APM_NAMES
@@ -71,6 +81,7 @@ PX4 = Flavor(
     land_mode=px4_custom_mode(PX4_AUTO, PX4_AUTO_LAND),
     hold_mode=px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER),
     initial_mode=px4_custom_mode(PX4_POSCTL),
+    takeoff_mode=px4_custom_mode(PX4_AUTO, PX4_AUTO_TAKEOFF),
     target_timeout=1.0,  # COM_OF_LOSS_T
     hover_param="MPC_THR_HOVER",
     needs_prestream=True,
@@ -84,6 +95,7 @@ ARDUPILOT = Flavor(
     land_mode=APM_LAND,
     hold_mode=APM_GUIDED,
     initial_mode=APM_STABILIZE,
+    takeoff_mode=None,  # ArduPilot takes off in GUIDED
     target_timeout=3.0,  # GUID_TIMEOUT
     hover_param="MOT_THST_HOVER",
     needs_prestream=False,

@@ -193,12 +193,7 @@ class SitlPeer:
     def _set_mode(self, mode: int) -> int:
         """Change mode; returns the MAV_RESULT."""
         f = self.flavor
-        known = {f.offboard_mode, f.land_mode, f.hold_mode, f.initial_mode, *f.offboard_modes}
-        if f.name == "px4":
-            from firmware_bridge.flavors import PX4_AUTO, PX4_AUTO_TAKEOFF, px4_custom_mode
-
-            known.add(px4_custom_mode(PX4_AUTO, PX4_AUTO_TAKEOFF))
-        if mode not in known:
+        if mode not in f.known_modes():
             return UNSUPPORTED
         if f.name == "px4" and mode in f.offboard_modes and self.now() - self.target_time > 0.5:
             return DENIED  # PX4: no OFFBOARD without a setpoint stream
@@ -308,10 +303,8 @@ class SitlPeer:
             return DENIED
         alt = float(altitude) if math.isfinite(altitude) and altitude > 0.5 else 2.5
         f = self.flavor
-        if f.name == "px4":
-            from firmware_bridge.flavors import PX4_AUTO, PX4_AUTO_TAKEOFF, px4_custom_mode
-
-            self._enter_mode(px4_custom_mode(PX4_AUTO, PX4_AUTO_TAKEOFF))
+        if f.takeoff_mode is not None:
+            self._enter_mode(f.takeoff_mode)
         elif self.custom_mode != f.hold_mode:
             return DENIED  # ArduPilot takes off in GUIDED only
         x = self.plant.state_values()
@@ -337,12 +330,9 @@ class SitlPeer:
     def _on_param_request_read(self, link: MavLink, msg: Any) -> None:
         names = list(self.param_values)
         name = _param_name(msg.param_id)
-        if (
-            0 <= int(msg.param_index) < len(names)
-            and int(msg.param_index) >= 0
-            and int(msg.param_index) < len(names)
-        ):
-            name = names[int(msg.param_index)]
+        index = int(msg.param_index)
+        if 0 <= index < len(names):
+            name = names[index]
         if name in self.param_values:
             self._send_param(link, name, names.index(name))
 

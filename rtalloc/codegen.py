@@ -78,6 +78,11 @@ def _c(v: float) -> str:
     return repr(float(v))
 
 
+def _c_array(values: ArrayLike) -> str:
+    """A C array initialiser."""
+    return "{" + ", ".join(_c(v) for v in np.asarray(values)) + "}"
+
+
 def _deg(values: ArrayLike) -> list[float]:
     return [round(float(v) * 180.0 / math.pi, 4) for v in np.asarray(values)[:3]]
 
@@ -92,7 +97,6 @@ def params_header(
     """The text of ``rtalloc_params.h``."""
     g2 = params.g * params.g
     w = [settings.tie_break * v for v in (g2, g2, g2, 1.0 / params.mass**2)]
-    arr = lambda a: "{" + ", ".join(_c(v) for v in a) + "}"  # noqa: E731
     yaw_line = (
         f"#define RTALLOC_FIXED_YAW 1\n#define RTALLOC_YAW {_c(yaw)} /* rad */"
         if yaw is not None
@@ -111,9 +115,9 @@ def params_header(
 /* Bounds on zeta = [phi, theta, psi, U1] (rad, rad, rad, N) and per-sample rates at a
  * sample time of {bounds.sample_time} s. Angles in degrees:
  * lower {_deg(bounds.lower)}, upper {_deg(bounds.upper)}, rate {_deg(bounds.rate)}. */
-#define RTALLOC_LOWER {arr(bounds.lower)}
-#define RTALLOC_UPPER {arr(bounds.upper)}
-#define RTALLOC_RATE {arr(bounds.rate)}
+#define RTALLOC_LOWER {_c_array(bounds.lower)}
+#define RTALLOC_UPPER {_c_array(bounds.upper)}
+#define RTALLOC_RATE {_c_array(bounds.rate)}
 {yaw_line}
 
 /* Tie-break weights w = tie_break * [g^2, g^2, g^2, 1/m^2]. */

@@ -39,6 +39,41 @@ def loop_config(rate: float, motor_time_constant: float = 0.0) -> SimulationConf
     return SimulationConfig(control_period=control, attitude_period=attitude, plant=plant)
 
 
+class RealTimeStep:
+    """The step of a :class:`FixedRateLoop` that flies a :class:`ClosedLoop` in real time.
+
+    Tick ``k`` flies control sample ``k - offset``: skipped ticks are first flown on the held
+    references (:meth:`ClosedLoop.hold`); an SQP allocator gets the deadline
+    ``tick start + allocation_fraction * period``. Each sample is recorded into ``recorder``; the
+    step returns False (stop) once the recorder is full.
+    """
+
+    def __init__(
+        self, closed: ClosedLoop, recorder: LogRecorder, allocation_fraction: float = 0.5
+    ) -> None:
+        self.closed = closed
+        self.recorder = recorder
+        self.offset = 0
+        self.period = closed.config.control_period
+        self.budget = allocation_fraction * self.period
+        self.uses_deadline = isinstance(closed.allocator, SQPAllocator)
+
+    def __call__(self, k: int, deadline: float) -> bool | None:
+        closed = self.closed
+        behind = k - self.offset - closed.k
+        if behind > 0:
+            closed.hold(behind)  # ticks skipped after an overrun
+        x_before = list(closed.plant.state_values())
+        t = closed.time
+        if self.uses_deadline:
+            closed.step(deadline=deadline - self.period + self.budget)
+        else:
+            closed.step()
+        rec = self.recorder
+        rec.record(closed, x_before, t)
+        return rec.n < rec.arrays["t"].shape[0]
+
+
 @dataclass
 class RealTimeRun:
     """Outcome of :func:`run_realtime`."""
@@ -80,21 +115,7 @@ def run_realtime(
     allocator = make_allocator(method, params, bounds, settings or SQPSettings.realtime())
     closed = ClosedLoop(allocator, trajectory, params, config)
     rec = LogRecorder(int(duration * rate) + 2)
-    budget = allocation_fraction * config.control_period
-    uses_deadline = isinstance(allocator, SQPAllocator)
-    period = config.control_period
-
-    def step(k: int, deadline: float) -> bool | None:
-        if k > closed.k:
-            closed.hold(k - closed.k)  # ticks skipped after an overrun
-        x_before = list(closed.plant.state_values())
-        t = closed.time
-        if uses_deadline:
-            closed.step(deadline=deadline - period + budget)
-        else:
-            closed.step()
-        rec.record(closed, x_before, t)
-        return rec.n < rec.arrays["t"].shape[0]
+    step = RealTimeStep(closed, rec, allocation_fraction)
 
     loop = FixedRateLoop(
         rate,

@@ -385,8 +385,9 @@ class BridgeDaemon:
         for msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
             self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
         self.request_param(f.hover_param)
-        if f.name == "ardupilot":
-            self.request_param("GUID_OPTIONS")
+        raw = f.raw_thrust_param
+        if raw is not None:
+            self.request_param(raw)
         self.wait_for(lambda: f.hover_param in self.params_seen, 2.0, f"parameter {f.hover_param}")
         hover = self.params_seen.get(f.hover_param)
         if hover is not None and 0.05 < hover < 0.95:
@@ -394,16 +395,17 @@ class BridgeDaemon:
             self.event(f"hover throttle {hover:.3f} from {f.hover_param}")
         else:
             self.event(f"no usable {f.hover_param}; assuming hover throttle {self.hover_fraction}")
-        if f.name == "ardupilot":
-            self.wait_for(lambda: "GUID_OPTIONS" in self.params_seen, 2.0, "GUID_OPTIONS")
-            opts = int(self.params_seen.get("GUID_OPTIONS", 0)) | GUID_OPTIONS_RAW_THRUST
-            self.set_param("GUID_OPTIONS", float(opts), M.MAV_PARAM_TYPE_INT32)
+        if raw is not None:
+            # ArduPilot: SET_ATTITUDE_TARGET thrust is a climb rate unless this bit is set.
+            self.wait_for(lambda: raw in self.params_seen, 2.0, raw)
+            opts = int(self.params_seen.get(raw, 0)) | GUID_OPTIONS_RAW_THRUST
+            self.set_param(raw, float(opts), M.MAV_PARAM_TYPE_INT32)
             if not self.wait_for(
-                lambda: int(self.params_seen.get("GUID_OPTIONS", 0)) & GUID_OPTIONS_RAW_THRUST,
+                lambda: int(self.params_seen.get(raw, 0)) & GUID_OPTIONS_RAW_THRUST,
                 3.0,
-                "GUID_OPTIONS raw thrust",
+                f"{raw} raw thrust",
             ):
-                self.outcome = "could not set GUID_OPTIONS"
+                self.outcome = f"could not set {raw}"
                 return False
         if not self.wait_for(self.state_fresh, cfg.connect_timeout, "a valid position"):
             self.outcome = "no position"

@@ -47,6 +47,13 @@ class Flavor:
     hover_param: str
     #: Whether setpoints must be streaming before the offboard switch is accepted.
     needs_prestream: bool
+    #: Parameter holding ``target_timeout`` (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT).
+    timeout_param: str
+    #: What the autopilot does when targets stop: True lands (PX4), False levels, keeps yaw
+    #: and holds climb rate 0 in the offboard mode (ArduPilot).
+    lands_on_target_loss: bool
+    #: Bitmask parameter whose RAW_THRUST bit makes thrust raw; None: thrust is always raw.
+    raw_thrust_param: str | None
 
     def known_modes(self) -> set[int]:
         """The custom modes this flavor's SITL peer implements."""
@@ -85,6 +92,9 @@ PX4 = Flavor(
     target_timeout=1.0,  # COM_OF_LOSS_T
     hover_param="MPC_THR_HOVER",
     needs_prestream=True,
+    timeout_param="COM_OF_LOSS_T",
+    lands_on_target_loss=True,
+    raw_thrust_param=None,
 )
 
 ARDUPILOT = Flavor(
@@ -99,6 +109,9 @@ ARDUPILOT = Flavor(
     target_timeout=3.0,  # GUID_TIMEOUT
     hover_param="MOT_THST_HOVER",
     needs_prestream=False,
+    timeout_param="GUID_TIMEOUT",
+    lands_on_target_loss=False,
+    raw_thrust_param="GUID_OPTIONS",
 )
 
 FLAVORS = {"px4": PX4, "ardupilot": ARDUPILOT}

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from firmware_bridge import frames
-from firmware_bridge.flavors import Flavor
+from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, Flavor
 from firmware_bridge.link import MavLink, mavlink2
 from rtalloc.analytic import AnalyticAllocator
 from rtalloc.control import (
@@ -195,7 +195,8 @@ class SitlPeer:
         f = self.flavor
         if mode not in f.known_modes():
             return UNSUPPORTED
-        if f.name == "px4" and mode in f.offboard_modes and self.now() - self.target_time > 0.5:
+        stale = self.now() - self.target_time > 0.5
+        if f.needs_prestream and mode in f.offboard_modes and stale:
             return DENIED  # PX4: no OFFBOARD without a setpoint stream
         if mode != self.custom_mode:
             log.info("mode %s -> %s", f.mode_name(self.custom_mode), f.mode_name(mode))
@@ -486,17 +487,17 @@ class SitlPeer:
                     a + w * self.period for a, w in zip(self.target, self.target_rates, strict=True)
                 )
             angles = self.target
-            raw = f.name == "px4" or int(self.param_values["GUID_OPTIONS"][0]) & 8
-            if raw:
+            raw_param = f.raw_thrust_param
+            if raw_param is None or int(self.param_values[raw_param][0]) & GUID_OPTIONS_RAW_THRUST:
                 u1 = self.thrust_model.to_newton(self.target_thrust)
             else:
                 u1 = self._climb_rate_thrust(self.target_thrust, x, angles)
-        elif self.in_offboard() and f.name == "ardupilot" and self.target_time > -math.inf:
+        elif self.in_offboard() and not f.lands_on_target_loss and self.target_time > -math.inf:
             # GUID_TIMEOUT: level, keep yaw, climb rate 0, stay in the mode.
             angles = (0.0, 0.0, self.target[2])
             u1 = self._climb_rate_thrust(0.5, x, angles)
         else:
-            if self.in_offboard() and f.name == "px4":
+            if self.in_offboard() and f.lands_on_target_loss:
                 # COM_OF_LOSS_T without setpoints: PX4's failsafe lands.
                 log.warning("offboard setpoints lost; switching to %s", f.mode_name(f.land_mode))
                 self._enter_mode(f.land_mode)
@@ -511,8 +512,7 @@ class SitlPeer:
         self._auto_disarm(now)
 
     def param_timeout(self) -> float:
-        name = "COM_OF_LOSS_T" if self.flavor.name == "px4" else "GUID_TIMEOUT"
-        return self.param_values[name][0]
+        return self.param_values[self.flavor.timeout_param][0]
 
     def _auto_disarm(self, now: float) -> None:
         if not self.plant.on_ground:
@@ -524,7 +524,7 @@ class SitlPeer:
         if self.custom_mode == self.flavor.land_mode and landed_for > 1.0:
             log.info("landed: disarming")
             self.armed = False
-        elif self.flavor.name == "ardupilot":
+        elif "DISARM_DELAY" in self.param_values:  # ArduPilot's auto-disarm on the ground
             delay = self.param_values["DISARM_DELAY"][0]
             if delay > 0 and landed_for > delay:
                 log.info("armed on the ground for %.0f s (DISARM_DELAY): disarming", delay)

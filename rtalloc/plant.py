@@ -36,6 +36,7 @@ numpy calls, and the plant is advanced at a kilohertz in the simulations.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +81,19 @@ class PlantConfig:
             raise ValueError(
                 f"motor_time_constant must be finite and >= 0, got {self.motor_time_constant!r}"
             )
+
+
+def _rk4(f: Callable[..., list[float]], x: list[float], h: float, *args: float) -> list[float]:
+    """One classical RK4 step of ``x' = f(x, *args)``. ``f`` may return the derivative of a
+    leading part of ``x`` only; the remaining entries are held constant over the step."""
+    hh = 0.5 * h
+    k1 = f(x, *args)
+    k2 = f([xi + hh * ki for xi, ki in zip(x, k1)], *args)  # noqa: B905 (k may be shorter)
+    k3 = f([xi + hh * ki for xi, ki in zip(x, k2)], *args)  # noqa: B905
+    k4 = f([xi + h * ki for xi, ki in zip(x, k3)], *args)  # noqa: B905
+    h6 = h / 6.0
+    new = [xi + h6 * (a + 2.0 * (b + c) + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)]  # noqa: B905
+    return new + x[len(new) :]
 
 
 class QuadrotorPlant:
@@ -272,32 +286,11 @@ class QuadrotorPlant:
             return
         x = self._x
         if self._inv_tm == 0.0:
-            # Rotor speeds are constant over the step: the wrench is evaluated once.
-            args = self._rotor_terms(x)
-            f = self._rigid_body
-            k1 = f(x, *args)
-            hh = 0.5 * h
-            k2 = f([xi + hh * ki for xi, ki in zip(x, k1)], *args)  # noqa: B905 (len 16 vs 12)
-            k3 = f([xi + hh * ki for xi, ki in zip(x, k2)], *args)  # noqa: B905
-            k4 = f([xi + h * ki for xi, ki in zip(x, k3)], *args)  # noqa: B905
-            h6 = h / 6.0
-            new = [
-                xi + h6 * (a + 2.0 * (b + c) + d)
-                for xi, a, b, c, d in zip(x, k1, k2, k3, k4)  # noqa: B905
-            ]
-            new += x[12:]
+            # Rotor speeds are constant over the step: the wrench is evaluated once and only
+            # the 12 rigid-body states are integrated.
+            new = _rk4(self._rigid_body, x, h, *self._rotor_terms(x))
         else:
-            g = self.derivative
-            k1 = g(x)
-            hh = 0.5 * h
-            k2 = g([xi + hh * ki for xi, ki in zip(x, k1, strict=True)])
-            k3 = g([xi + hh * ki for xi, ki in zip(x, k2, strict=True)])
-            k4 = g([xi + h * ki for xi, ki in zip(x, k3, strict=True)])
-            h6 = h / 6.0
-            new = [
-                xi + h6 * (a + 2.0 * (b + c) + d)
-                for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)
-            ]
+            new = _rk4(self.derivative, x, h)
         self._x = new
         self.time += h
         if self.config.ground and new[2] <= 0.0:

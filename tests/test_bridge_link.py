@@ -13,6 +13,7 @@ import pytest
 from pymavlink import mavutil
 
 from firmware_bridge import frames
+from firmware_bridge.framing import scan
 from firmware_bridge.link import MavLink, load_signing_key, mavlink2
 from rtalloc import QuadParams, virtual_control
 
@@ -108,28 +109,53 @@ def test_garbage_datagrams_cost_no_valid_message() -> None:
     rx.close(), tx.close(), raw.close()
 
 
-def test_reordered_state_is_dropped_once_newer_arrived() -> None:
+def test_reordered_frames_are_counted_and_delivered() -> None:
+    """Sequence numbers are not authenticated: reordering is a statistic, never a drop (stale
+    state is the consumer's call, from the message's own timestamp)."""
     rx, tx, port = pair()
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     good = valid_frames(mavlink2.MAVLink(None, 7, 1), 10)
     for f in (good[0], good[1], good[5], good[3], good[6]):
         raw.sendto(f, ("127.0.0.1", port))
-    got = drain(rx, 4)
-    assert [int(m.value) for m in got] == [0, 1, 5, 6]
+    got = drain(rx, 5)
+    assert [int(m.value) for m in got] == [0, 1, 5, 3, 6]
     assert rx.counters["reordered"] == 1
     rx.close(), tx.close(), raw.close()
 
 
+def test_spoofed_sequence_numbers_cannot_silence_a_sender() -> None:
+    """A reordering attack: frames claiming the genuine sender's ids with sequence numbers just
+    ahead of it. Before, every genuine frame then looked 'reordered' and was dropped."""
+    rx, tx, port = pair()
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    genuine = mavlink2.MAVLink(None, 7, 1)
+    spoof = mavlink2.MAVLink(None, 7, 1)
+    sent = 0
+    for i in range(40):
+        spoof.seq = (genuine.seq + 10) % 256
+        forged = spoof.sys_status_encode(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        raw.sendto(bytes(forged.pack(spoof)), ("127.0.0.1", port))
+        real = genuine.named_value_float_encode(i, b"g", float(i))
+        raw.sendto(bytes(real.pack(genuine)), ("127.0.0.1", port))
+        genuine.seq = (genuine.seq + 1) % 256
+        sent += 1
+    got = drain(rx, 2 * sent)
+    assert [int(m.value) for m in got if m.get_type() == "NAMED_VALUE_FLOAT"] == list(range(40))
+    rx.close(), tx.close(), raw.close()
+
+
 def test_several_frames_in_one_datagram_and_stream_resync() -> None:
-    rx, tx, _ = pair()
-    good = valid_frames(mavlink2.MAVLink(None, 7, 1), 6)
-    blob = b"\x01\x02" + good[0] + b"\xfd\x00" + good[1] + good[2][:-3] + good[3]
-    msgs, used = rx._scan(blob, final=True)
-    assert [int(m.value) for m in msgs] == [0, 1, 3]
+    good = valid_frames(mavlink2.MAVLink(None, 7, 1), 7)
+    # Garbage, a start marker claiming a frame longer than the datagram, a truncated frame:
+    # none of them may cost the valid frames after them in the same datagram.
+    blob = (b"\x01\x02" + good[0] + b"\xfd\x00" + good[1] + good[2][:-3] + good[3]
+            + b"\xfe\xff" + good[6])  # fmt: skip
+    res = scan(blob, final=True)
+    assert [f.data for f in res.frames] == [good[0], good[1], good[3], good[6]]
+    assert res.bad >= 3
     # Stream mode keeps an incomplete tail for the next read.
-    msgs, used = rx._scan(good[4] + good[5][:10], final=False)
-    assert [int(m.value) for m in msgs] == [4] and used == len(good[4])
-    rx.close(), tx.close()
+    res = scan(good[4] + good[5][:10], final=False)
+    assert [f.data for f in res.frames] == [good[4]] and res.used == len(good[4])
 
 
 def test_fuzz_random_and_mutated_datagrams() -> None:

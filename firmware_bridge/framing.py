@@ -257,7 +257,7 @@ def scan(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResul
         if cand is None:
             if not final:
                 break
-            res.bad += 1
+            _reject(res, in_garbage)
             i = n
             break
         length, mid, iflags, plen = cand

@@ -100,12 +100,16 @@ def signing_ticks(now: float | None = None) -> int:
     return int((max(t, _SIGNING_EPOCH) - _SIGNING_EPOCH) * 1e5)
 
 
-def parse_host_port(url: str) -> tuple[str, int]:
-    """``HOST`` and ``PORT`` of ``kind:HOST:PORT``; ``ValueError`` naming the URL otherwise."""
+def parse_host_port(url: str, listen: bool = False) -> tuple[str, int]:
+    """``HOST`` and ``PORT`` of ``kind:HOST:PORT``; ``ValueError`` naming the URL otherwise.
+    A listening end may ask for port 0 (any free port)."""
     _, _, rest = url.partition(":")
     host, _, port = rest.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"bad connection string {url!r}: use KIND:HOST:PORT with a port 1-65535")
+    low = 0 if listen else 1
+    if not host or not port.isdigit() or not low <= int(port) < 65536:
+        raise ValueError(
+            f"bad connection string {url!r}: use KIND:HOST:PORT with a port {low}-65535"
+        )
     return host, int(port)
 
 
@@ -329,7 +333,7 @@ class MavLink:
     def _open(self, url: str, baud: int) -> None:
         kind, _, _ = url.partition(":")
         if kind in ("udpin", "udpout", "udp"):
-            host, port = parse_host_port(url)
+            host, port = parse_host_port(url, listen=kind != "udpout")
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             _grow_receive_buffer(sock)
             if kind in ("udpin", "udp"):
@@ -341,7 +345,7 @@ class MavLink:
             sock.setblocking(False)
             self._udp = sock
         elif kind in ("tcp", "tcpin"):
-            host, port = parse_host_port(url)
+            host, port = parse_host_port(url, listen=kind == "tcpin")
             self._tcp = _TcpTransport(host, port, kind == "tcpin", self.counters)
         elif url.startswith("/dev/") or url.upper().startswith("COM"):
             try:

@@ -1,28 +1,43 @@
 """The bridge daemon (``firmware-bridge run``): fly a MAVLink vehicle with SET_ATTITUDE_TARGET.
 
-Sequence: send its own HEARTBEAT (onboard computer, compid 191) at 1 Hz, wait for the vehicle's
-heartbeat, request LOCAL_POSITION_NED and ATTITUDE_QUATERNION at the loop rate
-(SET_MESSAGE_INTERVAL), read the hover throttle parameter (PX4 ``MPC_THR_HOVER``, ArduPilot
-``MOT_THST_HOVER``), on ArduPilot set GUID_OPTIONS bit 3 (raw thrust), wait for a position,
-pre-stream setpoints for ``prestream_time`` (PX4 needs them before OFFBOARD), arm, switch to the
-offboard mode and verify it in the heartbeat, then fly the trajectory relative to the start
-position in a :class:`~rtalloc.realtime.FixedRateLoop`: position PID (eq 21), SQP allocation
-under Table II, SET_ATTITUDE_TARGET (type_mask 7: attitude and thrust, a unit quaternion and a
-thrust in [0, 1]). At the end it asks the autopilot to LAND.
+Sequence (each step's effect is confirmed on the vehicle, see :class:`~firmware_bridge.vehicle.
+Commander`):
 
-Safety:
+1. **connect**: send HEARTBEAT (onboard computer, compid 191) at 1 Hz, wait for the vehicle's;
+   on ``udpin`` lock the link onto the vehicle's address;
+2. **setup**: request LOCAL_POSITION_NED, ATTITUDE_QUATERNION and EXTENDED_SYS_STATE at the loop
+   rate; read the hover throttle (PX4 ``MPC_THR_HOVER``, ArduPilot ``MOT_THST_HOVER``), retried;
+   without it, refuse to fly unless ``hover_fraction`` is configured (then say loudly that it is
+   assumed); on ArduPilot read ``ATC_ANG_BOOST`` and set GUID_OPTIONS bit 3 (raw thrust), restored
+   at the end; wait for a valid position;
+3. **arm**: pre-stream setpoints (PX4 needs them before OFFBOARD), ARM, then the offboard mode,
+   each until acknowledged and shown in the heartbeat;
+4. **spool-up**: the trajectory clock and the integrators start only after the flavor's spool-up
+   time (ArduCopter keeps the motors stopped for 2 s after arming);
+5. **fly** the trajectory relative to the start position and heading in a
+   :class:`~rtalloc.realtime.FixedRateLoop`: position PID (eq 21), SQP allocation, SET_ATTITUDE_
+   TARGET (type_mask 7). Yaw is held at the start heading (``yaw_mode = "hold"``) or allocated
+   within Table II's +-7 deg around it (``"free"``); U1 is bounded relative to the hover thrust;
+6. **secure** the vehicle, whatever ended the flight: armed in the air -> LAND until confirmed,
+   then wait for the disarm; armed on the ground -> DISARM until confirmed; the outcome says what
+   the vehicle did (``vehicle_state``).
 
-* no LOCAL_POSITION_NED (or ATTITUDE_QUATERNION) for ``state_timeout``: failsafe -- stream a
-  level attitude at hover thrust for ``failsafe_level_time``, then ask for LAND and stop;
-* vehicle heartbeat lost for ``heartbeat_timeout``: failsafe as above, keep listening; if the
-  heartbeat comes back the LAND request is repeated (the trajectory is not resumed);
-* the vehicle leaves the offboard mode or disarms (pilot takes over): stop commanding at once;
-* a setpoint that is not finite or out of range is never sent: the level-hover output is sent
-  instead and counted (``unsafe_setpoints``);
-* SIGINT/SIGTERM: stop streaming, ask for LAND (``land_on_exit``), flush the logs, exit 0.
+Failsafes (level hover for ``failsafe_level_time``, then step 6): state stale, vehicle heartbeat
+lost, tracking error beyond ``max_position_error`` for ``tracking_error_time``. No lift-off by
+``liftoff_timeout`` aborts (disarm). A vehicle that leaves the offboard mode or disarms (pilot
+takes over) is not commanded any further. A setpoint that is not finite or out of range is never
+sent: level hover is sent instead (``unsafe_setpoints``).
 
-Logs: a ``.tlog`` of everything sent and received, and ``<name>.npz`` with the arrays of
-``rtalloc simulate`` (``controls`` holds U1 and NaN for the torques the autopilot computes).
+Signals: SIGINT/SIGTERM at any stage stop the sequence; the handlers stay installed until the
+logs are written and the links closed, so a burst of signals cannot cut step 6 or the logs short
+(two more signals while step 6 waits for the disarm skip only that wait).
+
+Exit codes: 0 flown (or stopped by a signal) and the vehicle secured; 1 setup failed, vehicle
+secured; 3 flight aborted (failsafe, no lift-off, pilot took over), vehicle secured or in the
+pilot's hands; 4 the vehicle could not be confirmed secured (see ``vehicle_state``).
+
+Logs (:mod:`firmware_bridge.flightlog`): ``bridge.tlog``, ``bridge.npz`` (with chunks readable
+after a kill), ``bridge.json`` (rewritten at every stage).
 
 Service mode: with ``setpoints_url``, SET_POSITION_TARGET_LOCAL_NED messages with only the
 acceleration fields enabled (type_mask 0xC3F, or 0x3F with yaw fields set) replace the
@@ -31,109 +46,51 @@ built-in position loop; their NED accelerations are allocated directly.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import signal
 import time
-import tomllib
-from dataclasses import asdict, dataclass, fields
+from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from firmware_bridge import frames
+from firmware_bridge.config import BridgeConfig, validate
 from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, Flavor
+from firmware_bridge.flightlog import FlightLog
 from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.vehicle import Commander, StateFilter
 from rtalloc.bounds import AllocationBounds
 from rtalloc.control import ControllerConfig, PositionController, default_position_gains
 from rtalloc.params import QuadParams
 from rtalloc.realtime import FixedRateLoop, LoopStats
-from rtalloc.scenarios import save_log
-from rtalloc.simulation import LogRecorder
 from rtalloc.sqp import SQPAllocator, SQPSettings
 from rtalloc.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 M = mavlink2
 
+__all__ = ["BridgeConfig", "BridgeDaemon"]
+
 #: Accelerations only: position (1|2|4) and velocity (8|16|32) ignored, acceleration used.
 ACCEL_ONLY_MASK = 0x3F
 #: Everything but the acceleration bits (64|128|256) and FORCE (512) may be set (yaw fields).
 _ACCEL_FIELDS = 0x1C0 | 0x200
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
-
-
-@dataclass
-class BridgeConfig:
-    """Options of :class:`BridgeDaemon` (a TOML ``--config`` file sets any of them).
-
-    Attributes
-    ----------
-    rate : float
-        Setpoint (outer loop) rate [Hz].
-    system_id, component_id : int
-        This end's MAVLink ids.
-    mass : float
-        Vehicle mass [kg] for the U1 bounds of Table II (the thrust sent is normalised by the
-        hover throttle, so the mass cancels there).
-    hover_fraction : float
-        Hover throttle used when the vehicle has no hover parameter.
-    state_timeout, heartbeat_timeout : float
-        Failsafe triggers [s].
-    failsafe_level_time : float
-        Level hover streamed before asking for LAND [s].
-    prestream_time : float
-        Setpoints streamed before the offboard switch [s].
-    connect_timeout : float
-        How long to wait for the vehicle's heartbeat and a first position [s].
-    land_on_exit : bool
-        Ask for LAND when stopped by a signal or at the end of the trajectory.
-    allocation_fraction : float
-        Share of the period given to the SQP as its deadline.
-    """
-
-    rate: float = 50.0
-    system_id: int = 1
-    component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER
-    mass: float = QuadParams().mass
-    hover_fraction: float = 0.5
-    state_timeout: float = 0.5
-    heartbeat_timeout: float = 3.0
-    failsafe_level_time: float = 1.0
-    prestream_time: float = 1.2
-    connect_timeout: float = 60.0
-    land_on_exit: bool = True
-    allocation_fraction: float = 0.5
-
-    @classmethod
-    def from_toml(cls, path: str | Path, **overrides: Any) -> BridgeConfig:
-        data = tomllib.loads(Path(path).read_text())
-        data = data.get("bridge", data)
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown bridge options in {path}: {sorted(unknown)}")
-        data.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(**data)
-
-
-@dataclass
-class VehicleState:
-    """The newest state received, in the paper's frame (NWU / FLU)."""
-
-    position: tuple[float, float, float] | None = None
-    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    attitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    body_rates: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    position_time: float = -math.inf
-    attitude_time: float = -math.inf
-    heartbeat_time: float = -math.inf
-    custom_mode: int | None = None
-    armed: bool = False
-    position_boot_ms: int = -1
-    attitude_boot_ms: int = -1
+#: SET_ATTITUDE_TARGET type_mask: body rates ignored, attitude and thrust used.
+_ATTITUDE_AND_THRUST = (
+    M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+    | M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+    | M.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+)
+#: Height above the start that counts as airborne, and the reference climb that asks for it [m].
+_LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
+#: On the ground when no landed state is known: this close to the start height, this slow.
+_GROUND_HEIGHT, _GROUND_SPEED = 0.15, 0.3
+_SECURED = ("landed and disarmed", "disarmed on the ground", "disarmed", "never armed")
+_SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
 
 
 class BridgeDaemon:
@@ -154,7 +111,8 @@ class BridgeDaemon:
     signing_key : bytes, optional
         MAVLink 2 signing on both links.
     log_dir : path, optional
-        Where ``bridge.tlog``, ``bridge.npz`` and ``bridge.json`` go.
+        Where ``bridge.tlog``, ``bridge.npz`` and ``bridge.json`` go. A folder that cannot be
+        written degrades logging (warned, counted); it never stops the flight.
     """
 
     def __init__(
@@ -170,14 +128,14 @@ class BridgeDaemon:
         if trajectory is None and setpoints_url is None:
             raise ValueError("give a trajectory or a setpoints URL (service mode)")
         self.config = cfg = config or BridgeConfig()
-        if not cfg.rate > 0.0:
-            raise ValueError(f"rate must be > 0, got {cfg.rate!r}")
+        validate(cfg)  # also after changes made to the object since it was built
         self.flavor = flavor
         self.trajectory = trajectory
+        self.t0 = time.monotonic()
+        self.events: list[tuple[float, str]] = []
+        self.counts: dict[str, int] = {"setpoints_sent": 0, "unsafe_setpoints": 0}
         self.log_dir = Path(log_dir) if log_dir is not None else None
-        if self.log_dir is not None:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-        tlog = self.log_dir / "bridge.tlog" if self.log_dir is not None else None
+        tlog = self._prepare_log_dir()
         self.link = MavLink(
             url, cfg.system_id, cfg.component_id, signing_key=signing_key, tlog=tlog
         )
@@ -188,26 +146,36 @@ class BridgeDaemon:
         )
         self.params = QuadParams(mass=cfg.mass)
         self.period = 1.0 / cfg.rate
-        self.bounds = AllocationBounds.paper().rescaled(self.period)
-        self.allocator = SQPAllocator(
-            self.params, self.bounds, settings=SQPSettings.realtime(), on_invalid="hold"
+        self.vehicle = StateFilter(self.now, cfg.max_distance, cfg.max_speed, self.event)
+        self.commander = Commander(
+            self.link,
+            self.vehicle,
+            self._wait,
+            cfg.ack_timeout,
+            cfg.confirm_timeout,
+            cfg.command_attempts,
         )
         self.position_controller = PositionController(default_position_gains(), self.period)
-        self.state = VehicleState()
-        self.vehicle: tuple[int, int] | None = None
-        self.hover_fraction = cfg.hover_fraction
-        self.params_seen: dict[str, float] = {}
-        self.acks: dict[int, int] = {}
-        self.counts: dict[str, int] = {"setpoints_sent": 0, "unsafe_setpoints": 0}
+        self.hover_fraction: float | None = None
+        self.angle_boost = False
         self.setpoint_accel: tuple[float, float, float] | None = None
         self.setpoint_time = -math.inf
-        self.events: list[tuple[float, str]] = []
-        self._last_hb_sent = -math.inf
-        self._stop_reason: str | None = None
-        self.t0 = time.monotonic()
-        self.recorder: LogRecorder | None = None
-        self.loop_stats: LoopStats | None = None
+        self.stage = "created"
         self.outcome = "not started"
+        self.vehicle_state = "never armed"
+        self.failsafe_reason: str | None = None
+        self.loop_stats: LoopStats | None = None
+        self.flightlog = FlightLog(self.log_dir, cfg.log_chunk_period)
+        self.allocator: SQPAllocator | None = None
+        self.bounds: AllocationBounds | None = None
+        self._stop_reason: str | None = None
+        self._signals = 0
+        self._securing = False
+        self._arm_sent = False
+        self._stream: str | None = None  # "idle" or "level" while waiting, else None
+        self._restore: dict[str, tuple[float, int]] = {}
+        self._last_hb_sent = -math.inf
+        self._start_height = 0.0
 
     # -- plumbing -------------------------------------------------------------------------------
     def now(self) -> float:
@@ -217,12 +185,29 @@ class BridgeDaemon:
         log.info(text)
         self.events.append((round(self.now(), 3), text))
 
-    def _time_boot_ms(self) -> int:
-        return int(self.now() * 1000) & 0xFFFFFFFF
+    def _prepare_log_dir(self) -> Path | None:
+        if self.log_dir is None:
+            return None
+        try:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            tlog = self.log_dir / "bridge.tlog"
+            tlog.touch()
+            return tlog
+        except OSError as exc:
+            log.warning("log folder %s unusable (%s): flying without logs", self.log_dir, exc)
+            self.events.append((0.0, f"logging disabled: {exc}"))
+            self.counts["log_errors"] = 1
+            self.log_dir = None
+            return None
 
-    def heartbeat(self, force: bool = False) -> None:
+    def set_stage(self, stage: str) -> None:
+        self.stage = stage
+        self.event(f"stage: {stage}")
+        self.flightlog.write_summary(self.summary())
+
+    def heartbeat(self) -> None:
         now = self.now()
-        if force or now - self._last_hb_sent >= 1.0:
+        if now - self._last_hb_sent >= 1.0:
             self.link.mav.heartbeat_send(
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE
             )
@@ -230,118 +215,69 @@ class BridgeDaemon:
 
     def poll(self) -> None:
         """Receive and digest everything waiting on the links."""
+        v = self.vehicle
         for msg in self.link.poll():
-            try:
-                self._digest(msg)
-            except (ValueError, TypeError, OverflowError, ArithmeticError):
-                self.counts["bad_content"] = self.counts.get("bad_content", 0) + 1
+            known = v.vehicle is not None
+            v.digest(msg, self.link.last_source)
+            if not known and v.vehicle is not None and v.vehicle_address is not None:
+                self.link.lock_peer(v.vehicle_address)
         if self.setpoint_link is not None:
             for msg in self.setpoint_link.poll():
                 if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                     self._digest_setpoint(msg)
 
-    def _from_vehicle(self, msg: Any) -> bool:
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
-        return self.vehicle is None or src == self.vehicle
-
-    def _digest(self, msg: Any) -> None:
-        t = msg.get_type()
-        now = self.now()
-        if t == "HEARTBEAT":
-            if msg.get_srcComponent() != 1 or msg.type == M.MAV_TYPE_GCS:
-                return  # autopilots speak from compid 1
-            if self.vehicle is None:
-                self.vehicle = (msg.get_srcSystem(), msg.get_srcComponent())
-                self.event(f"vehicle heartbeat from system {self.vehicle[0]}")
-            if not self._from_vehicle(msg):
-                return
-            self.state.heartbeat_time = now
-            self.state.custom_mode = int(msg.custom_mode)
-            self.state.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-            return
-        if not self._from_vehicle(msg) or self.vehicle is None:
-            return
-        if t == "LOCAL_POSITION_NED":
-            if msg.time_boot_ms < self.state.position_boot_ms:
-                self.counts["stale_state"] = self.counts.get("stale_state", 0) + 1
-                return
-            vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-            if not all(math.isfinite(v) for v in vals):
-                self.counts["bad_state"] = self.counts.get("bad_state", 0) + 1
-                return
-            self.state.position = frames.ned_to_world(msg.x, msg.y, msg.z)
-            self.state.velocity = frames.ned_to_world(msg.vx, msg.vy, msg.vz)
-            self.state.position_time = now
-            self.state.position_boot_ms = msg.time_boot_ms
-        elif t == "ATTITUDE_QUATERNION":
-            if msg.time_boot_ms < self.state.attitude_boot_ms:
-                self.counts["stale_state"] = self.counts.get("stale_state", 0) + 1
-                return
-            q = (msg.q1, msg.q2, msg.q3, msg.q4)
-            try:
-                self.state.attitude = frames.world_euler_from_ned_quaternion(q)
-            except ValueError:
-                self.counts["bad_state"] = self.counts.get("bad_state", 0) + 1
-                return
-            self.state.body_rates = (msg.rollspeed, -msg.pitchspeed, -msg.yawspeed)
-            self.state.attitude_time = now
-            self.state.attitude_boot_ms = msg.time_boot_ms
-        elif t == "PARAM_VALUE":
-            name = str(msg.param_id).rstrip("\x00")
-            self.params_seen[name] = float(msg.param_value)
-        elif t == "COMMAND_ACK":
-            self.acks[int(msg.command)] = int(msg.result)
-
     def _digest_setpoint(self, msg: Any) -> None:
         mask = int(msg.type_mask)
         vals = (msg.afx, msg.afy, msg.afz)
         if (mask & ACCEL_ONLY_MASK) != ACCEL_ONLY_MASK or mask & _ACCEL_FIELDS:
-            self.counts["rejected_setpoints"] = self.counts.get("rejected_setpoints", 0) + 1
+            self._count("rejected_setpoints")
             return
         if not all(math.isfinite(v) and abs(v) < 50.0 for v in vals):
-            self.counts["rejected_setpoints"] = self.counts.get("rejected_setpoints", 0) + 1
+            self._count("rejected_setpoints")
             return
         self.setpoint_accel = frames.ned_to_world(*vals)
         self.setpoint_time = self.now()
 
-    def command(self, cmd: int, *params: float) -> None:
-        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
-        ts, tc = self.vehicle or (1, 1)
-        self.acks.pop(cmd, None)
-        self.link.mav.command_long_send(ts, tc, cmd, 0, *p)
+    def _count(self, key: str) -> None:
+        self.counts[key] = self.counts.get(key, 0) + 1
 
-    def wait_for(self, predicate: Any, timeout: float, what: str, stream: bool = False) -> bool:
-        """Poll (and keep heartbeating, optionally streaming a level setpoint) until
-        ``predicate()`` or ``timeout``."""
+    def _aborting(self) -> bool:
+        return self._stop_reason is not None and not self._securing
+
+    def _wait(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Poll (heartbeat; a level setpoint stream while ``_stream`` is set) until
+        ``predicate()`` or ``timeout``; returns early when a stop is requested."""
         end = self.now() + timeout
-        said = False
-        while self.now() < end:
+        while True:
             self.poll()
             self.heartbeat()
             if predicate():
                 return True
-            if self._stop_reason:
-                return False
-            if not said:
-                self.event(f"waiting for {what}")
-                said = True
-            if stream:
-                self.send_level(idle=not self.state.armed)
-            time.sleep(self.period if stream else 0.01)
-        return predicate()
+            if self.now() >= end or self._aborting():
+                return predicate()
+            if self._stream is not None:
+                self.send_level(idle=self._stream == "idle")
+                time.sleep(self.period)
+            else:
+                time.sleep(0.01)
 
-    def command_until_ack(self, cmd: int, *params: float, timeout: float = 3.0) -> int | None:
-        for _ in range(3):
-            self.command(cmd, *params)
-            if self.wait_for(lambda: cmd in self.acks, timeout / 3, f"ACK of command {cmd}"):
-                return self.acks[cmd]
-        return None
+    def wait_for(self, predicate: Callable[[], bool], timeout: float, what: str) -> bool:
+        self.event(f"waiting for {what}")
+        return self._wait(predicate, timeout)
 
     # -- setpoints ------------------------------------------------------------------------------
     def thrust_of(self, u1: float) -> float:
-        """Normalised thrust for U1 [N] (the hover throttle maps to m g)."""
+        """Normalised thrust for U1 [N] (the hover throttle maps to m g), with the autopilot's
+        own angle boost undone where it applies one."""
+        assert self.hover_fraction is not None
         model = frames.ThrustModel(self.params.hover_thrust, self.hover_fraction)
-        return model.to_normalised(u1)
+        t = model.to_normalised(u1)
+        if self.angle_boost:
+            # ArduCopter multiplies raw thrust by 1/cos(tilt) (measured, clamped to 0.5..1);
+            # U1 is already the thrust along the tilted body axis.
+            phi, theta, _ = self.vehicle.state.attitude
+            t *= min(max(math.cos(phi) * math.cos(theta), 0.5), 1.0)
+        return t
 
     def send_attitude(self, phi: float, theta: float, psi: float, u1: float) -> bool:
         """SET_ATTITUDE_TARGET for paper-frame references; refuses (and sends level hover
@@ -359,250 +295,492 @@ class BridgeDaemon:
         )
         if not ok:
             self.counts["unsafe_setpoints"] += 1
-            q = frames.attitude_quaternion_ned(0.0, 0.0, self.state.attitude[2])
+            q = frames.attitude_quaternion_ned(0.0, 0.0, self.vehicle.state.attitude[2])
+            assert self.hover_fraction is not None
             thrust = self.hover_fraction
-        ts, tc = self.vehicle or (1, 1)
+        ts, tc = self.commander.target()
         self.link.mav.set_attitude_target_send(
-            self._time_boot_ms(), ts, tc, 7, list(q), 0.0, 0.0, 0.0, thrust
-        )
+            int(self.now() * 1000) & 0xFFFFFFFF, ts, tc, _ATTITUDE_AND_THRUST, list(q),
+            0.0, 0.0, 0.0, thrust,
+        )  # fmt: skip
         self.counts["setpoints_sent"] += 1
         return ok
 
     def send_level(self, idle: bool = False) -> None:
         """Level attitude at the current yaw: hover thrust, or zero thrust when ``idle``."""
+        if self.hover_fraction is None:
+            return
         u1 = 0.0 if idle else self.params.hover_thrust
-        self.send_attitude(0.0, 0.0, self.state.attitude[2], u1)
+        self.send_attitude(0.0, 0.0, self.vehicle.state.attitude[2], u1)
 
     # -- the sequence ---------------------------------------------------------------------------
     def connect(self) -> bool:
-        cfg, f = self.config, self.flavor
+        self.set_stage("connecting")
         if not self.wait_for(
-            lambda: self.vehicle is not None, cfg.connect_timeout, "vehicle heartbeat"
+            lambda: self.vehicle.vehicle is not None, self.config.connect_timeout, "vehicle"
         ):
             self.outcome = "no vehicle heartbeat"
             return False
+        return True
+
+    def setup(self) -> bool:
+        cfg, f, cmd = self.config, self.flavor, self.commander
+        self.set_stage("setup")
         interval_us = 1e6 / cfg.rate
-        for msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
-            self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
-        self.request_param(f.hover_param)
-        raw = f.raw_thrust_param
-        if raw is not None:
-            self.request_param(raw)
-        self.wait_for(lambda: f.hover_param in self.params_seen, 2.0, f"parameter {f.hover_param}")
-        hover = self.params_seen.get(f.hover_param)
+        for msg_id in (
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        ):
+            interval = interval_us if msg_id != M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE else 2e5
+            out = cmd.command(
+                f"interval of message {msg_id}",
+                M.MAV_CMD_SET_MESSAGE_INTERVAL,
+                (msg_id, interval),
+                effect=lambda: True,
+                attempts=2,
+            )
+            if out.result is None:
+                self.event(f"SET_MESSAGE_INTERVAL {msg_id} not acknowledged; continuing")
+        if not self._read_hover():
+            return False
+        if f.angle_boost_param is not None:
+            boost = cmd.read_param(f.angle_boost_param, cfg.param_attempts)
+            self.angle_boost = boost is None or boost != 0.0
+            self.event(
+                f"{f.angle_boost_param} = {boost}: "
+                + ("undoing the autopilot's angle boost" if self.angle_boost else "no boost")
+            )
+        if f.raw_thrust_param is not None and not self._set_raw_thrust(f.raw_thrust_param):
+            return False
+        if not self.wait_for(
+            lambda: self.vehicle.fresh(cfg.state_timeout), cfg.connect_timeout, "a valid position"
+        ):
+            self.outcome = "no position"
+            return False
+        return not self._aborting()
+
+    def _read_hover(self) -> bool:
+        cfg, f = self.config, self.flavor
+        hover = self.commander.read_param(f.hover_param, cfg.param_attempts)
         if hover is not None and 0.05 < hover < 0.95:
             self.hover_fraction = hover
             self.event(f"hover throttle {hover:.3f} from {f.hover_param}")
-        else:
-            self.event(f"no usable {f.hover_param}; assuming hover throttle {self.hover_fraction}")
-        if raw is not None:
-            # ArduPilot: SET_ATTITUDE_TARGET thrust is a climb rate unless this bit is set.
-            self.wait_for(lambda: raw in self.params_seen, 2.0, raw)
-            opts = int(self.params_seen.get(raw, 0)) | GUID_OPTIONS_RAW_THRUST
-            self.set_param(raw, float(opts), M.MAV_PARAM_TYPE_INT32)
-            if not self.wait_for(
-                lambda: int(self.params_seen.get(raw, 0)) & GUID_OPTIONS_RAW_THRUST,
-                3.0,
-                f"{raw} raw thrust",
+            return True
+        if cfg.hover_fraction is None:
+            self.outcome = f"no usable {f.hover_param} (got {hover}); refusing to fly"
+            return False
+        self.hover_fraction = cfg.hover_fraction
+        self._count("hover_assumed")
+        msg = (
+            f"WARNING: {f.hover_param} unreadable after {cfg.param_attempts} requests "
+            f"(got {hover}); ASSUMING hover throttle {cfg.hover_fraction} from the config"
+        )
+        log.warning(msg)
+        self.event(msg)
+        return True
+
+    def _set_raw_thrust(self, raw: str) -> bool:
+        cfg = self.config
+        current = self.commander.read_param(raw, cfg.param_attempts)
+        if current is None:
+            self.outcome = f"could not read {raw}"
+            return False
+        wanted = float(int(current) | GUID_OPTIONS_RAW_THRUST)
+        if wanted != current:
+            if not self.commander.set_param(
+                raw, wanted, M.MAV_PARAM_TYPE_INT32, cfg.param_attempts
             ):
                 self.outcome = f"could not set {raw}"
                 return False
-        if not self.wait_for(self.state_fresh, cfg.connect_timeout, "a valid position"):
-            self.outcome = "no position"
-            return False
+            self._restore[raw] = (current, M.MAV_PARAM_TYPE_INT32)
+            self.event(f"{raw} {int(current)} -> {int(wanted)} (raw thrust); restored at the end")
         return True
-
-    def request_param(self, name: str) -> None:
-        ts, tc = self.vehicle or (1, 1)
-        self.link.mav.param_request_read_send(ts, tc, name.encode(), -1)
-
-    def set_param(self, name: str, value: float, ptype: int) -> None:
-        ts, tc = self.vehicle or (1, 1)
-        self.params_seen.pop(name, None)
-        self.link.mav.param_set_send(ts, tc, name.encode(), value, ptype)
-
-    def state_fresh(self) -> bool:
-        now, timeout = self.now(), self.config.state_timeout
-        return (
-            self.state.position is not None
-            and now - self.state.position_time <= timeout
-            and now - self.state.attitude_time <= timeout
-        )
-
-    def in_offboard(self) -> bool:
-        return self.state.custom_mode in self.flavor.offboard_modes
 
     def arm_and_switch(self) -> bool:
         cfg, f = self.config, self.flavor
+        st = self.vehicle.state
+        self.set_stage("pre-stream")
+        self._stream = "idle"
         if f.needs_prestream or cfg.prestream_time > 0:
             end = self.now() + cfg.prestream_time
-            self.wait_for(
-                lambda: self.now() >= end, cfg.prestream_time + 1, "pre-stream", stream=True
-            )
-        if self.command_until_ack(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) != M.MAV_RESULT_ACCEPTED:
-            self.outcome = "arming refused"
+            self._wait(lambda: self.now() >= end, cfg.prestream_time + 1)
+        if self._aborting():
             return False
-        if not self.wait_for(lambda: self.state.armed, 3.0, "armed in heartbeat", stream=True):
-            self.outcome = "not armed"
+        self.set_stage("arming")
+        self._arm_sent = True
+        arm = self.commander.command(
+            "arm", M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), effect=lambda: st.armed
+        )
+        if not arm.ok:
+            self.outcome = f"arming failed ({arm.describe()})"
             return False
         self.event("armed")
-        p1, p2, p3 = f.set_mode_params(f.offboard_mode)
-        for _ in range(3):
-            self.send_level(idle=True)
-            self.command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3)
-            if self.wait_for(
-                self.in_offboard, 1.0, f"mode {f.mode_name(f.offboard_mode)}", stream=True
-            ):
-                self.event(f"in {f.mode_name(f.offboard_mode)}")
-                return True
-        self.outcome = f"mode {f.mode_name(f.offboard_mode)} refused"
-        return False
+        if self._aborting():
+            return False
+        self.set_stage("mode switch")
+        mode = f.mode_name(f.offboard_mode)
+        switch = self.commander.command(
+            f"mode {mode}",
+            M.MAV_CMD_DO_SET_MODE,
+            f.set_mode_params(f.offboard_mode),
+            effect=lambda: st.custom_mode in f.offboard_modes,
+        )
+        if not switch.ok:
+            self.outcome = f"mode {mode} refused ({switch.describe()})"
+            return False
+        self.event(f"in {mode}")
+        return not self._aborting()
 
-    def land(self) -> None:
-        self.command(M.MAV_CMD_NAV_LAND)
-        self.event("LAND requested")
+    def spool_up(self) -> bool:
+        """Idle on the ground until the motors give thrust (the flavor's spool-up time)."""
+        cfg, f = self.config, self.flavor
+        wait = f.spool_up_time if cfg.spool_up_time is None else cfg.spool_up_time
+        self.set_stage("spool-up")
+        end = self.now() + wait
+        self._wait(lambda: self.now() >= end or not self.in_offboard(), wait + 1.0)
+        self._stream = None
+        if not self.in_offboard() or not self.vehicle.state.armed:
+            self.outcome = "vehicle left the offboard mode before take-off"
+            return False
+        return not self._aborting()
+
+    def in_offboard(self) -> bool:
+        return self.vehicle.state.custom_mode in self.flavor.offboard_modes
+
+    def on_ground(self) -> bool:
+        st = self.vehicle.state
+        if st.landed_state is not None and st.landed_state != M.MAV_LANDED_STATE_UNDEFINED:
+            return st.landed_state == M.MAV_LANDED_STATE_ON_GROUND
+        if st.position is None:
+            return False
+        return (
+            st.position[2] - self._start_height < _GROUND_HEIGHT
+            and abs(st.velocity[2]) < _GROUND_SPEED
+        )
 
     # -- the flight loop ------------------------------------------------------------------------
+    def _flight_bounds(self, heading: float) -> AllocationBounds:
+        """Table II at the loop period, yaw around ``heading``, U1 relative to hover thrust and
+        never above what normalises to full thrust."""
+        assert self.hover_fraction is not None
+        paper = AllocationBounds.paper().rescaled(self.period)
+        hover = self.params.hover_thrust
+        u1_max = min(self.config.thrust_max_ratio * hover, hover / self.hover_fraction)
+        shift = np.array([0.0, 0.0, heading, 0.0])
+        lower = paper.lower + shift
+        upper = paper.upper + shift
+        upper[3] = u1_max
+        return AllocationBounds(lower, upper, paper.rate, paper.sample_time)
+
     def fly(self, duration: float | None = None) -> LoopStats:
         """The fixed-rate loop; returns its statistics."""
-        assert self.state.position is not None
-        start = self.state.position
-        T = (
-            duration
-            if duration is not None
-            else (self.trajectory.duration if self.trajectory else math.inf)
+        st = self.vehicle.state
+        assert st.position is not None
+        cfg = self.config
+        start = st.position
+        heading = st.attitude[2]
+        self._start_height = start[2]
+        self.bounds = bounds = self._flight_bounds(heading)
+        self.allocator = allocator = SQPAllocator(
+            self.params,
+            bounds,
+            yaw=heading if cfg.yaw_mode == "hold" else None,
+            settings=SQPSettings.realtime(),
+            on_invalid="hold",
         )
-        n_rows = int(min(T, 3600.0) * self.config.rate) + 10
-        self.recorder = rec = LogRecorder(n_rows)
-        zeta = np.array([0.0, 0.0, self.state.attitude[2], self.params.hover_thrust])
-        zeta = np.clip(zeta, self.bounds.lower, self.bounds.upper)
+        traj = self.trajectory
+        T = duration if duration is not None else (traj.duration if traj else math.inf)
+        n_rows = int(min(T, 3600.0) * cfg.rate) + 10
+        flog = self.flightlog
+        rec = flog.allocate(n_rows)
+        zeta = np.clip([0.0, 0.0, heading, self.params.hover_thrust], bounds.lower, bounds.upper)
         zeta_prev = [zeta]
         saturated = [False]  # the last allocation could not realise tau: anti-windup (eq 21)
         sat_tol = ControllerConfig().saturation_tolerance
         failsafe: dict[str, float] = {}
+        track = {"max_height": 0.0, "error_since": math.inf}
+        self.position_controller.reset()  # integrators start with the trajectory
         t_start = self.now()
-        budget = self.config.allocation_fraction * self.period
-        ref0 = self.trajectory.sample(0.0) if self.trajectory else (0.0,) * 9
+        budget = cfg.allocation_fraction * self.period
+        ref0 = traj.sample(0.0) if traj else (0.0,) * 9
+        self.set_stage("flying")
 
         def step(k: int, deadline: float) -> bool | None:
             self.poll()
             self.heartbeat()
             now = self.now()
-            st = self.state
             if self._stop_reason:
                 return False
             if "since" not in failsafe:
-                if now - st.heartbeat_time > self.config.heartbeat_timeout:
-                    self.event("vehicle heartbeat lost: failsafe")
-                    failsafe["since"] = now
-                elif not self.in_offboard() or not st.armed:
-                    self._stop_reason = "pilot took over" if st.armed else "vehicle disarmed"
-                    self.event(f"{self._stop_reason}: stop commanding")
+                reason = self._failsafe_reason(now)
+                if reason == "stop":
                     return False
-                elif not self.state_fresh():
-                    self.event("state stale or missing: failsafe")
+                if reason is not None:
+                    self.failsafe_reason = reason
+                    self.event(f"{reason}: failsafe")
                     failsafe["since"] = now
             if "since" in failsafe:
-                # Level hover first, then hand over to the autopilot's LAND and stop.
-                if now - failsafe["since"] < self.config.failsafe_level_time:
+                # Level hover first, then hand over to the autopilot (LAND, in securing).
+                if now - failsafe["since"] < cfg.failsafe_level_time:
                     self.send_level()
                     return None
-                if "land" not in failsafe:
-                    self.land()
-                    failsafe["land"] = now
                 self._stop_reason = "failsafe"
                 return False
             t = now - t_start
             if t > T:
                 return False
-            if self.trajectory is not None and self.setpoint_link is None:
-                r = self.trajectory.sample(t)
-                ref = (
-                    start[0] + r[0] - ref0[0],
-                    start[1] + r[1] - ref0[1],
-                    start[2] + r[2] - ref0[2],
-                    *r[3:],
-                )
-                assert st.position is not None
-                tau = self.position_controller.update(ref, st.position, st.velocity, saturated[0])
+            pos = st.position
+            assert pos is not None
+            if traj is not None and self.setpoint_link is None:
+                r = traj.sample(t)
+                ref = (start[0] + r[0] - ref0[0], start[1] + r[1] - ref0[1],
+                       start[2] + r[2] - ref0[2], *r[3:])  # fmt: skip
+                tau = self.position_controller.update(ref, pos, st.velocity, saturated[0])
+                if not self._tracking_ok(t, now, ref, pos, track):
+                    return None
             else:
                 fresh = now - self.setpoint_time < 0.5 and self.setpoint_accel is not None
                 tau = self.setpoint_accel if fresh else (0.0, 0.0, 0.0)
-                ref = (*(st.position or (math.nan,) * 3), math.nan, math.nan, math.nan, *tau)
-            result = self.allocator.allocate(
-                tau, zeta_prev[0], deadline=self.allocator.clock() + budget
-            )
+                ref = (*pos, math.nan, math.nan, math.nan, *tau)
+            result = allocator.allocate(tau, zeta_prev[0], deadline=allocator.clock() + budget)
             z = result.zeta.tolist()
             self.send_attitude(z[0], z[1], z[2], z[3])
             zeta_prev[0] = result.zeta
             saturated[0] = result.residual > sat_tol
-            state = (*(st.position or (math.nan,) * 3), *st.velocity, *st.attitude, *st.body_rates)
+            state = (*pos, *st.velocity, *st.attitude, *st.body_rates)
             rec.record_values(t, state, ref, tau, result, (z[3], math.nan, math.nan, math.nan))
+            flog.maybe_write_chunk(t)
             return None
 
-        stats = FixedRateLoop(self.config.rate, step, spin_threshold=100e-6).run(duration=T)
+        stats = FixedRateLoop(cfg.rate, step, spin_threshold=100e-6).run(duration=T)
         self.loop_stats = stats
         return stats
 
+    def _failsafe_reason(self, now: float) -> str | None:
+        """Why the flight must fail safe now, ``"stop"`` to stop commanding, or None."""
+        v, cfg = self.vehicle, self.config
+        st = v.state
+        if now - st.heartbeat_time > cfg.heartbeat_timeout:
+            return "vehicle heartbeat lost"
+        if not self.in_offboard() or not st.armed:
+            self._stop_reason = "pilot took over" if st.armed else "vehicle disarmed"
+            self.event(f"{self._stop_reason}: stop commanding")
+            return "stop"
+        if not v.fresh(cfg.state_timeout):
+            return "state stale or missing"
+        return None
+
+    def _tracking_ok(
+        self,
+        t: float,
+        now: float,
+        ref: tuple[float, ...],
+        pos: tuple[float, float, float],
+        track: dict[str, float],
+    ) -> bool:
+        """Lift-off and tracking checks; False once the flight was stopped by one of them."""
+        cfg = self.config
+        height = pos[2] - self._start_height
+        track["max_height"] = max(track["max_height"], height)
+        wants_air = ref[2] - self._start_height > _LIFTOFF_REF
+        if t > cfg.liftoff_timeout and wants_air and track["max_height"] < _LIFTOFF_HEIGHT:
+            self.failsafe_reason = f"no lift-off after {cfg.liftoff_timeout:.1f} s"
+            self.event(f"{self.failsafe_reason}: aborting")
+            self._stop_reason = "no lift-off"
+            return False
+        if math.dist(ref[:3], pos) > cfg.max_position_error:
+            track["error_since"] = min(track["error_since"], now)
+            if now - track["error_since"] >= cfg.tracking_error_time:
+                self.failsafe_reason = (
+                    f"tracking error above {cfg.max_position_error} m for "
+                    f"{cfg.tracking_error_time} s"
+                )
+                self.event(f"{self.failsafe_reason}: failsafe")
+                self._stop_reason = "failsafe"
+                return False
+        else:
+            track["error_since"] = math.inf
+        return True
+
+    # -- ending, whatever the reason ------------------------------------------------------------
+    def secure_vehicle(self) -> None:
+        """Leave the vehicle disarmed on the ground or landing in the air, and say which."""
+        self._securing = True
+        self._stream = None
+        v, cfg = self.vehicle, self.config
+        st = v.state
+        if v.vehicle is None:
+            self.vehicle_state = "never connected"
+            return
+        self.set_stage("securing")
+        self._wait(lambda: False, 0.1)  # fresh state
+        if self._stop_reason in ("pilot took over",):
+            self.vehicle_state = (
+                f"in the pilot's hands ({self.flavor.mode_name(st.custom_mode or 0)})"
+            )
+            return
+        if not v.heard_within(cfg.heartbeat_timeout):
+            self._secure_lost_vehicle()
+            return
+        if not st.armed:
+            self.vehicle_state = "disarmed" if self._arm_sent else "never armed"
+            return
+        done = self._stop_reason is None  # the trajectory (or duration) ran out
+        if done and cfg.land_on_exit:
+            # The usual hand-over, also on the ground: the autopilot's landing detector disarms.
+            if not self._land() and self.on_ground():
+                self._disarm_on_ground()
+        elif self.on_ground():
+            self._disarm_on_ground()
+        elif not done:
+            self._land()
+        else:
+            mode = self.flavor.mode_name(st.custom_mode or 0)
+            self.vehicle_state = f"armed in the air in {mode} (land_on_exit is off)"
+
+    def _disarm_on_ground(self) -> None:
+        st = self.vehicle.state
+        out = self.commander.command(
+            "disarm", M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), effect=lambda: not st.armed
+        )
+        if out.ok:
+            self.vehicle_state = "disarmed on the ground"
+            return
+        self.event(f"{out.describe()}: asking for LAND instead")
+        self._land()
+
+    def _land(self) -> bool:
+        """LAND until the mode shows it, then wait for the disarm; False if not confirmed."""
+        st, f = self.vehicle.state, self.flavor
+        out = self.commander.command(
+            "land",
+            M.MAV_CMD_NAV_LAND,
+            (),
+            effect=lambda: st.custom_mode == f.land_mode or not st.armed,
+        )
+        if not out.ok:
+            self.vehicle_state = f"ARMED, LAND not confirmed ({out.describe()})"
+            return False
+        self.event("LAND confirmed")
+        self.vehicle_state = "landing"
+        if self._wait_disarm(self.config.landing_timeout):
+            self.vehicle_state = "landed and disarmed"
+        return True
+
+    def _wait_disarm(self, timeout: float) -> bool:
+        st = self.vehicle.state
+        signals = self._signals
+        return self._wait(lambda: not st.armed or self._signals >= signals + 2, timeout) and (
+            not st.armed
+        )
+
+    def _secure_lost_vehicle(self) -> None:
+        """No heartbeat: ask for LAND blind, and again (confirmed) if the vehicle comes back."""
+        self.commander.send_command(M.MAV_CMD_NAV_LAND)
+        self.event("vehicle silent: LAND sent unconfirmed; waiting for it to come back")
+        v = self.vehicle
+        signals = self._signals
+        if self._wait(
+            lambda: v.heard_within(1.5) or self._signals >= signals + 2, self.config.connect_timeout
+        ) and v.heard_within(1.5):
+            if v.state.armed:
+                self._land()
+            else:
+                self.vehicle_state = "disarmed"
+            return
+        self.vehicle_state = "UNKNOWN: vehicle lost (LAND sent, not confirmed)"
+
+    def restore_params(self) -> None:
+        """Put back the parameters changed in setup, once they no longer affect the flight."""
+        st = self.vehicle.state
+        for name, (value, ptype) in self._restore.items():
+            if st.armed and self.in_offboard():
+                self.event(f"{name} left at its flight value: the vehicle is still in offboard")
+                continue
+            if self.commander.set_param(name, value, ptype, self.config.param_attempts):
+                self.event(f"{name} restored to {value:g}")
+            else:
+                self.event(f"{name} NOT restored to {value:g} (no confirmation)")
+
     def request_stop(self, *_: object) -> None:
-        self._stop_reason = "signal"
+        self._signals += 1
+        if self._stop_reason is None:
+            self._stop_reason = "signal"
 
     def run(self, duration: float | None = None) -> int:
-        """The whole sequence; returns the exit code (0 also after a failsafe or a signal)."""
+        """The whole sequence; returns the exit code (see the module docstring)."""
         old = {}
         try:
             for s in (signal.SIGINT, signal.SIGTERM):
                 old[s] = signal.getsignal(s)
                 signal.signal(s, self.request_stop)
         except ValueError:
-            old = {}
-        code = 0
+            old = {}  # not the main thread
+        flown = False
         try:
-            if not self.connect():
-                self.event(f"giving up: {self.outcome}")
-                code = 1 if not self._stop_reason else 0
-                return code
-            if not self.arm_and_switch():
-                self.event(f"giving up: {self.outcome}")
-                code = 1 if not self._stop_reason else 0
-                return code
-            self.event("flying")
-            self.fly(duration)
-            reason = self._stop_reason or "trajectory done"
-            if reason == "failsafe" and self.now() - self.state.heartbeat_time > 1.5:
-                # Reconnect: when the vehicle is heard again, repeat the LAND request.
-                if self.wait_for(
-                    lambda: self.now() - self.state.heartbeat_time < 1.5,
-                    self.config.connect_timeout,
-                    "the vehicle to come back",
-                ):
-                    self.land()
-            self.outcome = reason
-            self.event(f"flight ended: {reason}")
-            if reason in ("trajectory done", "signal") and self.config.land_on_exit:
-                self.land()
+            ok = self.connect() and self.setup() and self.arm_and_switch() and self.spool_up()
+            if ok:
+                self.fly(duration)
+                flown = True
+                self.outcome = self._stop_reason or "trajectory done"
+            elif self._stop_reason and self.outcome == "not started":
+                self.outcome = self._stop_reason
+            elif self._stop_reason:
+                self.outcome = f"{self._stop_reason} ({self.outcome})"
+            self.event(f"flight ended: {self.outcome}")
+        except Exception as exc:  # a bug must still end in a secured vehicle and logs
+            log.exception("daemon error")
+            self.outcome = f"internal error: {exc!r}"
         finally:
-            for s, h in old.items():
-                signal.signal(s, h)
+            try:
+                self.secure_vehicle()
+                self.restore_params()
+            except Exception as exc:
+                log.exception("error while securing the vehicle")
+                self.vehicle_state = f"UNKNOWN: error while securing ({exc!r})"
+            self.set_stage("done")
+            self.event(f"vehicle: {self.vehicle_state}")
             self.write_logs()
             self.link.close()
             if self.setpoint_link is not None:
                 self.setpoint_link.close()
-        return code
+            for s, h in old.items():
+                signal.signal(s, h)
+        return self.exit_code(flown)
 
-    def write_logs(self) -> None:
-        if self.log_dir is None:
-            return
-        if self.recorder is not None:
-            save_log(self.recorder.log("bridge"), self.log_dir / "bridge.npz")
-        summary = {
+    def exit_code(self, flown: bool) -> int:
+        vs = self.vehicle_state
+        if vs.startswith("in the pilot's hands"):
+            return _ABORT_CODE
+        secured = vs in _SECURED or (vs == "landing" and self.config.landing_timeout == 0)
+        left_flying = vs.startswith("armed in the air")  # land_on_exit off: the user's choice
+        if not (secured or left_flying):
+            return _UNSECURED_CODE
+        if not flown:
+            return 0 if self._stop_reason == "signal" else _SETUP_FAILURES_CODE
+        return 0 if self.outcome in ("trajectory done", "signal") else _ABORT_CODE
+
+    def summary(self) -> dict[str, Any]:
+        link = dict(self.link.counters)
+        return {
             "outcome": self.outcome,
+            "vehicle_state": self.vehicle_state,
+            "stage": self.stage,
+            "failsafe_reason": self.failsafe_reason,
             "flavor": self.flavor.name,
             "hover_fraction": self.hover_fraction,
+            "angle_boost_undone": self.angle_boost,
             "config": asdict(self.config),
-            "counts": self.counts,
-            "link": dict(self.link.counters),
+            "counts": {**self.counts, **self.vehicle.counts},
+            "link": link,
+            "commands": [c.__dict__ for c in self.commander.history],
             "loop": self.loop_stats.summary() if self.loop_stats else None,
+            "notifications": [n.__dict__ for n in self.vehicle.notifications],
             "events": self.events,
         }
-        (self.log_dir / "bridge.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+    def write_logs(self) -> None:
+        if self.flightlog.errors:
+            self.counts["log_errors"] = self.counts.get("log_errors", 0) + self.flightlog.errors
+        self.flightlog.finish(self.summary())

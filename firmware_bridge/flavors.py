@@ -54,6 +54,12 @@ class Flavor:
     lands_on_target_loss: bool
     #: Bitmask parameter whose RAW_THRUST bit makes thrust raw; None: thrust is always raw.
     raw_thrust_param: str | None
+    #: Seconds from arming until the motors give thrust: ArduCopter keeps them stopped for 2 s
+    #: and then spools up (at flight level by 2.3 s, observed); PX4's COM_SPOOLUP_TIME is 1 s.
+    spool_up_time: float
+    #: Parameter enabling the autopilot's own angle boost of raw thrust (ArduCopter
+    #: ATC_ANG_BOOST: thrust / cos(tilt)), which the bridge must undo; None: no such boost.
+    angle_boost_param: str | None
 
     def known_modes(self) -> set[int]:
         """The custom modes this flavor's SITL peer implements."""
@@ -95,6 +101,8 @@ PX4 = Flavor(
     timeout_param="COM_OF_LOSS_T",
     lands_on_target_loss=True,
     raw_thrust_param=None,
+    spool_up_time=1.0,
+    angle_boost_param=None,
 )
 
 ARDUPILOT = Flavor(
@@ -112,6 +120,8 @@ ARDUPILOT = Flavor(
     timeout_param="GUID_TIMEOUT",
     lands_on_target_loss=False,
     raw_thrust_param="GUID_OPTIONS",
+    spool_up_time=2.5,
+    angle_boost_param="ATC_ANG_BOOST",
 )
 
 FLAVORS = {"px4": PX4, "ardupilot": ARDUPILOT}

@@ -137,6 +137,13 @@ def finish(proc: subprocess.Popen, timeout: float = 90.0) -> tuple[int, str]:
     return proc.returncode, out + err
 
 
+def stage_of(tmp: Path) -> str | None:
+    try:
+        return json.loads((tmp / "logs" / "bridge.json").read_text())["stage"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def read_tlog(path: Path) -> list:
     log = mavutil.mavlink_connection(str(path))
     msgs = []
@@ -293,7 +300,11 @@ def test_fuzzed_links_do_not_disturb_the_flight(rig) -> None:
     assert code == 0, out
     summary = json.loads((tmp / "logs" / "bridge.json").read_text())
     assert summary["outcome"] == "trajectory done"
-    assert summary["link"]["bad_frame"] > 100
+    assert summary["vehicle_state"] == "landed and disarmed"
+    # Junk from before the vehicle was identified was parsed and dropped; after that the link
+    # is locked onto the vehicle and drops other senders unparsed.
+    assert summary["link"]["other_source"] > 100
+    assert summary["link"]["bad_frame"] + summary["link"]["other_source"] > 1000
     log = np.load(tmp / "logs" / "bridge.npz")
     err = log["position_ref"] - log["position"]
     assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.1
@@ -337,6 +348,8 @@ def test_service_mode_allocates_upstream_accelerations(rig) -> None:
                "--duration", "6")  # fmt: skip
     planner = MavLink(f"udpout:127.0.0.1:{sport}", 1, 195)
     assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
+    # bridge.json is rewritten at every stage: start once the spool-up is over.
+    assert mon.wait_until(lambda m: stage_of(tmp) in ("flying", "securing", "done"))
     t0 = time.monotonic()
     while time.monotonic() - t0 < 3.0:
         up = -1.0 if time.monotonic() - t0 < 1.5 else 1.0  # NED: up, then brake

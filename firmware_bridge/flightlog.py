@@ -1,0 +1,122 @@
+"""The bridge's flight log, written so that a kill, a full disk or a bad folder costs only logs.
+
+* Rows go into a preallocated :class:`~rtalloc.simulation.LogRecorder` (nothing allocated per
+  step) and, every ``chunk_period`` seconds, the rows since the last chunk are written to
+  ``bridge.chunks/NNNNN.npz`` (written under a temporary name, then renamed: every chunk on disk
+  is complete). After a SIGKILL, :func:`read_flight_log` joins the chunks.
+* At the end, ``bridge.npz`` holds every row (the same arrays as ``rtalloc simulate``).
+* ``bridge.json`` (the outcome, counters and events) is rewritten atomically whenever the
+  daemon's stage changes, so after a kill it says how far the flight got.
+* Any ``OSError`` (ENOSPC, EFBIG under ``RLIMIT_FSIZE``, a read-only folder) is counted in
+  :attr:`FlightLog.errors`, warned about once, and never raised: logging degrades, the flight
+  goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtalloc.scenarios import save_log
+from rtalloc.simulation import LogRecorder
+
+log = logging.getLogger(__name__)
+
+CHUNK_DIR = "bridge.chunks"
+
+
+class FlightLog:
+    """Log files of one flight in ``log_dir`` (None: keep rows in memory only)."""
+
+    def __init__(self, log_dir: Path | None, chunk_period: float = 1.0) -> None:
+        self.dir = log_dir
+        self.recorder: LogRecorder | None = None
+        self.chunk_period = chunk_period
+        self.errors = 0
+        self._written = 0  # rows already in chunks
+        self._next_chunk_time = chunk_period
+        self._chunks = 0
+        self._warned = False
+        if log_dir is not None:
+            self._try(lambda: (log_dir / CHUNK_DIR).mkdir(parents=True, exist_ok=True))
+
+    def allocate(self, capacity: int) -> LogRecorder:
+        """The row buffer for a flight of up to ``capacity`` samples (allocated once)."""
+        self.recorder = LogRecorder(capacity)
+        return self.recorder
+
+    def _try(self, action: Any) -> bool:
+        try:
+            action()
+            return True
+        except OSError as exc:
+            self.errors += 1
+            if not self._warned:
+                log.warning("flight log degraded (%s); the flight continues", exc)
+                self._warned = True
+            return False
+
+    def maybe_write_chunk(self, t: float) -> None:
+        """Write the rows since the last chunk when ``chunk_period`` has passed (flight time)."""
+        if t >= self._next_chunk_time:
+            self._next_chunk_time = t + self.chunk_period
+            self.write_chunk()
+
+    def write_chunk(self) -> None:
+        rec = self.recorder
+        if self.dir is None or rec is None or rec.n <= self._written:
+            return
+        n = rec.n
+        rows = {k: v[self._written : n] for k, v in rec.arrays.items()}
+        path = self.dir / CHUNK_DIR / f"{self._chunks:05d}.npz"
+        tmp = path.with_suffix(".tmp")
+
+        def write() -> None:
+            with open(tmp, "wb") as f:
+                np.savez(f, **rows)
+            os.replace(tmp, path)
+
+        if self._try(write):
+            self._written = n
+            self._chunks += 1
+
+    def finish(self, summary: dict[str, Any]) -> None:
+        """The last chunk, ``bridge.npz`` and ``bridge.json``."""
+        d, rec = self.dir, self.recorder
+        if d is None:
+            return
+        if rec is not None:
+            self.write_chunk()
+            self._try(lambda: save_log(rec.log("bridge"), d / "bridge.npz"))
+        self.write_summary(summary)
+
+    def write_summary(self, summary: dict[str, Any]) -> None:
+        if self.dir is None:
+            return
+        path = self.dir / "bridge.json"
+        tmp = path.with_suffix(".json.tmp")
+
+        def write() -> None:
+            tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+            os.replace(tmp, path)
+
+        self._try(write)
+
+
+def read_flight_log(log_dir: str | Path) -> dict[str, np.ndarray]:
+    """The flight's arrays: ``bridge.npz`` if the daemon finished, else the chunks joined."""
+    d = Path(log_dir)
+    whole = d / "bridge.npz"
+    if whole.exists():
+        with np.load(whole) as z:
+            return {k: z[k] for k in z.files}
+    parts = sorted((d / CHUNK_DIR).glob("*.npz"))
+    if not parts:
+        raise FileNotFoundError(f"no flight log in {d}")
+    loaded = [dict(np.load(p)) for p in parts]
+    return {k: np.concatenate([c[k] for c in loaded]) for k in loaded[0]}

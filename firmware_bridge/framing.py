@@ -78,6 +78,17 @@ class ExtraDefinition:
     def length(self) -> int:
         return sum(_TYPE_SIZE[t] * max(n, 1) for t, _, n in self.fields)
 
+    def pack(self, values: dict[str, Any]) -> bytes:
+        """The payload for ``values`` (missing fields are 0, arrays zero-padded)."""
+        out = bytearray()
+        for ftype, fname, n in self.fields:
+            if n:
+                arr = list(values.get(fname, ()))[:n]
+                out += bytes(arr) + bytes(n - len(arr))
+            else:
+                out += struct.pack("<" + _STRUCT[ftype], int(values.get(fname, 0)))
+        return bytes(out)
+
     def unpack(self, payload: bytes) -> dict[str, Any]:
         data = payload + bytes(self.length - len(payload))  # MAVLink 2 trims trailing zeros
         out: dict[str, Any] = {}
@@ -176,6 +187,20 @@ class ExtraMessage:
     def to_dict(self) -> dict[str, Any]:
         out = {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
         return {"mavpackettype": self._type, **out}
+
+
+class OutgoingExtra(mavlink2.MAVLink_message):
+    """An :data:`EXTRA_MESSAGES` message to send with a pymavlink ``MAVLink`` object (signed,
+    sequenced and CRC'd like any other): ``mav.send(OutgoingExtra(410, id=..., ...))``."""
+
+    def __init__(self, msg_id: int, **values: Any) -> None:
+        d = EXTRA_MESSAGES[msg_id]
+        super().__init__(msg_id, d.name)
+        self._definition = d
+        self._values = values
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self._definition.extra, self._definition.pack(self._values))
 
 
 @dataclass(frozen=True, slots=True)

@@ -167,6 +167,10 @@ class _TcpTransport:
             log.warning("TCP link %s:%d %s", *self.addr, why)
         self.sock, self.connecting = None, False
         self.backlog.clear()
+        lost = sum(len(c) for _, c in self.staged)
+        if lost:
+            self.counters["lost_on_disconnect"] += lost
+        self.staged.clear()
         self.next_attempt = time.monotonic() + _TCP_RECONNECT_PERIOD
 
     def service(self) -> None:
@@ -234,10 +238,6 @@ class _TcpTransport:
             self._drop(f"read failed: {exc}")
             return b""
         if data == b"":
-            lost = sum(len(c) for _, c in self.staged)
-            if lost:
-                self.counters["lost_on_disconnect"] += lost
-            self.staged.clear()
             self._drop("closed by the peer")
             return b""
         if self.parse_delay is None:

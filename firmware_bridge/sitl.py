@@ -34,11 +34,12 @@ import math
 import signal
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from firmware_bridge import frames
 from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, Flavor
+from firmware_bridge.framing import OutgoingExtra
 from firmware_bridge.link import MavLink, mavlink2
 from rtalloc.analytic import AnalyticAllocator
 from rtalloc.control import (
@@ -94,6 +95,16 @@ class SitlConfig:
         MAVLink 2 signing on every link.
     motor_time_constant : float
         Plant motor lag [s].
+    spool_up : bool
+        Model the motors' start after arming (ArduCopter: stopped for 2 s, then 0.3 s of ramp;
+        PX4: a ramp over COM_SPOOLUP_TIME).
+    unanswered_param_every : int, optional
+        Leave one PARAM_REQUEST_READ in this many unanswered, starting with the first (PX4 SITL
+        was seen to; default 5 for PX4, 0 = off for ArduPilot).
+    tcp_parse_delay : float, optional
+        On a ``tcpin`` link, bytes wait this long before they are parsed, and bytes still
+        waiting when the client disconnects are lost (ArduPilot SITL; default 20 ms for
+        ArduPilot, None = off for PX4).
     """
 
     rate: float = 250.0
@@ -102,22 +113,71 @@ class SitlConfig:
     component_id: int = 1
     signing_key: bytes | None = None
     motor_time_constant: float = 0.0
+    spool_up: bool = True
+    unanswered_param_every: int | None = None
+    tcp_parse_delay: float | None = -1.0  # -1: the flavor's default
+
+    def resolved(self, flavor: Flavor) -> SitlConfig:
+        """The flavor's defaults where a field was left at its marker."""
+        every = self.unanswered_param_every
+        if every is None:
+            every = 5 if flavor.name == "px4" else 0
+        delay = self.tcp_parse_delay
+        if delay is not None and delay < 0:
+            delay = 0.02 if flavor.name == "ardupilot" else None
+        return replace(self, unanswered_param_every=every, tcp_parse_delay=delay)
 
 
-def _param_table(flavor: Flavor, hover: float) -> dict[str, tuple[float, int]]:
+@dataclass(frozen=True)
+class Param:
+    """One autopilot parameter: value, MAVLink type and the autopilot's own range."""
+
+    value: float
+    ptype: int
+    lo: float
+    hi: float
+
+    def with_value(self, value: float) -> Param:
+        return Param(value, self.ptype, self.lo, self.hi)
+
+
+#: Event ids the PX4-flavoured peer sends (its own: PX4's ids live in PX4's event metadata).
+_EVENT_ARMED, _EVENT_DISARMED, _EVENT_FAILSAFE, _EVENT_LANDED = 0x1000, 0x1001, 0x1002, 0x1003
+
+#: Fault injection, as the real SITLs' SIM_* parameters: 1 stops LOCAL_POSITION_NED on every link.
+SIM_POS_BLOCK = "SIM_POS_BLOCK"
+
+
+def _param_table(flavor: Flavor, hover: float) -> dict[str, Param]:
+    """Each flavor's parameters with the ranges its autopilot documents (PX4 parameter reference,
+    ArduCopter's parameter list). A PARAM_SET outside the range is refused: the reply is the
+    unchanged value, as the autopilots do."""
     if flavor.name == "px4":
         return {
-            "MPC_THR_HOVER": (hover, REAL32),
-            "COM_OF_LOSS_T": (flavor.target_timeout, REAL32),
-            "COM_DISARM_LAND": (2.0, REAL32),
+            "MPC_THR_HOVER": Param(hover, REAL32, 0.1, 0.8),
+            "COM_OF_LOSS_T": Param(flavor.target_timeout, REAL32, 0.0, 60.0),
+            "COM_DISARM_LAND": Param(2.0, REAL32, -1.0, 20.0),
+            "COM_SPOOLUP_TIME": Param(flavor.spool_up_time, REAL32, 0.0, 30.0),
+            "MPC_TILTMAX_AIR": Param(45.0, REAL32, 20.0, 89.0),  # deg
+            "MC_ROLLRATE_MAX": Param(220.0, REAL32, 0.0, 1800.0),  # deg/s
+            "MC_PITCHRATE_MAX": Param(220.0, REAL32, 0.0, 1800.0),
+            "MC_YAWRATE_MAX": Param(200.0, REAL32, 0.0, 1800.0),
+            SIM_POS_BLOCK: Param(0.0, INT32, 0.0, 1.0),
         }
     return {
-        "GUID_OPTIONS": (0.0, INT32),
-        "GUID_TIMEOUT": (flavor.target_timeout, REAL32),
-        "MOT_THST_HOVER": (hover, REAL32),
-        "WPNAV_SPEED_UP": (250.0, REAL32),
-        "WPNAV_SPEED_DN": (150.0, REAL32),
-        "DISARM_DELAY": (10.0, INT32),
+        "GUID_OPTIONS": Param(0.0, INT32, 0.0, 65535.0),
+        "GUID_TIMEOUT": Param(flavor.target_timeout, REAL32, 0.1, 5.0),
+        "MOT_THST_HOVER": Param(hover, REAL32, 0.125, 0.6875),
+        "WPNAV_SPEED_UP": Param(250.0, REAL32, 10.0, 1000.0),  # cm/s
+        "WPNAV_SPEED_DN": Param(150.0, REAL32, 10.0, 500.0),
+        "DISARM_DELAY": Param(10.0, INT32, 0.0, 127.0),
+        "ANGLE_MAX": Param(3000.0, INT32, 1000.0, 8000.0),  # cdeg
+        "ATC_ANG_BOOST": Param(1.0, INT32, 0.0, 1.0),
+        # ArduCopter's default 0 means "no limit"; the peer integrates rate targets and needs one.
+        "ATC_RATE_R_MAX": Param(360.0, REAL32, 0.0, 1080.0),  # deg/s
+        "ATC_RATE_P_MAX": Param(360.0, REAL32, 0.0, 1080.0),
+        "ATC_RATE_Y_MAX": Param(360.0, REAL32, 0.0, 1080.0),
+        SIM_POS_BLOCK: Param(0.0, INT32, 0.0, 1.0),
     }
 
 
@@ -133,8 +193,7 @@ class SitlPeer:
     ):
         if not urls:
             raise ValueError("the SITL peer needs at least one --connect URL")
-        self.config = config or SitlConfig()
-        cfg = self.config
+        self.config = cfg = (config or SitlConfig()).resolved(flavor)
         self.flavor = flavor
         self.params = cfg.params
         self.links = [
@@ -157,8 +216,20 @@ class SitlPeer:
         self.custom_mode = flavor.initial_mode
         self.clock = clock
         self.t_boot = clock()
-        self.intervals = dict(DEFAULT_INTERVALS)
-        self._next_due = dict.fromkeys(self.intervals, 0.0)
+        # Telemetry intervals and due times per link: a ground station that slows or stops a
+        # stream on its link changes nothing on the companion's link.
+        self.intervals: list[dict[int, float]] = [dict(DEFAULT_INTERVALS) for _ in self.links]
+        self._next_due: list[dict[int, float]] = [
+            dict.fromkeys(DEFAULT_INTERVALS, 0.0) for _ in self.links
+        ]
+        self.param_requests = 0
+        self.refused_params = 0
+        self.notifications_sent = 0
+        self._event_seq = 0
+        self.armed_time = -math.inf
+        for link in self.links:
+            if link.tcp is not None and link.tcp.listen:
+                link.tcp.parse_delay = self.config.tcp_parse_delay
         # Last attitude target: world-frame angles, thrust 0..1, time received, type_mask.
         self.target: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.target_thrust = 0.0
@@ -184,7 +255,7 @@ class SitlPeer:
 
     @property
     def thrust_model(self) -> frames.ThrustModel:
-        hover = self.param_values[self.flavor.hover_param][0]
+        hover = self.param(self.flavor.hover_param)
         return frames.ThrustModel(self.params.hover_thrust, min(max(hover, 0.05), 0.95))
 
     def in_offboard(self) -> bool:
@@ -217,14 +288,41 @@ class SitlPeer:
 
     def _arm(self, arm: bool, force: bool = False) -> int:
         if arm:
+            if not self.armed:
+                self.armed_time = self.now()
+                self.notify("armed", _EVENT_ARMED)
             self.armed = True
             self._ground_since = self.now()
             self._capture_hold()
             return ACCEPTED
         if not self.plant.on_ground and not force:
             return DENIED
-        self.armed = False
+        self._disarm("disarmed by command")
         return ACCEPTED
+
+    def _disarm(self, why: str) -> None:
+        if self.armed:
+            self.notify(why, _EVENT_DISARMED)
+        self.armed = False
+
+    def notify(self, text: str, event_id: int, severity: int = M.MAV_SEVERITY_INFO) -> None:
+        """A user notification on every link: PX4 sends EVENT (its events interface; the id
+        is what a ground station looks up in PX4's event metadata), ArduPilot STATUSTEXT."""
+        self.notifications_sent += 1
+        for link in self.links:
+            if self.flavor.name == "px4":
+                self._event_seq = (self._event_seq + 1) % 65536
+                link.mav.send(
+                    OutgoingExtra(
+                        410,
+                        id=event_id,
+                        event_time_boot_ms=self.time_boot_ms(),
+                        sequence=self._event_seq,
+                        log_levels=(severity << 4) | severity,
+                    )
+                )
+            else:
+                link.mav.statustext_send(severity, text.encode()[:50])
 
     # -- messages in ----------------------------------------------------------------------------
     def handle(self, link: MavLink, msg: Any) -> None:
@@ -284,7 +382,7 @@ class SitlPeer:
         elif cmd == M.MAV_CMD_NAV_LAND:
             result = self._set_mode(self.flavor.land_mode)
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._set_interval(_as_int(msg.param1), msg.param2)
+            result = self._set_interval(link, _as_int(msg.param1), msg.param2)
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
             result = ACCEPTED if self._send_message(_as_int(msg.param1), [link]) else UNSUPPORTED
         elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -312,23 +410,32 @@ class SitlPeer:
         self._hold_point = (x[0], x[1], alt)
         return ACCEPTED
 
-    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+    def _set_interval(self, link: MavLink, msg_id: int, interval_us: float) -> int:
         if msg_id not in DEFAULT_INTERVALS or not math.isfinite(interval_us):
             return UNSUPPORTED
+        i = self.links.index(link)
+        intervals = self.intervals[i]
         if interval_us < 0:
-            self.intervals.pop(msg_id, None)
+            intervals.pop(msg_id, None)
         elif interval_us == 0:
-            self.intervals[msg_id] = DEFAULT_INTERVALS[msg_id]
+            intervals[msg_id] = DEFAULT_INTERVALS[msg_id]
         else:
-            self.intervals[msg_id] = max(interval_us * 1e-6, self.period)
-        self._next_due[msg_id] = 0.0
+            intervals[msg_id] = max(interval_us * 1e-6, self.period)
+        self._next_due[i][msg_id] = 0.0
         return ACCEPTED
+
+    def param(self, name: str) -> float:
+        return self.param_values[name].value
 
     def _on_param_request_list(self, link: MavLink, msg: Any) -> None:
         for i, name in enumerate(self.param_values):
             self._send_param(link, name, i)
 
     def _on_param_request_read(self, link: MavLink, msg: Any) -> None:
+        self.param_requests += 1
+        every = self.config.unanswered_param_every
+        if every and self.param_requests % every == 1 % every:
+            return  # as PX4 SITL did with one request in five: the client must retry
         names = list(self.param_values)
         name = _param_name(msg.param_id)
         index = int(msg.param_index)
@@ -339,16 +446,23 @@ class SitlPeer:
 
     def _on_param_set(self, link: MavLink, msg: Any) -> None:
         name = _param_name(msg.param_id)
-        if name not in self.param_values or not math.isfinite(msg.param_value):
+        if name not in self.param_values:
             return
-        _, ptype = self.param_values[name]
-        value = float(round(msg.param_value)) if ptype == INT32 else float(msg.param_value)
-        self.param_values[name] = (value, ptype)
+        p = self.param_values[name]
+        value = float(msg.param_value)
+        if p.ptype == INT32 and math.isfinite(value):
+            value = float(round(value))
+        if math.isfinite(value) and p.lo <= value <= p.hi:
+            self.param_values[name] = p.with_value(value)
+        else:
+            # Refused: the reply carries the unchanged value, as the autopilots answer.
+            self.refused_params += 1
+            log.warning("PARAM_SET %s = %r refused (range %g..%g)", name, value, p.lo, p.hi)
         self._send_param(link, name, list(self.param_values).index(name))
 
     def _send_param(self, link: MavLink, name: str, index: int) -> None:
-        value, ptype = self.param_values[name]
-        link.mav.param_value_send(name.encode(), value, ptype, len(self.param_values), index)
+        p = self.param_values[name]
+        link.mav.param_value_send(name.encode(), p.value, p.ptype, len(self.param_values), index)
 
     # -- messages out ---------------------------------------------------------------------------
     def _send_message(self, msg_id: int, links: Sequence[MavLink]) -> bool:
@@ -364,12 +478,17 @@ class SitlPeer:
         # goes out at the tick nearest to its due time: an interval equal to the loop period
         # then means every tick despite rounding. A stream that fell behind restarts from now.
         half = 0.5 * self.period
-        for msg_id, interval in self.intervals.items():
-            due = self._next_due.get(msg_id, 0.0)
-            if now >= due - half:
-                self._send_message(msg_id, self.links)
-                due += interval
-                self._next_due[msg_id] = due if due > now - half else now + interval
+        blocked = self.param(SIM_POS_BLOCK) != 0.0
+        for link, intervals, next_due in zip(
+            self.links, self.intervals, self._next_due, strict=True
+        ):
+            for msg_id, interval in intervals.items():
+                due = next_due.get(msg_id, 0.0)
+                if now >= due - half:
+                    if not (blocked and msg_id == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+                        self._send_message(msg_id, [link])
+                    due += interval
+                    next_due[msg_id] = due if due > now - half else now + interval
 
     def heartbeat(self, mav: Any) -> None:
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -462,8 +581,8 @@ class SitlPeer:
 
     def _climb_rate_thrust(self, thrust: float, x: list[float], angles: tuple[float, ...]) -> float:
         """ArduPilot's default semantics: thrust 0.5 holds altitude, above climbs, below sinks."""
-        up = self.param_values["WPNAV_SPEED_UP"][0] / 100.0
-        dn = self.param_values["WPNAV_SPEED_DN"][0] / 100.0
+        up = self.param("WPNAV_SPEED_UP") / 100.0
+        dn = self.param("WPNAV_SPEED_DN") / 100.0
         d = 2.0 * (thrust - 0.5)
         vz_des = d * (up if d > 0 else dn)
         m, g = self.params.mass, self.params.g
@@ -483,13 +602,20 @@ class SitlPeer:
         fresh = now - self.target_time <= self.param_timeout()
         if self.in_offboard() and fresh:
             if self.target_rates is not None:
+                limits = self._rate_limits()
                 self.target = tuple(
-                    a + w * self.period for a, w in zip(self.target, self.target_rates, strict=True)
+                    a + min(max(w, -lim), lim) * self.period
+                    for a, w, lim in zip(self.target, self.target_rates, limits, strict=True)
                 )
-            angles = self.target
+            # The autopilot's own tilt limit applies to every target (and keeps an integrated
+            # rate target bounded).
+            self.target = angles = _limit_tilt(self.target, self._tilt_limit())
             raw_param = f.raw_thrust_param
-            if raw_param is None or int(self.param_values[raw_param][0]) & GUID_OPTIONS_RAW_THRUST:
+            if raw_param is None or int(self.param(raw_param)) & GUID_OPTIONS_RAW_THRUST:
                 u1 = self.thrust_model.to_newton(self.target_thrust)
+                if self.param_values.get("ATC_ANG_BOOST", Param(0, 0, 0, 0)).value:
+                    # ArduCopter boosts raw thrust by 1/cos(tilt) of the measured attitude.
+                    u1 /= min(max(math.cos(x[6]) * math.cos(x[7]), 0.5), 1.0)
             else:
                 u1 = self._climb_rate_thrust(self.target_thrust, x, angles)
         elif self.in_offboard() and not f.lands_on_target_loss and self.target_time > -math.inf:
@@ -500,10 +626,13 @@ class SitlPeer:
             if self.in_offboard() and f.lands_on_target_loss:
                 # COM_OF_LOSS_T without setpoints: PX4's failsafe lands.
                 log.warning("offboard setpoints lost; switching to %s", f.mode_name(f.land_mode))
+                self.notify(
+                    "failsafe: offboard lost, landing", _EVENT_FAILSAFE, M.MAV_SEVERITY_WARNING
+                )
                 self._enter_mode(f.land_mode)
             # Autopilot modes, and GUIDED before the first target: hold, take off or land.
             angles, u1 = self._hold_references(now, x)
-        u1 = min(max(u1, 0.0), self.params.max_thrust)
+        u1 = min(max(u1, 0.0), self.params.max_thrust) * self._spool(now)
         self._ref, self._u1 = angles, u1
         u2, u3, u4 = self.attitude.update(angles, x[6:9], x[9:12], self.plant.rotors_saturated)
         self.plant.set_command(u1, u2, u3, u4)
@@ -511,8 +640,33 @@ class SitlPeer:
             self.plant.step()
         self._auto_disarm(now)
 
+    def _spool(self, now: float) -> float:
+        """Share of the commanded thrust the motors give since arming (0 while stopped)."""
+        if not self.config.spool_up:
+            return 1.0
+        t = now - self.armed_time
+        if self.flavor.name == "ardupilot":
+            stopped, ramp = 2.0, 0.3  # observed on ArduCopter SITL
+        else:
+            stopped, ramp = 0.0, self.param("COM_SPOOLUP_TIME")
+        if t < stopped:
+            return 0.0
+        return 1.0 if ramp <= 0.0 or t >= stopped + ramp else (t - stopped) / ramp
+
+    def _tilt_limit(self) -> float:
+        if self.flavor.name == "px4":
+            return math.radians(self.param("MPC_TILTMAX_AIR"))
+        return math.radians(self.param("ANGLE_MAX") / 100.0)
+
+    def _rate_limits(self) -> tuple[float, float, float]:
+        if self.flavor.name == "px4":
+            names = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
+        else:
+            names = ("ATC_RATE_R_MAX", "ATC_RATE_P_MAX", "ATC_RATE_Y_MAX")
+        return tuple(math.radians(self.param(n) or 1080.0) for n in names)  # type: ignore[return-value]
+
     def param_timeout(self) -> float:
-        return self.param_values[self.flavor.timeout_param][0]
+        return self.param(self.flavor.timeout_param)
 
     def _auto_disarm(self, now: float) -> None:
         if not self.plant.on_ground:
@@ -523,12 +677,12 @@ class SitlPeer:
         landed_for = now - self._ground_since
         if self.custom_mode == self.flavor.land_mode and landed_for > 1.0:
             log.info("landed: disarming")
-            self.armed = False
+            self._disarm("landed: disarmed")
         elif "DISARM_DELAY" in self.param_values:  # ArduPilot's auto-disarm on the ground
-            delay = self.param_values["DISARM_DELAY"][0]
+            delay = self.param("DISARM_DELAY")
             if delay > 0 and landed_for > delay:
                 log.info("armed on the ground for %.0f s (DISARM_DELAY): disarming", delay)
-                self.armed = False
+                self._disarm("disarming: DISARM_DELAY")
 
     def tick(self, k: int, deadline: float) -> bool | None:
         """The FixedRateLoop step: receive, control, telemetry."""
@@ -565,6 +719,23 @@ class SitlPeer:
             for k, v in link.counters.items():
                 total[k] = total.get(k, 0) + v
         return total
+
+
+def _limit_tilt(angles: tuple[float, ...], limit: float) -> tuple[float, float, float]:
+    """Roll and pitch scaled down together so that the tilt ``acos(cos phi cos theta)`` stays
+    within ``limit``; yaw unchanged."""
+    phi, theta, psi = angles[0], angles[1], angles[2]
+    tilt = math.acos(min(1.0, math.cos(phi) * math.cos(theta)))
+    if tilt <= limit:
+        return phi, theta, psi
+    k = limit / tilt
+    for _ in range(3):  # the scaled tilt is a little below k * tilt; refine
+        t = math.acos(min(1.0, math.cos(k * phi) * math.cos(k * theta)))
+        if t <= 0.0:
+            break
+        k *= limit / t
+    k = min(k, 1.0)
+    return k * phi, k * theta, psi
 
 
 def _as_int(v: float) -> int:

@@ -234,15 +234,15 @@ def test_position_stream_stopped_triggers_the_daemon_failsafe(rig) -> None:
     d, mon, tmp = start_hop(rig, "px4")
     assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
     mon.pump(1.0)
-    lpn = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-    mon.link.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, lpn, -1, 0, 0, 0, 0, 0)
-    code, out = finish(d, 30)
-    assert code == 0, out
+    # The peer's fault injection (like the real SITLs' SIM_* parameters): no more positions.
+    mon.link.mav.param_set_send(1, 1, b"SIM_POS_BLOCK", 1, M.MAV_PARAM_TYPE_INT32)
+    assert mon.wait_until(lambda m: m.in_mode(PX4.land_mode))  # handed over to LAND
+    code, out = finish(d, 40)
+    assert code == 3, out  # flight aborted, vehicle secured
     summary = json.loads((tmp / "logs" / "bridge.json").read_text())
     assert summary["outcome"] == "failsafe"
-    assert any("state stale" in e for _, e in summary["events"])
-    mon.pump(1.5)
-    assert mon.modes[-1] == PX4.land_mode  # handed over to the autopilot's LAND
+    assert summary["failsafe_reason"] == "state stale or missing"
+    assert summary["vehicle_state"] == "landed and disarmed"
 
 
 def test_sigterm_stops_streaming_lands_and_exits_cleanly(rig) -> None:

@@ -67,6 +67,10 @@ class Rig:
                 return int(acks[-1].result)
         raise AssertionError(f"no ACK for {cmd}")
 
+    def spool(self) -> None:
+        """Let the motors start after arming (the peer models each flavor's spool-up)."""
+        self.tick(round(2.5 / 0.004))
+
     def attitude(self, phi: float, theta: float, psi: float, thrust: float, mask: int = 7):
         q = frames.attitude_quaternion_ned(phi, theta, psi)
         self.gcs.mav.set_attitude_target_send(0, 1, 1, mask, list(q), 0, 0, 0, thrust)
@@ -111,12 +115,13 @@ def test_heartbeat_identity_and_mode_encoding(px4: Rig) -> None:
 
 def test_px4_offboard_needs_prestream_then_follows_targets(px4: Rig) -> None:
     assert px4.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    px4.spool()
     p1, p2, p3 = PX4.set_mode_params(PX4.offboard_mode)
     assert px4.command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3) == M.MAV_RESULT_DENIED
     px4.fly(0.2, 0.0)  # pre-stream
     assert px4.command(M.MAV_CMD_DO_SET_MODE, p1, p2, p3) == M.MAV_RESULT_ACCEPTED
     assert px4.peer.custom_mode == 0x60000 and px4.peer.in_offboard()
-    hover = px4.peer.param_values["MPC_THR_HOVER"][0]
+    hover = px4.peer.param("MPC_THR_HOVER")
     px4.fly(2.0, hover + 0.1)
     z = px4.peer.plant.state_values()[2]
     assert z > 0.5  # climbs with thrust above hover
@@ -141,10 +146,11 @@ def test_non_unit_quaternion_is_rejected(px4: Rig) -> None:
 
 def test_px4_offboard_loss_lands(px4: Rig) -> None:
     px4.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    px4.spool()
     px4.fly(0.2, 0.0)
     p = PX4.set_mode_params(PX4.offboard_mode)
     px4.command(M.MAV_CMD_DO_SET_MODE, *p)
-    hover = px4.peer.param_values["MPC_THR_HOVER"][0]
+    hover = px4.peer.param("MPC_THR_HOVER")
     px4.fly(1.0, hover + 0.05)
     px4.fly(1.0, hover)
     assert px4.peer.plant.state_values()[2] > 0.3
@@ -158,6 +164,7 @@ def test_px4_offboard_loss_lands(px4: Rig) -> None:
 
 def test_ardupilot_thrust_semantics(apm: Rig) -> None:
     apm.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    apm.spool()
     p = ARDUPILOT.set_mode_params(ARDUPILOT.offboard_mode)
     assert apm.command(M.MAV_CMD_DO_SET_MODE, *p) == M.MAV_RESULT_ACCEPTED  # no pre-stream
     # Default: thrust is a climb rate; 0.75 climbs at 1.25 m/s (half of WPNAV_SPEED_UP).
@@ -170,7 +177,7 @@ def test_ardupilot_thrust_semantics(apm: Rig) -> None:
     apm.gcs.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8, M.MAV_PARAM_TYPE_INT32)
     apm.tick(3)
     assert apm.take("PARAM_VALUE")[-1].param_value == 8
-    hover = apm.peer.param_values["MOT_THST_HOVER"][0]
+    hover = apm.peer.param("MOT_THST_HOVER")
     apm.fly(2.0, hover)
     assert abs(apm.peer.plant.state_values()[5]) < 0.3
     apm.fly(1.0, hover + 0.1)
@@ -180,6 +187,7 @@ def test_ardupilot_thrust_semantics(apm: Rig) -> None:
 def test_ardupilot_guid_timeout_levels_and_holds(apm: Rig) -> None:
     apm.gcs.mav.param_set_send(1, 1, b"GUID_TIMEOUT", 0.3, M.MAV_PARAM_TYPE_REAL32)
     apm.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    apm.spool()
     apm.command(M.MAV_CMD_DO_SET_MODE, *ARDUPILOT.set_mode_params(ARDUPILOT.offboard_mode))
     apm.fly(2.0, 0.8)
     apm.fly(0.5, 0.5, (math.radians(8.0), 0.0, math.radians(5.0)))
@@ -247,3 +255,138 @@ def test_nan_command_parameters_do_not_stop_the_peer(px4: Rig) -> None:
     px4.tick(10)
     assert px4.peer.armed
     assert px4.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == 0
+
+
+def test_message_intervals_are_per_link() -> None:
+    """A ground station that turns LOCAL_POSITION_NED off on its link leaves the companion's
+    stream alone (before, one shared table starved the daemon into a failsafe)."""
+    p1, p2 = free_port(), free_port()
+    k = [0]
+    peer = SitlPeer(
+        [f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}"], PX4, clock=lambda: k[0] * 0.004
+    )
+    companion = MavLink(f"udpout:127.0.0.1:{p1}", 1, 191)
+    gcs = MavLink(f"udpout:127.0.0.1:{p2}", 1, 190)
+    lpn = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    got = {"companion": 0, "gcs": 0}
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            time.sleep(0.0002)
+            peer.tick(k[0], 0.0)
+            k[0] += 1
+            for name, link in (("companion", companion), ("gcs", gcs)):
+                got[name] += sum(m.get_type() == "LOCAL_POSITION_NED" for m in link.poll())
+
+    companion.mav.heartbeat_send(18, 8, 0, 0, 4)
+    gcs.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, lpn, -1, 0, 0, 0, 0, 0)
+    run(10)
+    got.update(companion=0, gcs=0)
+    run(250)  # 1 s
+    assert got["gcs"] == 0 and got["companion"] >= 25  # 30 Hz default on the companion link
+    for link in (*peer.links, companion, gcs):
+        link.close()
+
+
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [("COM_OF_LOSS_T", 1e9), ("COM_OF_LOSS_T", -1.0), ("MPC_THR_HOVER", 0.0),
+     ("MPC_THR_HOVER", float("nan")), ("MPC_TILTMAX_AIR", 179.0)],
+)  # fmt: skip
+def test_out_of_range_parameters_are_refused_with_the_old_value(px4: Rig, name, value) -> None:
+    old = px4.peer.param(name)
+    px4.gcs.mav.param_set_send(1, 1, name.encode(), value, M.MAV_PARAM_TYPE_REAL32)
+    px4.tick(3)
+    px4.settle(0.05)
+    (reply,) = px4.take("PARAM_VALUE")
+    assert reply.param_value == pytest.approx(old) and px4.peer.param(name) == old
+    assert px4.peer.refused_params == 1
+
+
+def _offboard(px4: Rig) -> None:
+    px4.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    px4.spool()
+    px4.fly(0.2, 0.0)
+    assert px4.command(M.MAV_CMD_DO_SET_MODE, *PX4.set_mode_params(PX4.offboard_mode)) == 0
+
+
+def test_tilt_limit_applies_to_any_unit_quaternion(px4: Rig) -> None:
+    _offboard(px4)
+    hover = px4.peer.param("MPC_THR_HOVER")
+    px4.fly(1.5, hover + 0.1)
+    px4.fly(1.0, hover, (math.radians(176.0), 0.0, 0.0))  # nearly upside down, asked for
+    phi, theta = px4.peer.plant.state_values()[6:8]
+    tilt = math.acos(math.cos(phi) * math.cos(theta))
+    assert tilt <= math.radians(45.0) + math.radians(2.0)  # MPC_TILTMAX_AIR, PID overshoot
+
+
+def test_body_rate_targets_are_limited_and_stay_bounded(px4: Rig) -> None:
+    _offboard(px4)
+    hover = px4.peer.param("MPC_THR_HOVER")
+    px4.fly(1.5, hover + 0.1)
+    for _ in range(50):  # 0.2 s of a 3e38 rad/s roll-rate target
+        px4.gcs.mav.set_attitude_target_send(0, 1, 1, 128 | 6, [1, 0, 0, 0], 3e38, 0, 0, hover)
+        px4.tick()
+    phi = px4.peer.target[0]
+    assert math.isfinite(phi) and abs(phi) <= math.radians(45.0) + 1e-9
+    assert abs(phi) <= math.radians(220.0) * 0.2 + 1e-6  # MC_ROLLRATE_MAX for 0.2 s
+
+
+def test_ardupilot_motors_stay_stopped_for_two_seconds_after_arming(apm: Rig) -> None:
+    apm.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    apm.command(M.MAV_CMD_DO_SET_MODE, *ARDUPILOT.set_mode_params(ARDUPILOT.offboard_mode))
+    apm.gcs.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8, M.MAV_PARAM_TYPE_INT32)
+    apm.fly(1.8, 0.9)  # full raw thrust asked for: the motors are still stopped
+    assert apm.peer.plant.state_values()[2] == 0.0
+    apm.fly(1.0, 0.9)  # spooled up by 2.3 s
+    assert apm.peer.plant.state_values()[2] > 0.1
+
+
+def test_px4_leaves_a_parameter_request_unanswered(px4: Rig) -> None:
+    for expect in (0, 1, 1, 1, 1, 0):  # the first, then every fifth
+        px4.gcs.mav.param_request_read_send(1, 1, b"MPC_THR_HOVER", -1)
+        px4.tick(3)
+        px4.settle(0.03)
+        assert len(px4.take("PARAM_VALUE")) == expect
+
+
+def test_notifications_px4_events_and_ardupilot_statustext(px4: Rig, apm: Rig) -> None:
+    px4.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    px4.settle(0.05)
+    (ev,) = px4.take("EVENT")  # decoded although pymavlink's dialect lacks it
+    assert ev.get_srcSystem() == 1 and (ev.log_levels & 0x0F) == M.MAV_SEVERITY_INFO
+    apm.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    apm.settle(0.05)
+    (st,) = apm.take("STATUSTEXT")
+    assert "armed" in st.text
+
+
+def test_ardupilot_tcp_link_loses_a_command_sent_just_before_closing() -> None:
+    """ArduPilot SITL drops bytes it has not parsed when the client disconnects."""
+    port = free_port()
+    k = [0]
+    peer = SitlPeer([f"tcpin:127.0.0.1:{port}"], ARDUPILOT, clock=lambda: k[0] * 0.004)
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            time.sleep(0.001)
+            peer.tick(k[0], 0.0)
+            k[0] += 1
+
+    def client_arms(wait_before_close: float) -> None:
+        c = MavLink(f"tcp:127.0.0.1:{port}", 1, 191)
+        run(20)
+        c.poll()
+        c.mav.command_long_send(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        end = time.monotonic() + wait_before_close
+        while time.monotonic() < end:
+            run(1)
+            c.poll()
+        c.close()
+        run(20)
+
+    client_arms(0.0)
+    assert not peer.armed and peer.links[0].counters["lost_on_disconnect"] > 0
+    client_arms(0.2)  # waiting (for the ACK) before closing: it arrives
+    assert peer.armed
+    peer.links[0].close()

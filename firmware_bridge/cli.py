@@ -9,6 +9,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from rtalloc.cli import run_command
+from rtalloc.cli_args import DURATION, TIME_CONSTANT, number
+
 CONNECTIONS = """connection strings (pymavlink/MAVProxy syntax):
   udpin:HOST:PORT    listen for UDP datagrams on HOST:PORT; reply to every sender of valid MAVLink
   udpout:HOST:PORT   send UDP to HOST:PORT and receive the replies
@@ -34,14 +37,13 @@ def _sitl(args: argparse.Namespace) -> int:
     from firmware_bridge.flavors import get_flavor
     from firmware_bridge.sitl import SitlConfig, SitlPeer
 
-    try:
-        cfg = SitlConfig(
-            rate=args.rate, signing_key=_key(args.signing_key), motor_time_constant=args.motor_lag
-        )
-        peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
-    except (OSError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    cfg = SitlConfig(
+        rate=args.rate,
+        signing_key=_key(args.signing_key),
+        motor_time_constant=args.motor_lag,
+        spool_up=not args.no_spool_up,
+    )
+    peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
     print(f"SITL peer ({args.flavor}) on {', '.join(args.connect)}; Ctrl-C stops", flush=True)
     peer.run(duration=args.duration)
     print(json.dumps({"counters": peer.counters(), "targets": peer.targets_received}), flush=True)
@@ -53,40 +55,34 @@ def _run(args: argparse.Namespace) -> int:
     from firmware_bridge.flavors import get_flavor
     from rtalloc.trajectory import ScaledTrajectory, load_waypoints, paper_trajectory
 
-    try:
-        overrides = {"rate": args.rate}
-        cfg = (
-            BridgeConfig.from_toml(args.config, **overrides)
-            if args.config
-            else BridgeConfig(**{k: v for k, v in overrides.items() if v is not None})
-        )
-        traj = None
-        if args.setpoints is None or args.trajectory != "paper":
-            traj = (
-                paper_trajectory()
-                if args.trajectory == "paper"
-                else load_waypoints(args.trajectory)
-            )
-        if traj is not None and args.time_scale != 1.0:
-            traj = ScaledTrajectory(traj, args.time_scale, 1.0 / args.time_scale**2)
-        out = Path(args.log_dir) if args.log_dir else None
-        daemon = BridgeDaemon(
-            args.connect,
-            get_flavor(args.flavor),
-            traj,
-            cfg,
-            setpoints_url=args.setpoints,
-            signing_key=_key(args.signing_key),
-            log_dir=out,
-        )
-    except (OSError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    # Everything is checked before anything connects: a bad option never fails after arming.
+    overrides = {"rate": args.rate, "hover_fraction": args.hover_fraction}
+    cfg = (
+        BridgeConfig.from_toml(args.config, **overrides)
+        if args.config
+        else BridgeConfig(**{k: v for k, v in overrides.items() if v is not None})
+    )
+    traj = None
+    if args.setpoints is None or args.trajectory != "paper":
+        traj = paper_trajectory() if args.trajectory == "paper" else load_waypoints(args.trajectory)
+    if traj is not None and args.time_scale != 1.0:
+        traj = ScaledTrajectory(traj, args.time_scale, 1.0 / args.time_scale**2)
+    out = Path(args.log_dir) if args.log_dir else None
+    daemon = BridgeDaemon(
+        args.connect,
+        get_flavor(args.flavor),
+        traj,
+        cfg,
+        setpoints_url=args.setpoints,
+        signing_key=_key(args.signing_key),
+        log_dir=out,
+    )
     code = daemon.run(duration=args.duration)
     stats = daemon.loop_stats.summary() if daemon.loop_stats else {}
     print(
-        f"outcome: {daemon.outcome}; setpoints sent {daemon.counts['setpoints_sent']}, "
-        f"unsafe {daemon.counts['unsafe_setpoints']}; link {dict(daemon.link.counters)}"
+        f"outcome: {daemon.outcome}; vehicle: {daemon.vehicle_state}; setpoints sent "
+        f"{daemon.counts['setpoints_sent']}, unsafe {daemon.counts['unsafe_setpoints']}; "
+        f"link {dict(daemon.link.counters)}"
     )
     if stats:
         lat, comp = stats["lateness_us"], stats["compute_us"]
@@ -125,18 +121,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="a link (repeat for several, like an autopilot's GCS and companion ports)",
     )
     s.add_argument("--flavor", choices=["px4", "ardupilot"], default="px4")
-    s.add_argument("--rate", type=float, default=250.0, help="inner loop rate [Hz]")
-    s.add_argument("--motor-lag", type=float, default=0.0, help="motor time constant [s]")
+    s.add_argument("--rate", type=number(10.0, 2000.0), default=250.0, help="inner loop rate [Hz]")
+    s.add_argument("--motor-lag", type=TIME_CONSTANT, default=0.0, help="motor time constant [s]")
     s.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
-    s.add_argument("--duration", type=float, default=None, help="stop after this long [s]")
+    s.add_argument("--duration", type=DURATION, default=None, help="stop after this long [s]")
+    s.add_argument(
+        "--no-spool-up",
+        action="store_true",
+        help="motors respond at once after arming (default: the flavor's spool-up delay)",
+    )
     s.set_defaults(func=_sitl)
     r = sub.add_parser(
         "run",
         help="the bridge daemon: fly a trajectory with SET_ATTITUDE_TARGET",
         description="Connect, set up, arm, switch to offboard/guided and fly a trajectory "
         "relative to the start position: position PID, SQP allocation under Table II, "
-        "SET_ATTITUDE_TARGET at --rate. Failsafes on stale state and lost heartbeat; SIGINT/"
-        "SIGTERM stop streaming and ask for LAND.",
+        "SET_ATTITUDE_TARGET at --rate. Failsafes on stale state, lost heartbeat and lost "
+        "tracking; SIGINT/SIGTERM at any stage leave the vehicle disarmed on the ground or "
+        "landing in the air. Exit status: 0 flown and secured, 1 setup failed, 3 flight "
+        "aborted, 4 vehicle not confirmed secured.",
         epilog=CONNECTIONS,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -145,12 +148,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--trajectory", default="paper", help="'paper' or a TOML/CSV waypoint file")
     r.add_argument(
         "--time-scale",
-        type=float,
+        type=number(0.0, 100.0, lo_open=True),
         default=1.0,
         help="fly the trajectory this many times faster, scaled down by its square "
         "(same accelerations)",
     )
-    r.add_argument("--rate", type=float, default=None, help="setpoint rate [Hz] (default 50)")
+    r.add_argument(
+        "--rate", type=number(1.0, 1000.0), default=None, help="setpoint rate [Hz] (default 50)"
+    )
+    r.add_argument(
+        "--hover-fraction",
+        type=number(0.05, 0.95),
+        default=None,
+        help="hover throttle to ASSUME if the vehicle's hover parameter cannot be read "
+        "(default: refuse to fly without it)",
+    )
     r.add_argument("--config", default=None, help="TOML file with [bridge] options")
     r.add_argument(
         "--setpoints",
@@ -161,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
     r.add_argument("--log-dir", default=None, help="folder for bridge.tlog/.npz/.json")
-    r.add_argument("--duration", type=float, default=None, help="flight time limit [s]")
+    r.add_argument("--duration", type=DURATION, default=None, help="flight time limit [s]")
     r.set_defaults(func=_run)
     return ap
 
@@ -173,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    return int(args.func(args))
+    return run_command(args.func, args)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from rtalloc.allocation_model import evaluate_into
 from rtalloc.bounds import AllocationBounds, per_sample_box_values
-from rtalloc.inputs import as_vector, is_finite_vector, require_finite
+from rtalloc.inputs import (
+    MAX_ACCELERATION,
+    as_vector,
+    is_acceleration,
+    is_finite_vector,
+    require_finite,
+)
 from rtalloc.params import QuadParams
 
 InvalidInputPolicy = Literal["raise", "hold"]
@@ -32,9 +38,11 @@ class AllocatorBase:
         (scenario 2). A fixed yaw is a parameter, not a decision variable: its rate limit does not
         apply and it must lie inside the yaw bounds.
     on_invalid : {"raise", "hold"}
-        What non-finite ``tau`` or ``zeta_prev`` does. ``"raise"`` (default): ``ValueError``.
-        ``"hold"`` (for a running loop): return the safe output of :meth:`safe_zeta` with status
-        ``"invalid_input"``. Wrong shapes always raise.
+        What invalid ``tau`` or ``zeta_prev`` does: not finite, or ``tau`` beyond
+        :data:`~rtalloc.inputs.MAX_ACCELERATION` (1e6 m/s^2) per axis. ``"raise"`` (default):
+        ``ValueError``. ``"hold"`` (for a running loop): return the safe output of
+        :meth:`safe_zeta` with status ``"invalid_input"``. Wrong shapes and anything that is not
+        real numbers (complex, strings, objects) always raise ``ValueError``.
     """
 
     def __init__(
@@ -78,14 +86,18 @@ class AllocatorBase:
         """Shapes always checked; returns ``(tau, zeta_prev, valid)``."""
         tau_arr = as_vector(tau, 3, "tau")
         prev = None if zeta_prev is None else as_vector(zeta_prev, 4, "zeta_prev")
-        # math.isfinite on a list is cheaper than np.isfinite(...).all() for 3-4 entries.
-        valid = all(map(math.isfinite, tau_arr.tolist())) and (
+        # Comparisons on a list are cheaper than numpy reductions for 3-4 entries; NaN fails
+        # every comparison, so is_acceleration also rejects it.
+        valid = is_acceleration(tau_arr.tolist()) and (
             prev is None or all(map(math.isfinite, prev.tolist()))
         )
         if not valid and self.on_invalid == "raise":
             require_finite(tau_arr, "tau")
             if prev is not None:
                 require_finite(prev, "zeta_prev")
+            raise ValueError(
+                f"tau must lie within +-{MAX_ACCELERATION:g} m/s^2 per axis, got {tau_arr}"
+            )
         return tau_arr, prev, valid
 
     def hover_zeta(self) -> NDArray[np.float64]:

@@ -7,13 +7,22 @@ import math
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rtalloc import AllocationBounds, AnalyticAllocator, QuadParams, SQPAllocator, SQPSettings
+from rtalloc.cli_args import (
+    ACCELERATION,
+    ANGLE_DEG,
+    DURATION,
+    RATE,
+    SAMPLE_TIME,
+    TIME_CONSTANT,
+    number,
+)
 
 if TYPE_CHECKING:
     from rtalloc.realtime import LoopStats
@@ -294,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument(
         "--tau",
-        type=float,
+        type=ACCELERATION,
         nargs=3,
         required=True,
         metavar=("AX", "AY", "AZ"),
@@ -302,14 +311,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument(
         "--prev",
-        type=float,
+        type=number(-1e6, 1e6),
         nargs=4,
         metavar=("PHI", "THETA", "PSI", "U1"),
         help="previous reference, degrees and N (default: level hover)",
     )
     a.add_argument(
         "--yaw",
-        type=float,
+        type=ANGLE_DEG,
         default=None,
         help="fixed yaw [deg] (scenario 1); default: free yaw within bounds",
     )
@@ -320,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--qp", default="osqp", help="QP back end: osqp or qpsolvers:<name>")
     a.add_argument(
         "--sample-time",
-        type=float,
+        type=SAMPLE_TIME,
         default=0.01,
         help="control period [s] the per-sample rate limits refer to",
     )
@@ -338,13 +347,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--waypoints", default=None, help="TOML or CSV waypoint file instead of the paper path"
     )
-    s.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    s.add_argument("--duration", type=DURATION, default=None, help="simulated time [s]")
+    s.add_argument("--control-rate", type=RATE, default=100.0, help="position/allocation rate [Hz]")
+    s.add_argument("--attitude-rate", type=RATE, default=500.0, help="attitude loop rate [Hz]")
+    s.add_argument("--physics-rate", type=RATE, default=1000.0, help="RK4 rate [Hz]")
     s.add_argument(
-        "--control-rate", type=float, default=100.0, help="position/allocation rate [Hz]"
+        "--motor-lag", type=TIME_CONSTANT, default=0.0, help="motor time constant [s] (0: none)"
     )
-    s.add_argument("--attitude-rate", type=float, default=500.0, help="attitude loop rate [Hz]")
-    s.add_argument("--physics-rate", type=float, default=1000.0, help="RK4 rate [Hz]")
-    s.add_argument("--motor-lag", type=float, default=0.0, help="motor time constant [s] (0: none)")
     s.add_argument("--hessian", choices=["exact", "bfgs", "gauss-newton"], default="exact")
     s.add_argument("--qp", default="osqp", help="QP back end: osqp or qpsolvers:<name>")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -358,8 +367,9 @@ def build_parser() -> argparse.ArgumentParser:
         "(absolute deadlines, sleep-then-spin, skip-ahead on overruns), the plant advanced inside "
         "the loop; live loop statistics; writes the simulate outputs plus loop.json.",
     )
-    r.add_argument("--rate", type=float, default=500.0, help="control loop rate [Hz]")
-    r.add_argument("--duration", type=float, default=60.0, help="wall time [s]")
+    r.add_argument("--rate", type=number(1.0, 1e5), default=500.0, help="control loop rate [Hz]")
+    r.add_argument("--duration", type=number(0.0, 86400.0, lo_open=True), default=60.0,
+                   help="wall time [s] (at most a day)")  # fmt: skip
     r.add_argument(
         "--scenario",
         choices=["fixed-yaw", "bounded-yaw"],
@@ -376,11 +386,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--waypoints", default=None, help="TOML or CSV waypoint file")
     r.add_argument(
         "--rt-priority",
-        type=int,
+        type=number(1, 99, integer=True),
         default=None,
         help="request SCHED_FIFO at this priority (warns if refused)",
     )
-    r.add_argument("--cpu", type=int, default=None, help="pin to this CPU (warns if refused)")
+    r.add_argument(
+        "--cpu",
+        type=number(0, 4095, integer=True),
+        default=None,
+        help="pin to this CPU (warns if refused)",
+    )
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no live statistics")
     r.set_defaults(func=_run)
@@ -394,8 +409,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--c", action="store_true", help="also the standalone C allocator")
-    g.add_argument("--yaw", type=float, default=None, help="fixed yaw [deg]; default free")
-    g.add_argument("--sample-time", type=float, default=0.01, help="period of the rate limits [s]")
+    g.add_argument("--yaw", type=ANGLE_DEG, default=None, help="fixed yaw [deg]; default free")
+    g.add_argument(
+        "--sample-time", type=SAMPLE_TIME, default=0.01, help="period of the rate limits [s]"
+    )
     g.add_argument("--float", action="store_true", help="single precision")
     g.add_argument(
         "--realtime",
@@ -412,7 +429,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not argv:
         argv = ["simulate"]  # the main job: everything with defaults
     args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    return run_command(args.func, args)
+
+
+def run_command(func: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """Run a subcommand: bad input and environment problems end in one line on stderr and exit
+    status 2, Ctrl-C in 130; a traceback is left only for a bug."""
+    try:
+        return int(func(args))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, RuntimeError, ImportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from rtalloc.cli import run_command
+from rtalloc.cli import parse_args, run_command
 from rtalloc.cli_args import DURATION, TIME_CONSTANT, number
 
 CONNECTIONS = """connection strings (pymavlink/MAVProxy syntax):
@@ -179,7 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse_args(build_parser(), argv)
+    if isinstance(args, int):
+        return args
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s: %(message)s",

@@ -1,0 +1,174 @@
+"""Fuzzing every command-line option and the allocation API (hypothesis): each input ends in a
+clean error or a documented result, never a traceback, a NaN or a value outside the bounds."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import tomllib
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from firmware_bridge import cli as bridge_cli
+from firmware_bridge.config import BridgeConfig
+from rtalloc import AllocationBounds, AnalyticAllocator, QuadParams, SQPAllocator
+from rtalloc import cli as rtalloc_cli
+from rtalloc.inputs import MAX_ACCELERATION
+
+FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+#: Texts a user might type for a number: garbage, specials, extremes, ordinary values.
+number_text = st.one_of(
+    st.sampled_from(
+        ["nan", "inf", "-inf", "1e12", "1e308", "-0", "0", "abc", "", "0x10", "1e-320"]
+    ),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(-(10**20), 10**20).map(str),
+)
+
+RTALLOC_OPTIONS = {
+    "simulate": [
+        "--duration",
+        "--control-rate",
+        "--attitude-rate",
+        "--physics-rate",
+        "--motor-lag",
+    ],
+    "run": ["--rate", "--duration", "--rt-priority", "--cpu"],
+    "codegen": ["--yaw", "--sample-time"],
+}
+BRIDGE_OPTIONS = {
+    "run": ["--time-scale", "--rate", "--duration", "--hover-fraction"],
+    "sitl": ["--rate", "--motor-lag", "--duration"],
+}
+
+
+def _parse(parser, argv: list[str]):
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as exc:
+        assert exc.code == 2
+        return None
+
+
+@FUZZ
+@given(st.data())
+def test_every_numeric_option_is_parsed_finite_or_refused(data) -> None:
+    for prog, options, base in (
+        (rtalloc_cli, RTALLOC_OPTIONS, {"codegen": ["--out", "x"]}),
+        (bridge_cli, BRIDGE_OPTIONS, {"run": ["--connect", "udpin:127.0.0.1:0"],
+                                      "sitl": ["--connect", "udpin:127.0.0.1:0"]}),
+    ):  # fmt: skip
+        for command, opts in options.items():
+            opt = data.draw(st.sampled_from(opts))
+            text = data.draw(number_text)
+            args = _parse(prog.build_parser(), [command, *base.get(command, []), opt, text])
+            if args is not None:
+                value = getattr(args, opt.lstrip("-").replace("-", "_"))
+                assert math.isfinite(value)
+
+
+@FUZZ
+@given(tau=st.lists(number_text, min_size=3, max_size=3), yaw=number_text, dt=number_text)
+def test_rtalloc_allocate_never_raises(tau, yaw, dt) -> None:
+    argv = ["allocate", "--method", "analytic-saturated", "--tau", *tau, "--yaw", yaw,
+            "--sample-time", dt]  # fmt: skip
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = rtalloc_cli.main(argv)
+    assert code in (0, 2)
+    if code == 0:
+        assert "nan" not in out.getvalue().split("time [us]")[-1].lower()
+    else:
+        assert "error" in err.getvalue()
+
+
+def test_bad_qp_back_end_is_one_line(capsys) -> None:
+    assert rtalloc_cli.main(["allocate", "--tau", "1", "0", "0", "--qp", "bogus"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bogus" in err[0]
+
+
+@pytest.mark.parametrize(
+    "url", ["udpin:127.0.0.1:99999", "udpout:host", "tcp::5760", "bogus", "/dev/ttyNOPE0"]
+)
+def test_bridge_bad_connection_strings_are_one_line(url, capsys) -> None:
+    code = bridge_cli.main(["sitl", "--connect", url, "--duration", "0.1"])
+    assert code == 2
+    assert capsys.readouterr().err.startswith("error:")
+
+
+toml_values = st.one_of(
+    st.booleans(), st.integers(-(10**6), 10**6), st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=5), st.lists(st.integers(), max_size=2),
+)  # fmt: skip
+
+
+@FUZZ
+@given(key=st.sampled_from([f for f in BridgeConfig.__dataclass_fields__]), value=toml_values)
+def test_every_bridge_setting_is_validated(key, value) -> None:
+    try:
+        cfg = BridgeConfig(**{key: value})
+    except ValueError as exc:
+        assert key in str(exc)
+        return
+    got = getattr(cfg, key)
+    assert type(got) in (int, float, bool, str)
+    if isinstance(got, float):
+        assert math.isfinite(got)
+
+
+def test_bridge_toml_errors_name_the_key(tmp_path) -> None:
+    for text, key in (('heartbeat_timeout = "3"', "heartbeat_timeout"), ('rate = "50"', "rate"),
+                      ("hover_fraction = 5", "hover_fraction"),
+                      ("allocation_fraction = 50", "allocation_fraction"),
+                      ('land_on_exit = "no"', "land_on_exit"), ("bogus = 1", "bogus")):  # fmt: skip
+        p = tmp_path / "c.toml"
+        p.write_text(text + "\n")
+        tomllib.loads(text)
+        with pytest.raises(ValueError, match=key):
+            BridgeConfig.from_toml(p)
+
+
+P = QuadParams()
+B = AllocationBounds.paper()
+ALLOCATORS = [
+    AnalyticAllocator(P, 0.0),
+    AnalyticAllocator(P, 0.0, B, on_invalid="hold"),
+    SQPAllocator(P, B, on_invalid="hold"),
+    SQPAllocator(P, B, yaw=0.05, on_invalid="hold"),
+]
+any_float = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@FUZZ
+@given(
+    tau=st.lists(any_float, min_size=3, max_size=3),
+    prev=st.lists(st.floats(-1.0, 25.0), min_size=4, max_size=4),
+    which=st.integers(0, len(ALLOCATORS) - 1),
+)
+def test_allocators_give_a_bounded_finite_answer_or_a_clean_error(tau, prev, which) -> None:
+    alloc = ALLOCATORS[which]
+    try:
+        r = alloc.allocate(tau, prev)
+    except ValueError:
+        assert alloc.on_invalid == "raise"
+        assert not all(math.isfinite(v) and abs(v) <= MAX_ACCELERATION for v in tau)
+        return
+    assert np.all(np.isfinite(r.zeta))  # always, also for the safe fallback of invalid input
+    if alloc.bounds is not None:
+        assert alloc.bounds.contains(r.zeta, tol=1e-9)
+    if r.status.value == "converged":
+        assert math.isfinite(r.residual)
+
+
+@pytest.mark.parametrize("bad", [[1j, 0, 0], ["a", "b", "c"], [object(), 1, 2], [[1], [2], [3]],
+                                 [1, 2], None])  # fmt: skip
+def test_non_real_or_misshapen_input_is_a_value_error(bad) -> None:
+    for alloc in ALLOCATORS:
+        with pytest.raises(ValueError):
+            alloc.allocate(bad, [0, 0, 0, 6.0])

@@ -89,7 +89,13 @@ _ATTITUDE_AND_THRUST = (
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
 #: On the ground when no landed state is known: this close to the start height, this slow.
 _GROUND_HEIGHT, _GROUND_SPEED = 0.15, 0.3
-_SECURED = ("landed and disarmed", "disarmed on the ground", "disarmed", "never armed")
+_SECURED = (
+    "landed and disarmed",
+    "disarmed on the ground",
+    "disarmed",
+    "never armed",
+    "never connected",
+)
 _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
 
 
@@ -623,6 +629,12 @@ class BridgeDaemon:
         if not v.heard_within(cfg.heartbeat_timeout):
             self._secure_lost_vehicle()
             return
+        if self._arm_sent:
+            # An ARM may have taken effect after a stop cut its wait short: decide on a
+            # heartbeat sent after the vehicle processed it.
+            arm = M.MAV_CMD_COMPONENT_ARM_DISARM
+            after = self.commander.last_processed.get(arm, self.now())
+            self._wait(lambda: st.heartbeat_time > after, cfg.confirm_timeout)
         if not st.armed:
             self.vehicle_state = "disarmed" if self._arm_sent else "never armed"
             return

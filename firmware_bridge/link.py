@@ -68,7 +68,8 @@ POLL_BUDGET = 0.004
 TLOG_FLUSH_PERIOD = 0.1
 #: Unsent TCP bytes kept while the socket is busy; beyond that frames are dropped and counted.
 _MAX_TCP_BACKLOG = 64 * 1024
-_TCP_RECONNECT_PERIOD = 1.0
+#: First reconnection attempt after a TCP drop [s]; doubles per failure up to the maximum.
+_TCP_RECONNECT_FIRST, _TCP_RECONNECT_MAX = 0.1, 2.0
 _MAX_STREAM_BUFFER = 4 * framing.MAX_FRAME
 #: Epoch of MAVLink 2 signing timestamps (1 Jan 2015), in UNIX seconds.
 _SIGNING_EPOCH = 1420070400
@@ -135,6 +136,7 @@ class _TcpTransport:
         self.server: socket.socket | None = None
         self.connecting = False
         self.next_attempt = 0.0
+        self.retry_delay = _TCP_RECONNECT_FIRST
         self.backlog = bytearray()
         #: Server side only: hold received bytes this long before parsing (see :meth:`read`).
         self.parse_delay: float | None = None
@@ -156,7 +158,7 @@ class _TcpTransport:
         err = s.connect_ex(self.addr)
         if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK):
             s.close()
-            self.next_attempt = time.monotonic() + _TCP_RECONNECT_PERIOD
+            self._schedule_retry()
             return
         self.sock, self.connecting = s, err != 0
 
@@ -171,7 +173,11 @@ class _TcpTransport:
         if lost:
             self.counters["lost_on_disconnect"] += lost
         self.staged.clear()
-        self.next_attempt = time.monotonic() + _TCP_RECONNECT_PERIOD
+        self._schedule_retry()
+
+    def _schedule_retry(self) -> None:
+        self.next_attempt = time.monotonic() + self.retry_delay
+        self.retry_delay = min(2.0 * self.retry_delay, _TCP_RECONNECT_MAX)
 
     def service(self) -> None:
         """Accept, finish or retry a connection, flush the backlog: all without blocking."""
@@ -196,6 +202,7 @@ class _TcpTransport:
             except OSError:
                 return  # still connecting
             self.connecting = False
+            self.retry_delay = _TCP_RECONNECT_FIRST
             self.counters["tcp_connect"] += 1
         if self.backlog:
             self._send_now()

@@ -101,6 +101,8 @@ class SitlConfig:
     unanswered_param_every : int, optional
         Leave one PARAM_REQUEST_READ in this many unanswered, starting with the first (PX4 SITL
         was seen to; default 5 for PX4, 0 = off for ArduPilot).
+    initial_yaw : float
+        Heading of the vehicle at boot [rad, paper frame].
     tcp_parse_delay : float, optional
         On a ``tcpin`` link, bytes wait this long before they are parsed, and bytes still
         waiting when the client disconnects are lost (ArduPilot SITL; default 20 ms for
@@ -114,6 +116,7 @@ class SitlConfig:
     signing_key: bytes | None = None
     motor_time_constant: float = 0.0
     spool_up: bool = True
+    initial_yaw: float = 0.0
     unanswered_param_every: int | None = None
     tcp_parse_delay: float | None = -1.0  # -1: the flavor's default
 
@@ -146,6 +149,8 @@ _EVENT_ARMED, _EVENT_DISARMED, _EVENT_FAILSAFE, _EVENT_LANDED = 0x1000, 0x1001, 
 
 #: Fault injection, as the real SITLs' SIM_* parameters: 1 stops LOCAL_POSITION_NED on every link.
 SIM_POS_BLOCK = "SIM_POS_BLOCK"
+#: Fault injection (ArduPilot SITL's name): the motors give this share of the commanded thrust.
+SIM_ENGINE_MUL = "SIM_ENGINE_MUL"
 
 
 def _param_table(flavor: Flavor, hover: float) -> dict[str, Param]:
@@ -163,6 +168,7 @@ def _param_table(flavor: Flavor, hover: float) -> dict[str, Param]:
             "MC_PITCHRATE_MAX": Param(220.0, REAL32, 0.0, 1800.0),
             "MC_YAWRATE_MAX": Param(200.0, REAL32, 0.0, 1800.0),
             SIM_POS_BLOCK: Param(0.0, INT32, 0.0, 1.0),
+            SIM_ENGINE_MUL: Param(1.0, REAL32, 0.0, 1.0),
         }
     return {
         "GUID_OPTIONS": Param(0.0, INT32, 0.0, 65535.0),
@@ -178,6 +184,7 @@ def _param_table(flavor: Flavor, hover: float) -> dict[str, Param]:
         "ATC_RATE_P_MAX": Param(360.0, REAL32, 0.0, 1080.0),
         "ATC_RATE_Y_MAX": Param(360.0, REAL32, 0.0, 1080.0),
         SIM_POS_BLOCK: Param(0.0, INT32, 0.0, 1.0),
+        SIM_ENGINE_MUL: Param(1.0, REAL32, 0.0, 1.0),
     }
 
 
@@ -207,6 +214,10 @@ class SitlPeer:
             PlantConfig(physics_dt=physics_dt, motor_time_constant=cfg.motor_time_constant),
         )
         self._n_phys = round(self.period / physics_dt)
+        if cfg.initial_yaw:
+            x0 = [0.0] * 12
+            x0[8] = cfg.initial_yaw
+            self.plant.reset(x0)
         hover_fraction = self.params.hover_thrust / self.params.max_thrust
         self.param_values = _param_table(flavor, hover_fraction)
         self.attitude = AttitudeController(default_attitude_gains(), self.params, self.period)
@@ -633,6 +644,7 @@ class SitlPeer:
             # Autopilot modes, and GUIDED before the first target: hold, take off or land.
             angles, u1 = self._hold_references(now, x)
         u1 = min(max(u1, 0.0), self.params.max_thrust) * self._spool(now)
+        u1 *= self.param(SIM_ENGINE_MUL)
         self._ref, self._u1 = angles, u1
         u2, u3, u4 = self.attitude.update(angles, x[6:9], x[9:12], self.plant.rotors_saturated)
         self.plant.set_command(u1, u2, u3, u4)

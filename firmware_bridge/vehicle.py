@@ -327,6 +327,8 @@ class CommandOutcome:
 
 
 _FINAL_REFUSALS = (M.MAV_RESULT_DENIED, M.MAV_RESULT_UNSUPPORTED, M.MAV_RESULT_FAILED)
+#: Time an autopilot may take to act on a command that was not acknowledged [s].
+_PROCESSING_TIME = 0.5
 
 
 class Commander:
@@ -361,6 +363,9 @@ class Commander:
         self.confirm_timeout = confirm_timeout
         self.attempts = attempts
         self.history: list[CommandOutcome] = []
+        #: Per command id: when the vehicle had processed its last send (ACK time, or send time
+        #: plus :data:`_PROCESSING_TIME`); state heard after that shows its effect.
+        self.last_processed: dict[int, float] = {}
 
     def target(self) -> tuple[int, int]:
         return self.vehicle.vehicle or (1, 1)
@@ -379,10 +384,15 @@ class Commander:
         attempts: int | None = None,
     ) -> CommandOutcome:
         """Send ``cmd`` until it is acknowledged and ``effect()`` holds; a final refusal (DENIED,
-        UNSUPPORTED, FAILED) stops the retries."""
+        UNSUPPORTED, FAILED) stops the retries.
+
+        The effect is judged only on a heartbeat received after the command was processed
+        (after its ACK, or :data:`_PROCESSING_TIME` after sending when no ACK came): a
+        heartbeat already on its way would show the state from before."""
         n = attempts or self.attempts
         result: int | None = None
         tries = 0
+        since = math.inf
         for tries in range(1, n + 1):
             sent_at = self.vehicle.now()
             self.send_command(cmd, *params)
@@ -390,15 +400,22 @@ class Commander:
                 lambda t=sent_at: self._ack_since(cmd, t) is not None, self.ack_timeout
             )
             ack = self._ack_since(cmd, sent_at)
+            since = self.vehicle.acks[cmd][1] if ack is not None else sent_at + _PROCESSING_TIME
+            self.last_processed[cmd] = since
             if acked and ack is not None:
                 result = ack
                 if ack in _FINAL_REFUSALS:
                     break
                 if ack == M.MAV_RESULT_TEMPORARILY_REJECTED:
                     continue
-            if self.wait(effect, self.confirm_timeout if acked else 0.0):
+
+            def seen(after: float = since) -> bool:
+                return self.vehicle.state.heartbeat_time > after and effect()
+
+            if self.wait(seen, self.confirm_timeout if acked else 0.0):
                 return self._done(CommandOutcome(name, result, True, tries))
-        return self._done(CommandOutcome(name, result, effect(), tries))
+        confirmed = self.vehicle.state.heartbeat_time > since and effect()
+        return self._done(CommandOutcome(name, result, confirmed, tries))
 
     def _ack_since(self, cmd: int, t: float) -> int | None:
         ack = self.vehicle.acks.get(cmd)

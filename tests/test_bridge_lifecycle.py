@@ -1,0 +1,221 @@
+"""The daemon's whole life against the SITL peer, in one process (threads, loopback UDP/TCP):
+a stop at every stage, the real autopilots' quirks (spool-up, unanswered parameters, a 1 Hz
+heartbeat, bytes lost on a TCP close), and flights that cannot succeed.
+
+Each test flies real time but short: a 3 s hop and small timeouts.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_bridge.config import BridgeConfig
+from firmware_bridge.daemon import BridgeDaemon
+from firmware_bridge.flavors import ARDUPILOT, PX4, Flavor
+from firmware_bridge.flightlog import read_flight_log
+from firmware_bridge.sitl import SitlConfig, SitlPeer
+from rtalloc.trajectory import load_waypoints
+
+pytestmark = pytest.mark.e2e
+
+HOP = "t,x,y,z\n0,0,0,0\n1.5,0,0,0.6\n3,0.2,0,0\n"
+DEG = math.pi / 180
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Flight:
+    """A peer and a daemon, each in a thread."""
+
+    def __init__(
+        self,
+        tmp: Path,
+        flavor: Flavor,
+        sitl: SitlConfig | None = None,
+        tcp: bool = False,
+        path: str = HOP,
+        **cfg: object,
+    ) -> None:
+        port = free_port(socket.SOCK_STREAM if tcp else socket.SOCK_DGRAM)
+        peer_url = f"tcpin:127.0.0.1:{port}" if tcp else f"udpin:127.0.0.1:{port}"
+        daemon_url = f"tcp:127.0.0.1:{port}" if tcp else f"udpout:127.0.0.1:{port}"
+        self.peer = SitlPeer([peer_url], flavor, sitl)
+        (tmp / "hop.csv").write_text(path)
+        defaults = {"prestream_time": 0.3, "connect_timeout": 10.0, "landing_timeout": 15.0}
+        config = BridgeConfig(**{**defaults, **cfg})  # type: ignore[arg-type]
+        self.log_dir = tmp / "logs"
+        self.daemon = BridgeDaemon(
+            daemon_url, flavor, load_waypoints(tmp / "hop.csv"), config, log_dir=self.log_dir
+        )
+        self.code: int | None = None
+        self._peer_thread = threading.Thread(target=self.peer.run, daemon=True)
+        self._daemon_thread = threading.Thread(target=self._run_daemon, daemon=True)
+
+    def _run_daemon(self) -> None:
+        self.code = self.daemon.run()
+
+    def start(self) -> Flight:
+        self._peer_thread.start()
+        self._daemon_thread.start()
+        return self
+
+    def wait_stage(self, stage: str, timeout: float = 30.0) -> bool:
+        end = time.monotonic() + timeout
+        while self.daemon.stage != stage:
+            if time.monotonic() > end or not self._daemon_thread.is_alive():
+                return False
+            time.sleep(0.002)
+        return True
+
+    def stop_at(self, stage: str, delay: float = 0.0) -> bool:
+        """Request a stop (what SIGINT/SIGTERM do) ``delay`` s after ``stage`` begins."""
+        if not self.wait_stage(stage):
+            return False
+        time.sleep(delay)
+        self.daemon.request_stop()
+        return True
+
+    def finish(self, timeout: float = 60.0) -> int | None:
+        self._daemon_thread.join(timeout)
+        assert not self._daemon_thread.is_alive(), "daemon did not finish"
+        self.peer.stop()
+        self._peer_thread.join(5)
+        return self.code
+
+
+SECURED = ("never connected", "never armed", "disarmed", "disarmed on the ground",
+           "landed and disarmed")  # fmt: skip
+STAGES = ["connecting", "setup", "pre-stream", "arming", "mode switch", "spool-up", "flying"]
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_a_stop_at_any_stage_never_leaves_the_vehicle_armed_on_the_ground(tmp_path, stage):
+    f = Flight(tmp_path, PX4).start()
+    delay = 1.0 if stage == "flying" else 0.0
+    assert f.stop_at(stage, delay)
+    code = f.finish()
+    peer, d = f.peer, f.daemon
+    assert code == 0, d.events  # a signal is the operator's stop: not a failure
+    on_ground = peer.plant.on_ground
+    # Disarmed on the ground, or landing (and then landed and disarmed) in the air.
+    assert not peer.armed or (not on_ground and peer.custom_mode == PX4.land_mode)
+    assert d.vehicle_state in SECURED
+    if stage in ("connecting", "setup", "pre-stream"):
+        assert d.vehicle_state in ("never connected", "never armed")
+        assert all(c.name != "arm" for c in d.commander.history)  # no ARM after the stop
+
+
+def test_ardupilot_stopped_while_spooling_up_is_disarmed(tmp_path):
+    f = Flight(tmp_path, ARDUPILOT).start()
+    assert f.stop_at("spool-up", 0.5)
+    assert f.finish() == 0
+    assert not f.peer.armed and f.daemon.vehicle_state == "disarmed on the ground"
+
+
+def test_px4_flight_quirks_are_handled_and_reported(tmp_path):
+    """Unanswered first parameter request, 1 Hz heartbeat, EVENT notifications, spool-up."""
+    f = Flight(tmp_path, PX4).start()
+    assert f.finish() == 0
+    d = f.daemon
+    assert d.outcome == "trajectory done" and d.vehicle_state == "landed and disarmed"
+    assert d.hover_fraction == pytest.approx(f.peer.param("MPC_THR_HOVER"))
+    by_name = {c.name: c for c in d.commander.history}
+    # The OFFBOARD switch is acknowledged at once and seen in the next 1 Hz heartbeat: one send.
+    assert by_name["mode OFFBOARD"].attempts == 1 and by_name["mode OFFBOARD"].confirmed
+    assert by_name["arm"].attempts == 1 and by_name["land"].confirmed
+    events = [n for n in d.vehicle.notifications if n.source == "EVENT"]
+    assert len(events) >= 2  # armed, disarmed after landing
+    summary = (f.log_dir / "bridge.json").read_text()
+    assert '"EVENT"' in summary
+    log = read_flight_log(f.log_dir)
+    # The trajectory started after the spool-up: the first reference is the start position.
+    assert np.linalg.norm(log["position_ref"][0] - log["position"][0]) < 0.02
+
+
+def test_ardupilot_over_tcp_lands_before_closing_and_restores_guid_options(tmp_path):
+    """The peer drops bytes it has not parsed when the client closes (as ArduCopter SITL):
+    LAND must be acknowledged and seen before the daemon closes the link."""
+    f = Flight(tmp_path, ARDUPILOT, tcp=True).start()
+    assert f.finish() == 0
+    d, peer = f.daemon, f.peer
+    assert d.vehicle_state == "landed and disarmed" and not peer.armed
+    assert peer.param("GUID_OPTIONS") == 0.0  # restored
+    assert d.angle_boost  # ATC_ANG_BOOST = 1: the daemon undid the boost
+    z = read_flight_log(f.log_dir)["position"][:, 2]
+    assert z.max() == pytest.approx(0.6, abs=0.1)  # no overshoot from wound-up integrators
+
+
+def test_heavier_vehicle_flies_with_thrust_bound_relative_to_hover(tmp_path):
+    """mass = 3.0 kg (the ArduCopter SITL quad): U1 is bounded relative to its hover thrust."""
+    f = Flight(tmp_path, PX4, mass=3.0).start()
+    assert f.finish() == 0
+    d = f.daemon
+    assert d.bounds is not None and d.bounds.upper[3] > 1.5 * 3.0 * 9.81
+    assert d.outcome == "trajectory done"
+    assert read_flight_log(f.log_dir)["position"][:, 2].max() > 0.4
+
+
+def test_no_lift_off_ends_in_failure_and_disarm(tmp_path):
+    sitl = SitlConfig()
+    f = Flight(tmp_path, PX4, sitl, liftoff_timeout=1.0)
+    f.peer.param_values["SIM_ENGINE_MUL"] = f.peer.param_values["SIM_ENGINE_MUL"].with_value(0.3)
+    f.start()
+    code = f.finish()
+    d = f.daemon
+    assert code == 3 and d.outcome == "no lift-off"
+    assert d.vehicle_state == "disarmed on the ground" and not f.peer.armed
+
+
+def test_yaw_is_held_relative_to_the_start_heading(tmp_path):
+    f = Flight(tmp_path, PX4, SitlConfig(initial_yaw=90 * DEG)).start()
+    assert f.finish() == 0
+    psi = read_flight_log(f.log_dir)["zeta"][:, 2]
+    assert np.allclose(psi, 90 * DEG, atol=1e-3)
+
+
+def test_free_yaw_stays_within_seven_degrees_of_the_start_heading(tmp_path):
+    f = Flight(tmp_path, PX4, SitlConfig(initial_yaw=90 * DEG), yaw_mode="free").start()
+    assert f.finish() == 0
+    psi = read_flight_log(f.log_dir)["zeta"][:, 2]
+    assert np.all(np.abs(psi - 90 * DEG) <= 7 * DEG + 1e-9)
+
+
+def test_unreadable_hover_throttle_refuses_or_is_assumed_loudly(tmp_path):
+    never = SitlConfig(unanswered_param_every=1)
+    (tmp_path / "a").mkdir()
+    f = Flight(tmp_path / "a", PX4, never, param_attempts=2).start()
+    assert f.finish() == 1
+    assert "MPC_THR_HOVER" in f.daemon.outcome and f.daemon.vehicle_state == "never armed"
+    (tmp_path / "b").mkdir()
+    g = Flight(tmp_path / "b", PX4, SitlConfig(unanswered_param_every=1), param_attempts=2,
+               hover_fraction=0.32).start()  # fmt: skip
+    assert g.finish() == 0
+    assert g.daemon.counts["hover_assumed"] == 1
+    assert any("ASSUMING hover throttle 0.32" in e for _, e in g.daemon.events)
+
+
+def test_tcp_drop_mid_flight_never_blocks_the_loop(tmp_path):
+    f = Flight(tmp_path, ARDUPILOT, tcp=True).start()
+    assert f.wait_stage("flying")
+    time.sleep(1.5)
+    # The autopilot side drops the connection (as a USB-serial bridge or SITL restart would).
+    tcp = f.peer.links[0].tcp
+    assert tcp is not None and tcp.sock is not None
+    tcp.sock.shutdown(socket.SHUT_RDWR)
+    code = f.finish()
+    d = f.daemon
+    assert d.link.counters["tcp_disconnect"] >= 1 and d.link.counters["tcp_connect"] >= 2
+    stats = d.loop_stats
+    assert stats is not None and stats.lateness.max() < 0.05  # pymavlink's reconnect slept ~5 s
+    assert not f.peer.armed and code in (0, 3)

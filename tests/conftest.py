@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from bridge_rig import rig  # noqa: F401  (the process-level bridge fixture)
 
 from rtalloc import AllocationBounds, QuadParams
 

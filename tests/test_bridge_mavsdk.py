@@ -8,12 +8,15 @@ import socket
 import subprocess
 import sys
 
+import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard.offboard import Attitude, OffboardAsync
 from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
 
 MAVSDK_OFFBOARD = 11  # mavsdk's FlightMode.OFFBOARD
+
+pytestmark = pytest.mark.e2e
 
 
 def free_port() -> int:

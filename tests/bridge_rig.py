@@ -1,0 +1,145 @@
+"""Helpers of the process-level bridge tests: free ports, spawning the SITL peer and the
+daemon as separate processes, a ground-station-like monitor link, and log readers."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from firmware_bridge.link import MavLink, mavlink2
+
+M = mavlink2
+HOP = "t,x,y,z\n0,0,0,0\n2,0,0,1\n5,1,0,1\n8,1,0,0\n"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn(*args: str, preexec_fn: Callable[[], None] | None = None) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "firmware_bridge", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=preexec_fn,
+    )
+
+
+class Monitor:
+    """A ground-station-like link to the peer's second port."""
+
+    def __init__(self, port: int, key: bytes | None = None) -> None:
+        self.link = MavLink(f"udpout:127.0.0.1:{port}", 1, 190, signing_key=key)
+        self.last: dict[str, object] = {}
+        self.modes: list[int] = []
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.link.mav.heartbeat_send(M.MAV_TYPE_GCS, 8, 0, 0, 4)
+            for m in self.link.poll():
+                self.last[m.get_type()] = m
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    self.modes.append(int(m.custom_mode))
+            time.sleep(0.05)
+
+    def wait_until(self, predicate, timeout: float = 20.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.pump(0.1)
+            if predicate(self):
+                return True
+        return False
+
+    def in_mode(self, mode: int) -> bool:
+        return bool(self.modes) and self.modes[-1] == mode
+
+    def altitude(self) -> float:
+        lp = self.last.get("LOCAL_POSITION_NED")
+        return -lp.z if lp is not None else 0.0
+
+    def close(self) -> None:
+        self.link.close()
+
+
+def start_hop(rig, flavor: str):
+    """Peer, monitor and daemon flying the short HOP path; returns (daemon, monitor, tmp)."""
+    peer, daemon, monitor, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    _, port, mport = peer(flavor)
+    mon = monitor(mport)
+    d = daemon(flavor, f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
+    return d, mon, tmp
+
+
+@pytest.fixture
+def rig(tmp_path: Path):
+    procs: list[subprocess.Popen] = []
+    monitors: list[Monitor] = []
+
+    def peer(flavor: str, *extra: str, key: Path | None = None, daemon_in: int | None = None):
+        p1, p2 = free_port(), free_port()
+        first = f"udpout:127.0.0.1:{daemon_in}" if daemon_in else f"udpin:127.0.0.1:{p1}"
+        args = ["sitl", "--connect", first, "--connect", f"udpin:127.0.0.1:{p2}",
+                "--flavor", flavor, *extra]  # fmt: skip
+        if key:
+            args += ["--signing-key", str(key)]
+        proc = spawn(*args)
+        procs.append(proc)
+        assert "SITL peer" in proc.stdout.readline()
+        return proc, p1, p2
+
+    def daemon(flavor: str, url: str, *extra: str, preexec_fn=None) -> subprocess.Popen:
+        proc = spawn("run", "--connect", url, "--flavor", flavor, "--log-dir",
+                     str(tmp_path / "logs"), *extra, preexec_fn=preexec_fn)  # fmt: skip
+        procs.append(proc)
+        return proc
+
+    def monitor(port: int, key: bytes | None = None) -> Monitor:
+        m = Monitor(port, key)
+        monitors.append(m)
+        return m
+
+    yield peer, daemon, monitor, tmp_path
+    for m in monitors:
+        m.close()
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def finish(proc: subprocess.Popen, timeout: float = 90.0) -> tuple[int, str]:
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out + err
+
+
+def stage_of(tmp: Path) -> str | None:
+    try:
+        return json.loads((tmp / "logs" / "bridge.json").read_text())["stage"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def read_tlog(path: Path) -> list:
+    log = mavutil.mavlink_connection(str(path))
+    msgs = []
+    while (m := log.recv_match()) is not None:
+        if m.get_type() != "BAD_DATA":
+            msgs.append(m)
+    return msgs

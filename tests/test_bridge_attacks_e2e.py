@@ -1,0 +1,128 @@
+"""The daemon as a process under a hostile world: signal bursts, SIGKILL, a full disk, an
+unwritable log folder and a junk flood at 50,000 datagrams/s. Floods are bounded in count and
+time and go to loopback only."""
+
+from __future__ import annotations
+
+import json
+import resource
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from bridge_rig import HOP, finish, free_port, read_tlog, stage_of, start_hop
+
+from firmware_bridge.flavors import PX4
+from firmware_bridge.flightlog import read_flight_log
+
+pytestmark = pytest.mark.e2e
+
+
+def _summary(tmp):
+    return json.loads((tmp / "logs" / "bridge.json").read_text())
+
+
+def test_a_burst_of_signals_cannot_cut_the_landing_or_the_logs(rig) -> None:
+    d, mon, tmp = start_hop(rig, "px4")
+    assert mon.wait_until(lambda m: stage_of(tmp) == "flying" and m.altitude() > 0.5)
+    for _ in range(25):  # the operator leans on Ctrl-C, a supervisor sends SIGTERMs
+        d.send_signal(signal.SIGTERM if _ % 2 else signal.SIGINT)
+        time.sleep(0.004)
+    code, out = finish(d, 40)
+    assert code == 0, out  # not -15: the handlers stayed until the logs were written
+    s = _summary(tmp)
+    assert s["outcome"] == "signal" and s["stage"] == "done"
+    assert s["vehicle_state"] in ("landing", "landed and disarmed")
+    assert np.load(tmp / "logs" / "bridge.npz")["t"].size > 50
+    assert mon.wait_until(lambda m: m.in_mode(PX4.land_mode), 5)
+
+
+def test_sigkill_leaves_readable_logs_up_to_the_kill(rig) -> None:
+    d, mon, tmp = start_hop(rig, "px4")
+    assert mon.wait_until(lambda m: stage_of(tmp) == "flying", 30)
+    time.sleep(3.2)
+    killed_at = time.time()
+    d.kill()
+    d.wait(5)
+    log = read_flight_log(tmp / "logs")  # bridge.npz was never written: the chunks
+    assert not (tmp / "logs" / "bridge.npz").exists()
+    assert log["t"].size >= 100 and log["t"][-1] > 2.0  # chunks every second
+    assert _summary(tmp)["stage"] == "flying"  # bridge.json says how far it got
+    msgs = read_tlog(tmp / "logs" / "bridge.tlog")
+    last = max(m._timestamp for m in msgs)
+    assert killed_at - last < 0.5  # the tlog is flushed every 0.1 s
+
+
+def test_full_disk_degrades_logging_and_the_flight_goes_on(rig) -> None:
+    """RLIMIT_FSIZE makes every write past 64 KB fail with EFBIG, as a full disk would."""
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (64_000, 64_000))
+
+    peer, daemon, _, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    _, port, _ = peer("px4")
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"),
+               preexec_fn=limit)  # fmt: skip
+    code, out = finish(d, 60)
+    assert code == 0, out
+    s = _summary(tmp)
+    assert s["outcome"] == "trajectory done" and s["vehicle_state"] == "landed and disarmed"
+    assert s["link"]["log_error"] >= 1  # the tlog hit the limit and was disabled
+    assert (tmp / "logs" / "bridge.tlog").stat().st_size <= 64_000
+
+
+def test_unwritable_log_folder_flies_without_logs(rig, tmp_path) -> None:
+    peer, _, _, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    _, port, _ = peer("px4")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    d = subprocess.Popen(
+        [sys.executable, "-m", "firmware_bridge", "run", "--connect", f"udpout:127.0.0.1:{port}",
+         "--trajectory", str(tmp / "hop.csv"), "--log-dir", str(blocker / "logs")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    code, out = finish(d, 60)
+    assert code == 0, out
+    assert "flying without logs" in out and "outcome: trajectory done" in out
+
+
+FLOOD = """
+import socket, sys, time
+port, rate, seconds = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+junk = [bytes([0xFD, 9, 0, 0, i, 1, 1, 0, 0, 0]) + bytes(11) for i in range(256)]
+start = time.monotonic(); sent = 0
+while (now := time.monotonic()) - start < seconds:
+    due = int((now - start) * rate)
+    while sent < due:
+        s.sendto(junk[sent & 255], ("127.0.0.1", port)); sent += 1
+    time.sleep(0.0005)
+print(sent)
+"""
+
+
+def test_junk_flood_at_50k_datagrams_per_second_does_not_disturb_the_flight(rig) -> None:
+    peer, daemon, _, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    dport = free_port()
+    d = daemon("px4", f"udpin:127.0.0.1:{dport}", "--trajectory", str(tmp / "hop.csv"))
+    time.sleep(0.5)
+    peer("px4", daemon_in=dport)
+    flood = subprocess.Popen(
+        [sys.executable, "-c", FLOOD, str(dport), "50000", "10"], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        code, out = finish(d, 90)
+    finally:
+        sent = int(flood.communicate(timeout=30)[0])
+    assert sent > 400_000  # the flood really ran at about 50,000/s for 10 s
+    assert code == 0, out
+    s = _summary(tmp)
+    assert s["outcome"] == "trajectory done" and s["failsafe_reason"] is None
+    dropped = s["link"].get("other_source", 0) + s["link"].get("bad_frame", 0)
+    assert dropped > 100_000

@@ -43,6 +43,11 @@ SIGNATURE_LEN = 13
 #: Ten microseconds per tick since 1 Jan 2015 (the signing timestamp's unit).
 _TICKS_PER_S = 100_000
 _START = re.compile(rb"[\xfd\xfe]")
+#: A run of start markers (0xFD/0xFE, mixed or not) longer than a header: no frame can start
+#: inside it. Its headers have incompat flags 0xFD or 0xFE (unknown bits: MAVLink 2) or claim
+#: 253-254 payload bytes of STATUSTEXT (at most 54) or DEBUG (9) (MAVLink 1). The scan jumps to
+#: the run's last header length of bytes, so a flood of markers costs no per-byte work.
+_MARKER_RUN = re.compile(rb"[\xfd\xfe]{11,}")
 _TYPE_SIZE = {"uint8_t": 1, "int8_t": 1, "uint16_t": 2, "int16_t": 2, "uint32_t": 4,
               "int32_t": 4, "float": 4, "uint64_t": 8, "int64_t": 8, "double": 8}  # fmt: skip
 _STRUCT = {"uint8_t": "B", "uint16_t": "H", "uint32_t": "I"}
@@ -278,6 +283,11 @@ def scan(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResul
             i = n
             break
         i = start
+        run = _MARKER_RUN.match(buf, i)
+        if run is not None:
+            in_garbage = _reject(res, in_garbage)
+            i = run.end() - 10
+            continue
         cand = _candidate(buf, i, n)
         if cand is None:
             if not final:

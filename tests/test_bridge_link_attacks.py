@@ -245,3 +245,19 @@ def test_tcp_client_never_blocks_and_reconnects_in_the_background() -> None:
     link.close()
     conn2.close()
     srv.close()
+
+
+@pytest.mark.parametrize("pattern", [b"\xfe", b"\xfd", b"\xfe\xfd", b"\xfd\xfd\xfe"])
+def test_runs_of_start_markers_are_skipped_whole_and_a_frame_after_them_is_found(pattern) -> None:
+    mav = mavlink2.MAVLink(None, 1, 1)
+    good = bytes(mav.heartbeat_encode(2, 12, 0, 0, 3).pack(mav))
+    blob = pattern * (1400 // len(pattern)) + good + pattern * 20
+    calls = []
+    real = framing._candidate
+    framing._candidate = lambda *a: (calls.append(1), real(*a))[1]
+    try:
+        res = framing.scan(blob, final=True)
+    finally:
+        framing._candidate = real
+    assert [f.data for f in res.frames] == [good]
+    assert len(calls) < 60  # not one header decode per byte

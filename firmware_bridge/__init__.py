@@ -4,8 +4,13 @@
   SET_ATTITUDE_TARGET at a fixed rate from rtalloc's position loop and SQP allocation;
 * :mod:`firmware_bridge.sitl`: a simulated autopilot (``firmware-bridge sitl``) around rtalloc's
   internal plant, flyable by the daemon, MAVSDK or MAVProxy;
-* :mod:`firmware_bridge.link`: a MAVLink link that parses every UDP datagram on its own, counts
-  what it drops, signs, and writes a ``.tlog``;
+* :mod:`firmware_bridge.config`: the daemon's settings, each with its type and range;
+* :mod:`firmware_bridge.vehicle`: the daemon's trusted view of the vehicle and its commander
+  (every command acknowledged and its effect seen);
+* :mod:`firmware_bridge.flightlog`: the flight log, readable after a kill, degrading on errors;
+* :mod:`firmware_bridge.link`: a MAVLink link that never blocks, parses every UDP datagram on
+  its own with bounded work (:mod:`firmware_bridge.framing`), counts what it drops, signs, and
+  writes a ``.tlog``;
 * :mod:`firmware_bridge.frames`: the one place where NED/FRD meets the paper's z-up frame.
 """
 

@@ -53,7 +53,12 @@ def _sitl(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from firmware_bridge.daemon import BridgeConfig, BridgeDaemon
     from firmware_bridge.flavors import get_flavor
-    from rtalloc.trajectory import ScaledTrajectory, load_waypoints, paper_trajectory
+    from rtalloc.trajectory import (
+        ScaledTrajectory,
+        Trajectory,
+        load_waypoints,
+        paper_trajectory,
+    )
 
     # Everything is checked before anything connects: a bad option never fails after arming.
     overrides = {"rate": args.rate, "hover_fraction": args.hover_fraction}
@@ -62,7 +67,7 @@ def _run(args: argparse.Namespace) -> int:
         if args.config
         else BridgeConfig(**{k: v for k, v in overrides.items() if v is not None})
     )
-    traj = None
+    traj: Trajectory | None = None
     if args.setpoints is None or args.trajectory != "paper":
         traj = paper_trajectory() if args.trajectory == "paper" else load_waypoints(args.trajectory)
     if traj is not None and args.time_scale != 1.0:

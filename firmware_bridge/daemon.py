@@ -546,8 +546,9 @@ class BridgeDaemon:
                 if not self._tracking_ok(t, now, ref, pos, track):
                     return None
             else:
-                fresh = now - self.setpoint_time < 0.5 and self.setpoint_accel is not None
-                tau = self.setpoint_accel if fresh else (0.0, 0.0, 0.0)
+                accel = self.setpoint_accel
+                fresh = now - self.setpoint_time < 0.5 and accel is not None
+                tau = accel if fresh and accel is not None else (0.0, 0.0, 0.0)
                 ref = (*pos, math.nan, math.nan, math.nan, *tau)
             result = allocator.allocate(tau, zeta_prev[0], deadline=allocator.clock() + budget)
             z = result.zeta.tolist()

@@ -78,7 +78,7 @@ class FlightLog:
 
         def write() -> None:
             with open(tmp, "wb") as f:
-                np.savez(f, **rows)
+                np.savez(f, **rows)  # type: ignore[arg-type]
             os.replace(tmp, path)
 
         if self._try(write):

@@ -614,9 +614,12 @@ class SitlPeer:
         if self.in_offboard() and fresh:
             if self.target_rates is not None:
                 limits = self._rate_limits()
-                self.target = tuple(
-                    a + min(max(w, -lim), lim) * self.period
-                    for a, w, lim in zip(self.target, self.target_rates, limits, strict=True)
+                a, w = self.target, self.target_rates
+                dt = self.period
+                self.target = (
+                    a[0] + min(max(w[0], -limits[0]), limits[0]) * dt,
+                    a[1] + min(max(w[1], -limits[1]), limits[1]) * dt,
+                    a[2] + min(max(w[2], -limits[2]), limits[2]) * dt,
                 )
             # The autopilot's own tilt limit applies to every target (and keeps an integrated
             # rate target bounded).
@@ -675,7 +678,8 @@ class SitlPeer:
             names = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
         else:
             names = ("ATC_RATE_R_MAX", "ATC_RATE_P_MAX", "ATC_RATE_Y_MAX")
-        return tuple(math.radians(self.param(n) or 1080.0) for n in names)  # type: ignore[return-value]
+        r, p, y = (math.radians(self.param(n) or 1080.0) for n in names)
+        return r, p, y
 
     def param_timeout(self) -> float:
         return self.param(self.flavor.timeout_param)

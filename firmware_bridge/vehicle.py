@@ -396,9 +396,11 @@ class Commander:
         for tries in range(1, n + 1):
             sent_at = self.vehicle.now()
             self.send_command(cmd, *params)
-            acked = self.wait(
-                lambda t=sent_at: self._ack_since(cmd, t) is not None, self.ack_timeout
-            )
+
+            def acknowledged(t: float = sent_at) -> bool:
+                return self._ack_since(cmd, t) is not None
+
+            acked = self.wait(acknowledged, self.ack_timeout)
             ack = self._ack_since(cmd, sent_at)
             since = self.vehicle.acks[cmd][1] if ack is not None else sent_at + _PROCESSING_TIME
             self.last_processed[cmd] = since

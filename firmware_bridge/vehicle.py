@@ -166,7 +166,12 @@ class StateFilter:
         if t == "HEARTBEAT":
             self._heartbeat(msg, source)
             return
-        if not self.from_vehicle(msg):
+        early_notice = (
+            self.vehicle is None
+            and t in ("STATUSTEXT", "EVENT")
+            and msg.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1
+        )  # an autopilot's notification before its first heartbeat (PX4 sends one at boot)
+        if not (self.from_vehicle(msg) or early_notice):
             return
         handler = getattr(self, "_on_" + t.lower(), None)
         if handler is not None:

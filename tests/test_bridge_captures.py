@@ -17,7 +17,9 @@ from captures import ARDUPILOT_PCAP, PX4_PCAP, read_pcap, tcp_streams
 from pymavlink import mavutil
 
 from firmware_bridge import framing
+from firmware_bridge.flavors import ARDUPILOT, PX4
 from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.vehicle import StateFilter
 
 pytestmark = pytest.mark.skipif(
     not (PX4_PCAP.exists() and ARDUPILOT_PCAP.exists()), reason="shared/captures not present"
@@ -141,3 +143,60 @@ def test_tlog_of_the_replay_reads_back_in_pymavlink(tmp_path: Path) -> None:
     while (m := log.recv_match()) is not None:
         n += m.get_type() != "BAD_DATA"
     assert n > 2900
+
+
+def _replay_state(messages_with_time) -> tuple[StateFilter, list[tuple[float, int, bool]]]:
+    clock = [0.0]
+    v = StateFilter(lambda: clock[0])
+    seen: list[tuple[float, int, bool]] = []
+    for t, m in messages_with_time:
+        clock[0] = t
+        v.digest(m)
+        if m.get_type() == "HEARTBEAT" and v.from_vehicle(m):
+            st = v.state
+            if not seen or seen[-1][1:] != (st.custom_mode, st.armed):
+                seen.append((t, st.custom_mode, st.armed))
+    return v, seen
+
+
+def test_px4_session_through_the_daemons_state_filter() -> None:
+    """Real PX4 telemetry: every position sample trusted, the mode sequence of the flight, the
+    EVENT notifications shown."""
+    link = MavLink("udpin:127.0.0.1:0", 1, 191)
+    msgs = []
+    packets = [p for p in read_pcap(PX4_PCAP) if p.proto == 17 and p.src[1] == 14580]
+    t0 = packets[0].time
+    for p in packets:
+        for m in link._accept_all(framing.scan(p.payload, final=True)):
+            msgs.append((p.time - t0, m))
+    link.close()
+    v, modes = _replay_state(msgs)
+    assert v.vehicle == (1, 1)
+    assert v.counts["stale_state"] == 0 and v.counts["implausible_state"] == 0
+    assert v.counts["implausible_time"] == 0 and v.counts["bad_content"] == 0
+    names = [PX4.mode_name(m) for _, m, _ in modes]
+    assert "OFFBOARD" in names and "AUTO.LAND" in names
+    assert names.index("OFFBOARD") < names.index("AUTO.LAND")
+    assert modes[-1][2] is False  # "disarmed by landing" at the end
+    events = [n for n in v.notifications if n.source == "EVENT"]
+    assert len(events) == 41 and all(n.severity for n in events)
+
+
+def test_ardupilot_session_ends_armed_in_guided_nogps_after_the_lost_land() -> None:
+    down = _ardupilot_streams()[1]
+    t0 = down.segments[0][0]
+    dec_link = MavLink("udpin:127.0.0.1:0", 1, 191)
+    msgs, buf = [], bytearray()
+    for t, seg in down.segments:
+        buf += seg
+        res = framing.scan(buf, final=False)
+        for m in dec_link._accept_all(res):
+            msgs.append((t - t0, m))
+        del buf[: res.used]
+    dec_link.close()
+    v, modes = _replay_state(msgs)
+    assert v.counts["stale_state"] == 0 and v.counts["implausible_state"] == 0
+    # Armed in GUIDED_NOGPS (20) and never left it: the LAND sent before the close was lost.
+    assert modes[-1][1:] == (ARDUPILOT.offboard_mode, True)
+    assert all(m != ARDUPILOT.land_mode for _, m, _ in modes)
+    assert any(n.source == "STATUSTEXT" for n in v.notifications)

@@ -84,6 +84,18 @@ def start_hop(rig, flavor: str):
     return d, mon, tmp
 
 
+def start_udpin_hop(rig, flavor: str = "px4"):
+    """The daemon listening on ``udpin`` (as for PX4 SITL's onboard link) and the peer sending
+    to it, flying the HOP path; returns (daemon, peer process, peer monitor port, tmp, port)."""
+    peer, daemon, _, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    dport = free_port()
+    d = daemon(flavor, f"udpin:127.0.0.1:{dport}", "--trajectory", str(tmp / "hop.csv"))
+    time.sleep(0.5)
+    p, _, mport = peer(flavor, daemon_in=dport)
+    return d, p, mport, tmp, dport
+
+
 @pytest.fixture
 def rig(tmp_path: Path):
     procs: list[subprocess.Popen] = []

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from bridge_rig import HOP, finish, free_port, read_tlog, stage_of, start_hop
+from bridge_rig import HOP, finish, read_tlog, stage_of, start_hop, start_udpin_hop
 
 from firmware_bridge.flavors import PX4
 from firmware_bridge.flightlog import read_flight_log
@@ -107,12 +107,7 @@ print(sent)
 
 
 def test_junk_flood_at_50k_datagrams_per_second_does_not_disturb_the_flight(rig) -> None:
-    peer, daemon, _, tmp = rig
-    (tmp / "hop.csv").write_text(HOP)
-    dport = free_port()
-    d = daemon("px4", f"udpin:127.0.0.1:{dport}", "--trajectory", str(tmp / "hop.csv"))
-    time.sleep(0.5)
-    peer("px4", daemon_in=dport)
+    d, _, _, tmp, dport = start_udpin_hop(rig)
     flood = subprocess.Popen(
         [sys.executable, "-c", FLOOD, str(dport), "50000", "10"], stdout=subprocess.PIPE, text=True
     )

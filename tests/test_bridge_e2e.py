@@ -17,7 +17,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bridge_rig import HOP, M, MavLink, finish, free_port, read_tlog, spawn, stage_of, start_hop
+from bridge_rig import (
+    HOP,
+    M,
+    MavLink,
+    finish,
+    free_port,
+    read_tlog,
+    spawn,
+    stage_of,
+    start_hop,
+    start_udpin_hop,
+)
 
 from firmware_bridge import frames
 from firmware_bridge.flavors import ARDUPILOT, PX4
@@ -156,12 +167,7 @@ def fuzzer(ports: list[int], stop: threading.Event, seed: int) -> None:
 
 
 def test_fuzzed_links_do_not_disturb_the_flight(rig) -> None:
-    peer, daemon, _, tmp = rig
-    (tmp / "hop.csv").write_text(HOP)
-    dport = free_port()
-    d = daemon("px4", f"udpin:127.0.0.1:{dport}", "--trajectory", str(tmp / "hop.csv"))
-    time.sleep(0.5)
-    p, _, mport = peer("px4", daemon_in=dport)
+    d, p, mport, tmp, dport = start_udpin_hop(rig)
     stop = threading.Event()
     t = threading.Thread(target=fuzzer, args=([dport, mport], stop, 5), daemon=True)
     t.start()

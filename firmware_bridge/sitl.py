@@ -41,7 +41,7 @@ from firmware_bridge import frames
 from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, Flavor
 from firmware_bridge.framing import OutgoingExtra
 from firmware_bridge.link import MavLink, mavlink2
-from rtalloc.analytic import AnalyticAllocator
+from rtalloc.analytic import ClosedFormAllocator
 from rtalloc.control import (
     AttitudeController,
     PositionController,
@@ -222,7 +222,7 @@ class SitlPeer:
         self.param_values = _param_table(flavor, hover_fraction)
         self.attitude = AttitudeController(default_attitude_gains(), self.params, self.period)
         self.position = PositionController(default_position_gains(), self.period)
-        self.hold_allocator = AnalyticAllocator(self.params, 0.0)
+        self.hold_allocator = ClosedFormAllocator(self.params, 0.0)
         self.armed = False
         self.custom_mode = flavor.initial_mode
         self.clock = clock
@@ -294,7 +294,7 @@ class SitlPeer:
         """Hold where the vehicle is, at its current yaw (autopilot modes)."""
         x = self.plant.state_values()
         self._hold_point = (x[0], x[1], x[2])
-        self.hold_allocator = AnalyticAllocator(self.params, x[8])
+        self.hold_allocator = ClosedFormAllocator(self.params, x[8])
         self.position.reset()
 
     def _arm(self, arm: bool, force: bool = False) -> int:

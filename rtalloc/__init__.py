@@ -8,7 +8,8 @@ Approach"), either in closed form (eqs 22-24) or by SQP under magnitude and per-
 """
 
 from rtalloc.allocation_model import jacobian, residual_curvature, virtual_control
-from rtalloc.analytic import AnalyticAllocator
+from rtalloc.allocator_base import AllocatorBase
+from rtalloc.analytic import AnalyticAllocator, ClosedFormAllocator, SaturatedClosedFormAllocator
 from rtalloc.bounds import AllocationBounds, per_sample_box
 from rtalloc.params import QuadParams
 from rtalloc.plant import PlantConfig, QuadrotorPlant
@@ -24,7 +25,9 @@ __all__ = [
     "AllocationBounds",
     "AllocationResult",
     "AllocationStatus",
+    "AllocatorBase",
     "AnalyticAllocator",
+    "ClosedFormAllocator",
     "ClosedLoop",
     "FixedRateLoop",
     "LoopStats",
@@ -33,6 +36,7 @@ __all__ = [
     "QuadrotorPlant",
     "SQPAllocator",
     "SQPSettings",
+    "SaturatedClosedFormAllocator",
     "SimulationConfig",
     "SimulationLog",
     "WaypointTrajectory",

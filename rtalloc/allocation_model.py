@@ -147,7 +147,9 @@ def residual_curvature(zeta: ArrayLike, s: ArrayLike, params: QuadParams) -> NDA
     """``sum_i s_i d2B_i/dzeta2``, shape (4, 4): the second-order term of the exact Hessian."""
     z = np.asarray(zeta, dtype=np.float64)
     r = np.asarray(s, dtype=np.float64)
-    upper = curvature(*(float(v) for v in z), params.mass, *(float(v) for v in r))
+    phi, theta, psi, thrust = (float(v) for v in z)
+    s1, s2, s3 = (float(v) for v in r)
+    upper = curvature(phi, theta, psi, thrust, params.mass, s1, s2, s3)
     out = np.empty((4, 4))
     for (i, j), value in zip(UPPER_TRIANGLE, upper, strict=True):
         out[i, j] = out[j, i] = value

@@ -4,6 +4,7 @@ input checks and the safe output for invalid input."""
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from typing import Literal
 
 import numpy as np
@@ -19,12 +20,17 @@ from rtalloc.inputs import (
     require_finite,
 )
 from rtalloc.params import QuadParams
+from rtalloc.result import AllocationResult
 
 InvalidInputPolicy = Literal["raise", "hold"]
 
 
-class AllocatorBase:
-    """Common state of the allocators.
+class AllocatorBase(ABC):
+    """The allocator contract and the state every allocator shares.
+
+    Every allocator answers :meth:`allocate` with the same signature and has a :attr:`name`;
+    an allocator that cannot use a deadline (the closed forms) accepts and ignores it, so a
+    loop never needs to know which kind it holds.
 
     Parameters
     ----------
@@ -78,6 +84,28 @@ class AllocatorBase:
         self._hi = np.empty(4)
         self._B = np.empty(3)
         self._J = np.empty((3, 4))
+
+    @property
+    @abstractmethod
+    def name(self) -> str:
+        """Short method name used in outputs (``analytic``, ``sqp-osqp-exact``, ...)."""
+
+    @abstractmethod
+    def allocate(
+        self,
+        tau: ArrayLike,
+        zeta_prev: ArrayLike | None = None,
+        *,
+        deadline: float | None = None,
+        budget: float | None = None,
+    ) -> AllocationResult:
+        """``zeta = [phi, theta, psi, U1]`` for the desired acceleration ``tau`` (z up).
+
+        ``zeta_prev`` is the previous reference (the rate limits of eq 8 are around it);
+        ``deadline`` (absolute, on the allocator's clock) and ``budget`` (seconds from now) bound
+        the time an iterative allocator may take. ``zeta`` is always finite and inside the
+        per-sample box.
+        """
 
     # -- boundary -------------------------------------------------------------------------------
     def _check_inputs(

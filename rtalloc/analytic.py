@@ -1,4 +1,5 @@
-"""Closed-form reference attitude and thrust (eqs 22-24), exact and saturated.
+"""Closed-form reference attitude and thrust (eqs 22-24): :class:`ClosedFormAllocator` (exact)
+and :class:`SaturatedClosedFormAllocator` (clipped to the bounds afterwards).
 
 The paper prints (with world z up and a yaw of zero)::
 
@@ -36,43 +37,19 @@ from rtalloc.params import QuadParams
 from rtalloc.result import AllocationResult, AllocationStatus
 
 
-class AnalyticAllocator(AllocatorBase):
-    """Closed-form allocation with a fixed yaw (eqs 22-24, general fixed-yaw form).
-
-    Parameters
-    ----------
-    params : QuadParams
-        Vehicle parameters.
-    yaw : float
-        Fixed yaw ``psi*`` [rad].
-    bounds : AllocationBounds, optional
-        If given, the exact angles and thrust are clipped to the per-sample box (eqs 7-8): the
-        "saturate afterwards" practice the paper's introduction argues against. Without bounds the
-        result is the exact inverse of eq 10.
-    on_invalid : {"raise", "hold"}
-        See :class:`rtalloc.allocator_base.AllocatorBase`.
-
-    Notes
-    -----
-    When ``tau + g e3 = 0`` (free fall commanded) the direction is undefined; the result is then
-    a level attitude with yaw ``psi*`` and zero thrust, which is exact.
-    """
+class _ClosedForm(AllocatorBase):
+    """The exact inverse of eq 10 for a fixed yaw, shared by both closed forms."""
 
     def __init__(
         self,
         params: QuadParams,
-        yaw: float = 0.0,
-        bounds: AllocationBounds | None = None,
-        on_invalid: InvalidInputPolicy = "raise",
+        bounds: AllocationBounds | None,
+        yaw: float,
+        on_invalid: InvalidInputPolicy,
     ) -> None:
         super().__init__(params, bounds, yaw, on_invalid)
         self._yaw = float(yaw)
         self._grad = np.empty(4)
-
-    @property
-    def name(self) -> str:
-        """Short method name used in outputs: ``analytic`` or ``analytic-saturated``."""
-        return "analytic" if self.bounds is None else "analytic-saturated"
 
     def exact_zeta(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         """The unclipped closed-form ``zeta`` for ``tau`` (no checks)."""
@@ -88,10 +65,18 @@ class AnalyticAllocator(AllocatorBase):
         theta = math.atan2(cp * nx + sp * ny, nz)
         return np.array([phi, theta, psi, m * norm])
 
-    def allocate(self, tau: ArrayLike, zeta_prev: ArrayLike | None = None) -> AllocationResult:
+    def allocate(
+        self,
+        tau: ArrayLike,
+        zeta_prev: ArrayLike | None = None,
+        *,
+        deadline: float | None = None,
+        budget: float | None = None,
+    ) -> AllocationResult:
         """Closed-form ``zeta`` for the desired acceleration ``tau`` (shape (3,), z up).
 
-        ``zeta_prev`` is needed only with bounds (for the rate limits of eq 8).
+        ``zeta_prev`` is needed only with bounds (for the rate limits of eq 8). The closed form
+        takes microseconds: ``deadline`` and ``budget`` are accepted and ignored.
         """
         t0 = time.perf_counter()
         tau_arr, prev, valid = self._check_inputs(tau, zeta_prev)
@@ -99,7 +84,7 @@ class AnalyticAllocator(AllocatorBase):
             raise ValueError("the saturated closed form needs zeta_prev for the rate limits")
         if not valid:
             zeta, relaxed = self.safe_zeta(prev)
-            # tau is not finite, so the residual is unknown: reported as inf.
+            # tau is not usable, so the residual is unknown: reported as inf.
             return AllocationResult(
                 zeta,
                 AllocationStatus.INVALID_INPUT,
@@ -134,3 +119,77 @@ class AnalyticAllocator(AllocatorBase):
         return AllocationResult(
             zeta, status, 0, 0, 1, residual, optimality, time.perf_counter() - t0, relaxed
         )
+
+
+class ClosedFormAllocator(_ClosedForm):
+    """Closed-form allocation with a fixed yaw (eqs 22-24, general fixed-yaw form): the exact
+    inverse of eq 10, with no bounds.
+
+    Parameters
+    ----------
+    params : QuadParams
+        Vehicle parameters.
+    yaw : float
+        Fixed yaw ``psi*`` [rad].
+    on_invalid : {"raise", "hold"}
+        See :class:`rtalloc.allocator_base.AllocatorBase`.
+
+    Notes
+    -----
+    When ``tau + g e3 = 0`` (free fall commanded) the direction is undefined; the result is then
+    a level attitude with yaw ``psi*`` and zero thrust, which is exact.
+    """
+
+    def __init__(
+        self, params: QuadParams, yaw: float = 0.0, on_invalid: InvalidInputPolicy = "raise"
+    ) -> None:
+        super().__init__(params, None, yaw, on_invalid)
+
+    @property
+    def name(self) -> str:
+        return "analytic"
+
+
+class SaturatedClosedFormAllocator(_ClosedForm):
+    """The closed form with its angles and thrust clipped to the per-sample box (eqs 7-8): the
+    "saturate afterwards" practice the paper's introduction argues against.
+
+    Parameters
+    ----------
+    params : QuadParams
+        Vehicle parameters.
+    bounds : AllocationBounds
+        Magnitude and per-sample rate bounds.
+    yaw : float
+        Fixed yaw ``psi*`` [rad], inside the yaw bounds.
+    on_invalid : {"raise", "hold"}
+        See :class:`rtalloc.allocator_base.AllocatorBase`.
+    """
+
+    def __init__(
+        self,
+        params: QuadParams,
+        bounds: AllocationBounds,
+        yaw: float = 0.0,
+        on_invalid: InvalidInputPolicy = "raise",
+    ) -> None:
+        if bounds is None:
+            raise ValueError("the saturated closed form needs AllocationBounds")
+        super().__init__(params, bounds, yaw, on_invalid)
+
+    @property
+    def name(self) -> str:
+        return "analytic-saturated"
+
+
+# The name of the class this replaced, kept for callers: it picks one of the two.
+def AnalyticAllocator(
+    params: QuadParams,
+    yaw: float = 0.0,
+    bounds: AllocationBounds | None = None,
+    on_invalid: InvalidInputPolicy = "raise",
+) -> ClosedFormAllocator | SaturatedClosedFormAllocator:
+    """:class:`ClosedFormAllocator` without bounds, :class:`SaturatedClosedFormAllocator` with."""
+    if bounds is None:
+        return ClosedFormAllocator(params, yaw, on_invalid)
+    return SaturatedClosedFormAllocator(params, bounds, yaw, on_invalid)

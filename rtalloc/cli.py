@@ -13,7 +13,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rtalloc import AllocationBounds, AnalyticAllocator, QuadParams, SQPAllocator, SQPSettings
+from rtalloc import (
+    AllocationBounds,
+    AllocatorBase,
+    ClosedFormAllocator,
+    QuadParams,
+    SaturatedClosedFormAllocator,
+    SQPAllocator,
+    SQPSettings,
+)
 from rtalloc.cli_args import (
     ACCELERATION,
     ANGLE_DEG,
@@ -37,9 +45,9 @@ def _allocate(args: argparse.Namespace) -> int:
     yaw = None if args.yaw is None else math.radians(args.yaw)
     fixed = 0.0 if yaw is None else yaw
     settings = SQPSettings(hessian=args.hessian)
-    allocators = {
-        "analytic": AnalyticAllocator(params, fixed),
-        "analytic-saturated": AnalyticAllocator(params, fixed, bounds),
+    allocators: dict[str, AllocatorBase] = {
+        "analytic": ClosedFormAllocator(params, fixed),
+        "analytic-saturated": SaturatedClosedFormAllocator(params, bounds, fixed),
         "sqp": SQPAllocator(params, bounds, yaw=yaw, settings=settings, qp=args.qp),
     }
     chosen = allocators if args.method == "all" else {args.method: allocators[args.method]}

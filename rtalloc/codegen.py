@@ -314,10 +314,12 @@ class CAllocator:
     def allocate(self, tau: ArrayLike, zeta_prev: ArrayLike) -> tuple[NDArray[np.float64], dict]:
         t = np.asarray(tau, dtype=np.float64).reshape(3)
         p = np.asarray(zeta_prev, dtype=np.float64).reshape(4)
-        self._tau[:] = t.tolist()
-        self._prev[:] = p.tolist()
+        for i in range(3):
+            self._tau[i] = float(t[i])
+        for i in range(4):
+            self._prev[i] = float(p[i])
         self.lib.rtalloc_allocate(self._tau, self._prev, self._out, ctypes.byref(self._info))
-        info = {name: getattr(self._info, name) for name, _ in _Info._fields_}
+        info = {field[0]: getattr(self._info, field[0]) for field in _Info._fields_}
         info["status"] = C_STATUS[info["status"]]
         return np.array(self._out[:]), info
 

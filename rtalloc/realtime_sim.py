@@ -23,7 +23,7 @@ from rtalloc.plant import PlantConfig
 from rtalloc.realtime import FixedRateLoop, LoopStats
 from rtalloc.scenarios import PAPER_TRANSITIONS, is_fixed_yaw, make_allocator, save_log
 from rtalloc.simulation import ClosedLoop, LogRecorder, SimulationConfig, SimulationLog
-from rtalloc.sqp import SQPAllocator, SQPSettings
+from rtalloc.sqp import SQPSettings
 from rtalloc.trajectory import Trajectory, paper_trajectory
 
 
@@ -43,9 +43,9 @@ class RealTimeStep:
     """The step of a :class:`FixedRateLoop` that flies a :class:`ClosedLoop` in real time.
 
     Tick ``k`` flies control sample ``k - offset``: skipped ticks are first flown on the held
-    references (:meth:`ClosedLoop.hold`); an SQP allocator gets the deadline
-    ``tick start + allocation_fraction * period``. Each sample is recorded into ``recorder``; the
-    step returns False (stop) once the recorder is full.
+    references (:meth:`ClosedLoop.hold`); the allocator gets the deadline
+    ``tick start + allocation_fraction * period`` (the closed forms ignore it). Each sample is
+    recorded into ``recorder``; the step returns False (stop) once the recorder is full.
     """
 
     def __init__(
@@ -56,7 +56,6 @@ class RealTimeStep:
         self.offset = 0
         self.period = closed.config.control_period
         self.budget = allocation_fraction * self.period
-        self.uses_deadline = isinstance(closed.allocator, SQPAllocator)
 
     def __call__(self, k: int, deadline: float) -> bool | None:
         closed = self.closed
@@ -65,10 +64,7 @@ class RealTimeStep:
             closed.hold(behind)  # ticks skipped after an overrun
         x_before = list(closed.plant.state_values())
         t = closed.time
-        if self.uses_deadline:
-            closed.step(deadline=deadline - self.period + self.budget)
-        else:
-            closed.step()
+        closed.step(deadline=deadline - self.period + self.budget)
         rec = self.recorder
         rec.record(closed, x_before, t)
         return rec.n < rec.arrays["t"].shape[0]

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from rtalloc.allocator_base import AllocatorBase
-from rtalloc.analytic import AnalyticAllocator
+from rtalloc.analytic import ClosedFormAllocator, SaturatedClosedFormAllocator
 from rtalloc.bounds import AllocationBounds
 from rtalloc.metrics import compute_metrics
 from rtalloc.params import QuadParams
@@ -76,9 +76,9 @@ def make_allocator(
 ) -> AllocatorBase:
     """The allocator behind a method name (see the module docstring)."""
     if method == "analytic":
-        return AnalyticAllocator(params, yaw)
+        return ClosedFormAllocator(params, yaw)
     if method == "analytic-saturated":
-        return AnalyticAllocator(params, yaw, bounds)
+        return SaturatedClosedFormAllocator(params, bounds, yaw)
     if method == "sqp-fixed-yaw":
         return SQPAllocator(params, bounds, yaw=yaw, settings=settings, qp=qp, on_invalid="hold")
     if method == "sqp-bounded-yaw":
@@ -98,7 +98,7 @@ class MethodRun:
 
 def save_log(log: SimulationLog, path: Path) -> None:
     """Write the log's arrays to ``path`` (``.npz``, loadable without pickle)."""
-    np.savez(path, **log.arrays)
+    np.savez(path, **log.arrays)  # type: ignore[arg-type]  # numpy's stub types allow_pickle
 
 
 def run_scenarios(

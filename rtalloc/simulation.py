@@ -114,7 +114,7 @@ class ClosedLoop:
     Parameters
     ----------
     allocator : AllocatorBase
-        Any allocator with ``allocate(tau, zeta_prev)`` (closed form, saturated, SQP).
+        Any allocator (the contract of :class:`~rtalloc.allocator_base.AllocatorBase`).
     trajectory : Trajectory
         Reference path.
     params : QuadParams
@@ -162,14 +162,14 @@ class ClosedLoop:
         """Time of the next control sample [s]."""
         return self.k * self.config.control_period
 
-    def step(self, **allocate_kwargs: object) -> AllocationResult:
+    def step(self, deadline: float | None = None) -> AllocationResult:
         """One control sample: measure, control, allocate, then fly to the next sample.
-        ``allocate_kwargs`` go to ``allocator.allocate`` (a real-time loop passes a deadline)."""
+        ``deadline`` goes to ``allocator.allocate`` (a real-time loop passes one)."""
         t = self.time
         x = self.plant.state_values()
         ref = self.trajectory.sample(t)
         tau = self.position_controller.update(ref, x[0:3], x[3:6], self._saturated)
-        result = self.allocator.allocate(tau, self.zeta, **allocate_kwargs)
+        result = self.allocator.allocate(tau, self.zeta, deadline=deadline)
         self._saturated = result.residual > self._sat_tol
         self.zeta = result.zeta
         self.hold(1)

@@ -450,7 +450,8 @@ class SQPAllocator(AllocatorBase):
     def allocate(
         self,
         tau: ArrayLike,
-        zeta_prev: ArrayLike,
+        zeta_prev: ArrayLike | None = None,
+        *,
         deadline: float | None = None,
         budget: float | None = None,
     ) -> AllocationResult:
@@ -479,7 +480,7 @@ class SQPAllocator(AllocatorBase):
             deadline = budget_deadline if deadline is None else min(deadline, budget_deadline)
         tau_arr, prev, valid = self._check_inputs(tau, zeta_prev)
         if prev is None:
-            raise ValueError("zeta_prev is required")
+            raise ValueError("the SQP needs zeta_prev (start point and centre of the rate box)")
         if not valid:
             zeta, relaxed = self.safe_zeta(prev)
             log.warning("non-finite allocator input; holding the previous reference")
@@ -611,6 +612,8 @@ class SQPAllocator(AllocatorBase):
                 if not slope < 0.0:
                     status = AllocationStatus.STEP_TOLERANCE
                     break
+            # An escape step is set before "escaping" is; every other path set d just above.
+            assert d is not None
             # Armijo backtracking (eq 17); trial points stay in the box because it is convex.
             alpha = 1.0
             accepted = False

@@ -207,30 +207,40 @@ def test_osqp_time_limit_follows_the_remaining_budget(bounds: AllocationBounds) 
 
 
 def test_closed_loop_allocates_nothing_per_step() -> None:
-    """tracemalloc over 3,000 control steps at 1 kHz of an aggressive, saturating path: memory
-    in use does not grow (bench/bench_loop.py measures 10,000 steps of the paper path)."""
+    """tracemalloc over 6,000 control steps at 1 kHz of an aggressive, saturating path: memory
+    in use does not grow over the last 4,500 by more than 16 KB, under 4 bytes a step, where any
+    object kept per step would show (bench/bench_loop.py measures 10,000 steps of the paper
+    path)."""
     params = QuadParams()
     config = loop_config(1000.0)
     bounds = AllocationBounds.paper().rescaled(config.control_period)
     alloc = make_allocator("sqp-bounded-yaw", params, bounds, SQPSettings.realtime())
-    dash = WaypointTrajectory([0.0, 1.0, 2.5, 4.0], [[0, 0, 0], [0, 0, 1], [4, 3, 1], [4, 3, 1]])
+    dash = WaypointTrajectory(
+        [0.0, 1.0, 2.5, 4.0, 5.5], [[0, 0, 0], [0, 0, 1], [4, 3, 1], [0, 0, 1], [0, 0, 1]]
+    )
     loop = ClosedLoop(alloc, dash, params, config)
-    rec = LogRecorder(3_000)
+    rec = LogRecorder(6_000)
     tracemalloc.start()
     try:
-        for i in range(3_000):
+        for i in range(6_000):
             x = list(loop.plant.state_values())
             t = loop.time
             loop.step(deadline=math.inf)
             rec.record(loop, x, t)
-            if i == 499:
+            if i == 1499:
+                # After a warm-up (one-off allocations of the interpreter and numpy as code
+                # paths get hot, a few KB that land at random) and a full collection, which
+                # also empties the free lists: what they held depends on the tests run before.
+                gc.collect()
                 mid, _ = tracemalloc.get_traced_memory()
                 tracemalloc.reset_peak()
-        end, peak = tracemalloc.get_traced_memory()
+        _, peak = tracemalloc.get_traced_memory()
+        gc.collect()
+        end, _ = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
     assert np.abs(rec.arrays["zeta"][:, 1]).max() == pytest.approx(bounds.upper[1])  # saturated
-    assert end - mid < 4096, (mid, end)  # flat
+    assert end - mid < 16 * 1024, (mid, end)  # flat
     assert peak - mid < 64 * 1024, (mid, peak)  # transient objects only
 
 

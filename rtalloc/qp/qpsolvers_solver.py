@@ -8,6 +8,7 @@ where the solver uses it.
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import numpy as np
 import qpsolvers
@@ -51,7 +52,7 @@ class QPSolversBoxSolver:
         self._x_prev: NDArray[np.float64] | None = None
         # Iterative back ends default to ~1e-5 accuracy, coarser than the SQP's 1e-6
         # constraint tolerance; active-set ones (daqp, quadprog) are exact.
-        self.options: dict[str, float] = dict(_TIGHT_OPTIONS.get(solver, {}))
+        self.options: dict[str, Any] = dict(_TIGHT_OPTIONS.get(solver, {}))
 
     def reset(self) -> None:
         self._x_prev = None

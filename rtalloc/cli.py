@@ -31,6 +31,7 @@ from rtalloc.cli_args import (
     TIME_CONSTANT,
     number,
 )
+from rtalloc.methods import METHODS, SCENARIOS
 
 if TYPE_CHECKING:
     from rtalloc.realtime import LoopStats
@@ -190,10 +191,7 @@ def _run(args: argparse.Namespace) -> int:
     from rtalloc.realtime_sim import run_realtime
     from rtalloc.trajectory import load_waypoints
 
-    method = (
-        args.method
-        or {"fixed-yaw": "sqp-fixed-yaw", "bounded-yaw": "sqp-bounded-yaw"}[args.scenario]
-    )
+    method = args.method or next(m for m in SCENARIOS[args.scenario] if m.startswith("sqp"))
     try:
         trajectory = load_waypoints(args.waypoints) if args.waypoints else None
         if not (args.rate > 0 and args.duration > 0):
@@ -350,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the paper's trajectory or your waypoints, and write <method>.npz, metrics.json and "
         "Figs 3-9 to --out.",
     )
-    s.add_argument("--scenario", choices=["fixed-yaw", "bounded-yaw", "all"], default="all")
+    s.add_argument("--scenario", choices=[*SCENARIOS, "all"], default="all")
     s.add_argument("--out", default=None, help="output folder (default: a fresh ./rtalloc-sim-*)")
     s.add_argument(
         "--waypoints", default=None, help="TOML or CSV waypoint file instead of the paper path"
@@ -380,13 +378,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall time [s] (at most a day)")  # fmt: skip
     r.add_argument(
         "--scenario",
-        choices=["fixed-yaw", "bounded-yaw"],
+        choices=list(SCENARIOS),
         default="bounded-yaw",
         help="which SQP allocator flies (sqp-fixed-yaw or sqp-bounded-yaw)",
     )
     r.add_argument(
         "--method",
-        choices=["analytic", "analytic-saturated", "sqp-fixed-yaw", "sqp-bounded-yaw"],
+        choices=list(METHODS),
         default=None,
         help="any method instead (overrides --scenario)",
     )

@@ -16,18 +16,14 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from rtalloc.bounds import AllocationBounds
+from rtalloc.methods import METHODS
 from rtalloc.params import QuadParams
 from rtalloc.simulation import SimulationLog
 
 AXES = ("x", "y", "z")
 ANGLES = (r"$\phi$", r"$\theta$", r"$\psi$")
-#: Line styles per method, after the paper's legends (analytical blue dashed, numerical red).
-STYLE = {
-    "analytic": {"color": "tab:blue", "linestyle": "--", "label": "analytical"},
-    "analytic-saturated": {"color": "tab:gray", "linestyle": ":", "label": "analytical, saturated"},
-    "sqp-fixed-yaw": {"color": "tab:red", "linestyle": "-.", "label": "numerical (fixed yaw)"},
-    "sqp-bounded-yaw": {"color": "tab:purple", "linestyle": "-", "label": "numerical (bounded)"},
-}
+#: Line styles per method (from the method registry, after the paper's legends).
+STYLE = {name: spec.style for name, spec in METHODS.items()}
 
 
 def _figure(rows: int, cols: int = 1, height: float = 2.2) -> Figure:

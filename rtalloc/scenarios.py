@@ -1,20 +1,10 @@
-"""The paper's Section V scenarios: which allocators fly, with which bounds, and where the
-results go.
-
-* ``fixed-yaw`` (scenario 1): yaw fixed at 3.5 deg; the closed form (eqs 22-24), the same angles
-  saturated to Table II afterwards (the practice the paper argues against), and SQP with
-  Table II on roll, pitch and thrust (``analytic``, ``analytic-saturated``, ``sqp-fixed-yaw``).
-* ``bounded-yaw`` (scenario 2): SQP with every reference bounded by Table II, yaw free inside
-  its bounds (``sqp-bounded-yaw``).
-
-:func:`run_scenarios` flies them on the internal plant and writes ``<method>.npz``,
-``metrics.json`` and the figures.
+"""The paper's Section V scenarios on the internal plant: :func:`run_scenarios` flies the methods
+of :mod:`rtalloc.methods` and writes ``<method>.npz``, ``metrics.json`` and the figures.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -24,24 +14,27 @@ from typing import Any
 import numpy as np
 
 from rtalloc.allocator_base import AllocatorBase
-from rtalloc.analytic import ClosedFormAllocator, SaturatedClosedFormAllocator
 from rtalloc.bounds import AllocationBounds
+from rtalloc.methods import METHODS, PAPER_FIXED_YAW, SCENARIOS, scenario_methods
+from rtalloc.methods import method as method_spec
 from rtalloc.metrics import compute_metrics
 from rtalloc.params import QuadParams
 from rtalloc.simulation import SimulationConfig, SimulationLog, simulate
-from rtalloc.sqp import SQPAllocator, SQPSettings
+from rtalloc.sqp import SQPSettings
 from rtalloc.trajectory import Trajectory, paper_trajectory
 
-#: The paper's fixed yaw of scenario 1 [rad].
-PAPER_FIXED_YAW = math.radians(3.5)
-
-#: Methods flown by each scenario, in order.
-SCENARIOS: dict[str, tuple[str, ...]] = {
-    "fixed-yaw": ("analytic", "analytic-saturated", "sqp-fixed-yaw"),
-    "bounded-yaw": ("sqp-bounded-yaw",),
-}
-#: Every method.
-METHODS: tuple[str, ...] = tuple(m for ms in SCENARIOS.values() for m in ms)
+__all__ = [
+    "METHODS",
+    "PAPER_FIXED_YAW",
+    "PAPER_TRANSITIONS",
+    "SCENARIOS",
+    "MethodRun",
+    "is_fixed_yaw",
+    "make_allocator",
+    "run_scenarios",
+    "save_log",
+    "scenario_methods",
+]
 
 #: Hover-to-straight and straight-to-hover transitions of :func:`paper_trajectory` [s]: the
 #: straight legs start at 15 s and 65 s and end at 27 s and 77 s; landing starts at 85 s.
@@ -53,37 +46,20 @@ PAPER_TRANSITIONS: tuple[tuple[float, float], ...] = (
 )
 
 
-def scenario_methods(scenario: str) -> tuple[str, ...]:
-    """Methods of ``scenario`` (``fixed-yaw``, ``bounded-yaw`` or ``all``)."""
-    if scenario == "all":
-        return METHODS
-    if scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {scenario!r}; choose from {[*SCENARIOS, 'all']}")
-    return SCENARIOS[scenario]
-
-
-def is_fixed_yaw(method: str) -> bool:
-    return method != "sqp-bounded-yaw"
+def is_fixed_yaw(name: str) -> bool:
+    return method_spec(name).fixed_yaw
 
 
 def make_allocator(
-    method: str,
+    name: str,
     params: QuadParams,
     bounds: AllocationBounds,
     settings: SQPSettings | None = None,
     qp: str = "osqp",
     yaw: float = PAPER_FIXED_YAW,
 ) -> AllocatorBase:
-    """The allocator behind a method name (see the module docstring)."""
-    if method == "analytic":
-        return ClosedFormAllocator(params, yaw)
-    if method == "analytic-saturated":
-        return SaturatedClosedFormAllocator(params, bounds, yaw)
-    if method == "sqp-fixed-yaw":
-        return SQPAllocator(params, bounds, yaw=yaw, settings=settings, qp=qp, on_invalid="hold")
-    if method == "sqp-bounded-yaw":
-        return SQPAllocator(params, bounds, settings=settings, qp=qp, on_invalid="hold")
-    raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
+    """The allocator behind a method name (:data:`rtalloc.methods.METHODS`)."""
+    return method_spec(name).make(params, bounds, settings, qp, yaw)
 
 
 @dataclass

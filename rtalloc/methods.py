@@ -1,0 +1,123 @@
+"""The methods that fly in the paper's scenarios, in one registry.
+
+A :class:`MethodSpec` says everything the rest of the code needs to know about a method: its
+name (the key in outputs), the scenario that flies it, whether its yaw is fixed, how to build its
+allocator, and how to draw it. :mod:`rtalloc.scenarios`, :mod:`rtalloc.figures`, the real-time
+run and the command line all read :data:`METHODS`; a new method is one entry here.
+
+* ``fixed-yaw`` (scenario 1): yaw fixed at 3.5 deg; the closed form (eqs 22-24), the same angles
+  saturated to Table II afterwards (the practice the paper argues against), and SQP with
+  Table II on roll, pitch and thrust.
+* ``bounded-yaw`` (scenario 2): SQP with every reference bounded by Table II, yaw free inside
+  its bounds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from rtalloc.allocator_base import AllocatorBase
+from rtalloc.analytic import ClosedFormAllocator, SaturatedClosedFormAllocator
+from rtalloc.bounds import AllocationBounds
+from rtalloc.params import QuadParams
+from rtalloc.sqp import SQPAllocator, SQPSettings
+
+#: The paper's fixed yaw of scenario 1 [rad].
+PAPER_FIXED_YAW = math.radians(3.5)
+
+#: ``factory(params, bounds, settings, qp, yaw) -> allocator``.
+AllocatorFactory = Callable[
+    [QuadParams, AllocationBounds, SQPSettings | None, str, float], AllocatorBase
+]
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method: name, scenario, fixed or free yaw, allocator factory, plot style."""
+
+    name: str
+    scenario: str
+    fixed_yaw: bool
+    factory: AllocatorFactory
+    #: matplotlib keyword arguments of its lines (after the paper's legends).
+    style: dict[str, str] = field(default_factory=dict)
+
+    def make(
+        self,
+        params: QuadParams,
+        bounds: AllocationBounds,
+        settings: SQPSettings | None = None,
+        qp: str = "osqp",
+        yaw: float = PAPER_FIXED_YAW,
+    ) -> AllocatorBase:
+        return self.factory(params, bounds, settings, qp, yaw)
+
+
+def _sqp(fixed: bool) -> AllocatorFactory:
+    def make(
+        p: QuadParams, b: AllocationBounds, settings: SQPSettings | None, qp: str, yaw: float
+    ) -> AllocatorBase:
+        return SQPAllocator(
+            p, b, yaw=yaw if fixed else None, settings=settings, qp=qp, on_invalid="hold"
+        )
+
+    return make
+
+
+METHODS: dict[str, MethodSpec] = {
+    m.name: m
+    for m in (
+        MethodSpec(
+            "analytic",
+            "fixed-yaw",
+            True,
+            lambda p, b, s, qp, yaw: ClosedFormAllocator(p, yaw),
+            {"color": "tab:blue", "linestyle": "--", "label": "analytical"},
+        ),
+        MethodSpec(
+            "analytic-saturated",
+            "fixed-yaw",
+            True,
+            lambda p, b, s, qp, yaw: SaturatedClosedFormAllocator(p, b, yaw),
+            {"color": "tab:gray", "linestyle": ":", "label": "analytical, saturated"},
+        ),
+        MethodSpec(
+            "sqp-fixed-yaw",
+            "fixed-yaw",
+            True,
+            _sqp(fixed=True),
+            {"color": "tab:red", "linestyle": "-.", "label": "numerical (fixed yaw)"},
+        ),
+        MethodSpec(
+            "sqp-bounded-yaw",
+            "bounded-yaw",
+            False,
+            _sqp(fixed=False),
+            {"color": "tab:purple", "linestyle": "-", "label": "numerical (bounded)"},
+        ),
+    )
+}
+
+#: Methods flown by each scenario, in order.
+SCENARIOS: dict[str, tuple[str, ...]] = {}
+for _m in METHODS.values():
+    SCENARIOS[_m.scenario] = (*SCENARIOS.get(_m.scenario, ()), _m.name)
+
+
+def method(name: str) -> MethodSpec:
+    """The spec of ``name``; ``ValueError`` listing the choices otherwise."""
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r}; choose from {list(METHODS)}") from None
+
+
+def scenario_methods(scenario: str) -> tuple[str, ...]:
+    """Methods of ``scenario`` (``fixed-yaw``, ``bounded-yaw`` or ``all``)."""
+    if scenario == "all":
+        return tuple(METHODS)
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose from {[*SCENARIOS, 'all']}")
+    return SCENARIOS[scenario]

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from rtalloc.scenarios import save_log
+from rtalloc.outputs import save_log
 from rtalloc.simulation import LogRecorder
 
 log = logging.getLogger(__name__)

@@ -14,8 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rtalloc.bounds import AllocationBounds
-from rtalloc.realtime import percentile_summary
 from rtalloc.simulation import SimulationLog
+from rtalloc.stats import percentile_summary
 
 #: Slack for "outside the bounds" checks: floating-point rounding of a value clipped to a bound.
 BOUND_SLACK = 1e-9

@@ -35,22 +35,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rtalloc.stats import percentile_summary
+
 log = logging.getLogger(__name__)
 
 #: A step returns ``False`` to stop the loop; anything else (``None``) continues.
 StepFunction = Callable[[int, float], bool | None]
-
-
-def percentile_summary(values: NDArray[np.float64]) -> dict[str, float]:
-    """``{"p50", "p99", "max"}`` of ``values`` (NaN for none): the statistics every timing
-    report here uses."""
-    if values.size == 0:
-        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {
-        "p50": float(np.percentile(values, 50)),
-        "p99": float(np.percentile(values, 99)),
-        "max": float(values.max()),
-    }
 
 
 @dataclass

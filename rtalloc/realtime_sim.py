@@ -10,7 +10,6 @@ to wall time. This is ``rtalloc run``; the outputs are those of ``rtalloc simula
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,10 +17,11 @@ from typing import Any
 
 from rtalloc.bounds import AllocationBounds
 from rtalloc.metrics import compute_metrics
+from rtalloc.outputs import metrics_document, save_log, write_json
 from rtalloc.params import QuadParams
 from rtalloc.plant import PlantConfig
 from rtalloc.realtime import FixedRateLoop, LoopStats
-from rtalloc.scenarios import PAPER_TRANSITIONS, is_fixed_yaw, make_allocator, save_log
+from rtalloc.scenarios import PAPER_TRANSITIONS, is_fixed_yaw, make_allocator
 from rtalloc.simulation import ClosedLoop, LogRecorder, SimulationConfig, SimulationLog
 from rtalloc.sqp import SQPSettings
 from rtalloc.trajectory import Trajectory, paper_trajectory
@@ -132,7 +132,8 @@ def run_realtime(
     )
     run = RealTimeRun(method, log, stats, metrics)
     if out_dir is not None:
-        write_outputs(run, Path(out_dir), bounds, params, config, figures)
+        name = "paper" if is_paper else type(trajectory).__name__
+        write_outputs(run, Path(out_dir), bounds, params, config, figures, name)
     return run
 
 
@@ -143,19 +144,16 @@ def write_outputs(
     params: QuadParams,
     config: SimulationConfig,
     figures: bool = True,
+    trajectory_name: str = "paper",
 ) -> None:
     """``<method>.npz``, ``metrics.json``, ``loop.json`` and the figures that apply."""
     out_dir.mkdir(parents=True, exist_ok=True)
     save_log(run.log, out_dir / f"{run.method}.npz")
-    summary = {
-        "mode": "real-time",
-        "control_period_s": config.control_period,
-        "attitude_period_s": config.attitude_period,
-        "physics_dt_s": config.plant.physics_dt,
-        "methods": {run.method: run.metrics},
-    }
-    (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (out_dir / "loop.json").write_text(json.dumps(run.stats.summary(), indent=2) + "\n")
+    doc = metrics_document(
+        "real-time", {run.method: run.metrics}, config, bounds, trajectory=trajectory_name
+    )
+    write_json(out_dir / "metrics.json", doc)
+    write_json(out_dir / "loop.json", run.stats.summary())
     if figures and run.log.n > 1:
         from rtalloc.figures import write_figures
 

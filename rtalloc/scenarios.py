@@ -4,20 +4,18 @@ of :mod:`rtalloc.methods` and writes ``<method>.npz``, ``metrics.json`` and the 
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from rtalloc.allocator_base import AllocatorBase
 from rtalloc.bounds import AllocationBounds
 from rtalloc.methods import METHODS, PAPER_FIXED_YAW, SCENARIOS, scenario_methods
 from rtalloc.methods import method as method_spec
 from rtalloc.metrics import compute_metrics
+from rtalloc.outputs import metrics_document, save_log, write_json
 from rtalloc.params import QuadParams
 from rtalloc.simulation import SimulationConfig, SimulationLog, simulate
 from rtalloc.sqp import SQPSettings
@@ -72,11 +70,6 @@ class MethodRun:
     wall_time: float
 
 
-def save_log(log: SimulationLog, path: Path) -> None:
-    """Write the log's arrays to ``path`` (``.npz``, loadable without pickle)."""
-    np.savez(path, **log.arrays)  # type: ignore[arg-type]  # numpy's stub types allow_pickle
-
-
 def run_scenarios(
     scenario: str = "all",
     out_dir: Path | None = None,
@@ -123,22 +116,15 @@ def run_scenarios(
         out_dir.mkdir(parents=True, exist_ok=True)
         for run in runs.values():
             save_log(run.log, out_dir / f"{run.method}.npz")
-        summary = {
-            "scenario": scenario,
-            "trajectory": "paper" if is_paper else type(trajectory).__name__,
-            "control_period_s": config.control_period,
-            "attitude_period_s": config.attitude_period,
-            "physics_dt_s": config.plant.physics_dt,
-            "motor_time_constant_s": config.plant.motor_time_constant,
-            "bounds": {
-                "lower": bounds.lower.tolist(),
-                "upper": bounds.upper.tolist(),
-                "rate_per_sample": bounds.rate.tolist(),
-                "sample_time_s": bounds.sample_time,
-            },
-            "methods": {m: r.metrics for m, r in runs.items()},
-        }
-        (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+        doc = metrics_document(
+            "simulate",
+            {m: r.metrics for m, r in runs.items()},
+            config,
+            bounds,
+            scenario=scenario,
+            trajectory="paper" if is_paper else type(trajectory).__name__,
+        )
+        write_json(out_dir / "metrics.json", doc)
         if figures:
             from rtalloc.figures import write_figures
 

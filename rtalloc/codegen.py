@@ -41,6 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rtalloc.bounds import AllocationBounds
 from rtalloc.params import QuadParams
+from rtalloc.qp.osqp_codegen_solver import SHARED_LIBRARY, find_shared_library
 from rtalloc.qp.osqp_solver import OSQPSettings
 from rtalloc.result import AllocationStatus
 from rtalloc.sqp import SQPAllocator, SQPSettings
@@ -49,7 +50,6 @@ from rtalloc.sqp import SQPAllocator, SQPSettings
 QP_SOURCES = ("rtalloc_embedded.h", "rtalloc_qp.c", "CMakeLists.txt")
 #: Written with ``c_library=True`` (``--c``): the standalone C allocator and its harness.
 SQP_SOURCES = ("rtalloc_sqp.c", "rtalloc_timing.c", "rtalloc_replay.c")
-SHARED_LIBRARY = "librtalloc_embedded_shared.so"
 STATIC_LIBRARY = "librtalloc_embedded.a"
 
 #: C status codes (rtalloc_embedded.h) as AllocationStatus.
@@ -267,13 +267,6 @@ def write_replay(path: str | Path, taus: ArrayLike, prevs: ArrayLike, zetas: Arr
     rows = np.hstack([np.asarray(taus), np.asarray(prevs), np.asarray(zetas)])
     header = "tau0,tau1,tau2,prev0,prev1,prev2,prev3,zeta0,zeta1,zeta2,zeta3"
     np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt="%.17g")
-
-
-def find_shared_library(folder: str | Path) -> Path:
-    path = Path(folder) / "build" / SHARED_LIBRARY
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: run `rtalloc codegen --out {folder}` first")
-    return path
 
 
 class _Info(ctypes.Structure):

@@ -26,7 +26,6 @@ from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.interpolate import CubicSpline
 
 Sample = tuple[float, float, float, float, float, float, float, float, float]
 
@@ -318,6 +317,9 @@ class WaypointTrajectory:
             raise ValueError("waypoint times must be strictly increasing")
         self.times = t - t[0]
         self.points = p
+        # Imported here: scipy.interpolate costs half a second, and only waypoint paths need it.
+        from scipy.interpolate import CubicSpline
+
         self._spline = CubicSpline(self.times, p, bc_type="clamped")
         self._d1 = self._spline.derivative(1)
         self._d2 = self._spline.derivative(2)

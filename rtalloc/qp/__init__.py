@@ -5,6 +5,7 @@ interface: :mod:`rtalloc.qp.osqp_solver` (persistent, warm-started OSQP workspac
 and :mod:`rtalloc.qp.qpsolvers_solver` (any solver that ``qpsolvers`` knows, for comparison).
 """
 
+from rtalloc.qp.osqp_codegen_solver import OSQPCodegenBoxSolver
 from rtalloc.qp.osqp_solver import OSQPBoxSolver, OSQPSettings
 from rtalloc.qp.problem import BoxQPSolution, BoxQPSolver, QPStatus
 from rtalloc.qp.qpsolvers_solver import QPSolversBoxSolver
@@ -16,8 +17,6 @@ def make_box_qp_solver(spec: str, n: int = 4) -> BoxQPSolver:
     if spec == "osqp":
         return OSQPBoxSolver(n)
     if spec == "osqp-codegen" or spec.startswith("osqp-codegen:"):
-        from rtalloc.qp.osqp_codegen_solver import OSQPCodegenBoxSolver
-
         if n != 4:
             raise ValueError("the generated OSQP workspace is for n = 4")
         return OSQPCodegenBoxSolver(spec.split(":", 1)[1] if ":" in spec else None)
@@ -32,6 +31,7 @@ __all__ = [
     "BoxQPSolution",
     "BoxQPSolver",
     "OSQPBoxSolver",
+    "OSQPCodegenBoxSolver",
     "OSQPSettings",
     "QPSolversBoxSolver",
     "QPStatus",

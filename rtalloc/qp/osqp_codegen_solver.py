@@ -23,8 +23,17 @@ from rtalloc.qp.problem import BoxQPSolution, QPStatus
 #: Where ``qp="osqp-codegen"`` looks for the build (``qp="osqp-codegen:DIR"`` overrides).
 DEFAULT_DIR_ENV = "RTALLOC_CODEGEN_DIR"
 DEFAULT_DIR = "rtalloc-codegen"
+#: The generated QP step built as a shared library, in ``<folder>/build`` (``rtalloc codegen``).
+SHARED_LIBRARY = "librtalloc_embedded_shared.so"
 #: Flat indices of P's upper triangle in CSC order.
 _TRIU = np.array([i * 4 + j for j in range(4) for i in range(j + 1)], dtype=np.intp)
+
+
+def find_shared_library(folder: str | Path) -> Path:
+    path = Path(folder) / "build" / SHARED_LIBRARY
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: run `rtalloc codegen --out {folder}` first")
+    return path
 
 
 class OSQPCodegenBoxSolver:
@@ -33,8 +42,6 @@ class OSQPCodegenBoxSolver:
     name = "osqp-codegen"
 
     def __init__(self, folder: str | Path | None = None, refine_tolerance: float = 1e-9) -> None:
-        from rtalloc.codegen import find_shared_library
-
         folder = folder or os.environ.get(DEFAULT_DIR_ENV, DEFAULT_DIR)
         self.lib = ctypes.CDLL(str(find_shared_library(folder)))
         self.lib.rtalloc_qp_solve.restype = ctypes.c_int

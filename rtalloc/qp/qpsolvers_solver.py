@@ -11,7 +11,6 @@ import logging
 from typing import Any
 
 import numpy as np
-import qpsolvers
 from numpy.typing import NDArray
 
 from rtalloc.qp.problem import BoxQPSolution, QPStatus
@@ -41,6 +40,11 @@ class QPSolversBoxSolver:
     """``min 1/2 x'Px + q'x  s.t.  l <= x <= u`` solved by ``qpsolvers.solve_problem``."""
 
     def __init__(self, solver: str, n: int = 4) -> None:
+        # qpsolvers is imported by the first back end that needs it: a comparison tool, it costs
+        # a quarter of a second at import.
+        import qpsolvers
+
+        self._qpsolvers = qpsolvers
         if solver not in qpsolvers.available_solvers:
             raise ValueError(
                 f"qpsolvers back end {solver!r} is not installed; available: "
@@ -65,6 +69,7 @@ class QPSolversBoxSolver:
         u: NDArray[np.float64],
         time_limit: float | None = None,
     ) -> BoxQPSolution:
+        qpsolvers = self._qpsolvers
         problem = qpsolvers.Problem(P.copy(), q.copy(), lb=l.copy(), ub=u.copy())
         x0 = None
         if self._x_prev is not None:

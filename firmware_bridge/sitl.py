@@ -38,8 +38,13 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from firmware_bridge import frames
-from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, Flavor
-from firmware_bridge.framing import OutgoingExtra
+from firmware_bridge.flavors import (
+    GUID_OPTIONS_RAW_THRUST,
+    INT32,
+    SIM_ENGINE_MUL,
+    SIM_POS_BLOCK,
+    Flavor,
+)
 from firmware_bridge.link import MavLink, mavlink2
 from rtalloc.analytic import ClosedFormAllocator
 from rtalloc.control import (
@@ -59,7 +64,6 @@ ACCEPTED = M.MAV_RESULT_ACCEPTED
 DENIED = M.MAV_RESULT_DENIED
 UNSUPPORTED = M.MAV_RESULT_UNSUPPORTED
 TEMPORARILY_REJECTED = M.MAV_RESULT_TEMPORARILY_REJECTED
-REAL32, INT32 = M.MAV_PARAM_TYPE_REAL32, M.MAV_PARAM_TYPE_INT32
 
 #: Default telemetry intervals [s] per message id.
 DEFAULT_INTERVALS: dict[int, float] = {
@@ -124,68 +128,15 @@ class SitlConfig:
         """The flavor's defaults where a field was left at its marker."""
         every = self.unanswered_param_every
         if every is None:
-            every = 5 if flavor.name == "px4" else 0
+            every = flavor.unanswered_param_every
         delay = self.tcp_parse_delay
         if delay is not None and delay < 0:
-            delay = 0.02 if flavor.name == "ardupilot" else None
+            delay = flavor.tcp_parse_delay
         return replace(self, unanswered_param_every=every, tcp_parse_delay=delay)
-
-
-@dataclass(frozen=True)
-class Param:
-    """One autopilot parameter: value, MAVLink type and the autopilot's own range."""
-
-    value: float
-    ptype: int
-    lo: float
-    hi: float
-
-    def with_value(self, value: float) -> Param:
-        return Param(value, self.ptype, self.lo, self.hi)
 
 
 #: Event ids the PX4-flavoured peer sends (its own: PX4's ids live in PX4's event metadata).
 _EVENT_ARMED, _EVENT_DISARMED, _EVENT_FAILSAFE, _EVENT_LANDED = 0x1000, 0x1001, 0x1002, 0x1003
-
-#: Fault injection, as the real SITLs' SIM_* parameters: 1 stops LOCAL_POSITION_NED on every link.
-SIM_POS_BLOCK = "SIM_POS_BLOCK"
-#: Fault injection (ArduPilot SITL's name): the motors give this share of the commanded thrust.
-SIM_ENGINE_MUL = "SIM_ENGINE_MUL"
-
-
-def _param_table(flavor: Flavor, hover: float) -> dict[str, Param]:
-    """Each flavor's parameters with the ranges its autopilot documents (PX4 parameter reference,
-    ArduCopter's parameter list). A PARAM_SET outside the range is refused: the reply is the
-    unchanged value, as the autopilots do."""
-    if flavor.name == "px4":
-        return {
-            "MPC_THR_HOVER": Param(hover, REAL32, 0.1, 0.8),
-            "COM_OF_LOSS_T": Param(flavor.target_timeout, REAL32, 0.0, 60.0),
-            "COM_DISARM_LAND": Param(2.0, REAL32, -1.0, 20.0),
-            "COM_SPOOLUP_TIME": Param(flavor.spool_up_time, REAL32, 0.0, 30.0),
-            "MPC_TILTMAX_AIR": Param(45.0, REAL32, 20.0, 89.0),  # deg
-            "MC_ROLLRATE_MAX": Param(220.0, REAL32, 0.0, 1800.0),  # deg/s
-            "MC_PITCHRATE_MAX": Param(220.0, REAL32, 0.0, 1800.0),
-            "MC_YAWRATE_MAX": Param(200.0, REAL32, 0.0, 1800.0),
-            SIM_POS_BLOCK: Param(0.0, INT32, 0.0, 1.0),
-            SIM_ENGINE_MUL: Param(1.0, REAL32, 0.0, 1.0),
-        }
-    return {
-        "GUID_OPTIONS": Param(0.0, INT32, 0.0, 65535.0),
-        "GUID_TIMEOUT": Param(flavor.target_timeout, REAL32, 0.1, 5.0),
-        "MOT_THST_HOVER": Param(hover, REAL32, 0.125, 0.6875),
-        "WPNAV_SPEED_UP": Param(250.0, REAL32, 10.0, 1000.0),  # cm/s
-        "WPNAV_SPEED_DN": Param(150.0, REAL32, 10.0, 500.0),
-        "DISARM_DELAY": Param(10.0, INT32, 0.0, 127.0),
-        "ANGLE_MAX": Param(3000.0, INT32, 1000.0, 8000.0),  # cdeg
-        "ATC_ANG_BOOST": Param(1.0, INT32, 0.0, 1.0),
-        # ArduCopter's default 0 means "no limit"; the peer integrates rate targets and needs one.
-        "ATC_RATE_R_MAX": Param(360.0, REAL32, 0.0, 1080.0),  # deg/s
-        "ATC_RATE_P_MAX": Param(360.0, REAL32, 0.0, 1080.0),
-        "ATC_RATE_Y_MAX": Param(360.0, REAL32, 0.0, 1080.0),
-        SIM_POS_BLOCK: Param(0.0, INT32, 0.0, 1.0),
-        SIM_ENGINE_MUL: Param(1.0, REAL32, 0.0, 1.0),
-    }
 
 
 class SitlPeer:
@@ -219,7 +170,7 @@ class SitlPeer:
             x0[8] = cfg.initial_yaw
             self.plant.reset(x0)
         hover_fraction = self.params.hover_thrust / self.params.max_thrust
-        self.param_values = _param_table(flavor, hover_fraction)
+        self.param_values = flavor.parameters(hover_fraction)
         self.attitude = AttitudeController(default_attitude_gains(), self.params, self.period)
         self.position = PositionController(default_position_gains(), self.period)
         self.hold_allocator = ClosedFormAllocator(self.params, 0.0)
@@ -320,20 +271,11 @@ class SitlPeer:
         """A user notification on every link: PX4 sends EVENT (its events interface; the id
         is what a ground station looks up in PX4's event metadata), ArduPilot STATUSTEXT."""
         self.notifications_sent += 1
+        self._event_seq = (self._event_seq + 1) % 65536
         for link in self.links:
-            if self.flavor.name == "px4":
-                self._event_seq = (self._event_seq + 1) % 65536
-                link.mav.send(
-                    OutgoingExtra(
-                        410,
-                        id=event_id,
-                        event_time_boot_ms=self.time_boot_ms(),
-                        sequence=self._event_seq,
-                        log_levels=(severity << 4) | severity,
-                    )
-                )
-            else:
-                link.mav.statustext_send(severity, text.encode()[:50])
+            self.flavor.notify(
+                link.mav, text, event_id, severity, self._event_seq, self.time_boot_ms()
+            )
 
     # -- messages in ----------------------------------------------------------------------------
     def handle(self, link: MavLink, msg: Any) -> None:
@@ -613,7 +555,7 @@ class SitlPeer:
         fresh = now - self.target_time <= self.param_timeout()
         if self.in_offboard() and fresh:
             if self.target_rates is not None:
-                limits = self._rate_limits()
+                limits = self.flavor.rate_limits(self.param)
                 a, w = self.target, self.target_rates
                 dt = self.period
                 self.target = (
@@ -623,11 +565,12 @@ class SitlPeer:
                 )
             # The autopilot's own tilt limit applies to every target (and keeps an integrated
             # rate target bounded).
-            self.target = angles = _limit_tilt(self.target, self._tilt_limit())
+            self.target = angles = _limit_tilt(self.target, self.flavor.tilt_limit(self.param))
             raw_param = f.raw_thrust_param
             if raw_param is None or int(self.param(raw_param)) & GUID_OPTIONS_RAW_THRUST:
                 u1 = self.thrust_model.to_newton(self.target_thrust)
-                if self.param_values.get("ATC_ANG_BOOST", Param(0, 0, 0, 0)).value:
+                boost = f.angle_boost_param
+                if boost is not None and self.param(boost):
                     # ArduCopter boosts raw thrust by 1/cos(tilt) of the measured attitude.
                     u1 /= min(max(math.cos(x[6]) * math.cos(x[7]), 0.5), 1.0)
             else:
@@ -659,27 +602,7 @@ class SitlPeer:
         """Share of the commanded thrust the motors give since arming (0 while stopped)."""
         if not self.config.spool_up:
             return 1.0
-        t = now - self.armed_time
-        if self.flavor.name == "ardupilot":
-            stopped, ramp = 2.0, 0.3  # observed on ArduCopter SITL
-        else:
-            stopped, ramp = 0.0, self.param("COM_SPOOLUP_TIME")
-        if t < stopped:
-            return 0.0
-        return 1.0 if ramp <= 0.0 or t >= stopped + ramp else (t - stopped) / ramp
-
-    def _tilt_limit(self) -> float:
-        if self.flavor.name == "px4":
-            return math.radians(self.param("MPC_TILTMAX_AIR"))
-        return math.radians(self.param("ANGLE_MAX") / 100.0)
-
-    def _rate_limits(self) -> tuple[float, float, float]:
-        if self.flavor.name == "px4":
-            names = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
-        else:
-            names = ("ATC_RATE_R_MAX", "ATC_RATE_P_MAX", "ATC_RATE_Y_MAX")
-        r, p, y = (math.radians(self.param(n) or 1080.0) for n in names)
-        return r, p, y
+        return self.flavor.spool_factor(now - self.armed_time, self.param)
 
     def param_timeout(self) -> float:
         return self.param(self.flavor.timeout_param)

@@ -62,6 +62,7 @@ from firmware_bridge.config import BridgeConfig, validate
 from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, Flavor
 from firmware_bridge.flightlog import FlightLog
 from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.securing import SECURED, Securer
 from firmware_bridge.vehicle import Commander, StateFilter
 from rtalloc.bounds import AllocationBounds
 from rtalloc.control import ControllerConfig, PositionController, default_position_gains
@@ -87,15 +88,6 @@ _ATTITUDE_AND_THRUST = (
 )
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
-#: On the ground when no landed state is known: this close to the start height, this slow.
-_GROUND_HEIGHT, _GROUND_SPEED = 0.15, 0.3
-_SECURED = (
-    "landed and disarmed",
-    "disarmed on the ground",
-    "disarmed",
-    "never armed",
-    "never connected",
-)
 _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
 
 
@@ -160,6 +152,15 @@ class BridgeDaemon:
             cfg.ack_timeout,
             cfg.confirm_timeout,
             cfg.command_attempts,
+        )
+        self.securer = Securer(
+            self.vehicle,
+            self.commander,
+            flavor,
+            cfg,
+            self._wait,
+            self.event,
+            lambda: self._signals,
         )
         self.position_controller = PositionController(default_position_gains(), self.period)
         self.hover_fraction: float | None = None
@@ -454,17 +455,6 @@ class BridgeDaemon:
     def in_offboard(self) -> bool:
         return self.vehicle.state.custom_mode in self.flavor.offboard_modes
 
-    def on_ground(self) -> bool:
-        st = self.vehicle.state
-        if st.landed_state is not None and st.landed_state != M.MAV_LANDED_STATE_UNDEFINED:
-            return st.landed_state == M.MAV_LANDED_STATE_ON_GROUND
-        if st.position is None:
-            return False
-        return (
-            st.position[2] - self._start_height < _GROUND_HEIGHT
-            and abs(st.velocity[2]) < _GROUND_SPEED
-        )
-
     # -- the flight loop ------------------------------------------------------------------------
     def _flight_bounds(self, heading: float) -> AllocationBounds:
         """Table II at the loop period, yaw around ``heading``, U1 relative to hover thrust and
@@ -486,7 +476,7 @@ class BridgeDaemon:
         cfg = self.config
         start = st.position
         heading = st.attitude[2]
-        self._start_height = start[2]
+        self._start_height = self.securer.start_height = start[2]
         self.bounds = bounds = self._flight_bounds(heading)
         self.allocator = allocator = SQPAllocator(
             self.params,
@@ -612,109 +602,17 @@ class BridgeDaemon:
 
     # -- ending, whatever the reason ------------------------------------------------------------
     def secure_vehicle(self) -> None:
-        """Leave the vehicle disarmed on the ground or landing in the air, and say which."""
+        """Leave the vehicle disarmed on the ground or landing in the air (:mod:`securing`)."""
         self._securing = True
         self._stream = None
-        v, cfg = self.vehicle, self.config
-        st = v.state
-        if v.vehicle is None:
+        if self.vehicle.vehicle is None:
             self.vehicle_state = "never connected"
             return
         self.set_stage("securing")
-        self._wait(lambda: False, 0.1)  # fresh state
-        if self._stop_reason in ("pilot took over",):
-            self.vehicle_state = (
-                f"in the pilot's hands ({self.flavor.mode_name(st.custom_mode or 0)})"
-            )
-            return
-        if not v.heard_within(cfg.heartbeat_timeout):
-            self._secure_lost_vehicle()
-            return
-        if self._arm_sent:
-            # An ARM may have taken effect after a stop cut its wait short: decide on a
-            # heartbeat sent after the vehicle processed it.
-            arm = M.MAV_CMD_COMPONENT_ARM_DISARM
-            after = self.commander.last_processed.get(arm, self.now())
-            self._wait(lambda: st.heartbeat_time > after, cfg.confirm_timeout)
-        if not st.armed:
-            self.vehicle_state = "disarmed" if self._arm_sent else "never armed"
-            return
-        done = self._stop_reason is None  # the trajectory (or duration) ran out
-        if done and cfg.land_on_exit:
-            # The usual hand-over, also on the ground: the autopilot's landing detector disarms.
-            if not self._land() and self.on_ground():
-                self._disarm_on_ground()
-        elif self.on_ground():
-            self._disarm_on_ground()
-        elif not done:
-            self._land()
-        else:
-            mode = self.flavor.mode_name(st.custom_mode or 0)
-            self.vehicle_state = f"armed in the air in {mode} (land_on_exit is off)"
-
-    def _disarm_on_ground(self) -> None:
-        st = self.vehicle.state
-        out = self.commander.command(
-            "disarm", M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), effect=lambda: not st.armed
-        )
-        if out.ok:
-            self.vehicle_state = "disarmed on the ground"
-            return
-        self.event(f"{out.describe()}: asking for LAND instead")
-        self._land()
-
-    def _land(self) -> bool:
-        """LAND until the mode shows it, then wait for the disarm; False if not confirmed."""
-        st, f = self.vehicle.state, self.flavor
-        out = self.commander.command(
-            "land",
-            M.MAV_CMD_NAV_LAND,
-            (),
-            effect=lambda: st.custom_mode == f.land_mode or not st.armed,
-        )
-        if not out.ok:
-            self.vehicle_state = f"ARMED, LAND not confirmed ({out.describe()})"
-            return False
-        self.event("LAND confirmed")
-        self.vehicle_state = "landing"
-        if self._wait_disarm(self.config.landing_timeout):
-            self.vehicle_state = "landed and disarmed"
-        return True
-
-    def _wait_disarm(self, timeout: float) -> bool:
-        st = self.vehicle.state
-        signals = self._signals
-        return self._wait(lambda: not st.armed or self._signals >= signals + 2, timeout) and (
-            not st.armed
-        )
-
-    def _secure_lost_vehicle(self) -> None:
-        """No heartbeat: ask for LAND blind, and again (confirmed) if the vehicle comes back."""
-        self.commander.send_command(M.MAV_CMD_NAV_LAND)
-        self.event("vehicle silent: LAND sent unconfirmed; waiting for it to come back")
-        v = self.vehicle
-        signals = self._signals
-        if self._wait(
-            lambda: v.heard_within(1.5) or self._signals >= signals + 2, self.config.connect_timeout
-        ) and v.heard_within(1.5):
-            if v.state.armed:
-                self._land()
-            else:
-                self.vehicle_state = "disarmed"
-            return
-        self.vehicle_state = "UNKNOWN: vehicle lost (LAND sent, not confirmed)"
+        self.vehicle_state = self.securer.secure(self._stop_reason, self._arm_sent)
 
     def restore_params(self) -> None:
-        """Put back the parameters changed in setup, once they no longer affect the flight."""
-        st = self.vehicle.state
-        for name, (value, ptype) in self._restore.items():
-            if st.armed and self.in_offboard():
-                self.event(f"{name} left at its flight value: the vehicle is still in offboard")
-                continue
-            if self.commander.set_param(name, value, ptype, self.config.param_attempts):
-                self.event(f"{name} restored to {value:g}")
-            else:
-                self.event(f"{name} NOT restored to {value:g} (no confirmation)")
+        self.securer.restore(self._restore)
 
     def request_stop(self, *_: object) -> None:
         self._signals += 1
@@ -766,7 +664,7 @@ class BridgeDaemon:
         vs = self.vehicle_state
         if vs.startswith("in the pilot's hands"):
             return _ABORT_CODE
-        secured = vs in _SECURED or (vs == "landing" and self.config.landing_timeout == 0)
+        secured = vs in SECURED or (vs == "landing" and self.config.landing_timeout == 0)
         left_flying = vs.startswith("armed in the air")  # land_on_exit off: the user's choice
         if not (secured or left_flying):
             return _UNSECURED_CODE

@@ -66,6 +66,8 @@ from firmware_bridge.securing import SECURED, Securer
 from firmware_bridge.vehicle import Commander, StateFilter
 from rtalloc.bounds import AllocationBounds
 from rtalloc.control import ControllerConfig, PositionController, default_position_gains
+from rtalloc.metrics import compute_metrics
+from rtalloc.outputs import metrics_document, write_json
 from rtalloc.params import QuadParams
 from rtalloc.realtime import FixedRateLoop, LoopStats
 from rtalloc.sqp import SQPAllocator, SQPSettings
@@ -695,3 +697,20 @@ class BridgeDaemon:
         if self.flightlog.errors:
             self.counts["log_errors"] = self.counts.get("log_errors", 0) + self.flightlog.errors
         self.flightlog.finish(self.summary())
+        self._write_metrics()
+
+    def _write_metrics(self) -> None:
+        """``metrics.json`` in the schema of ``rtalloc simulate`` and ``run`` (mode "bridge")."""
+        rec, bounds = self.flightlog.recorder, self.bounds
+        if self.log_dir is None or rec is None or rec.n < 2 or bounds is None:
+            return
+        try:
+            metrics = compute_metrics(
+                rec.log("bridge"), bounds, fixed_yaw=self.config.yaw_mode == "hold"
+            )
+            setup = {"control_period_s": self.period, "flavor": self.flavor.name}
+            doc = metrics_document("bridge", {"bridge": metrics}, setup, bounds)
+            write_json(self.log_dir / "metrics.json", doc)
+        except (OSError, ValueError, ArithmeticError) as exc:
+            self.counts["log_errors"] = self.counts.get("log_errors", 0) + 1
+            log.warning("metrics.json not written: %s", exc)

@@ -127,7 +127,10 @@ def compute_metrics(
         "sqp_iterations": {"p50": float(np.median(iters)), "max": int(iters.max())},
         "status_counts": {str(s): int(c) for s, c in zip(status, counts, strict=True)},
         "fallback_samples": int(np.count_nonzero(log["fallback"])),
-        "max_rotor_speed_rad_s": float(log["rotor_speeds"].max()),
+        # Unknown (None) where the log has no rotor speeds (the bridge flies a real autopilot).
+        "max_rotor_speed_rad_s": float(np.nanmax(log["rotor_speeds"]))
+        if np.isfinite(log["rotor_speeds"]).any()
+        else None,
     }
     if wall_time is not None:
         out["wall_time_s"] = float(wall_time)

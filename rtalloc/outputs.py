@@ -1,8 +1,8 @@
 """Run outputs, one schema for ``rtalloc simulate`` and ``rtalloc run``.
 
 * ``<method>.npz``: a :class:`~rtalloc.simulation.SimulationLog`'s arrays (no pickle needed);
-* ``metrics.json``: :func:`metrics_document`: ``schema``, ``mode`` (``simulate`` or
-  ``real-time``), ``scenario``, ``trajectory``, the loop ``setup`` (periods, motor lag), the
+* ``metrics.json``: :func:`metrics_document`: ``schema``, ``mode`` (``simulate``,
+  ``real-time`` or ``bridge``), ``scenario``, ``trajectory``, the loop ``setup``, the
   ``bounds`` the references were judged against, and ``methods`` (one
   :func:`~rtalloc.metrics.compute_metrics` dict each);
 * ``loop.json`` (real time only): the :class:`~rtalloc.realtime.LoopStats` summary.
@@ -29,26 +29,32 @@ def save_log(log: SimulationLog, path: Path) -> None:
     np.savez(path, **log.arrays)  # type: ignore[arg-type]  # numpy's stub types allow_pickle
 
 
+def simulation_setup(config: SimulationConfig) -> dict[str, float]:
+    """The ``setup`` entry of a simulated run: the loop periods and the motor lag."""
+    return {
+        "control_period_s": config.control_period,
+        "attitude_period_s": config.attitude_period,
+        "physics_dt_s": config.plant.physics_dt,
+        "motor_time_constant_s": config.plant.motor_time_constant,
+    }
+
+
 def metrics_document(
     mode: str,
     methods: Mapping[str, dict[str, Any]],
-    config: SimulationConfig,
+    setup: Mapping[str, Any],
     bounds: AllocationBounds,
     scenario: str | None = None,
     trajectory: str = "paper",
 ) -> dict[str, Any]:
-    """The ``metrics.json`` content (see the module docstring)."""
+    """The ``metrics.json`` content (see the module docstring); ``mode`` is ``simulate``,
+    ``real-time`` or ``bridge``."""
     return {
         "schema": METRICS_SCHEMA,
         "mode": mode,
         "scenario": scenario,
         "trajectory": trajectory,
-        "setup": {
-            "control_period_s": config.control_period,
-            "attitude_period_s": config.attitude_period,
-            "physics_dt_s": config.plant.physics_dt,
-            "motor_time_constant_s": config.plant.motor_time_constant,
-        },
+        "setup": dict(setup),
         "bounds": {
             "lower": bounds.lower.tolist(),
             "upper": bounds.upper.tolist(),

@@ -17,7 +17,7 @@ from typing import Any
 
 from rtalloc.bounds import AllocationBounds
 from rtalloc.metrics import compute_metrics
-from rtalloc.outputs import metrics_document, save_log, write_json
+from rtalloc.outputs import metrics_document, save_log, simulation_setup, write_json
 from rtalloc.params import QuadParams
 from rtalloc.plant import PlantConfig
 from rtalloc.realtime import FixedRateLoop, LoopStats
@@ -150,7 +150,11 @@ def write_outputs(
     out_dir.mkdir(parents=True, exist_ok=True)
     save_log(run.log, out_dir / f"{run.method}.npz")
     doc = metrics_document(
-        "real-time", {run.method: run.metrics}, config, bounds, trajectory=trajectory_name
+        "real-time",
+        {run.method: run.metrics},
+        simulation_setup(config),
+        bounds,
+        trajectory=trajectory_name,
     )
     write_json(out_dir / "metrics.json", doc)
     write_json(out_dir / "loop.json", run.stats.summary())

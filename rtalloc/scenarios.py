@@ -15,7 +15,7 @@ from rtalloc.bounds import AllocationBounds
 from rtalloc.methods import METHODS, PAPER_FIXED_YAW, SCENARIOS, scenario_methods
 from rtalloc.methods import method as method_spec
 from rtalloc.metrics import compute_metrics
-from rtalloc.outputs import metrics_document, save_log, write_json
+from rtalloc.outputs import metrics_document, save_log, simulation_setup, write_json
 from rtalloc.params import QuadParams
 from rtalloc.simulation import SimulationConfig, SimulationLog, simulate
 from rtalloc.sqp import SQPSettings
@@ -119,7 +119,7 @@ def run_scenarios(
         doc = metrics_document(
             "simulate",
             {m: r.metrics for m, r in runs.items()},
-            config,
+            simulation_setup(config),
             bounds,
             scenario=scenario,
             trajectory="paper" if is_paper else type(trajectory).__name__,

@@ -7,6 +7,7 @@ Each test flies real time but short: a 3 s hop and small timeouts.
 
 from __future__ import annotations
 
+import json
 import math
 import socket
 import threading
@@ -141,6 +142,15 @@ def test_px4_flight_quirks_are_handled_and_reported(tmp_path):
     log = read_flight_log(f.log_dir)
     # The trajectory started after the spool-up: the first reference is the start position.
     assert np.linalg.norm(log["position_ref"][0] - log["position"][0]) < 0.02
+    # metrics.json in the schema of rtalloc simulate / run, from the same rows.
+    doc = json.loads((f.log_dir / "metrics.json").read_text())
+    assert doc["mode"] == "bridge" and doc["schema"].startswith("rtalloc.metrics/")
+    m = doc["methods"]["bridge"]
+    err = log["position_ref"] - log["position"]
+    assert m["rms_position_error_norm_m"] == pytest.approx(
+        float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+    )
+    assert m["samples_outside_bounds"] == 0 and m["max_rotor_speed_rad_s"] is None
 
 
 def test_ardupilot_over_tcp_lands_before_closing_and_restores_guid_options(tmp_path):

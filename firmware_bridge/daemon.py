@@ -709,7 +709,7 @@ class BridgeDaemon:
                 rec.log("bridge"), bounds, fixed_yaw=self.config.yaw_mode == "hold"
             )
             setup = {"control_period_s": self.period, "flavor": self.flavor.name}
-            doc = metrics_document("bridge", {"bridge": metrics}, setup, bounds)
+            doc = metrics_document("bridge", {"bridge": metrics.to_json()}, setup, bounds)
             write_json(self.log_dir / "metrics.json", doc)
         except (OSError, ValueError, ArithmeticError) as exc:
             self.counts["log_errors"] = self.counts.get("log_errors", 0) + 1

@@ -34,6 +34,7 @@ from rtalloc.cli_args import (
 from rtalloc.methods import METHODS, SCENARIOS
 
 if TYPE_CHECKING:
+    from rtalloc.metrics import RunMetrics
     from rtalloc.realtime import LoopStats
 
 
@@ -109,17 +110,17 @@ def summary_table(runs: dict) -> str:
     )
     lines = [head, "-" * len(head)]
     for m, r in runs.items():
-        x = r.metrics
-        ang = "/".join(f"{a:.1f}" for a in x["max_abs_reference_angle_deg"])
-        tv = sum(x["transitions"]["total_variation_deg"][:2])
-        at = x["allocation_time_us"]
-        it = x["sqp_iterations"]
+        x: RunMetrics = r.metrics
+        ang = "/".join(f"{a:.1f}" for a in x.max_abs_reference_angle_deg)
+        tv = sum(x.transitions["total_variation_deg"][:2])
+        at, it = x.allocation_time_us, x.sqp_iterations
+        rt = math.nan if x.real_time_factor is None else x.real_time_factor
         lines.append(
-            f"{m:<20} {x['rms_position_error_norm_m']:8.3f} "
-            f"{max(x['max_abs_position_error_m']):8.3f} {x['landing_error_m']:6.3f} "
-            f"{ang:>19} {x['samples_outside_bounds']:>3}/{x['samples_over_rate_limit']:<4} "
+            f"{m:<20} {x.rms_position_error_norm_m:8.3f} "
+            f"{max(x.max_abs_position_error_m):8.3f} {x.landing_error_m:6.3f} "
+            f"{ang:>19} {x.samples_outside_bounds:>3}/{x.samples_over_rate_limit:<4} "
             f"{tv:9.1f} {at['p50']:6.0f}/{at['p99']:<7.0f} "
-            f"{it['p50']:3.0f}/{it['max']:<3d} {x.get('real_time_factor', math.nan):6.1f}"
+            f"{it['p50']:3.0f}/{int(it['max']):<3d} {rt:6.1f}"
         )
     lines.append(
         "errors in m (norm); max ang = max |phi_r|/|theta_r|/|psi_r| in deg; out/rate = samples "

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -64,14 +65,57 @@ def smoothness(
     }
 
 
+@dataclass(frozen=True)
+class RunMetrics:
+    """Metrics of one run (one method, one flight): tracking, bounds, smoothness and cost.
+
+    Positions in m, angles in deg (as reported), times in us where named so. ``to_json()``
+    gives the entry of ``metrics.json`` (:mod:`rtalloc.outputs`), the same for ``rtalloc
+    simulate``, ``rtalloc run`` and the bridge.
+    """
+
+    samples: int
+    duration_s: float
+    rms_position_error_m: list[float]
+    max_abs_position_error_m: list[float]
+    rms_position_error_norm_m: float
+    landing_error_m: float
+    max_abs_reference_angle_deg: list[float]
+    max_abs_reference_rate_deg_per_sample: list[float]
+    max_abs_reference_rate_deg_per_s: list[float]
+    max_abs_thrust_rate_N_per_sample: float
+    thrust_range_N: list[float]
+    samples_outside_bounds: int
+    samples_over_rate_limit: int
+    total_variation_deg: list[float]
+    #: ``windows_s``, ``total_variation_deg`` and ``max_step_deg`` in the transition windows.
+    transitions: dict[str, Any]
+    #: ``p50``, ``p99``, ``max``.
+    allocation_time_us: dict[str, float]
+    #: ``p50``, ``max``.
+    sqp_iterations: dict[str, float]
+    status_counts: dict[str, int]
+    fallback_samples: int
+    #: None where the log has no rotor speeds (the bridge flies a real autopilot).
+    max_rotor_speed_rad_s: float | None
+    wall_time_s: float | None = None
+    real_time_factor: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        if self.wall_time_s is None:
+            del out["wall_time_s"], out["real_time_factor"]
+        return out
+
+
 def compute_metrics(
     log: SimulationLog,
     bounds: AllocationBounds,
     fixed_yaw: bool = False,
     transitions: Sequence[tuple[float, float]] = (),
     wall_time: float | None = None,
-) -> dict[str, Any]:
-    """Metrics of one run, as JSON-ready Python values.
+) -> RunMetrics:
+    """Metrics of one run (:class:`RunMetrics`).
 
     Parameters
     ----------
@@ -135,4 +179,4 @@ def compute_metrics(
     if wall_time is not None:
         out["wall_time_s"] = float(wall_time)
         out["real_time_factor"] = float(t[-1] / wall_time) if wall_time > 0 else math.inf
-    return out
+    return RunMetrics(**out)

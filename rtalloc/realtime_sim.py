@@ -13,10 +13,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from rtalloc.bounds import AllocationBounds
-from rtalloc.metrics import compute_metrics
+from rtalloc.metrics import RunMetrics, compute_metrics
 from rtalloc.outputs import metrics_document, save_log, simulation_setup, write_json
 from rtalloc.params import QuadParams
 from rtalloc.plant import PlantConfig
@@ -77,7 +76,7 @@ class RealTimeRun:
     method: str
     log: SimulationLog
     stats: LoopStats
-    metrics: dict[str, Any]
+    metrics: RunMetrics
 
 
 def run_realtime(
@@ -151,7 +150,7 @@ def write_outputs(
     save_log(run.log, out_dir / f"{run.method}.npz")
     doc = metrics_document(
         "real-time",
-        {run.method: run.metrics},
+        {run.method: run.metrics.to_json()},
         simulation_setup(config),
         bounds,
         trajectory=trajectory_name,

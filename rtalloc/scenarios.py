@@ -8,13 +8,12 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from rtalloc.allocator_base import AllocatorBase
 from rtalloc.bounds import AllocationBounds
 from rtalloc.methods import METHODS, PAPER_FIXED_YAW, SCENARIOS, scenario_methods
 from rtalloc.methods import method as method_spec
-from rtalloc.metrics import compute_metrics
+from rtalloc.metrics import RunMetrics, compute_metrics
 from rtalloc.outputs import metrics_document, save_log, simulation_setup, write_json
 from rtalloc.params import QuadParams
 from rtalloc.simulation import SimulationConfig, SimulationLog, simulate
@@ -66,7 +65,7 @@ class MethodRun:
 
     method: str
     log: SimulationLog
-    metrics: dict[str, Any]
+    metrics: RunMetrics
     wall_time: float
 
 
@@ -118,7 +117,7 @@ def run_scenarios(
             save_log(run.log, out_dir / f"{run.method}.npz")
         doc = metrics_document(
             "simulate",
-            {m: r.metrics for m, r in runs.items()},
+            {m: r.metrics.to_json() for m, r in runs.items()},
             simulation_setup(config),
             bounds,
             scenario=scenario,

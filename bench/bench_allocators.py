@@ -36,7 +36,7 @@ from rtalloc import (
     jacobian,
     virtual_control,
 )
-from rtalloc.bounds import per_sample_box
+from rtalloc.core.bounds import per_sample_box
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

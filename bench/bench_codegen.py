@@ -1,7 +1,7 @@
 """Embedded allocator latency: the C allocator (timed inside C), the Python SQP with the generated
 OSQP back end, and the regular Python SQP, on the same per-sample problems in one run.
 
-Builds the generated code (``rtalloc.codegen.generate``, free yaw, Table I limits) into a
+Builds the generated code (``rtalloc.embedded.codegen.generate``, free yaw, Table I limits) into a
 temporary folder, then solves the smooth sequence of ``bench_allocators.py`` (3000 samples,
 ``zeta_prev`` from the reference SQP so every method sees the same problems). Targets: C
 allocator p99 <= 20 us; Python SQP with the generated QP p50 <= 60 us. Writes
@@ -25,7 +25,7 @@ from bench_allocators import reference_sequence, smooth_taus
 from machine_info import machine
 
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, virtual_control
-from rtalloc.codegen import CAllocator, generate, reference_settings
+from rtalloc.embedded.codegen import CAllocator, generate, reference_settings
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -24,11 +24,11 @@ from pathlib import Path
 from machine_info import machine
 
 from rtalloc import AllocationBounds, QuadParams, SQPSettings
-from rtalloc.realtime import FixedRateLoop
-from rtalloc.realtime_sim import RealTimeStep, loop_config
-from rtalloc.scenarios import make_allocator
-from rtalloc.simulation import ClosedLoop, LogRecorder
-from rtalloc.trajectory import paper_trajectory
+from rtalloc.rt.realtime import FixedRateLoop
+from rtalloc.rt.realtime_sim import RealTimeStep, loop_config
+from rtalloc.sim.scenarios import make_allocator
+from rtalloc.sim.simulation import ClosedLoop, LogRecorder
+from rtalloc.sim.trajectory import paper_trajectory
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

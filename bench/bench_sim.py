@@ -20,9 +20,9 @@ import numpy as np
 from machine_info import machine
 
 from rtalloc import AllocationBounds, QuadParams
-from rtalloc.scenarios import METHODS, SCENARIOS, make_allocator
-from rtalloc.simulation import SimulationConfig, simulate
-from rtalloc.trajectory import paper_trajectory
+from rtalloc.sim.scenarios import METHODS, SCENARIOS, make_allocator
+from rtalloc.sim.simulation import SimulationConfig, simulate
+from rtalloc.sim.trajectory import paper_trajectory
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGET = 20.0

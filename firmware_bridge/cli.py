@@ -53,7 +53,7 @@ def _sitl(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from firmware_bridge.daemon import BridgeConfig, BridgeDaemon
     from firmware_bridge.flavors import get_flavor
-    from rtalloc.trajectory import (
+    from rtalloc.sim.trajectory import (
         ScaledTrajectory,
         Trajectory,
         load_waypoints,

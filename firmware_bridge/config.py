@@ -17,7 +17,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from rtalloc.params import QuadParams
+from rtalloc.core.params import QuadParams
 
 #: Table II's U1 maximum (20 N) as a multiple of the paper vehicle's hover thrust.
 PAPER_THRUST_RATIO = 20.0 / (QuadParams().mass * QuadParams().g)

@@ -15,7 +15,7 @@ Commander`):
 4. **spool-up**: the trajectory clock and the integrators start only after the flavor's spool-up
    time (ArduCopter keeps the motors stopped for 2 s after arming);
 5. **fly** the trajectory relative to the start position and heading in a
-   :class:`~rtalloc.realtime.FixedRateLoop`: position PID (eq 21), SQP allocation, SET_ATTITUDE_
+   :class:`~rtalloc.rt.realtime.FixedRateLoop`: position PID (eq 21), SQP allocation, SET_ATTITUDE_
    TARGET (type_mask 7). Yaw is held at the start heading (``yaw_mode = "hold"``) or allocated
    within Table II's +-7 deg around it (``"free"``); U1 is bounded relative to the hover thrust;
 6. **secure** the vehicle, whatever ended the flight: armed in the air -> LAND until confirmed,
@@ -64,14 +64,14 @@ from firmware_bridge.flightlog import FlightLog
 from firmware_bridge.link import MavLink, mavlink2
 from firmware_bridge.securing import SECURED, Securer
 from firmware_bridge.vehicle import Commander, StateFilter
-from rtalloc.bounds import AllocationBounds
-from rtalloc.control import ControllerConfig, PositionController, default_position_gains
-from rtalloc.metrics import compute_metrics
-from rtalloc.outputs import metrics_document, write_json
-from rtalloc.params import QuadParams
-from rtalloc.realtime import FixedRateLoop, LoopStats
-from rtalloc.sqp import SQPAllocator, SQPSettings
-from rtalloc.trajectory import Trajectory
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.params import QuadParams
+from rtalloc.core.sqp import SQPAllocator, SQPSettings
+from rtalloc.rt.realtime import FixedRateLoop, LoopStats
+from rtalloc.sim.control import ControllerConfig, PositionController, default_position_gains
+from rtalloc.sim.metrics import compute_metrics
+from rtalloc.sim.outputs import metrics_document, write_json
+from rtalloc.sim.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 M = mavlink2

@@ -1,6 +1,6 @@
 """The bridge's flight log, written so that a kill, a full disk or a bad folder costs only logs.
 
-* Rows go into a preallocated :class:`~rtalloc.simulation.LogRecorder` (nothing allocated per
+* Rows go into a preallocated :class:`~rtalloc.sim.simulation.LogRecorder` (nothing allocated per
   step) and, every ``chunk_period`` seconds, the rows since the last chunk are written to
   ``bridge.chunks/NNNNN.npz`` (written under a temporary name, then renamed: every chunk on disk
   is complete). After a SIGKILL, :func:`read_flight_log` joins the chunks.
@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from rtalloc.outputs import save_log
-from rtalloc.simulation import LogRecorder
+from rtalloc.sim.outputs import save_log
+from rtalloc.sim.simulation import LogRecorder
 
 log = logging.getLogger(__name__)
 

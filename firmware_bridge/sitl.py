@@ -46,16 +46,16 @@ from firmware_bridge.flavors import (
     Flavor,
 )
 from firmware_bridge.link import MavLink, mavlink2
-from rtalloc.analytic import ClosedFormAllocator
-from rtalloc.control import (
+from rtalloc.core.analytic import ClosedFormAllocator
+from rtalloc.core.params import QuadParams
+from rtalloc.rt.realtime import FixedRateLoop
+from rtalloc.sim.control import (
     AttitudeController,
     PositionController,
     default_attitude_gains,
     default_position_gains,
 )
-from rtalloc.params import QuadParams
-from rtalloc.plant import PlantConfig, QuadrotorPlant
-from rtalloc.realtime import FixedRateLoop
+from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
 
 log = logging.getLogger(__name__)
 

@@ -7,17 +7,21 @@ Approach"), either in closed form (eqs 22-24) or by SQP under magnitude and per-
 (eqs 4-17, Table II).
 """
 
-from rtalloc.allocation_model import jacobian, residual_curvature, virtual_control
-from rtalloc.allocator_base import AllocatorBase
-from rtalloc.analytic import AnalyticAllocator, ClosedFormAllocator, SaturatedClosedFormAllocator
-from rtalloc.bounds import AllocationBounds, per_sample_box
-from rtalloc.params import QuadParams
-from rtalloc.plant import PlantConfig, QuadrotorPlant
-from rtalloc.realtime import FixedRateLoop, LoopStats
-from rtalloc.result import AllocationResult, AllocationStatus
-from rtalloc.simulation import ClosedLoop, SimulationConfig, SimulationLog, simulate
-from rtalloc.sqp import SQPAllocator, SQPSettings
-from rtalloc.trajectory import WaypointTrajectory, load_waypoints, paper_trajectory
+from rtalloc.core.allocation_model import jacobian, residual_curvature, virtual_control
+from rtalloc.core.allocator_base import AllocatorBase
+from rtalloc.core.analytic import (
+    AnalyticAllocator,
+    ClosedFormAllocator,
+    SaturatedClosedFormAllocator,
+)
+from rtalloc.core.bounds import AllocationBounds, per_sample_box
+from rtalloc.core.params import QuadParams
+from rtalloc.core.result import AllocationResult, AllocationStatus
+from rtalloc.core.sqp import SQPAllocator, SQPSettings
+from rtalloc.rt.realtime import FixedRateLoop, LoopStats
+from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
+from rtalloc.sim.simulation import ClosedLoop, SimulationConfig, SimulationLog, simulate
+from rtalloc.sim.trajectory import WaypointTrajectory, load_waypoints, paper_trajectory
 
 __version__ = "0.1.0"
 

@@ -31,11 +31,11 @@ from rtalloc.cli_args import (
     TIME_CONSTANT,
     number,
 )
-from rtalloc.methods import METHODS, SCENARIOS
+from rtalloc.sim.methods import METHODS, SCENARIOS
 
 if TYPE_CHECKING:
-    from rtalloc.metrics import RunMetrics
-    from rtalloc.realtime import LoopStats
+    from rtalloc.rt.realtime import LoopStats
+    from rtalloc.sim.metrics import RunMetrics
 
 
 def _allocate(args: argparse.Namespace) -> int:
@@ -132,10 +132,10 @@ def summary_table(runs: dict) -> str:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from rtalloc.plant import PlantConfig
-    from rtalloc.scenarios import run_scenarios
-    from rtalloc.simulation import SimulationConfig
-    from rtalloc.trajectory import load_waypoints
+    from rtalloc.sim.plant import PlantConfig
+    from rtalloc.sim.scenarios import run_scenarios
+    from rtalloc.sim.simulation import SimulationConfig
+    from rtalloc.sim.trajectory import load_waypoints
 
     try:
         trajectory = load_waypoints(args.waypoints) if args.waypoints else None
@@ -189,8 +189,8 @@ def _live_line(stats: LoopStats) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rtalloc.realtime_sim import run_realtime
-    from rtalloc.trajectory import load_waypoints
+    from rtalloc.rt.realtime_sim import run_realtime
+    from rtalloc.sim.trajectory import load_waypoints
 
     method = args.method or next(m for m in SCENARIOS[args.scenario] if m.startswith("sqp"))
     try:
@@ -239,7 +239,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _codegen(args: argparse.Namespace) -> int:
-    from rtalloc.codegen import generate, record_replay, reference_settings
+    from rtalloc.embedded.codegen import generate, record_replay, reference_settings
 
     yaw = None if args.yaw is None else math.radians(args.yaw)
     bounds = AllocationBounds.paper(sample_time=args.sample_time)

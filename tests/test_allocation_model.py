@@ -72,7 +72,7 @@ def test_params_validation() -> None:
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4])
 def test_small_spd_solve_matches_numpy(n: int) -> None:
-    from rtalloc.small_linalg import solve_spd
+    from rtalloc.core.small_linalg import solve_spd
 
     rng = np.random.default_rng(n)
     M = rng.normal(size=(n, n))

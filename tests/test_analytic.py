@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rtalloc import AllocationBounds, AnalyticAllocator, QuadParams, virtual_control
-from rtalloc.bounds import per_sample_box
+from rtalloc.core.bounds import per_sample_box
 
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 3.5, -7.0, 45.0, 120.0, -179.0])

@@ -22,7 +22,7 @@ from firmware_bridge.daemon import BridgeDaemon
 from firmware_bridge.flavors import ARDUPILOT, PX4, Flavor
 from firmware_bridge.flightlog import read_flight_log
 from firmware_bridge.sitl import SitlConfig, SitlPeer
-from rtalloc.trajectory import load_waypoints
+from rtalloc.sim.trajectory import load_waypoints
 
 pytestmark = pytest.mark.e2e
 
@@ -144,7 +144,7 @@ def test_px4_flight_quirks_are_handled_and_reported(tmp_path):
     assert np.linalg.norm(log["position_ref"][0] - log["position"][0]) < 0.02
     # metrics.json in the schema of rtalloc simulate / run, from the same rows.
     doc = json.loads((f.log_dir / "metrics.json").read_text())
-    assert doc["mode"] == "bridge" and doc["schema"].startswith("rtalloc.metrics/")
+    assert doc["mode"] == "bridge" and doc["schema"].startswith("rtalloc.sim.metrics/")
     m = doc["methods"]["bridge"]
     err = log["position_ref"] - log["position"]
     assert m["rms_position_error_norm_m"] == pytest.approx(

@@ -11,8 +11,14 @@ import numpy as np
 import pytest
 
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, virtual_control
-from rtalloc.codegen import CAllocator, generate, record_replay, reference_settings, write_replay
-from rtalloc.result import AllocationStatus
+from rtalloc.core.result import AllocationStatus
+from rtalloc.embedded.codegen import (
+    CAllocator,
+    generate,
+    record_replay,
+    reference_settings,
+    write_replay,
+)
 
 P = QuadParams()
 B = AllocationBounds.paper()

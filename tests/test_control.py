@@ -7,7 +7,7 @@ import math
 import pytest
 
 from rtalloc import QuadParams
-from rtalloc.control import (
+from rtalloc.sim.control import (
     AttitudeController,
     PIDGains,
     PositionController,

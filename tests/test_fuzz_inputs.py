@@ -17,7 +17,7 @@ from firmware_bridge import cli as bridge_cli
 from firmware_bridge.config import BridgeConfig
 from rtalloc import AllocationBounds, AnalyticAllocator, QuadParams, SQPAllocator
 from rtalloc import cli as rtalloc_cli
-from rtalloc.inputs import MAX_ACCELERATION
+from rtalloc.core.inputs import MAX_ACCELERATION
 
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

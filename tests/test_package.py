@@ -79,3 +79,21 @@ def test_one_version_and_module_entry_point() -> None:
          "analytic"], capture_output=True, text=True, check=True,
     )  # fmt: skip
     assert "converged" in out.stdout
+
+
+#: Which rooms each room of rtalloc may import (dependencies point one way).
+ALLOWED = {
+    "core": {"core"},
+    "sim": {"core", "sim"},
+    "rt": {"core", "sim", "rt"},
+    "embedded": {"core", "embedded"},
+}
+
+
+def test_rooms_depend_one_way() -> None:
+    for room, allowed in ALLOWED.items():
+        for path in (ROOT / "rtalloc" / room).rglob("*.py"):
+            for dep in _top_level_imports(path):
+                parts = dep.split(".")
+                if parts[0] == "rtalloc" and len(parts) > 1 and parts[1] in ALLOWED:
+                    assert parts[1] in allowed, f"{path.relative_to(ROOT)} imports {dep}"

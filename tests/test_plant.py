@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rtalloc import QuadParams
-from rtalloc.plant import PlantConfig, QuadrotorPlant
+from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
 
 
 def airborne(params: QuadParams, dt: float = 1e-3, **state: float) -> QuadrotorPlant:

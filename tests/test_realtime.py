@@ -13,12 +13,12 @@ import pytest
 
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings
 from rtalloc.cli import main
-from rtalloc.qp import OSQPBoxSolver
-from rtalloc.realtime import FixedRateLoop, request_realtime
-from rtalloc.realtime_sim import loop_config, run_realtime
-from rtalloc.scenarios import make_allocator
-from rtalloc.simulation import ClosedLoop, LogRecorder
-from rtalloc.trajectory import WaypointTrajectory
+from rtalloc.core.qp import OSQPBoxSolver
+from rtalloc.rt.realtime import FixedRateLoop, request_realtime
+from rtalloc.rt.realtime_sim import loop_config, run_realtime
+from rtalloc.sim.scenarios import make_allocator
+from rtalloc.sim.simulation import ClosedLoop, LogRecorder
+from rtalloc.sim.trajectory import WaypointTrajectory
 
 
 class FakeClock:

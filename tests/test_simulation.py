@@ -17,8 +17,8 @@ import pytest
 
 from rtalloc import AllocationBounds, QuadParams
 from rtalloc.cli import main
-from rtalloc.scenarios import METHODS, PAPER_FIXED_YAW, run_scenarios
-from rtalloc.simulation import LOG_FIELDS
+from rtalloc.sim.scenarios import METHODS, PAPER_FIXED_YAW, run_scenarios
+from rtalloc.sim.simulation import LOG_FIELDS
 
 TARGET = np.array([48.0, 0.0, 0.0])  # landing spot of the paper trajectory
 

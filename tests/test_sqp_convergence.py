@@ -16,7 +16,7 @@ from rtalloc import (
     jacobian,
     virtual_control,
 )
-from rtalloc.bounds import per_sample_box
+from rtalloc.core.bounds import per_sample_box
 
 HESSIANS = ["exact", "bfgs", "gauss-newton"]
 

@@ -15,8 +15,8 @@ from rtalloc import (
     SQPSettings,
     virtual_control,
 )
-from rtalloc.bounds import per_sample_box
-from rtalloc.qp import OSQPBoxSolver, OSQPSettings
+from rtalloc.core.bounds import per_sample_box
+from rtalloc.core.qp import OSQPBoxSolver, OSQPSettings
 
 PARAMS = QuadParams()
 STATUSES = {s.value for s in AllocationStatus}
@@ -198,7 +198,7 @@ def test_active_set_guess_gives_the_same_answers_with_fewer_qp_calls(bounds) -> 
 
 
 def test_solve_on_active_set_verifies_kkt() -> None:
-    from rtalloc.qp.active_set import solve_on_active_set
+    from rtalloc.core.qp.active_set import solve_on_active_set
 
     P = [[2.0, 0.5], [0.5, 1.0]]
     q = [-4.0, 1.0]  # unconstrained minimiser (2.43, -2.21)

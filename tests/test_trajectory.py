@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtalloc.trajectory import (
+from rtalloc.sim.trajectory import (
     SmoothProfile,
     WaypointTrajectory,
     load_waypoints,

@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rtalloc.params import QuadParams
+from rtalloc.core.params import QuadParams
 
 
 def evaluate(

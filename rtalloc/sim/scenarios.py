@@ -1,5 +1,5 @@
 """The paper's Section V scenarios on the internal plant: :func:`run_scenarios` flies the methods
-of :mod:`rtalloc.methods` and writes ``<method>.npz``, ``metrics.json`` and the figures.
+of :mod:`rtalloc.sim.methods` and writes ``<method>.npz``, ``metrics.json`` and the figures.
 """
 
 from __future__ import annotations
@@ -9,16 +9,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtalloc.allocator_base import AllocatorBase
-from rtalloc.bounds import AllocationBounds
-from rtalloc.methods import METHODS, PAPER_FIXED_YAW, SCENARIOS, scenario_methods
-from rtalloc.methods import method as method_spec
-from rtalloc.metrics import RunMetrics, compute_metrics
-from rtalloc.outputs import metrics_document, save_log, simulation_setup, write_json
-from rtalloc.params import QuadParams
-from rtalloc.simulation import SimulationConfig, SimulationLog, simulate
-from rtalloc.sqp import SQPSettings
-from rtalloc.trajectory import Trajectory, paper_trajectory
+from rtalloc.core.allocator_base import AllocatorBase
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.params import QuadParams
+from rtalloc.core.sqp import SQPSettings
+from rtalloc.sim.methods import METHODS, PAPER_FIXED_YAW, SCENARIOS, scenario_methods
+from rtalloc.sim.methods import method as method_spec
+from rtalloc.sim.metrics import RunMetrics, compute_metrics
+from rtalloc.sim.outputs import metrics_document, save_log, simulation_setup, write_json
+from rtalloc.sim.simulation import SimulationConfig, SimulationLog, simulate
+from rtalloc.sim.trajectory import Trajectory, paper_trajectory
 
 __all__ = [
     "METHODS",
@@ -55,7 +55,7 @@ def make_allocator(
     qp: str = "osqp",
     yaw: float = PAPER_FIXED_YAW,
 ) -> AllocatorBase:
-    """The allocator behind a method name (:data:`rtalloc.methods.METHODS`)."""
+    """The allocator behind a method name (:data:`rtalloc.sim.methods.METHODS`)."""
     return method_spec(name).make(params, bounds, settings, qp, yaw)
 
 
@@ -125,7 +125,7 @@ def run_scenarios(
         )
         write_json(out_dir / "metrics.json", doc)
         if figures:
-            from rtalloc.figures import write_figures
+            from rtalloc.sim.figures import write_figures
 
             write_figures({m: r.log for m, r in runs.items()}, bounds, params, out_dir)
     return runs

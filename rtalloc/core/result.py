@@ -64,7 +64,7 @@ class AllocationResult:
         Wall time of the call [s].
     box_relaxed : bool
         True when ``zeta_prev`` lay more than one rate step outside the magnitude bounds, so the
-        rate limit was relaxed for that sample (see :func:`rtalloc.bounds.per_sample_box`).
+        rate limit was relaxed for that sample (see :func:`rtalloc.core.bounds.per_sample_box`).
     """
 
     zeta: NDArray[np.float64]

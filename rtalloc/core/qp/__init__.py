@@ -1,14 +1,14 @@
 """QP back ends for the SQP step subproblem ``min 1/2 d'Pd + q'd  s.t.  l <= d <= u``.
 
-One module per back end, each a class with the :class:`~rtalloc.qp.problem.BoxQPSolver`
-interface: :mod:`rtalloc.qp.osqp_solver` (persistent, warm-started OSQP workspace; the default)
-and :mod:`rtalloc.qp.qpsolvers_solver` (any solver that ``qpsolvers`` knows, for comparison).
+One module per back end, each a class with the :class:`~rtalloc.core.qp.problem.BoxQPSolver`
+interface: :mod:`rtalloc.core.qp.osqp_solver` (persistent, warm-started OSQP workspace; the default)
+and :mod:`rtalloc.core.qp.qpsolvers_solver` (any solver that ``qpsolvers`` knows, for comparison).
 """
 
-from rtalloc.qp.osqp_codegen_solver import OSQPCodegenBoxSolver
-from rtalloc.qp.osqp_solver import OSQPBoxSolver, OSQPSettings
-from rtalloc.qp.problem import BoxQPSolution, BoxQPSolver, QPStatus
-from rtalloc.qp.qpsolvers_solver import QPSolversBoxSolver
+from rtalloc.core.qp.osqp_codegen_solver import OSQPCodegenBoxSolver
+from rtalloc.core.qp.osqp_solver import OSQPBoxSolver, OSQPSettings
+from rtalloc.core.qp.problem import BoxQPSolution, BoxQPSolver, QPStatus
+from rtalloc.core.qp.qpsolvers_solver import QPSolversBoxSolver
 
 
 def make_box_qp_solver(spec: str, n: int = 4) -> BoxQPSolver:

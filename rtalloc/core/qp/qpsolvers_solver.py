@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rtalloc.qp.problem import BoxQPSolution, QPStatus
+from rtalloc.core.qp.problem import BoxQPSolution, QPStatus
 
 log = logging.getLogger(__name__)
 

@@ -10,17 +10,17 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rtalloc.allocation_model import evaluate_into
-from rtalloc.bounds import AllocationBounds, per_sample_box_values
-from rtalloc.inputs import (
+from rtalloc.core.allocation_model import evaluate_into
+from rtalloc.core.bounds import AllocationBounds, per_sample_box_values
+from rtalloc.core.inputs import (
     MAX_ACCELERATION,
     as_vector,
     is_acceleration,
     is_finite_vector,
     require_finite,
 )
-from rtalloc.params import QuadParams
-from rtalloc.result import AllocationResult
+from rtalloc.core.params import QuadParams
+from rtalloc.core.result import AllocationResult
 
 InvalidInputPolicy = Literal["raise", "hold"]
 
@@ -45,7 +45,7 @@ class AllocatorBase(ABC):
         apply and it must lie inside the yaw bounds.
     on_invalid : {"raise", "hold"}
         What invalid ``tau`` or ``zeta_prev`` does: not finite, or ``tau`` beyond
-        :data:`~rtalloc.inputs.MAX_ACCELERATION` (1e6 m/s^2) per axis. ``"raise"`` (default):
+        :data:`~rtalloc.core.inputs.MAX_ACCELERATION` (1e6 m/s^2) per axis. ``"raise"`` (default):
         ``ValueError``. ``"hold"`` (for a running loop): return the safe output of
         :meth:`safe_zeta` with status ``"invalid_input"``. Wrong shapes and anything that is not
         real numbers (complex, strings, objects) always raise ``ValueError``.

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rtalloc.params import QuadParams
+from rtalloc.core.params import QuadParams
 
 #: Number of state entries.
 STATE_SIZE = 16

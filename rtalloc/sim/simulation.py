@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from rtalloc.allocator_base import AllocatorBase
-from rtalloc.control import AttitudeController, ControllerConfig, PositionController
-from rtalloc.params import QuadParams
-from rtalloc.plant import PlantConfig, QuadrotorPlant
-from rtalloc.result import AllocationResult
-from rtalloc.trajectory import Trajectory
+from rtalloc.core.allocator_base import AllocatorBase
+from rtalloc.core.params import QuadParams
+from rtalloc.core.result import AllocationResult
+from rtalloc.sim.control import AttitudeController, ControllerConfig, PositionController
+from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
+from rtalloc.sim.trajectory import Trajectory
 
 
 def _ratio(name: str, outer: float, inner: float) -> int:
@@ -114,7 +114,7 @@ class ClosedLoop:
     Parameters
     ----------
     allocator : AllocatorBase
-        Any allocator (the contract of :class:`~rtalloc.allocator_base.AllocatorBase`).
+        Any allocator (the contract of :class:`~rtalloc.core.allocator_base.AllocatorBase`).
     trajectory : Trajectory
         Reference path.
     params : QuadParams

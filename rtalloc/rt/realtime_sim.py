@@ -1,5 +1,5 @@
-"""The closed loop flown in real time: :class:`~rtalloc.simulation.ClosedLoop` inside a
-:class:`~rtalloc.realtime.FixedRateLoop`, the plant advanced one control period per tick.
+"""The closed loop flown in real time: :class:`~rtalloc.sim.simulation.ClosedLoop` inside a
+:class:`~rtalloc.rt.realtime.FixedRateLoop`, the plant advanced one control period per tick.
 
 Each tick measures the plant, runs the position PID and the allocator with a deadline, then
 advances the plant (attitude PID and physics) to the next tick. When the loop skips ticks after an
@@ -14,16 +14,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtalloc.bounds import AllocationBounds
-from rtalloc.metrics import RunMetrics, compute_metrics
-from rtalloc.outputs import metrics_document, save_log, simulation_setup, write_json
-from rtalloc.params import QuadParams
-from rtalloc.plant import PlantConfig
-from rtalloc.realtime import FixedRateLoop, LoopStats
-from rtalloc.scenarios import PAPER_TRANSITIONS, is_fixed_yaw, make_allocator
-from rtalloc.simulation import ClosedLoop, LogRecorder, SimulationConfig, SimulationLog
-from rtalloc.sqp import SQPSettings
-from rtalloc.trajectory import Trajectory, paper_trajectory
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.params import QuadParams
+from rtalloc.core.sqp import SQPSettings
+from rtalloc.rt.realtime import FixedRateLoop, LoopStats
+from rtalloc.sim.metrics import RunMetrics, compute_metrics
+from rtalloc.sim.outputs import metrics_document, save_log, simulation_setup, write_json
+from rtalloc.sim.plant import PlantConfig
+from rtalloc.sim.scenarios import PAPER_TRANSITIONS, is_fixed_yaw, make_allocator
+from rtalloc.sim.simulation import ClosedLoop, LogRecorder, SimulationConfig, SimulationLog
+from rtalloc.sim.trajectory import Trajectory, paper_trajectory
 
 
 def loop_config(rate: float, motor_time_constant: float = 0.0) -> SimulationConfig:
@@ -158,6 +158,6 @@ def write_outputs(
     write_json(out_dir / "metrics.json", doc)
     write_json(out_dir / "loop.json", run.stats.summary())
     if figures and run.log.n > 1:
-        from rtalloc.figures import write_figures
+        from rtalloc.sim.figures import write_figures
 
         write_figures({run.method: run.log}, bounds, params, out_dir)

@@ -2,8 +2,8 @@
 
 A :class:`MethodSpec` says everything the rest of the code needs to know about a method: its
 name (the key in outputs), the scenario that flies it, whether its yaw is fixed, how to build its
-allocator, and how to draw it. :mod:`rtalloc.scenarios`, :mod:`rtalloc.figures`, the real-time
-run and the command line all read :data:`METHODS`; a new method is one entry here.
+allocator, and how to draw it. :mod:`rtalloc.sim.scenarios`, :mod:`rtalloc.sim.figures`, the
+real-time run and the command line all read :data:`METHODS`; a new method is one entry here.
 
 * ``fixed-yaw`` (scenario 1): yaw fixed at 3.5 deg; the closed form (eqs 22-24), the same angles
   saturated to Table II afterwards (the practice the paper argues against), and SQP with
@@ -18,11 +18,11 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from rtalloc.allocator_base import AllocatorBase
-from rtalloc.analytic import ClosedFormAllocator, SaturatedClosedFormAllocator
-from rtalloc.bounds import AllocationBounds
-from rtalloc.params import QuadParams
-from rtalloc.sqp import SQPAllocator, SQPSettings
+from rtalloc.core.allocator_base import AllocatorBase
+from rtalloc.core.analytic import ClosedFormAllocator, SaturatedClosedFormAllocator
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.params import QuadParams
+from rtalloc.core.sqp import SQPAllocator, SQPSettings
 
 #: The paper's fixed yaw of scenario 1 [rad].
 PAPER_FIXED_YAW = math.radians(3.5)

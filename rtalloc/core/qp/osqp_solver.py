@@ -21,8 +21,8 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from rtalloc.qp.active_set import solve_on_active_set
-from rtalloc.qp.problem import BoxQPSolution, QPStatus
+from rtalloc.core.qp.active_set import solve_on_active_set
+from rtalloc.core.qp.problem import BoxQPSolution, QPStatus
 
 log = logging.getLogger(__name__)
 

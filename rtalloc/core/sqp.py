@@ -5,7 +5,7 @@ Per control sample the allocator solves
     min_zeta  f(zeta) = 1/2 ||tau - B(zeta)||^2 + 1/2 sum_j w_j (zeta_j - zeta0_j)^2
     s.t.      lo <= zeta <= hi                                   (eqs 4-8)
 
-where ``[lo, hi]`` is the per-sample box of eqs 7-8 (:func:`rtalloc.bounds.per_sample_box`),
+where ``[lo, hi]`` is the per-sample box of eqs 7-8 (:func:`rtalloc.core.bounds.per_sample_box`),
 ``zeta0`` is the start point (``zeta_prev`` projected onto the box) and the small weights ``w`` are
 the tie-break. All constraints are bounds, so the constraint gradients in eq 14 are unit vectors
 and every SQP iterate ``zeta_k`` (eq 17) stays feasible. Iteration ``k`` solves the QP (eq 15)
@@ -64,14 +64,14 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from rtalloc.allocation_model import curvature, evaluate
-from rtalloc.allocator_base import AllocatorBase, InvalidInputPolicy
-from rtalloc.bounds import AllocationBounds
-from rtalloc.params import QuadParams
-from rtalloc.qp import BoxQPSolver, make_box_qp_solver
-from rtalloc.qp.active_set import solve_on_active_set
-from rtalloc.result import AllocationResult, AllocationStatus
-from rtalloc.small_linalg import cholesky4, cholesky4_solve, solve_spd
+from rtalloc.core.allocation_model import curvature, evaluate
+from rtalloc.core.allocator_base import AllocatorBase, InvalidInputPolicy
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.params import QuadParams
+from rtalloc.core.qp import BoxQPSolver, make_box_qp_solver
+from rtalloc.core.qp.active_set import solve_on_active_set
+from rtalloc.core.result import AllocationResult, AllocationStatus
+from rtalloc.core.small_linalg import cholesky4, cholesky4_solve, solve_spd
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Generated OSQP back end: the QP step through the C workspace of ``rtalloc codegen``.
 
 The workspace is OSQP's generated code for this very problem (4 variables, dense upper
-triangular P, A = I, the settings of :class:`~rtalloc.qp.OSQPSettings`), compiled into
+triangular P, A = I, the settings of :class:`~rtalloc.core.qp.OSQPSettings`), compiled into
 ``librtalloc_embedded_shared.so`` and called with ctypes. Its solution goes through the same
 exact active-set refinement as the regular OSQP back end, so both give the same steps to
 solver tolerance. Embedded OSQP has no clock: ``time_limit`` is ignored (the iteration cap
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from rtalloc.qp.osqp_solver import osqp_solution
-from rtalloc.qp.problem import BoxQPSolution, QPStatus
+from rtalloc.core.qp.osqp_solver import osqp_solution
+from rtalloc.core.qp.problem import BoxQPSolution, QPStatus
 
 #: Where ``qp="osqp-codegen"`` looks for the build (``qp="osqp-codegen:DIR"`` overrides).
 DEFAULT_DIR_ENV = "RTALLOC_CODEGEN_DIR"

@@ -15,10 +15,10 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from rtalloc.bounds import AllocationBounds
-from rtalloc.methods import METHODS
-from rtalloc.params import QuadParams
-from rtalloc.simulation import SimulationLog
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.params import QuadParams
+from rtalloc.sim.methods import METHODS
+from rtalloc.sim.simulation import SimulationLog
 
 AXES = ("x", "y", "z")
 ANGLES = (r"$\phi$", r"$\theta$", r"$\psi$")

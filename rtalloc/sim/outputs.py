@@ -1,11 +1,11 @@
 """Run outputs, one schema for ``rtalloc simulate`` and ``rtalloc run``.
 
-* ``<method>.npz``: a :class:`~rtalloc.simulation.SimulationLog`'s arrays (no pickle needed);
+* ``<method>.npz``: a :class:`~rtalloc.sim.simulation.SimulationLog`'s arrays (no pickle needed);
 * ``metrics.json``: :func:`metrics_document`: ``schema``, ``mode`` (``simulate``,
   ``real-time`` or ``bridge``), ``scenario``, ``trajectory``, the loop ``setup``, the
   ``bounds`` the references were judged against, and ``methods`` (one
-  :func:`~rtalloc.metrics.compute_metrics` dict each);
-* ``loop.json`` (real time only): the :class:`~rtalloc.realtime.LoopStats` summary.
+  :func:`~rtalloc.sim.metrics.compute_metrics` dict each);
+* ``loop.json`` (real time only): the :class:`~rtalloc.rt.realtime.LoopStats` summary.
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from rtalloc.bounds import AllocationBounds
-from rtalloc.simulation import SimulationConfig, SimulationLog
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.sim.simulation import SimulationConfig, SimulationLog
 
 #: Version of the ``metrics.json`` layout.
-METRICS_SCHEMA = "rtalloc.metrics/2"
+METRICS_SCHEMA = "rtalloc.sim.metrics/2"
 
 
 def save_log(log: SimulationLog, path: Path) -> None:

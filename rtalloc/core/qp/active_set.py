@@ -10,7 +10,7 @@ by the SQP to reuse the previous step's active set before calling a QP solver at
 
 from __future__ import annotations
 
-from rtalloc.small_linalg import solve_spd
+from rtalloc.core.small_linalg import solve_spd
 
 
 def solve_on_active_set(

@@ -30,11 +30,11 @@ import time
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rtalloc.allocation_model import evaluate_into
-from rtalloc.allocator_base import AllocatorBase, InvalidInputPolicy, box_optimality
-from rtalloc.bounds import AllocationBounds
-from rtalloc.params import QuadParams
-from rtalloc.result import AllocationResult, AllocationStatus
+from rtalloc.core.allocation_model import evaluate_into
+from rtalloc.core.allocator_base import AllocatorBase, InvalidInputPolicy, box_optimality
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.params import QuadParams
+from rtalloc.core.result import AllocationResult, AllocationStatus
 
 
 class _ClosedForm(AllocatorBase):
@@ -132,7 +132,7 @@ class ClosedFormAllocator(_ClosedForm):
     yaw : float
         Fixed yaw ``psi*`` [rad].
     on_invalid : {"raise", "hold"}
-        See :class:`rtalloc.allocator_base.AllocatorBase`.
+        See :class:`rtalloc.core.allocator_base.AllocatorBase`.
 
     Notes
     -----
@@ -163,7 +163,7 @@ class SaturatedClosedFormAllocator(_ClosedForm):
     yaw : float
         Fixed yaw ``psi*`` [rad], inside the yaw bounds.
     on_invalid : {"raise", "hold"}
-        See :class:`rtalloc.allocator_base.AllocatorBase`.
+        See :class:`rtalloc.core.allocator_base.AllocatorBase`.
     """
 
     def __init__(

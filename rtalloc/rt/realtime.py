@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rtalloc.stats import percentile_summary
+from rtalloc.core.stats import percentile_summary
 
 log = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@
 
 * ``osqp/``: OSQP's generated workspace for the SQP's 4-variable QP (``OSQP.codegen`` in embedded
   mode 2, so P's values can change with the fixed sparsity; A = I), with the same settings as
-  the Python back end (:class:`rtalloc.qp.OSQPSettings`);
+  the Python back end (:class:`rtalloc.core.qp.OSQPSettings`);
 * ``rtalloc_params.h``: the vehicle, bounds, tie-break, tolerances and iteration bounds baked in;
 * the C sources (``rtalloc_embedded.h``, ``rtalloc_qp.c``, ``rtalloc_sqp.c``, the timing helper
   and the ``rtalloc_replay`` test harness) and a ``CMakeLists.txt``;
@@ -18,7 +18,7 @@ code of ``osqp_solve`` (0) rather than the solver status, so a QP that hit its i
 could not be told from a solved one; our entry point returns ``status_val``. It also needs no
 pybind11 and no network at build time.
 
-The C SQP mirrors :class:`rtalloc.sqp.SQPAllocator` with the Gauss-Newton Hessian and without
+The C SQP mirrors :class:`rtalloc.core.sqp.SQPAllocator` with the Gauss-Newton Hessian and without
 the second-order (saddle) escape, which needs an eigen-decomposition; the Python allocator with
 ``SQPSettings(hessian="gauss-newton", second_order=False)`` is its reference.
 """
@@ -39,12 +39,12 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from rtalloc.bounds import AllocationBounds
-from rtalloc.params import QuadParams
-from rtalloc.qp.osqp_codegen_solver import SHARED_LIBRARY, find_shared_library
-from rtalloc.qp.osqp_solver import OSQPSettings
-from rtalloc.result import AllocationStatus
-from rtalloc.sqp import SQPAllocator, SQPSettings
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.params import QuadParams
+from rtalloc.core.qp.osqp_codegen_solver import SHARED_LIBRARY, find_shared_library
+from rtalloc.core.qp.osqp_solver import OSQPSettings
+from rtalloc.core.result import AllocationStatus
+from rtalloc.core.sqp import SQPAllocator, SQPSettings
 
 #: Always written: the QP back end.
 QP_SOURCES = ("rtalloc_embedded.h", "rtalloc_qp.c", "CMakeLists.txt")
@@ -222,7 +222,7 @@ def generate(
         raise ValueError(f"fixed yaw {yaw} rad lies outside the yaw bounds")
     folder.mkdir(parents=True, exist_ok=True)
     _osqp_workspace(folder / "osqp", osqp_settings, single_precision)
-    src = resources.files("rtalloc").joinpath("csrc")
+    src = resources.files("rtalloc.embedded").joinpath("csrc")
     for name in QP_SOURCES + (SQP_SOURCES if c_library else ()):
         (folder / name).write_text(src.joinpath(name).read_text())
     if not c_library:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from rtalloc.params import QuadParams
+from rtalloc.core.params import QuadParams
 
 
 def _triple(name: str, value: tuple[float, float, float], allow_inf: bool = False) -> None:

@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rtalloc.bounds import AllocationBounds
-from rtalloc.simulation import SimulationLog
-from rtalloc.stats import percentile_summary
+from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.stats import percentile_summary
+from rtalloc.sim.simulation import SimulationLog
 
 #: Slack for "outside the bounds" checks: floating-point rounding of a value clipped to a bound.
 BOUND_SLACK = 1e-9
@@ -70,7 +70,7 @@ class RunMetrics:
     """Metrics of one run (one method, one flight): tracking, bounds, smoothness and cost.
 
     Positions in m, angles in deg (as reported), times in us where named so. ``to_json()``
-    gives the entry of ``metrics.json`` (:mod:`rtalloc.outputs`), the same for ``rtalloc
+    gives the entry of ``metrics.json`` (:mod:`rtalloc.sim.outputs`), the same for ``rtalloc
     simulate``, ``rtalloc run`` and the bridge.
     """
 

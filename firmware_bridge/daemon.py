@@ -82,12 +82,6 @@ __all__ = ["BridgeConfig", "BridgeDaemon"]
 ACCEL_ONLY_MASK = 0x3F
 #: Everything but the acceleration bits (64|128|256) and FORCE (512) may be set (yaw fields).
 _ACCEL_FIELDS = 0x1C0 | 0x200
-#: SET_ATTITUDE_TARGET type_mask: body rates ignored, attitude and thrust used.
-_ATTITUDE_AND_THRUST = (
-    M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-    | M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-    | M.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
-)
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
 _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
@@ -309,7 +303,7 @@ class BridgeDaemon:
             thrust = self.hover_fraction
         ts, tc = self.commander.target()
         self.link.mav.set_attitude_target_send(
-            int(self.now() * 1000) & 0xFFFFFFFF, ts, tc, _ATTITUDE_AND_THRUST, list(q),
+            int(self.now() * 1000) & 0xFFFFFFFF, ts, tc, frames.IGNORE_BODY_RATES, list(q),
             0.0, 0.0, 0.0, thrust,
         )  # fmt: skip
         self.counts["setpoints_sent"] += 1

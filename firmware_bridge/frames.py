@@ -18,6 +18,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pymavlink.dialects.v20 import common as _mavlink2
+
+#: SET_ATTITUDE_TARGET / ATTITUDE_TARGET type_mask: the three body rates ignored, i.e.
+#: attitude and thrust used (the dialect's ATTITUDE_TARGET_TYPEMASK_* bits).
+IGNORE_BODY_RATES = (
+    _mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+    | _mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+    | _mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+)
+IGNORE_THRUST = _mavlink2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+IGNORE_ATTITUDE = _mavlink2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+
 
 def ned_to_world(x: float, y: float, z: float) -> tuple[float, float, float]:
     """A NED vector in the paper's NWU frame."""

@@ -295,20 +295,20 @@ class SitlPeer:
         mask = int(msg.type_mask)
         q = list(msg.q)
         self.target_rates = None
-        if not mask & 128:
+        if not mask & frames.IGNORE_ATTITUDE:
             n = math.sqrt(sum(v * v for v in q))
             if not (math.isfinite(n) and abs(n - 1.0) <= 1e-3):
                 self.rejected_targets += 1
                 return
             self.target = frames.world_euler_from_ned_quaternion(q)
-        elif (mask & 7) != 7:
+        elif (mask & frames.IGNORE_BODY_RATES) != frames.IGNORE_BODY_RATES:
             # Rates only: integrated into the attitude reference each period (FRD -> FLU).
             rates = (msg.body_roll_rate, -msg.body_pitch_rate, -msg.body_yaw_rate)
             if not all(math.isfinite(v) for v in rates):
                 self.rejected_targets += 1
                 return
             self.target_rates = rates
-        if not mask & 64:
+        if not mask & frames.IGNORE_THRUST:
             thrust = float(msg.thrust)
             if not math.isfinite(thrust):
                 self.rejected_targets += 1
@@ -493,7 +493,7 @@ class SitlPeer:
         phi, theta, psi = self._ref
         q = frames.attitude_quaternion_ned(phi, theta, psi)
         thrust = self.thrust_model.to_normalised(self._u1)
-        mav.attitude_target_send(self.time_boot_ms(), 7, q, 0, 0, 0, thrust)
+        mav.attitude_target_send(self.time_boot_ms(), frames.IGNORE_BODY_RATES, q, 0, 0, 0, thrust)
 
     def autopilot_version(self, mav: Any) -> None:
         caps = (

@@ -223,6 +223,7 @@ class SQPAllocator(AllocatorBase):
         self._du = np.empty(4)
         # Active set of the last QP step (-1 lower, +1 upper, 0 free), the next first guess.
         self._side: list[int] = [0, 0, 0, 0]
+        self._hessian_strategy = _HESSIAN_STRATEGIES[self.settings.hessian]()
 
     @property
     def name(self) -> str:
@@ -296,26 +297,15 @@ class SQPAllocator(AllocatorBase):
             h03, h13, h23, a3 * a3 + b3 * b3 + c3 * c3 + w3 - k33,
         ]  # fmt: skip
 
-    def _hessian(
+    def _exact_matrix(
         self,
         z: list[float],
         sj: tuple[float, ...],
         grad: list[float],
         lo: list[float],
         hi: list[float],
-        bfgs: list[float],
-    ) -> tuple[list[float], list[float] | None]:
-        """The QP Hessian and its Cholesky factor (``None`` if not computed)."""
-        kind = self.settings.hessian
-        if kind == "bfgs":
-            if self.yaw is not None:
-                _decouple(bfgs, 2, bfgs[10])
-            return bfgs, cholesky4(bfgs)
-        if kind == "gauss-newton":
-            H = self._gauss_newton(sj)
-            if self.yaw is not None:
-                _decouple(H, 2, H[10])
-            return H, cholesky4(H)
+    ) -> tuple[list[float], list[float] | None, bool]:
+        """The exact Hessian, repaired where it is not PD: ``(H, cholesky(H), exact_is_pd)``."""
         H = self._exact_hessian(z, sj)
         if self.yaw is not None:
             # A fixed yaw's step is 0, so its Hessian row and column do not change the QP
@@ -323,22 +313,28 @@ class SQPAllocator(AllocatorBase):
             # and lets the interior Newton step apply.
             _decouple(H, 2, sj[5] * sj[5] + sj[9] * sj[9] + sj[13] * sj[13] + self._w[2])
         L = cholesky4(H)
-        if L is None:
-            # No curvature below the second-order check's threshold (see _negative_curvature)
-            # also counts as PD for skipping that check: free yaw's flat direction is often a
-            # hair negative, which is not a saddle.
-            shift = _curvature_threshold(H, range(4))
-            Hs = H[:]
-            Hs[0] += shift
-            Hs[5] += shift
-            Hs[10] += shift
-            Hs[15] += shift
-            self._exact_pd = cholesky4(Hs) is not None
-            H = self._make_positive_definite(H, z, sj, grad, lo, hi)
-            L = cholesky4(H)
-        else:
-            self._exact_pd = True
-        return H, L
+        if L is not None:
+            return H, L, True
+        # No curvature below the second-order check's threshold (see _negative_curvature)
+        # also counts as PD for skipping that check: free yaw's flat direction is often a
+        # hair negative, which is not a saddle.
+        shift = _curvature_threshold(H, range(4))
+        Hs = H[:]
+        Hs[0] += shift
+        Hs[5] += shift
+        Hs[10] += shift
+        Hs[15] += shift
+        is_pd = cholesky4(Hs) is not None
+        H = self._make_positive_definite(H, z, sj, grad, lo, hi)
+        return H, cholesky4(H), is_pd
+
+    def _gauss_newton_matrix(
+        self, sj: tuple[float, ...]
+    ) -> tuple[list[float], list[float] | None, bool]:
+        H = self._gauss_newton(sj)
+        if self.yaw is not None:
+            _decouple(H, 2, H[10])
+        return H, cholesky4(H), False
 
     def _guess_active_set(
         self,
@@ -496,7 +492,6 @@ class SQPAllocator(AllocatorBase):
                 relaxed,
             )
         cfg = self.settings
-        fixed_yaw = self.yaw is not None
         prev_l: list[float] = prev.tolist()
         lo, hi, relaxed = self._box_values(prev_l)
         t1, t2, t3 = tau_arr.tolist()
@@ -506,96 +501,46 @@ class SQPAllocator(AllocatorBase):
         f, sj, grad = self._evaluate(tau_t, z, z0)
         f_start = f
         nfev = 1
-        qp_iters = qp_failures = stalls = iteration = restarts = 0
+        qp_iters = qp_failures = stalls = iteration = 0
         last_step = math.inf
-        bfgs = self._gauss_newton(sj) if cfg.hessian == "bfgs" else []
-        self._exact_pd = exact_pd = False
+        hessian = self._hessian_strategy
+        hessian.start(self, sj)
+        exact_pd = False
         status = AllocationStatus.MAX_ITERATIONS
         optimality = _box_optimality(z, grad, lo, hi)
         while True:
             d: list[float] | None = None
             if optimality <= cfg.optimality_tolerance:
-                # The exact Hessian was PD one step ago: no saddle here, skip the check.
-                skip = exact_pd or not cfg.second_order
-                escape = None if skip else self._negative_curvature(z, sj, lo, hi)
-                if escape is None or iteration >= cfg.max_iterations:
+                # A first-order point: converged unless it is a saddle (skipped when the exact
+                # Hessian was PD one step ago), which is left along negative curvature.
+                if not (exact_pd or not cfg.second_order):
+                    d = self._saddle_escape(z, sj, grad, lo, hi)
+                if d is None or iteration >= cfg.max_iterations:
                     status = AllocationStatus.CONVERGED
                     break
-                # Saddle point: leave it along the negative-curvature direction, scaled to the
-                # box, in the sign that does not increase f to first order.
-                sign = -1.0 if sum(g * e for g, e in zip(grad, escape, strict=True)) > 0 else 1.0
-                reach = min(
-                    (hi[j] - z[j]) / (sign * e) if sign * e > 0 else (lo[j] - z[j]) / (sign * e)
-                    for j, e in enumerate(escape)
-                    if e != 0.0
-                )
-                d = [sign * e * min(reach, 1.0) for e in escape]
             escaping = d is not None
-            if last_step <= cfg.step_tolerance:
-                status = AllocationStatus.STEP_TOLERANCE
+            stop, time_left = self._stop_reason(last_step, stalls, iteration, nfev, deadline)
+            if stop is AllocationStatus.FUNCTION_TOLERANCE and hessian.restart(self, sj):
+                stalls = 0  # restarted: the remaining rules still apply
+                stop, time_left = self._stop_reason(last_step, stalls, iteration, nfev, deadline)
+            if stop is not None:
+                status = stop
                 break
-            if stalls >= cfg.stall_iterations:
-                if cfg.hessian == "bfgs" and restarts < _MAX_BFGS_RESTARTS:
-                    # Quasi-Newton restart: the update has lost the curvature along free yaw's
-                    # nearly flat direction; start again from Gauss-Newton at this point.
-                    bfgs = self._gauss_newton(sj)
-                    restarts += 1
-                    stalls = 0
-                else:
-                    status = AllocationStatus.FUNCTION_TOLERANCE
-                    break
-            if iteration >= cfg.max_iterations:
-                status = AllocationStatus.MAX_ITERATIONS
-                break
-            if nfev >= cfg.max_function_evaluations:
-                status = AllocationStatus.MAX_FUNCTION_EVALUATIONS
-                break
-            time_left = None
-            if deadline is not None:
-                time_left = deadline - clock()
-                if time_left <= 0.0:
-                    status = AllocationStatus.DEADLINE
-                    break
             iteration += 1
-            H, L = self._hessian(z, sj, grad, lo, hi, bfgs)
-            exact_pd = self._exact_pd
+            H, L, exact_pd = hessian.matrix(self, z, sj, grad, lo, hi)
             z_0, z_1, z_2, z_3 = z
             dl = [lo[0] - z_0, lo[1] - z_1, lo[2] - z_2, lo[3] - z_3]
             du = [hi[0] - z_0, hi[1] - z_1, hi[2] - z_2, hi[3] - z_3]
-            if d is not None:
-                pass  # negative-curvature step chosen above
-            elif cfg.interior_step and L is not None:
-                # If the Newton step -H^-1 g lies strictly inside the step box, it is the QP's
-                # exact solution (no bound active) and the back end is not needed.
-                # A fixed yaw is decoupled in H; its zero gradient entry gives a zero step.
-                g2 = 0.0 if fixed_yaw else -grad[2]
-                n0, n1, n2, n3 = cholesky4_solve(L, [-grad[0], -grad[1], g2, -grad[3]])
-                if (
-                    dl[0] < n0 < du[0]
-                    and dl[1] < n1 < du[1]
-                    and (fixed_yaw or dl[2] < n2 < du[2])
-                    and dl[3] < n3 < du[3]
-                ):
-                    d = [n0, n1, n2, n3]
+            # The step: escape direction, else the first of interior Newton step, KKT-verified
+            # active-set guess and the QP back end (eq 15) that gives one.
+            if d is None and cfg.interior_step and L is not None:
+                d = self._interior_step(L, grad, dl, du)
             if d is None and cfg.active_set_guess:
                 d = self._guess_active_set(H, grad, dl, du, z, lo, hi)
             if d is None:
-                # QP subproblem (eq 15) on the step's box.
-                self._Hqp_flat[:] = H
-                self._gqp[:] = grad
-                self._dl[:] = dl
-                self._du[:] = du
-                sol = self.qp.solve(self._Hqp, self._gqp, self._dl, self._du, time_left)
-                qp_iters += sol.iterations
-                x = sol.x.tolist() if sol.status.usable else None
-                tol = cfg.constraint_tolerance
-                if x is not None and all(dl[j] - tol <= x[j] <= du[j] + tol for j in range(4)):
-                    d = [min(max(x[j], dl[j]), du[j]) for j in range(4)]
-                    self._side = [
-                        -1 if d[j] <= dl[j] else (1 if d[j] >= du[j] else 0) for j in range(4)
-                    ]
-                else:
-                    qp_failures += 1
+                d, its = self._qp_step(H, grad, dl, du, time_left)
+                qp_iters += its
+                qp_failures += d is None
             slope = (
                 0.0
                 if d is None
@@ -604,38 +549,15 @@ class SQPAllocator(AllocatorBase):
             if escaping:
                 slope = min(slope, 0.0)  # escape step: accept any decrease of f
             elif d is None or not slope < 0.0:
-                # Never trust a failed or non-descent QP step: take the projected gradient
-                # step, scaled by the largest curvature, which is a descent direction.
-                scale = 1.0 / max(max(abs(h) for h in H), 1e-12)
-                d = [min(max(-scale * grad[j], dl[j]), du[j]) for j in range(4)]
-                slope = sum(grad[j] * d[j] for j in range(4))
+                # Never trust a failed or non-descent QP step: take the projected gradient step.
+                d, slope = _projected_gradient_step(H, grad, dl, du)
                 if not slope < 0.0:
                     status = AllocationStatus.STEP_TOLERANCE
                     break
-            # An escape step is set before "escaping" is; every other path set d just above.
-            assert d is not None
-            # Armijo backtracking (eq 17); trial points stay in the box because it is convex.
-            alpha = 1.0
-            accepted = False
-            while nfev < cfg.max_function_evaluations:
-                zt = [
-                    z_0 + alpha * d[0],
-                    z_1 + alpha * d[1],
-                    z_2 + alpha * d[2],
-                    z_3 + alpha * d[3],
-                ]
-                for j in range(4):  # guard against rounding past a bound
-                    if zt[j] < lo[j]:
-                        zt[j] = lo[j]
-                    elif zt[j] > hi[j]:
-                        zt[j] = hi[j]
-                f_t, sj_t, grad_t = self._evaluate(tau_t, zt, z0)
-                nfev += 1
-                if f_t <= f + cfg.armijo * alpha * slope and (slope < 0.0 or f_t < f):
-                    accepted = True
-                    break
-                alpha *= cfg.backtrack
-            if not accepted:
+            assert d is not None  # an escape step is set before "escaping" is
+            trial = self._line_search(tau_t, z, z0, d, f, slope, lo, hi, nfev)
+            nfev = trial.nfev
+            if trial.z is None:
                 # No decrease along a negative-curvature direction: a local minimum after all.
                 escaping_failed = escaping and nfev < cfg.max_function_evaluations
                 status = (
@@ -644,13 +566,11 @@ class SQPAllocator(AllocatorBase):
                     else AllocationStatus.MAX_FUNCTION_EVALUATIONS
                 )
                 break
+            zt, grad_t = trial.z, trial.grad
             last_step = max(abs(zt[0] - z_0), abs(zt[1] - z_1), abs(zt[2] - z_2), abs(zt[3] - z_3))
-            if cfg.hessian == "bfgs":
-                self._bfgs_update(
-                    bfgs, [zt[j] - z[j] for j in range(4)], [grad_t[j] - grad[j] for j in range(4)]
-                )
+            hessian.update(z, zt, grad, grad_t)
             f_prev, opt_prev = f, optimality
-            f, z, sj, grad = f_t, zt, sj_t, grad_t
+            f, z, sj, grad = trial.f, zt, trial.sj, grad_t
             optimality = _box_optimality(z, grad, lo, hi)
             # A stall: neither the objective nor the optimality measure is still improving.
             small_change = abs(f_prev - f) <= cfg.function_tolerance * max(1.0, f_prev)
@@ -671,6 +591,243 @@ class SQPAllocator(AllocatorBase):
             clock() - t0,
             relaxed,
         )
+
+    # -- pieces of an iteration -------------------------------------------------------------------
+    def _stop_reason(
+        self, last_step: float, stalls: int, iteration: int, nfev: int, deadline: float | None
+    ) -> tuple[AllocationStatus | None, float | None]:
+        """Table I's stopping rules and the deadline, checked before each iteration, in this
+        order (the clock is read last, once): ``(status or None, time left or None)``."""
+        cfg = self.settings
+        if last_step <= cfg.step_tolerance:
+            return AllocationStatus.STEP_TOLERANCE, None
+        if stalls >= cfg.stall_iterations:
+            return AllocationStatus.FUNCTION_TOLERANCE, None
+        if iteration >= cfg.max_iterations:
+            return AllocationStatus.MAX_ITERATIONS, None
+        if nfev >= cfg.max_function_evaluations:
+            return AllocationStatus.MAX_FUNCTION_EVALUATIONS, None
+        if deadline is None:
+            return None, None
+        time_left = deadline - self.clock()
+        return (AllocationStatus.DEADLINE if time_left <= 0.0 else None), time_left
+
+    def _saddle_escape(
+        self,
+        z: list[float],
+        sj: tuple[float, ...],
+        grad: list[float],
+        lo: list[float],
+        hi: list[float],
+    ) -> list[float] | None:
+        """At a saddle, the negative-curvature direction scaled to the box, in the sign that
+        does not increase f to first order; None at a true first-order minimum."""
+        escape = self._negative_curvature(z, sj, lo, hi)
+        if escape is None:
+            return None
+        sign = -1.0 if sum(g * e for g, e in zip(grad, escape, strict=True)) > 0 else 1.0
+        reach = min(
+            (hi[j] - z[j]) / (sign * e) if sign * e > 0 else (lo[j] - z[j]) / (sign * e)
+            for j, e in enumerate(escape)
+            if e != 0.0
+        )
+        return [sign * e * min(reach, 1.0) for e in escape]
+
+    def _interior_step(
+        self, L: list[float], grad: list[float], dl: list[float], du: list[float]
+    ) -> list[float] | None:
+        """The Newton step ``-H^-1 g`` if it lies strictly inside the step box: then it is the
+        QP's exact solution (no bound active) and the back end is not needed. A fixed yaw is
+        decoupled in H; its zero gradient entry gives a zero step."""
+        fixed_yaw = self.yaw is not None
+        g2 = 0.0 if fixed_yaw else -grad[2]
+        n0, n1, n2, n3 = cholesky4_solve(L, [-grad[0], -grad[1], g2, -grad[3]])
+        if (
+            dl[0] < n0 < du[0]
+            and dl[1] < n1 < du[1]
+            and (fixed_yaw or dl[2] < n2 < du[2])
+            and dl[3] < n3 < du[3]
+        ):
+            return [n0, n1, n2, n3]
+        return None
+
+    def _qp_step(
+        self,
+        H: list[float],
+        grad: list[float],
+        dl: list[float],
+        du: list[float],
+        time_left: float | None,
+    ) -> tuple[list[float] | None, int]:
+        """The QP subproblem (eq 15) on the step's box through the back end: ``(step or None,
+        back-end iterations)``."""
+        self._Hqp_flat[:] = H
+        self._gqp[:] = grad
+        self._dl[:] = dl
+        self._du[:] = du
+        sol = self.qp.solve(self._Hqp, self._gqp, self._dl, self._du, time_left)
+        x = sol.x.tolist() if sol.status.usable else None
+        tol = self.settings.constraint_tolerance
+        if x is None or not all(dl[j] - tol <= x[j] <= du[j] + tol for j in range(4)):
+            return None, sol.iterations
+        d = [min(max(x[j], dl[j]), du[j]) for j in range(4)]
+        self._side = [-1 if d[j] <= dl[j] else (1 if d[j] >= du[j] else 0) for j in range(4)]
+        return d, sol.iterations
+
+    def _line_search(
+        self,
+        tau: tuple[float, float, float],
+        z: list[float],
+        z0: list[float],
+        d: list[float],
+        f: float,
+        slope: float,
+        lo: list[float],
+        hi: list[float],
+        nfev: int,
+    ) -> _Trial:
+        """Armijo backtracking along ``d`` (eq 17); trial points stay in the box because it is
+        convex. ``_Trial.z`` is None when no point was accepted within the evaluation limit."""
+        cfg = self.settings
+        z_0, z_1, z_2, z_3 = z
+        alpha = 1.0
+        while nfev < cfg.max_function_evaluations:
+            zt = [z_0 + alpha * d[0], z_1 + alpha * d[1], z_2 + alpha * d[2], z_3 + alpha * d[3]]
+            for j in range(4):  # guard against rounding past a bound
+                if zt[j] < lo[j]:
+                    zt[j] = lo[j]
+                elif zt[j] > hi[j]:
+                    zt[j] = hi[j]
+            f_t, sj_t, grad_t = self._evaluate(tau, zt, z0)
+            nfev += 1
+            if f_t <= f + cfg.armijo * alpha * slope and (slope < 0.0 or f_t < f):
+                return _Trial(zt, f_t, sj_t, grad_t, nfev)
+            alpha *= cfg.backtrack
+        return _Trial(None, f, (), [], nfev)
+
+
+@dataclass(slots=True)
+class _Trial:
+    """Outcome of a line search: the accepted point (None: none) and the evaluations so far."""
+
+    z: list[float] | None
+    f: float
+    sj: tuple[float, ...]
+    grad: list[float]
+    nfev: int
+
+
+def _projected_gradient_step(
+    H: list[float], grad: list[float], dl: list[float], du: list[float]
+) -> tuple[list[float], float]:
+    """The gradient step scaled by the largest curvature and clipped to the step box, a descent
+    direction wherever the gradient is not zero in the box: ``(step, slope)``."""
+    scale = 1.0 / max(max(abs(h) for h in H), 1e-12)
+    d = [min(max(-scale * grad[j], dl[j]), du[j]) for j in range(4)]
+    return d, sum(grad[j] * d[j] for j in range(4))
+
+
+class _Hessian:
+    """A Hessian strategy: the QP matrix of an iteration, its Cholesky factor and whether the
+    exact Hessian was PD (``matrix``), plus ``start`` (per sample), ``update`` (after a step) and
+    ``restart`` (on a stall; True if it restarted)."""
+
+    def start(self, alloc: SQPAllocator, sj: tuple[float, ...]) -> None:
+        pass
+
+    def matrix(
+        self,
+        alloc: SQPAllocator,
+        z: list[float],
+        sj: tuple[float, ...],
+        grad: list[float],
+        lo: list[float],
+        hi: list[float],
+    ) -> tuple[list[float], list[float] | None, bool]:
+        raise NotImplementedError
+
+    def update(
+        self, z: list[float], z_new: list[float], grad: list[float], grad_new: list[float]
+    ) -> None:
+        pass
+
+    def restart(self, alloc: SQPAllocator, sj: tuple[float, ...]) -> bool:
+        return False
+
+
+class _ExactHessian(_Hessian):
+    def matrix(
+        self,
+        alloc: SQPAllocator,
+        z: list[float],
+        sj: tuple[float, ...],
+        grad: list[float],
+        lo: list[float],
+        hi: list[float],
+    ) -> tuple[list[float], list[float] | None, bool]:
+        return alloc._exact_matrix(z, sj, grad, lo, hi)
+
+
+class _GaussNewtonHessian(_Hessian):
+    def matrix(
+        self,
+        alloc: SQPAllocator,
+        z: list[float],
+        sj: tuple[float, ...],
+        grad: list[float],
+        lo: list[float],
+        hi: list[float],
+    ) -> tuple[list[float], list[float] | None, bool]:
+        return alloc._gauss_newton_matrix(sj)
+
+
+class _BFGSHessian(_Hessian):
+    """The paper's update (eq 12) from the Gauss-Newton matrix at the sample's first iterate,
+    restarted from Gauss-Newton at most :data:`_MAX_BFGS_RESTARTS` times on a stall."""
+
+    def __init__(self) -> None:
+        self.H: list[float] = []
+        self.restarts = 0
+
+    def start(self, alloc: SQPAllocator, sj: tuple[float, ...]) -> None:
+        self.H = alloc._gauss_newton(sj)
+        self.restarts = 0
+
+    def matrix(
+        self,
+        alloc: SQPAllocator,
+        z: list[float],
+        sj: tuple[float, ...],
+        grad: list[float],
+        lo: list[float],
+        hi: list[float],
+    ) -> tuple[list[float], list[float] | None, bool]:
+        if alloc.yaw is not None:
+            _decouple(self.H, 2, self.H[10])
+        return self.H, cholesky4(self.H), False
+
+    def update(
+        self, z: list[float], z_new: list[float], grad: list[float], grad_new: list[float]
+    ) -> None:
+        step = [z_new[j] - z[j] for j in range(4)]
+        dgrad = [grad_new[j] - grad[j] for j in range(4)]
+        SQPAllocator._bfgs_update(self.H, step, dgrad)
+
+    def restart(self, alloc: SQPAllocator, sj: tuple[float, ...]) -> bool:
+        # The update has lost the curvature along free yaw's nearly flat direction: start again
+        # from Gauss-Newton at this point.
+        if self.restarts >= _MAX_BFGS_RESTARTS:
+            return False
+        self.H = alloc._gauss_newton(sj)
+        self.restarts += 1
+        return True
+
+
+_HESSIAN_STRATEGIES: dict[str, type[_Hessian]] = {
+    "exact": _ExactHessian,
+    "gauss-newton": _GaussNewtonHessian,
+    "bfgs": _BFGSHessian,
+}
 
 
 def _curvature_threshold(H: list[float], indices: Iterable[int]) -> float:

@@ -541,20 +541,10 @@ class SQPAllocator(AllocatorBase):
                 d, its = self._qp_step(H, grad, dl, du, time_left)
                 qp_iters += its
                 qp_failures += d is None
-            slope = (
-                0.0
-                if d is None
-                else grad[0] * d[0] + grad[1] * d[1] + grad[2] * d[2] + grad[3] * d[3]
-            )
-            if escaping:
-                slope = min(slope, 0.0)  # escape step: accept any decrease of f
-            elif d is None or not slope < 0.0:
-                # Never trust a failed or non-descent QP step: take the projected gradient step.
-                d, slope = _projected_gradient_step(H, grad, dl, du)
-                if not slope < 0.0:
-                    status = AllocationStatus.STEP_TOLERANCE
-                    break
-            assert d is not None  # an escape step is set before "escaping" is
+            d, slope = _descent_step(d, escaping, H, grad, dl, du)
+            if d is None:
+                status = AllocationStatus.STEP_TOLERANCE  # no descent direction in the box
+                break
             trial = self._line_search(tau_t, z, z0, d, f, slope, lo, hi, nfev)
             nfev = trial.nfev
             if trial.z is None:
@@ -717,14 +707,27 @@ class _Trial:
     nfev: int
 
 
-def _projected_gradient_step(
-    H: list[float], grad: list[float], dl: list[float], du: list[float]
-) -> tuple[list[float], float]:
-    """The gradient step scaled by the largest curvature and clipped to the step box, a descent
-    direction wherever the gradient is not zero in the box: ``(step, slope)``."""
+def _descent_step(
+    d: list[float] | None,
+    escaping: bool,
+    H: list[float],
+    grad: list[float],
+    dl: list[float],
+    du: list[float],
+) -> tuple[list[float] | None, float]:
+    """The step to search along and its slope ``grad' d``: an escape step as it is (any
+    decrease of f is accepted); a failed or non-descent QP step replaced by the gradient step
+    scaled by the largest curvature and clipped to the step box, a descent direction wherever the
+    gradient is not zero in the box. ``(None, slope)`` when even that does not descend."""
+    slope = 0.0 if d is None else grad[0] * d[0] + grad[1] * d[1] + grad[2] * d[2] + grad[3] * d[3]
+    if escaping:
+        return d, min(slope, 0.0)
+    if d is not None and slope < 0.0:
+        return d, slope
     scale = 1.0 / max(max(abs(h) for h in H), 1e-12)
     d = [min(max(-scale * grad[j], dl[j]), du[j]) for j in range(4)]
-    return d, sum(grad[j] * d[j] for j in range(4))
+    slope = sum(grad[j] * d[j] for j in range(4))
+    return (d if slope < 0.0 else None), slope
 
 
 class _Hessian:

@@ -160,6 +160,7 @@ class BridgeDaemon:
         )
         self.position_controller = PositionController(default_position_gains(), self.period)
         self.hover_fraction: float | None = None
+        self._thrust_model: frames.ThrustModel | None = None
         self.angle_boost = False
         self.setpoint_accel: tuple[float, float, float] | None = None
         self.setpoint_time = -math.inf
@@ -272,9 +273,8 @@ class BridgeDaemon:
     def thrust_of(self, u1: float) -> float:
         """Normalised thrust for U1 [N] (the hover throttle maps to m g), with the autopilot's
         own angle boost undone where it applies one."""
-        assert self.hover_fraction is not None
-        model = frames.ThrustModel(self.params.hover_thrust, self.hover_fraction)
-        t = model.to_normalised(u1)
+        assert self._thrust_model is not None
+        t = self._thrust_model.to_normalised(u1)
         if self.angle_boost:
             # ArduCopter multiplies raw thrust by 1/cos(tilt) (measured, clamped to 0.5..1);
             # U1 is already the thrust along the tilted body axis.
@@ -367,13 +367,13 @@ class BridgeDaemon:
         cfg, f = self.config, self.flavor
         hover = self.commander.read_param(f.hover_param, cfg.param_attempts)
         if hover is not None and 0.05 < hover < 0.95:
-            self.hover_fraction = hover
+            self._use_hover(hover)
             self.event(f"hover throttle {hover:.3f} from {f.hover_param}")
             return True
         if cfg.hover_fraction is None:
             self.outcome = f"no usable {f.hover_param} (got {hover}); refusing to fly"
             return False
-        self.hover_fraction = cfg.hover_fraction
+        self._use_hover(cfg.hover_fraction)
         self._count("hover_assumed")
         msg = (
             f"WARNING: {f.hover_param} unreadable after {cfg.param_attempts} requests "
@@ -382,6 +382,11 @@ class BridgeDaemon:
         log.warning(msg)
         self.event(msg)
         return True
+
+    def _use_hover(self, hover: float) -> None:
+        """The hover throttle, and the thrust model built from it once (not per setpoint)."""
+        self.hover_fraction = hover
+        self._thrust_model = frames.ThrustModel(self.params.hover_thrust, hover)
 
     def _set_raw_thrust(self, raw: str) -> bool:
         cfg = self.config

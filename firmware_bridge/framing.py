@@ -189,10 +189,6 @@ class ExtraMessage:
     def get_msgbuf(self) -> bytes:
         return self._buf
 
-    def to_dict(self) -> dict[str, Any]:
-        out = {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
-        return {"mavpackettype": self._type, **out}
-
 
 class OutgoingExtra(mavlink2.MAVLink_message):
     """An :data:`EXTRA_MESSAGES` message to send with a pymavlink ``MAVLink`` object (signed,

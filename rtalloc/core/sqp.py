@@ -469,8 +469,7 @@ class SQPAllocator(AllocatorBase):
         AllocationResult
             ``zeta`` is always finite and inside the per-sample box.
         """
-        clock = self.clock
-        t0 = clock()
+        t0 = self.clock()
         if budget is not None:
             budget_deadline = t0 + max(float(budget), 0.0)
             deadline = budget_deadline if deadline is None else min(deadline, budget_deadline)
@@ -478,86 +477,87 @@ class SQPAllocator(AllocatorBase):
         if prev is None:
             raise ValueError("the SQP needs zeta_prev (start point and centre of the rate box)")
         if not valid:
-            zeta, relaxed = self.safe_zeta(prev)
             log.warning("non-finite allocator input; holding the previous reference")
-            return AllocationResult(
-                zeta,
-                AllocationStatus.INVALID_INPUT,
-                0,
-                0,
-                0,
-                math.inf,
-                math.inf,
-                clock() - t0,
-                relaxed,
-            )
+            zeta, relaxed = self.safe_zeta(prev)
+            status, run = AllocationStatus.INVALID_INPUT, _Run(prev.tolist(), math.inf)
+        else:
+            prev_l: list[float] = prev.tolist()
+            lo, hi, relaxed = self._box_values(prev_l)
+            t1, t2, t3 = tau_arr.tolist()
+            z0 = [
+                a if p < a else (b if p > b else p) for p, a, b in zip(prev_l, lo, hi, strict=True)
+            ]
+            status, run = self._iterate((t1, t2, t3), z0, lo, hi, deadline)
+            zeta = np.array(run.z)
+        return AllocationResult(
+            zeta,
+            status,
+            run.iterations,
+            run.qp_iterations,
+            run.nfev,
+            run.residual,
+            run.optimality,
+            self.clock() - t0,
+            relaxed,
+        )
+
+    def _iterate(
+        self,
+        tau: tuple[float, float, float],
+        z0: list[float],
+        lo: list[float],
+        hi: list[float],
+        deadline: float | None,
+    ) -> tuple[AllocationStatus, _Run]:
+        """The SQP iteration (eqs 11-17) from the feasible start ``z0``: ``(status, run)``.
+
+        Each pass: stop if first-order optimal (after the saddle check) or a stopping rule
+        holds; else the Hessian strategy's matrix, a step from the chain (:meth:`_find_step`),
+        the Armijo line search and the stall bookkeeping."""
         cfg = self.settings
-        prev_l: list[float] = prev.tolist()
-        lo, hi, relaxed = self._box_values(prev_l)
-        t1, t2, t3 = tau_arr.tolist()
-        tau_t = (t1, t2, t3)
-        z0 = [a if p < a else (b if p > b else p) for p, a, b in zip(prev_l, lo, hi, strict=True)]
         z = z0[:]
-        f, sj, grad = self._evaluate(tau_t, z, z0)
+        f, sj, grad = self._evaluate(tau, z, z0)
         f_start = f
-        nfev = 1
-        qp_iters = qp_failures = stalls = iteration = 0
+        run = _Run(z, math.inf, nfev=1)
+        stalls = 0
         last_step = math.inf
         hessian = self._hessian_strategy
         hessian.start(self, sj)
         exact_pd = False
-        status = AllocationStatus.MAX_ITERATIONS
         optimality = _box_optimality(z, grad, lo, hi)
         while True:
-            d: list[float] | None = None
+            run.z, run.sj, run.optimality = z, sj, optimality
+            escape: list[float] | None = None
             if optimality <= cfg.optimality_tolerance:
                 # A first-order point: converged unless it is a saddle (skipped when the exact
                 # Hessian was PD one step ago), which is left along negative curvature.
-                if not (exact_pd or not cfg.second_order):
-                    d = self._saddle_escape(z, sj, grad, lo, hi)
-                if d is None or iteration >= cfg.max_iterations:
-                    status = AllocationStatus.CONVERGED
-                    break
-            escaping = d is not None
-            stop, time_left = self._stop_reason(last_step, stalls, iteration, nfev, deadline)
+                if cfg.second_order and not exact_pd:
+                    escape = self._saddle_escape(z, sj, grad, lo, hi)
+                if escape is None or run.iterations >= cfg.max_iterations:
+                    return AllocationStatus.CONVERGED, run
+            stop, time_left = self._stop_reason(last_step, stalls, run, deadline)
             if stop is AllocationStatus.FUNCTION_TOLERANCE and hessian.restart(self, sj):
                 stalls = 0  # restarted: the remaining rules still apply
-                stop, time_left = self._stop_reason(last_step, stalls, iteration, nfev, deadline)
+                stop, time_left = self._stop_reason(last_step, stalls, run, deadline)
             if stop is not None:
-                status = stop
-                break
-            iteration += 1
+                return self._final_status(stop, run, f < f_start), run
+            run.iterations += 1
             H, L, exact_pd = hessian.matrix(self, z, sj, grad, lo, hi)
-            z_0, z_1, z_2, z_3 = z
-            dl = [lo[0] - z_0, lo[1] - z_1, lo[2] - z_2, lo[3] - z_3]
-            du = [hi[0] - z_0, hi[1] - z_1, hi[2] - z_2, hi[3] - z_3]
-            # The step: escape direction, else the first of interior Newton step, KKT-verified
-            # active-set guess and the QP back end (eq 15) that gives one.
-            if d is None and cfg.interior_step and L is not None:
-                d = self._interior_step(L, grad, dl, du)
-            if d is None and cfg.active_set_guess:
-                d = self._guess_active_set(H, grad, dl, du, z, lo, hi)
-            if d is None:
-                d, its = self._qp_step(H, grad, dl, du, time_left)
-                qp_iters += its
-                qp_failures += d is None
-            d, slope = _descent_step(d, escaping, H, grad, dl, du)
-            if d is None:
-                status = AllocationStatus.STEP_TOLERANCE  # no descent direction in the box
-                break
-            trial = self._line_search(tau_t, z, z0, d, f, slope, lo, hi, nfev)
-            nfev = trial.nfev
+            step = self._find_step(escape, H, L, grad, z, lo, hi, time_left, run)
+            if step is None:  # no descent direction in the box
+                return self._final_status(AllocationStatus.STEP_TOLERANCE, run, True), run
+            d, slope = step
+            trial = self._line_search(tau, z, z0, d, f, slope, lo, hi, run.nfev)
+            run.nfev = trial.nfev
             if trial.z is None:
                 # No decrease along a negative-curvature direction: a local minimum after all.
-                escaping_failed = escaping and nfev < cfg.max_function_evaluations
-                status = (
-                    AllocationStatus.CONVERGED
-                    if escaping_failed
-                    else AllocationStatus.MAX_FUNCTION_EVALUATIONS
-                )
-                break
+                if escape is not None and run.nfev < cfg.max_function_evaluations:
+                    return AllocationStatus.CONVERGED, run
+                return self._final_status(AllocationStatus.MAX_FUNCTION_EVALUATIONS, run, True), run
             zt, grad_t = trial.z, trial.grad
-            last_step = max(abs(zt[0] - z_0), abs(zt[1] - z_1), abs(zt[2] - z_2), abs(zt[3] - z_3))
+            last_step = max(
+                abs(zt[0] - z[0]), abs(zt[1] - z[1]), abs(zt[2] - z[2]), abs(zt[3] - z[3])
+            )
             hessian.update(z, zt, grad, grad_t)
             f_prev, opt_prev = f, optimality
             f, z, sj, grad = trial.f, zt, trial.sj, grad_t
@@ -565,26 +565,20 @@ class SQPAllocator(AllocatorBase):
             # A stall: neither the objective nor the optimality measure is still improving.
             small_change = abs(f_prev - f) <= cfg.function_tolerance * max(1.0, f_prev)
             stalls = stalls + 1 if small_change and optimality > 0.99 * opt_prev else 0
-        if status is AllocationStatus.DEADLINE and not f < f_start:
-            status = AllocationStatus.FALLBACK
-        elif qp_failures and status is not AllocationStatus.CONVERGED:
-            status = AllocationStatus.QP_FAILED
-        residual = math.sqrt(sj[0] * sj[0] + sj[1] * sj[1] + sj[2] * sj[2])
-        return AllocationResult(
-            np.array(z),
-            status,
-            iteration,
-            qp_iters,
-            nfev,
-            residual,
-            optimality,
-            clock() - t0,
-            relaxed,
-        )
+
+    @staticmethod
+    def _final_status(stop: AllocationStatus, run: _Run, improved: bool) -> AllocationStatus:
+        """A deadline that beat nothing is a fallback (the start point is returned); any other
+        early stop after a failed QP solve is reported as ``qp_failed``."""
+        if stop is AllocationStatus.DEADLINE and not improved:
+            return AllocationStatus.FALLBACK
+        if run.qp_failures:
+            return AllocationStatus.QP_FAILED
+        return stop
 
     # -- pieces of an iteration -------------------------------------------------------------------
     def _stop_reason(
-        self, last_step: float, stalls: int, iteration: int, nfev: int, deadline: float | None
+        self, last_step: float, stalls: int, run: _Run, deadline: float | None
     ) -> tuple[AllocationStatus | None, float | None]:
         """Table I's stopping rules and the deadline, checked before each iteration, in this
         order (the clock is read last, once): ``(status or None, time left or None)``."""
@@ -593,14 +587,46 @@ class SQPAllocator(AllocatorBase):
             return AllocationStatus.STEP_TOLERANCE, None
         if stalls >= cfg.stall_iterations:
             return AllocationStatus.FUNCTION_TOLERANCE, None
-        if iteration >= cfg.max_iterations:
+        if run.iterations >= cfg.max_iterations:
             return AllocationStatus.MAX_ITERATIONS, None
-        if nfev >= cfg.max_function_evaluations:
+        if run.nfev >= cfg.max_function_evaluations:
             return AllocationStatus.MAX_FUNCTION_EVALUATIONS, None
         if deadline is None:
             return None, None
         time_left = deadline - self.clock()
         return (AllocationStatus.DEADLINE if time_left <= 0.0 else None), time_left
+
+    def _find_step(
+        self,
+        escape: list[float] | None,
+        H: list[float],
+        L: list[float] | None,
+        grad: list[float],
+        z: list[float],
+        lo: list[float],
+        hi: list[float],
+        time_left: float | None,
+        run: _Run,
+    ) -> tuple[list[float], float] | None:
+        """The step chain: the escape direction, else the first of the interior Newton step,
+        the KKT-verified active-set guess and the QP back end (eq 15) that gives one; a failed
+        or non-descent step becomes the projected-gradient step (:func:`_descent_step`).
+        ``(step, slope)``, or None when there is no descent direction in the box."""
+        cfg = self.settings
+        z_0, z_1, z_2, z_3 = z
+        dl = [lo[0] - z_0, lo[1] - z_1, lo[2] - z_2, lo[3] - z_3]
+        du = [hi[0] - z_0, hi[1] - z_1, hi[2] - z_2, hi[3] - z_3]
+        d = escape
+        if d is None and cfg.interior_step and L is not None:
+            d = self._interior_step(L, grad, dl, du)
+        if d is None and cfg.active_set_guess:
+            d = self._guess_active_set(H, grad, dl, du, z, lo, hi)
+        if d is None:
+            d, its = self._qp_step(H, grad, dl, du, time_left)
+            run.qp_iterations += its
+            run.qp_failures += d is None
+        d, slope = _descent_step(d, escape is not None, H, grad, dl, du)
+        return None if d is None else (d, slope)
 
     def _saddle_escape(
         self,
@@ -694,6 +720,28 @@ class SQPAllocator(AllocatorBase):
                 return _Trial(zt, f_t, sj_t, grad_t, nfev)
             alpha *= cfg.backtrack
         return _Trial(None, f, (), [], nfev)
+
+
+@dataclass(slots=True)
+class _Run:
+    """Where one sample's iteration stands: the current iterate, its residual terms ``sj``
+    (see :meth:`SQPAllocator._evaluate`; empty: not evaluated) and the counters."""
+
+    z: list[float]
+    optimality: float
+    sj: tuple[float, ...] = ()
+    nfev: int = 0
+    iterations: int = 0
+    qp_iterations: int = 0
+    qp_failures: int = 0
+
+    @property
+    def residual(self) -> float:
+        """``||tau - B(zeta)||`` at the current iterate (inf when not evaluated)."""
+        if not self.sj:
+            return math.inf
+        s1, s2, s3 = self.sj[0], self.sj[1], self.sj[2]
+        return math.sqrt(s1 * s1 + s2 * s2 + s3 * s3)
 
 
 @dataclass(slots=True)

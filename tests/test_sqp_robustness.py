@@ -56,7 +56,9 @@ def test_result_always_finite_and_inside_box(b, tau, prev, hessian, fixed_yaw) -
     assert np.all(r.zeta >= lo) and np.all(r.zeta <= hi)
     assert np.all(r.zeta >= b.lower) and np.all(r.zeta <= b.upper)
     assert r.status in STATUSES
-    assert np.isfinite(r.residual) and r.residual >= 0.0
+    # The reported residual is the residual of the returned reference (eq 6), not a stale one.
+    expected = np.linalg.norm(np.asarray(tau) - virtual_control(r.zeta, PARAMS))
+    np.testing.assert_allclose(r.residual, expected, rtol=1e-9, atol=1e-9)
     assert r.iterations <= 10 and r.function_evaluations <= 30
 
 

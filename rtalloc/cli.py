@@ -281,7 +281,9 @@ def _codegen(args: argparse.Namespace) -> int:
         if not args.float:
             # Replay a smooth sequence through Python and C and compare.
             params = QuadParams()
-            py = SQPAllocator(params, bounds, yaw=yaw, settings=settings or reference_settings())
+            py = SQPAllocator(
+                params, bounds, yaw=yaw, settings=settings or reference_settings(), engine="python"
+            )
             t = np.arange(500) * args.sample_time
             taus = np.column_stack([3 * np.sin(0.8 * t), 2.5 * np.cos(0.6 * t), np.sin(1.1 * t)])
             csv = out / "replay.csv"

@@ -67,7 +67,7 @@ def run_sequence(alloc_py: SQPAllocator, c: CAllocator, taus: np.ndarray):
 @pytest.mark.parametrize("fixed", [False, True])
 def test_c_matches_python_on_a_flown_sequence(free_build, fixed_build, fixed) -> None:
     folder, yaw = (fixed_build, YAW) if fixed else (free_build, None)
-    rows = run_sequence(SQPAllocator(P, B, yaw=yaw, settings=reference_settings()),
+    rows = run_sequence(SQPAllocator(P, B, yaw=yaw, settings=reference_settings(), engine="python"),
                         CAllocator(folder), smooth())  # fmt: skip
     diffs = [np.abs(r.zeta - zc).max() for _, _, r, zc, _ in rows]
     assert max(diffs) <= 1e-6, max(diffs)  # measured: 0 (the same floating-point steps)
@@ -81,7 +81,7 @@ def test_c_matches_python_case_by_case(free_build, fixed_build, tau, what) -> No
     for folder, yaw in ((free_build, None), (fixed_build, YAW)):
         c = CAllocator(folder)
         c.reset()
-        py = SQPAllocator(P, B, yaw=yaw, settings=reference_settings())
+        py = SQPAllocator(P, B, yaw=yaw, settings=reference_settings(), engine="python")
         prev = py.hover_zeta()
         r = py.allocate(tau, prev)
         zc, info = c.allocate(tau, prev)
@@ -98,7 +98,7 @@ def test_c_matches_python_case_by_case(free_build, fixed_build, tau, what) -> No
 
 def test_replay_harness_agrees_and_reports_worst_case(free_build, tmp_path: Path) -> None:
     csv = tmp_path / "replay.csv"
-    record_replay(csv, SQPAllocator(P, B, settings=reference_settings()), smooth())
+    record_replay(csv, SQPAllocator(P, B, settings=reference_settings(), engine="python"), smooth())
     out = subprocess.run([str(free_build / "build" / "rtalloc_replay"), str(csv)],
                          capture_output=True, text=True)  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
@@ -147,7 +147,11 @@ def test_footprint_and_single_precision_build(free_build, tmp_path: Path) -> Non
     # The float build tracks the double Python allocator to float accuracy on a flown path
     # (fixed yaw: with free yaw the looser tolerance leaves yaw anywhere along its flat valley).
     csv = tmp_path / "replay.csv"
-    record_replay(csv, SQPAllocator(P, B, yaw=YAW, settings=reference_settings()), smooth(200))
+    record_replay(
+        csv,
+        SQPAllocator(P, B, yaw=YAW, settings=reference_settings(), engine="python"),
+        smooth(200),
+    )
     out = subprocess.run([str(r.replay), str(csv), "1e-3"], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout
 

@@ -67,6 +67,10 @@ from numpy.typing import ArrayLike
 from rtalloc.core.allocation_model import curvature, evaluate
 from rtalloc.core.allocator_base import AllocatorBase, InvalidInputPolicy
 from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.inputs import as_vector
+from rtalloc.core.native.build import NativeUnavailableError
+from rtalloc.core.native.engine import STATUSES as NATIVE_STATUSES
+from rtalloc.core.native.engine import NativeSQP
 from rtalloc.core.params import QuadParams
 from rtalloc.core.qp import BoxQPSolver, make_box_qp_solver
 from rtalloc.core.qp.active_set import solve_on_active_set
@@ -74,11 +78,25 @@ from rtalloc.core.result import AllocationResult, AllocationStatus
 from rtalloc.core.small_linalg import cholesky4, cholesky4_solve, solve_spd
 
 log = logging.getLogger(__name__)
+_warned_fallback = False
+
+
+def _warn_python_fallback(exc: Exception) -> None:
+    """One warning per process when ``engine="auto"`` cannot use the native engine."""
+    global _warned_fallback
+    if not _warned_fallback:
+        _warned_fallback = True
+        log.warning("native SQP engine unavailable, using the Python engine: %s", exc)
+
 
 HessianKind = Literal["gauss-newton", "bfgs", "exact"]
+EngineKind = Literal["auto", "native", "python"]
 #: Times a stalled BFGS iteration is restarted from the Gauss-Newton matrix per sample.
 _MAX_BFGS_RESTARTS = 3
 _HESSIANS = ("gauss-newton", "bfgs", "exact")
+_NATIVE_INVALID = 6  # RTALLOC_STATUS_INVALID_INPUT
+#: Slope along a saddle-escape direction treated as zero (rounding) when choosing its sign.
+_FLAT_SLOPE = 1e-12
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,10 +208,25 @@ class SQPAllocator(AllocatorBase):
         Non-finite input: ``ValueError``, or the safe output flagged ``"invalid_input"``.
     clock : callable, optional
         Time source for ``solve_time`` and deadlines (``time.perf_counter``); injectable for tests.
+    engine : {"auto", "native", "python"}
+        ``"native"``: the same SQP in C (:mod:`rtalloc.core.native`, compiled on first use; the
+        QP step is OSQP's generated workspace with the same settings); ``"python"``: the code
+        below; ``"auto"`` (default): native when it can serve this configuration (the OSQP back
+        end, the exact or Gauss-Newton Hessian, the default clock) and a C compiler is there,
+        else Python with one warning. :attr:`engine` says which one runs.
+    yaw_preference : float
+        Relative weight ``w_psi / g^2`` of ``1/2 w_psi (psi - yaw_target)^2``: a free yaw the
+        command does not need drifts back to ``yaw_target`` instead of staying wherever the
+        last saturation left it. 0 (default): the paper's problem.
+    yaw_target : float
+        Desired heading [rad] of the yaw preference (settable between calls).
+    rate_smoothing : float
+        Relative weight, like ``tie_break``, of ``1/2 sum_j w_j (zeta_j - zeta0_j)^2`` on top of
+        the tie-break: it trades residual for smaller per-sample steps. 0 (default): none.
 
     Notes
     -----
-    The iteration works on plain Python floats (4 variables: numpy's per-call overhead would
+    The Python iteration works on plain floats (4 variables: numpy's per-call overhead would
     dominate); numpy arrays are used only to hand the QP to its back end.
     """
 
@@ -206,15 +239,35 @@ class SQPAllocator(AllocatorBase):
         qp: str | BoxQPSolver = "osqp",
         on_invalid: InvalidInputPolicy = "raise",
         clock: Callable[[], float] = time.perf_counter,
+        engine: EngineKind = "auto",
+        yaw_preference: float = 0.0,
+        yaw_target: float = 0.0,
+        rate_smoothing: float = 0.0,
     ) -> None:
         if bounds is None:
             raise ValueError("SQPAllocator needs AllocationBounds (use AllocationBounds.paper())")
         super().__init__(params, bounds, yaw, on_invalid)
+        for label, value in (
+            ("yaw_preference", yaw_preference),
+            ("rate_smoothing", rate_smoothing),
+        ):
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{label} must be finite and >= 0, got {value!r}")
+        if not math.isfinite(yaw_target):
+            raise ValueError(f"yaw_target must be finite, got {yaw_target!r}")
         self.settings = settings or SQPSettings()
         self.qp: BoxQPSolver = make_box_qp_solver(qp) if isinstance(qp, str) else qp
         self.clock = clock
         g2 = params.g * params.g
-        self._w = [self.settings.tie_break * v for v in (g2, g2, g2, 1.0 / params.mass**2)]
+        scale = (g2, g2, g2, 1.0 / params.mass**2)
+        # Objective weights on zeta - zeta0 (tie-break + smoothing), and the yaw preference.
+        self._w = [(self.settings.tie_break + rate_smoothing) * v for v in scale]
+        self._yaw_w = yaw_preference * g2
+        self._yaw_target = float(yaw_target)
+        # The Hessians' diagonal weights: the yaw preference adds its curvature to psi's.
+        self._wh = [self._w[0], self._w[1], self._w[2] + self._yaw_w, self._w[3]]
+        self.yaw_preference = yaw_preference
+        self.rate_smoothing = rate_smoothing
         # Arrays handed to the QP back end, allocated once.
         self._Hqp = np.empty((4, 4))
         self._Hqp_flat = self._Hqp.reshape(16)
@@ -224,6 +277,68 @@ class SQPAllocator(AllocatorBase):
         # Active set of the last QP step (-1 lower, +1 upper, 0 free), the next first guess.
         self._side: list[int] = [0, 0, 0, 0]
         self._hessian_strategy = _HESSIAN_STRATEGIES[self.settings.hessian]()
+        self._native: NativeSQP | None = self._select_engine(engine, qp, clock)
+        #: The engine that runs: "native" or "python".
+        self.engine: str = "python" if self._native is None else "native"
+
+    def _select_engine(
+        self, engine: str, qp: str | BoxQPSolver, clock: Callable[[], float]
+    ) -> NativeSQP | None:
+        """The native allocator when ``engine`` asks for it and it can serve this setup."""
+        if engine not in ("auto", "native", "python"):
+            raise ValueError(f"engine must be 'auto', 'native' or 'python', got {engine!r}")
+        if engine == "python":
+            return None
+        unsupported = []
+        if qp != "osqp":  # a back-end object or another solver: the Python engine drives it
+            unsupported.append(f"the QP back end {getattr(qp, 'name', qp)!r}")
+        if self.settings.hessian == "bfgs":
+            unsupported.append("the BFGS Hessian")
+        if clock is not time.perf_counter:
+            unsupported.append("an injected clock")
+        if unsupported:
+            if engine == "native":
+                raise ValueError(f"the native engine does not support {', '.join(unsupported)}")
+            return None
+        assert self.bounds is not None
+        try:
+            return NativeSQP(
+                self.params,
+                self.bounds,
+                self.yaw,
+                self.settings,
+                self._w,
+                self._yaw_w,
+                self._yaw_target,
+            )
+        except (NativeUnavailableError, OSError) as exc:
+            if engine == "native":
+                raise NativeUnavailableError(f"engine='native' is not available: {exc}") from exc
+            _warn_python_fallback(exc)
+            return None
+
+    @property
+    def yaw_target(self) -> float:
+        """Desired heading [rad] of the yaw preference."""
+        return self._yaw_target
+
+    @yaw_target.setter
+    def yaw_target(self, value: float) -> None:
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"yaw_target must be finite, got {value!r}")
+        self._yaw_target = value
+        if self._native is not None:
+            self._native.set_yaw_target(value)
+
+    def reset(self) -> None:
+        """Forget the warm starts (the remembered active set, the QP's iterate)."""
+        self._side = [0, 0, 0, 0]
+        if self._native is not None:
+            self._native.reset()
+        reset = getattr(self.qp, "reset", None)
+        if reset is not None:
+            reset()
 
     @property
     def name(self) -> str:
@@ -255,12 +370,17 @@ class SQPAllocator(AllocatorBase):
             + w[2] * d2 * d2
             + w[3] * d3 * d3
         )
+        yw = self._yaw_w
+        if yw:
+            e = z[2] - self._yaw_target
+            grad[2] += yw * e
+            f += 0.5 * yw * e * e
         return f, (s1, s2, s3, *v[3:]), grad
 
     def _gauss_newton(self, sj: tuple[float, ...]) -> list[float]:
         """``J'J + W`` row-major (``sj`` as returned by :meth:`_evaluate`)."""
         _, _, _, a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3 = sj
-        w0, w1, w2, w3 = self._w
+        w0, w1, w2, w3 = self._wh
         h01 = a0 * a1 + b0 * b1 + c0 * c1
         h02 = a0 * a2 + b0 * b2 + c0 * c2
         h03 = a0 * a3 + b0 * b3 + c0 * c3
@@ -280,7 +400,7 @@ class SQPAllocator(AllocatorBase):
         Unrolled (the Gauss-Newton part of :meth:`_gauss_newton` minus the curvature): this runs
         once per SQP iteration and a loop over the triangle costs twice as much here."""
         _, _, _, a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3 = sj
-        w0, w1, w2, w3 = self._w
+        w0, w1, w2, w3 = self._wh
         k00, k01, k02, k03, k11, k12, k13, k22, k23, k33 = curvature(
             z[0], z[1], z[2], z[3], self._mass, sj[0], sj[1], sj[2]
         )
@@ -423,6 +543,11 @@ class SQPAllocator(AllocatorBase):
         direction = [0.0] * 4
         for k, j in enumerate(free):
             direction[j] = float(eigvec[k, 0])
+        # An eigenvector's sign is arbitrary (it differs between LAPACK and the C engine's
+        # Jacobi): fix it so that the largest component is positive.
+        big = max(range(4), key=lambda j: abs(direction[j]))
+        if direction[big] < 0.0:
+            direction = [-v for v in direction]
         return direction
 
     @staticmethod
@@ -473,6 +598,8 @@ class SQPAllocator(AllocatorBase):
         if budget is not None:
             budget_deadline = t0 + max(float(budget), 0.0)
             deadline = budget_deadline if deadline is None else min(deadline, budget_deadline)
+        if self._native is not None:
+            return self._allocate_native(tau, zeta_prev, deadline, t0)
         tau_arr, prev, valid = self._check_inputs(tau, zeta_prev)
         if prev is None:
             raise ValueError("the SQP needs zeta_prev (start point and centre of the rate box)")
@@ -499,6 +626,47 @@ class SQPAllocator(AllocatorBase):
             run.optimality,
             self.clock() - t0,
             relaxed,
+        )
+
+    def _allocate_native(
+        self, tau: ArrayLike, zeta_prev: ArrayLike | None, deadline: float | None, t0: float
+    ) -> AllocationResult:
+        """:meth:`allocate` by the native engine: the same iteration in C (see the module
+        docstring of :mod:`rtalloc.core.native.engine`)."""
+        native = self._native
+        assert native is not None
+        if zeta_prev is None:
+            raise ValueError("the SQP needs zeta_prev (start point and centre of the rate box)")
+        buf = native.inputs
+        # Fast path for float64 vectors; anything else through the checked conversion.
+        if type(tau) is np.ndarray and tau.shape == (3,) and tau.dtype == np.float64:
+            buf[0:3] = tau
+        else:
+            buf[0:3] = as_vector(tau, 3, "tau")
+        if (
+            type(zeta_prev) is np.ndarray
+            and zeta_prev.shape == (4,)
+            and zeta_prev.dtype == np.float64
+        ):
+            buf[3:7] = zeta_prev
+        else:
+            buf[3:7] = as_vector(zeta_prev, 4, "zeta_prev")
+        code = native.solve(math.inf if deadline is None else deadline - t0)
+        if code == _NATIVE_INVALID:
+            if self.on_invalid == "raise":
+                self._check_inputs(tau, zeta_prev)  # raises the Python engine's error
+            log.warning("non-finite allocator input; holding the previous reference")
+        info = native.info
+        return AllocationResult(
+            native.output.copy(),
+            NATIVE_STATUSES[code],
+            info.iterations,
+            info.qp_iterations,
+            info.function_evaluations,
+            info.residual,
+            info.optimality,
+            self.clock() - t0,
+            bool(info.box_relaxed),
         )
 
     def _iterate(
@@ -641,7 +809,10 @@ class SQPAllocator(AllocatorBase):
         escape = self._negative_curvature(z, sj, lo, hi)
         if escape is None:
             return None
-        sign = -1.0 if sum(g * e for g, e in zip(grad, escape, strict=True)) > 0 else 1.0
+        # Downhill to first order; at a symmetric saddle (slope 0 up to rounding) the fixed
+        # orientation of the eigenvector decides, so both engines leave the same way.
+        slope = sum(g * e for g, e in zip(grad, escape, strict=True))
+        sign = -1.0 if slope > _FLAT_SLOPE else 1.0
         reach = min(
             (hi[j] - z[j]) / (sign * e) if sign * e > 0 else (lo[j] - z[j]) / (sign * e)
             for j, e in enumerate(escape)

@@ -18,9 +18,10 @@ code of ``osqp_solve`` (0) rather than the solver status, so a QP that hit its i
 could not be told from a solved one; our entry point returns ``status_val``. It also needs no
 pybind11 and no network at build time.
 
-The C SQP mirrors :class:`rtalloc.core.sqp.SQPAllocator` with the Gauss-Newton Hessian and without
-the second-order (saddle) escape, which needs an eigen-decomposition; the Python allocator with
-``SQPSettings(hessian="gauss-newton", second_order=False)`` is its reference.
+The C SQP is the native engine of :class:`rtalloc.core.sqp.SQPAllocator` (``rtalloc_sqp.c``, with
+the problem and settings at run time); here ``rtalloc_default.c`` bakes one problem and one
+setting from ``rtalloc_params.h`` into ``rtalloc_allocate()`` for firmware. The Python engine
+with the same settings is its reference.
 """
 
 from __future__ import annotations
@@ -35,41 +36,36 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.inputs import MAX_ACCELERATION
+from rtalloc.core.native.build import osqp_workspace
+from rtalloc.core.native.engine import HESSIAN_CODES, STATUSES, Info
 from rtalloc.core.params import QuadParams
 from rtalloc.core.qp.osqp_codegen_solver import SHARED_LIBRARY, find_shared_library
 from rtalloc.core.qp.osqp_solver import OSQPSettings
-from rtalloc.core.result import AllocationStatus
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
 
 #: Always written: the QP back end.
 QP_SOURCES = ("rtalloc_embedded.h", "rtalloc_qp.c", "CMakeLists.txt")
 #: Written with ``c_library=True`` (``--c``): the standalone C allocator and its harness.
-SQP_SOURCES = ("rtalloc_sqp.c", "rtalloc_timing.c", "rtalloc_replay.c")
+SQP_SOURCES = (
+    "rtalloc_sqp.c",
+    "rtalloc_default.c",
+    "rtalloc_timing.c",
+    "rtalloc_replay.c",
+)
 STATIC_LIBRARY = "librtalloc_embedded.a"
 
 #: C status codes (rtalloc_embedded.h) as AllocationStatus.
-C_STATUS = {
-    0: AllocationStatus.CONVERGED,
-    1: AllocationStatus.FUNCTION_TOLERANCE,
-    2: AllocationStatus.STEP_TOLERANCE,
-    3: AllocationStatus.MAX_ITERATIONS,
-    4: AllocationStatus.MAX_FUNCTION_EVALUATIONS,
-    5: AllocationStatus.QP_FAILED,
-    6: AllocationStatus.INVALID_INPUT,
-}
+C_STATUS = dict(enumerate(STATUSES))
 
 
 def reference_settings(**overrides: object) -> SQPSettings:
-    """The Python SQP settings the C allocator mirrors (Table I limits, Gauss-Newton, no
-    second-order escape)."""
-    base: dict[str, object] = {"hessian": "gauss-newton", "second_order": False}
-    base.update(overrides)
-    return SQPSettings(**base)  # type: ignore[arg-type]
+    """The settings baked by default: Table I's limits and the default SQP (exact Hessian,
+    second-order escape); ``hessian="gauss-newton"`` is the cheaper option."""
+    return SQPSettings(**overrides)  # type: ignore[arg-type]
 
 
 def _c(v: float) -> str:
@@ -93,10 +89,15 @@ def params_header(
     yaw: float | None,
     settings: SQPSettings,
     osqp_settings: OSQPSettings,
+    yaw_preference: float = 0.0,
+    yaw_target: float = 0.0,
+    rate_smoothing: float = 0.0,
 ) -> str:
     """The text of ``rtalloc_params.h``."""
+    if settings.hessian not in HESSIAN_CODES:
+        raise ValueError(f"the C allocator has no {settings.hessian!r} Hessian")
     g2 = params.g * params.g
-    w = [settings.tie_break * v for v in (g2, g2, g2, 1.0 / params.mass**2)]
+    w = [(settings.tie_break + rate_smoothing) * v for v in (g2, g2, g2, 1.0 / params.mass**2)]
     yaw_line = (
         f"#define RTALLOC_FIXED_YAW 1\n#define RTALLOC_YAW {_c(yaw)} /* rad */"
         if yaw is not None
@@ -120,11 +121,15 @@ def params_header(
 #define RTALLOC_RATE {_c_array(bounds.rate)}
 {yaw_line}
 
-/* Tie-break weights w = tie_break * [g^2, g^2, g^2, 1/m^2]. */
+/* Weights w = (tie_break + rate_smoothing) * [g^2, g^2, g^2, 1/m^2] on zeta - zeta0, and the
+ * yaw preference 1/2 w_yaw (psi - yaw_target)^2 with w_yaw = yaw_preference * g^2. */
 #define RTALLOC_W0 {_c(w[0])}
 #define RTALLOC_W1 {_c(w[1])}
 #define RTALLOC_W2 {_c(w[2])}
 #define RTALLOC_W3 {_c(w[3])}
+#define RTALLOC_YAW_WEIGHT {_c(yaw_preference * g2)}
+#define RTALLOC_YAW_TARGET {_c(yaw_target)}
+#define RTALLOC_MAX_ACCELERATION {_c(MAX_ACCELERATION)} /* |tau_i| above: invalid input */
 
 /* Stopping rules (Table I defaults) and line search. Worst case per call:
  * RTALLOC_MAX_ITERATIONS QP steps and RTALLOC_MAX_FUNCTION_EVALUATIONS evaluations of B;
@@ -140,6 +145,8 @@ def params_header(
 #define RTALLOC_BACKTRACK {_c(settings.backtrack)}
 #define RTALLOC_INTERIOR_STEP {int(settings.interior_step)}
 #define RTALLOC_ACTIVE_SET_GUESS {int(settings.active_set_guess)}
+#define RTALLOC_SECOND_ORDER {int(settings.second_order)}
+#define RTALLOC_HESSIAN {HESSIAN_CODES[settings.hessian]} /* 0 exact, 1 Gauss-Newton */
 #define RTALLOC_REFINE_TOLERANCE {_c(osqp_settings.refine_tolerance)}
 
 #endif
@@ -155,23 +162,6 @@ class CodegenResult:
     static_library: Path | None
     replay: Path | None
     footprint: dict[str, int]
-
-
-def _osqp_workspace(folder: Path, osqp_settings: OSQPSettings, single_precision: bool) -> None:
-    n = 4
-    P0 = sp.csc_matrix(np.triu(np.ones((n, n))) + n * np.eye(n))
-    A = sp.identity(n, format="csc")
-    solver = osqp.OSQP()
-    kwargs = osqp_settings.as_kwargs()
-    kwargs.pop("time_limit", None)  # no clock in embedded code
-    solver.setup(P0, np.zeros(n), A, -np.ones(n), np.ones(n), verbose=False, **kwargs)
-    solver.codegen(
-        str(folder),
-        parameters="matrices",
-        extension_name=None,
-        force_rewrite=True,
-        use_float=single_precision,
-    )
 
 
 def footprint(static_library: Path) -> dict[str, int]:
@@ -221,8 +211,8 @@ def generate(
     if yaw is not None and not (bounds.lower[2] <= yaw <= bounds.upper[2]):
         raise ValueError(f"fixed yaw {yaw} rad lies outside the yaw bounds")
     folder.mkdir(parents=True, exist_ok=True)
-    _osqp_workspace(folder / "osqp", osqp_settings, single_precision)
-    src = resources.files("rtalloc.embedded").joinpath("csrc")
+    osqp_workspace(folder / "osqp", osqp_settings, single_precision)
+    src = resources.files("rtalloc.core").joinpath("csrc")
     for name in QP_SOURCES + (SQP_SOURCES if c_library else ()):
         (folder / name).write_text(src.joinpath(name).read_text())
     if not c_library:
@@ -269,19 +259,6 @@ def write_replay(path: str | Path, taus: ArrayLike, prevs: ArrayLike, zetas: Arr
     np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt="%.17g")
 
 
-class _Info(ctypes.Structure):
-    _fields_ = [
-        ("status", ctypes.c_int),
-        ("iterations", ctypes.c_int),
-        ("qp_iterations", ctypes.c_int),
-        ("qp_calls", ctypes.c_int),
-        ("function_evaluations", ctypes.c_int),
-        ("box_relaxed", ctypes.c_int),
-        ("residual", ctypes.c_double),
-        ("optimality", ctypes.c_double),
-    ]
-
-
 class CAllocator:
     """The generated C allocator called from Python (double precision builds).
 
@@ -294,12 +271,17 @@ class CAllocator:
         self.lib = ctypes.CDLL(str(find_shared_library(folder)))
         dp = ctypes.POINTER(ctypes.c_double)
         ip = ctypes.POINTER(ctypes.c_int)
-        self.lib.rtalloc_allocate.argtypes = [dp, dp, dp, ctypes.POINTER(_Info)]
-        self.lib.rtalloc_time_calls.argtypes = [dp, dp, ctypes.c_int, dp, dp, ip, ip]
+        self.lib.rtalloc_allocate.argtypes = [dp, dp, dp, ctypes.POINTER(Info)]
+        vp = ctypes.c_void_p
+        self.lib.rtalloc_baked_problem.restype = vp
+        self.lib.rtalloc_baked_settings.restype = vp
+        self.lib.rtalloc_baked_state.restype = vp
+        self.lib.rtalloc_time_solve.argtypes = [vp, vp, vp, dp, dp, ctypes.c_int, ctypes.c_int]
+        self.lib.rtalloc_time_solve.argtypes += [dp, dp, ip, ip]
         self._tau = (ctypes.c_double * 3)()
         self._prev = (ctypes.c_double * 4)()
         self._out = (ctypes.c_double * 4)()
-        self._info = _Info()
+        self._info = Info()
 
     def reset(self) -> None:
         self.lib.rtalloc_reset()
@@ -312,7 +294,7 @@ class CAllocator:
         for i in range(4):
             self._prev[i] = float(p[i])
         self.lib.rtalloc_allocate(self._tau, self._prev, self._out, ctypes.byref(self._info))
-        info = {field[0]: getattr(self._info, field[0]) for field in _Info._fields_}
+        info = {field[0]: getattr(self._info, field[0]) for field in Info._fields_}
         info["status"] = C_STATUS[info["status"]]
         return np.array(self._out[:]), info
 
@@ -326,8 +308,10 @@ class CAllocator:
         iters = np.zeros(n, dtype=np.intc)
         dp = ctypes.POINTER(ctypes.c_double)
         ip = ctypes.POINTER(ctypes.c_int)
-        self.lib.rtalloc_time_calls(
-            taus.ctypes.data_as(dp), prevs.ctypes.data_as(dp), n, zeta.ctypes.data_as(dp),
+        lib = self.lib
+        lib.rtalloc_time_solve(
+            lib.rtalloc_baked_problem(), lib.rtalloc_baked_settings(), lib.rtalloc_baked_state(),
+            taus.ctypes.data_as(dp), prevs.ctypes.data_as(dp), n, 0, zeta.ctypes.data_as(dp),
             ns.ctypes.data_as(dp), status.ctypes.data_as(ip), iters.ctypes.data_as(ip),
         )  # fmt: skip
         return {"zeta": zeta, "ns": ns, "status": status, "iterations": iters}

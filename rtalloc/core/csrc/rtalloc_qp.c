@@ -7,9 +7,24 @@
 #include "workspace.h"
 #include "rtalloc_embedded.h"
 
-void rtalloc_qp_reset(void) {
-  OSQPFloat zero[4] = {0, 0, 0, 0};
-  osqp_warm_start(&solver, zero, zero);
+void rtalloc_qp_warm_start(const rt_real x[4], const rt_real y[4]) {
+  OSQPFloat xx[4] = {0, 0, 0, 0}, yy[4] = {0, 0, 0, 0};
+  int j;
+  if (x && y) {
+    for (j = 0; j < 4; ++j) {
+      xx[j] = (OSQPFloat)x[j];
+      yy[j] = (OSQPFloat)y[j];
+    }
+  }
+  osqp_warm_start(&solver, xx, yy);
+}
+
+void rtalloc_qp_reset(void) { rtalloc_qp_warm_start(0, 0); }
+
+double rtalloc_qp_rho(void) { return (double)solver.settings->rho; }
+
+void rtalloc_qp_set_rho(double rho) {
+  if (rho > 0 && (OSQPFloat)rho != solver.settings->rho) osqp_update_rho(&solver, (OSQPFloat)rho);
 }
 
 int rtalloc_qp_solve(const rt_real P_upper[10], const rt_real q[4], const rt_real l[4],
@@ -32,4 +47,3 @@ int rtalloc_qp_solve(const rt_real P_upper[10], const rt_real q[4], const rt_rea
   *iterations = (int)solver.info->iter;
   return (int)solver.info->status_val;
 }
-

@@ -13,7 +13,7 @@ set(OSQP_INCLUDES osqp/inc/public osqp/inc/private osqp)
 
 # Without the SQP sources (rtalloc codegen without --c) only the QP back end is built.
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/rtalloc_sqp.c)
-  set(RTALLOC_SQP_SOURCES rtalloc_sqp.c)
+  set(RTALLOC_SQP_SOURCES rtalloc_sqp.c rtalloc_default.c)
   set(RTALLOC_SHARED_EXTRA rtalloc_timing.c)
 endif()
 

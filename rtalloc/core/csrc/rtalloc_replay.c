@@ -13,6 +13,7 @@
 #include <stdlib.h>
 
 #include "rtalloc_embedded.h"
+#include "rtalloc_params.h"
 
 int main(int argc, char **argv) {
   FILE *fh;

@@ -61,7 +61,11 @@ def _run(args: argparse.Namespace) -> int:
     )
 
     # Everything is checked before anything connects: a bad option never fails after arming.
-    overrides = {"rate": args.rate, "hover_fraction": args.hover_fraction}
+    overrides = {
+        "rate": args.rate,
+        "hover_fraction": args.hover_fraction,
+        "engine": args.engine,
+    }
     cfg = (
         BridgeConfig.from_toml(args.config, **overrides)
         if args.config
@@ -167,6 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="hover throttle to ASSUME if the vehicle's hover parameter cannot be read "
         "(default: refuse to fly without it)",
+    )
+    r.add_argument(
+        "--engine",
+        choices=["auto", "native", "python"],
+        default=None,
+        help="SQP engine (default auto: native when available)",
     )
     r.add_argument("--config", default=None, help="TOML file with [bridge] options")
     r.add_argument(

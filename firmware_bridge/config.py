@@ -61,6 +61,13 @@ class BridgeConfig:
         doc="'hold': yaw fixed at the heading at take-off; 'free': yaw allocated within "
         "Table II's +-7 deg around that heading",
     )
+    engine: str = _opt(
+        "auto", doc="SQP engine: 'auto' (native when available), 'native' or 'python'"
+    )
+    yaw_preference: float = _opt(
+        0.0, 0.0, 1e3, doc="with yaw_mode 'free': pull toward the take-off heading (0: none)"
+    )
+    rate_smoothing: float = _opt(0.0, 0.0, 1e3, doc="weight on reference changes (0: none)")
     state_timeout: float = _opt(0.5, 0.05, 10.0, doc="position/attitude age that fails safe [s]")
     heartbeat_timeout: float = _opt(3.0, 1.5, 60.0, doc="heartbeat silence that fails safe [s]")
     failsafe_level_time: float = _opt(1.0, 0.0, 10.0, doc="level hover before LAND [s]")
@@ -155,3 +162,8 @@ def validate(cfg: Any) -> None:
     yaw_mode = getattr(cfg, "yaw_mode", "hold")
     if yaw_mode not in ("hold", "free"):
         raise ValueError(f"bridge option 'yaw_mode' must be 'hold' or 'free', got {yaw_mode!r}")
+    engine = getattr(cfg, "engine", "auto")
+    if engine not in ("auto", "native", "python"):
+        raise ValueError(
+            f"bridge option 'engine' must be 'auto', 'native' or 'python', got {engine!r}"
+        )

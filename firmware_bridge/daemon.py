@@ -485,7 +485,12 @@ class BridgeDaemon:
             yaw=heading if cfg.yaw_mode == "hold" else None,
             settings=SQPSettings.realtime(),
             on_invalid="hold",
+            engine=cfg.engine,  # type: ignore[arg-type]
+            yaw_preference=cfg.yaw_preference,
+            yaw_target=heading,
+            rate_smoothing=cfg.rate_smoothing,
         )
+        log.info("allocator: %s, %s engine", allocator.name, allocator.engine)
         traj = self.trajectory
         T = duration if duration is not None else (traj.duration if traj else math.inf)
         n_rows = int(min(T, 3600.0) * cfg.rate) + 10
@@ -708,7 +713,9 @@ class BridgeDaemon:
                 rec.log("bridge"), bounds, fixed_yaw=self.config.yaw_mode == "hold"
             )
             setup = {"control_period_s": self.period, "flavor": self.flavor.name}
-            doc = metrics_document("bridge", {"bridge": metrics.to_json()}, setup, bounds)
+            engine = getattr(self, "allocator", None)
+            entry = {**metrics.to_json(), "engine": getattr(engine, "engine", "unknown")}
+            doc = metrics_document("bridge", {"bridge": entry}, setup, bounds)
             write_json(self.log_dir / "metrics.json", doc)
         except (OSError, ValueError, ArithmeticError) as exc:
             self.counts["log_errors"] = self.counts.get("log_errors", 0) + 1

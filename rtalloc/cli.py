@@ -31,11 +31,38 @@ from rtalloc.cli_args import (
     TIME_CONSTANT,
     number,
 )
-from rtalloc.sim.methods import METHODS, SCENARIOS
+from rtalloc.sim.methods import METHODS, SCENARIOS, SQPOptions
 
 if TYPE_CHECKING:
     from rtalloc.rt.realtime import LoopStats
     from rtalloc.sim.metrics import RunMetrics
+
+
+def add_sqp_options(p: argparse.ArgumentParser) -> None:
+    """The SQP engine and problem options shared by allocate, simulate and run."""
+    p.add_argument(
+        "--engine",
+        choices=["auto", "native", "python"],
+        default="auto",
+        help="SQP engine: the C one (native, compiled on first use), the Python one, or auto "
+        "(native when available; default)",
+    )
+    p.add_argument(
+        "--yaw-preference",
+        type=number(0.0, 1e3),
+        default=0.0,
+        help="relative weight pulling a free yaw back to the desired heading (0: paper)",
+    )
+    p.add_argument(
+        "--rate-smoothing",
+        type=number(0.0, 1e3),
+        default=0.0,
+        help="relative weight on the change from the previous reference (0: paper)",
+    )
+
+
+def sqp_options(args: argparse.Namespace) -> SQPOptions:
+    return SQPOptions(args.engine, args.yaw_preference, args.rate_smoothing)
 
 
 def _allocate(args: argparse.Namespace) -> int:
@@ -50,7 +77,16 @@ def _allocate(args: argparse.Namespace) -> int:
     allocators: dict[str, AllocatorBase] = {
         "analytic": ClosedFormAllocator(params, fixed),
         "analytic-saturated": SaturatedClosedFormAllocator(params, bounds, fixed),
-        "sqp": SQPAllocator(params, bounds, yaw=yaw, settings=settings, qp=args.qp),
+        "sqp": SQPAllocator(
+            params,
+            bounds,
+            yaw=yaw,
+            settings=settings,
+            qp=args.qp,
+            engine=args.engine,
+            yaw_preference=args.yaw_preference,
+            rate_smoothing=args.rate_smoothing,
+        ),
     }
     chosen = allocators if args.method == "all" else {args.method: allocators[args.method]}
     print(f"tau = {tau.tolist()} m/s^2 (z up), zeta_prev = {prev_deg} (deg, deg, deg, N)")
@@ -163,11 +199,15 @@ def _simulate(args: argparse.Namespace) -> int:
             duration=args.duration,
             figures=not args.no_figures,
             progress=progress,
+            options=sqp_options(args),
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(summary_table(runs))
+    engines = sorted({r.engine for r in runs.values()} - {"closed-form"})
+    if engines:
+        print(f"SQP engine: {', '.join(engines)}")
     print(
         f"outputs in {out}/ (<method>.npz, metrics.json"
         + ("" if args.no_figures else ", fig*.png")
@@ -216,6 +256,7 @@ def _run(args: argparse.Namespace) -> int:
         cpu=args.cpu,
         figures=not args.no_figures,
         on_tick=_live_line if live else None,
+        options=sqp_options(args),
     )
     if live:
         sys.stderr.write("\n")
@@ -227,7 +268,8 @@ def _run(args: argparse.Namespace) -> int:
         + f"; missed {s['missed']} ({100 * s['miss_rate']:.3f} %), skipped {s['skipped']}\n"
         f"lateness p50/p99/max {lat['p50']:.1f} / {lat['p99']:.1f} / {lat['max']:.1f} us; "
         f"compute p50/p99/max {comp['p50']:.1f} / {comp['p99']:.1f} / {comp['max']:.1f} us\n"
-        f"scheduler {s['realtime']['scheduler']}, affinity {s['realtime']['affinity']}"
+        f"scheduler {s['realtime']['scheduler']}, affinity {s['realtime']['affinity']}, "
+        f"allocator engine {run.engine}"
     )
     print(summary_table({method: run}))
     print(
@@ -336,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument("--hessian", choices=["exact", "bfgs", "gauss-newton"], default="exact")
     a.add_argument("--qp", default="osqp", help="QP back end: osqp or qpsolvers:<name>")
+    add_sqp_options(a)
     a.add_argument(
         "--sample-time",
         type=SAMPLE_TIME,
@@ -365,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--hessian", choices=["exact", "bfgs", "gauss-newton"], default="exact")
     s.add_argument("--qp", default="osqp", help="QP back end: osqp or qpsolvers:<name>")
+    add_sqp_options(s)
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_simulate)
@@ -407,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no live statistics")
+    add_sqp_options(r)
     r.set_defaults(func=_run)
 
     g = sub.add_parser(

@@ -18,6 +18,7 @@ from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPSettings
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
+from rtalloc.sim.methods import SQPOptions, engine_of
 from rtalloc.sim.metrics import RunMetrics, compute_metrics
 from rtalloc.sim.outputs import metrics_document, save_log, simulation_setup, write_json
 from rtalloc.sim.plant import PlantConfig
@@ -77,6 +78,8 @@ class RealTimeRun:
     log: SimulationLog
     stats: LoopStats
     metrics: RunMetrics
+    #: "native", "python" (the SQP's engine) or "closed-form".
+    engine: str = "closed-form"
 
 
 def run_realtime(
@@ -93,6 +96,7 @@ def run_realtime(
     figures: bool = True,
     on_tick: Callable[[LoopStats], None] | None = None,
     spin_threshold: float = 200e-6,
+    options: SQPOptions | None = None,
 ) -> RealTimeRun:
     """Fly ``method`` on the internal plant at ``rate`` Hz for ``duration`` seconds of wall time.
 
@@ -107,7 +111,9 @@ def run_realtime(
     bounds = AllocationBounds.paper().rescaled(config.control_period)
     is_paper = trajectory is None
     trajectory = trajectory or paper_trajectory()
-    allocator = make_allocator(method, params, bounds, settings or SQPSettings.realtime())
+    allocator = make_allocator(
+        method, params, bounds, settings or SQPSettings.realtime(), options=options
+    )
     closed = ClosedLoop(allocator, trajectory, params, config)
     rec = LogRecorder(int(duration * rate) + 2)
     step = RealTimeStep(closed, rec, allocation_fraction)
@@ -129,7 +135,7 @@ def run_realtime(
         transitions=PAPER_TRANSITIONS if is_paper else (),
         wall_time=stats.wall_time,
     )
-    run = RealTimeRun(method, log, stats, metrics)
+    run = RealTimeRun(method, log, stats, metrics, engine_of(allocator))
     if out_dir is not None:
         name = "paper" if is_paper else type(trajectory).__name__
         write_outputs(run, Path(out_dir), bounds, params, config, figures, name)
@@ -150,7 +156,7 @@ def write_outputs(
     save_log(run.log, out_dir / f"{run.method}.npz")
     doc = metrics_document(
         "real-time",
-        {run.method: run.metrics.to_json()},
+        {run.method: {**run.metrics.to_json(), "engine": run.engine}},
         simulation_setup(config),
         bounds,
         trajectory=trajectory_name,

@@ -22,14 +22,26 @@ from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.analytic import ClosedFormAllocator, SaturatedClosedFormAllocator
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
-from rtalloc.core.sqp import SQPAllocator, SQPSettings
+from rtalloc.core.sqp import EngineKind, SQPAllocator, SQPSettings
 
 #: The paper's fixed yaw of scenario 1 [rad].
 PAPER_FIXED_YAW = math.radians(3.5)
 
-#: ``factory(params, bounds, settings, qp, yaw) -> allocator``.
+
+@dataclass(frozen=True)
+class SQPOptions:
+    """How the SQP methods run and which problem options they add (the closed forms ignore
+    this): the engine (see :class:`~rtalloc.core.sqp.SQPAllocator`), the yaw preference and
+    the rate smoothing (0: the paper's problem)."""
+
+    engine: EngineKind = "auto"
+    yaw_preference: float = 0.0
+    rate_smoothing: float = 0.0
+
+
+#: ``factory(params, bounds, settings, qp, yaw, options) -> allocator``.
 AllocatorFactory = Callable[
-    [QuadParams, AllocationBounds, SQPSettings | None, str, float], AllocatorBase
+    [QuadParams, AllocationBounds, SQPSettings | None, str, float, SQPOptions], AllocatorBase
 ]
 
 
@@ -51,16 +63,31 @@ class MethodSpec:
         settings: SQPSettings | None = None,
         qp: str = "osqp",
         yaw: float = PAPER_FIXED_YAW,
+        options: SQPOptions | None = None,
     ) -> AllocatorBase:
-        return self.factory(params, bounds, settings, qp, yaw)
+        return self.factory(params, bounds, settings, qp, yaw, options or SQPOptions())
 
 
 def _sqp(fixed: bool) -> AllocatorFactory:
     def make(
-        p: QuadParams, b: AllocationBounds, settings: SQPSettings | None, qp: str, yaw: float
+        p: QuadParams,
+        b: AllocationBounds,
+        settings: SQPSettings | None,
+        qp: str,
+        yaw: float,
+        options: SQPOptions,
     ) -> AllocatorBase:
         return SQPAllocator(
-            p, b, yaw=yaw if fixed else None, settings=settings, qp=qp, on_invalid="hold"
+            p,
+            b,
+            yaw=yaw if fixed else None,
+            settings=settings,
+            qp=qp,
+            on_invalid="hold",
+            engine=options.engine,
+            yaw_preference=options.yaw_preference,
+            yaw_target=yaw,
+            rate_smoothing=options.rate_smoothing,
         )
 
     return make
@@ -73,14 +100,14 @@ METHODS: dict[str, MethodSpec] = {
             "analytic",
             "fixed-yaw",
             True,
-            lambda p, b, s, qp, yaw: ClosedFormAllocator(p, yaw),
+            lambda p, b, s, qp, yaw, o: ClosedFormAllocator(p, yaw),
             {"color": "tab:blue", "linestyle": "--", "label": "analytical"},
         ),
         MethodSpec(
             "analytic-saturated",
             "fixed-yaw",
             True,
-            lambda p, b, s, qp, yaw: SaturatedClosedFormAllocator(p, b, yaw),
+            lambda p, b, s, qp, yaw, o: SaturatedClosedFormAllocator(p, b, yaw),
             {"color": "tab:gray", "linestyle": ":", "label": "analytical, saturated"},
         ),
         MethodSpec(
@@ -99,6 +126,12 @@ METHODS: dict[str, MethodSpec] = {
         ),
     )
 }
+
+
+def engine_of(allocator: AllocatorBase) -> str:
+    """``"native"`` or ``"python"`` for an SQP allocator, ``"closed-form"`` otherwise."""
+    return str(getattr(allocator, "engine", "closed-form"))
+
 
 #: Methods flown by each scenario, in order.
 SCENARIOS: dict[str, tuple[str, ...]] = {}

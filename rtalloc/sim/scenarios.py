@@ -13,7 +13,14 @@ from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPSettings
-from rtalloc.sim.methods import METHODS, PAPER_FIXED_YAW, SCENARIOS, scenario_methods
+from rtalloc.sim.methods import (
+    METHODS,
+    PAPER_FIXED_YAW,
+    SCENARIOS,
+    SQPOptions,
+    engine_of,
+    scenario_methods,
+)
 from rtalloc.sim.methods import method as method_spec
 from rtalloc.sim.metrics import RunMetrics, compute_metrics
 from rtalloc.sim.outputs import metrics_document, save_log, simulation_setup, write_json
@@ -54,9 +61,10 @@ def make_allocator(
     settings: SQPSettings | None = None,
     qp: str = "osqp",
     yaw: float = PAPER_FIXED_YAW,
+    options: SQPOptions | None = None,
 ) -> AllocatorBase:
     """The allocator behind a method name (:data:`rtalloc.sim.methods.METHODS`)."""
-    return method_spec(name).make(params, bounds, settings, qp, yaw)
+    return method_spec(name).make(params, bounds, settings, qp, yaw, options)
 
 
 @dataclass
@@ -67,6 +75,8 @@ class MethodRun:
     log: SimulationLog
     metrics: RunMetrics
     wall_time: float
+    #: "native", "python" (the SQP's engine) or "closed-form".
+    engine: str = "closed-form"
 
 
 def run_scenarios(
@@ -82,12 +92,14 @@ def run_scenarios(
     methods: Sequence[str] | None = None,
     figures: bool = True,
     progress: Callable[[str, int, int], None] | None = None,
+    options: SQPOptions | None = None,
 ) -> dict[str, MethodRun]:
     """Fly the methods of ``scenario`` and, with ``out_dir``, write the outputs.
 
     Defaults: OS4 parameters, Table II bounds at the control period, :func:`paper_trajectory`,
     the default :class:`SimulationConfig` and SQP settings (Table I). ``transitions`` metrics use
     :data:`PAPER_TRANSITIONS` for the paper trajectory and are empty for other paths.
+    ``options``: the SQP engine and problem options (:class:`SQPOptions`).
     """
     params = params or QuadParams()
     config = config or SimulationConfig()
@@ -97,7 +109,7 @@ def run_scenarios(
     chosen = tuple(methods) if methods is not None else scenario_methods(scenario)
     runs: dict[str, MethodRun] = {}
     for method in chosen:
-        alloc = make_allocator(method, params, bounds, settings, qp)
+        alloc = make_allocator(method, params, bounds, settings, qp, options=options)
         cb = None if progress is None else (lambda k, n, m=method: progress(m, k, n))
         t0 = time.perf_counter()
         log = simulate(alloc, trajectory, params, config, duration, method, cb)
@@ -109,7 +121,7 @@ def run_scenarios(
             transitions=PAPER_TRANSITIONS if is_paper else (),
             wall_time=wall,
         )
-        runs[method] = MethodRun(method, log, metrics, wall)
+        runs[method] = MethodRun(method, log, metrics, wall, engine_of(alloc))
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -117,7 +129,7 @@ def run_scenarios(
             save_log(run.log, out_dir / f"{run.method}.npz")
         doc = metrics_document(
             "simulate",
-            {m: r.metrics.to_json() for m, r in runs.items()},
+            {m: {**r.metrics.to_json(), "engine": r.engine} for m, r in runs.items()},
             simulation_setup(config),
             bounds,
             scenario=scenario,

@@ -73,7 +73,7 @@ from rtalloc.core.native.engine import STATUSES as NATIVE_STATUSES
 from rtalloc.core.native.engine import NativeSQP
 from rtalloc.core.params import QuadParams
 from rtalloc.core.qp import BoxQPSolver, make_box_qp_solver
-from rtalloc.core.qp.active_set import solve_on_active_set
+from rtalloc.core.qp.active_set import active_set_iteration, solve_on_active_set
 from rtalloc.core.result import AllocationResult, AllocationStatus
 from rtalloc.core.small_linalg import cholesky4, cholesky4_solve, solve_spd
 
@@ -95,6 +95,10 @@ EngineKind = Literal["auto", "native", "python"]
 _MAX_BFGS_RESTARTS = 3
 _HESSIANS = ("gauss-newton", "bfgs", "exact")
 _NATIVE_INVALID = 6  # RTALLOC_STATUS_INVALID_INPUT
+#: KKT tolerance of the exact refinement of a back end's answer (OSQPSettings.refine_tolerance).
+_REFINE_TOLERANCE = 1e-9
+#: Passes of the active-set iteration tried before the QP back end.
+_ACTIVE_SET_PASSES = 6
 #: Slope along a saddle-escape direction treated as zero (rounding) when choosing its sign.
 _FLAT_SLOPE = 1e-12
 
@@ -486,7 +490,13 @@ class SQPAllocator(AllocatorBase):
                 return [min(max(v, a), b) for v, a, b in zip(sol[0], dl, du, strict=True)]
             if side == binding:
                 break
-        return None
+        # Neither guess: iterate the active set from the binding bounds (a few exact solves of
+        # at most 4x4, each far cheaper than the back end) before calling the back end.
+        found = active_set_iteration(rows, grad, dl, du, binding, tol, _ACTIVE_SET_PASSES)
+        if found is None:
+            return None
+        self._side = found[1]
+        return found[0]
 
     def _make_positive_definite(
         self,
@@ -854,6 +864,19 @@ class SQPAllocator(AllocatorBase):
         self._du[:] = du
         sol = self.qp.solve(self._Hqp, self._gqp, self._dl, self._du, time_left)
         x = sol.x.tolist() if sol.status.usable else None
+        if x is not None:
+            # An ADMM answer whose active set did not refine exactly: iterate the active set
+            # from it, so that an inexact step cannot turn a flat valley into a crawl.
+            y = sol.y.tolist()
+            side = [
+                -1 if x[j] - dl[j] < -y[j] else (1 if du[j] - x[j] < y[j] else 0) for j in range(4)
+            ]
+            rows = [H[0:4], H[4:8], H[8:12], H[12:16]]
+            found = active_set_iteration(
+                rows, grad, dl, du, side, _REFINE_TOLERANCE, _ACTIVE_SET_PASSES
+            )
+            if found is not None:
+                x = found[0]
         tol = self.settings.constraint_tolerance
         if x is None or not all(dl[j] - tol <= x[j] <= du[j] + tol for j in range(4)):
             return None, sol.iterations

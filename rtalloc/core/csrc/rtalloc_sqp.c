@@ -20,6 +20,8 @@
 #define RFABS fabs
 #endif
 
+/* Passes of the active-set iteration before OSQP (sqp._ACTIVE_SET_PASSES). */
+#define RTALLOC_ACTIVE_SET_PASSES 6
 #define CLIP(v, a, b) ((v) < (a) ? (a) : ((v) > (b) ? (b) : (v)))
 
 static int is_finite(rt_real v) { return v == v && v - v == 0; }
@@ -445,7 +447,60 @@ static int solve_on_active_set(const rt_real H[16], const rt_real q[4], const rt
   return 1;
 }
 
-/* The previous step's active set, then the bounds binding now: SQPAllocator._guess_active_set. */
+/* The box QP by a primal-dual active-set iteration from `side` (at most `passes` exact solves);
+ * 1 with x and the final active set when a pass changes nothing (then x is the KKT point):
+ * qp.active_set.active_set_iteration. */
+static int active_set_iteration(const rt_real H[16], const rt_real q[4], const rt_real l[4],
+                                const rt_real u[4], const int side_in[4], rt_real tol,
+                                int passes, rt_real x[4], int side_out[4]) {
+  int side[4], next[4], free_idx[4], nf, i, j, k, pass, same;
+  rt_real A[16], rhs[4], sol[4];
+  for (i = 0; i < 4; ++i) side[i] = l[i] == u[i] ? -1 : side_in[i];
+  for (pass = 0; pass < passes; ++pass) {
+    nf = 0;
+    for (i = 0; i < 4; ++i) {
+      x[i] = side[i] < 0 ? l[i] : (side[i] > 0 ? u[i] : 0);
+      if (side[i] == 0) free_idx[nf++] = i;
+    }
+    if (nf > 0) {
+      for (i = 0; i < nf; ++i) {
+        rt_real acc = q[free_idx[i]];
+        for (j = 0; j < 4; ++j)
+          if (side[j] != 0) acc += H[free_idx[i] * 4 + j] * x[j];
+        rhs[i] = -acc;
+        for (j = 0; j < nf; ++j) A[i * nf + j] = H[free_idx[i] * 4 + free_idx[j]];
+      }
+      if (!solve_spd(nf, A, rhs, sol)) return 0;
+      for (i = 0; i < nf; ++i) x[free_idx[i]] = sol[i];
+    }
+    same = 1;
+    for (i = 0; i < 4; ++i) {
+      next[i] = side[i];
+      if (l[i] == u[i]) continue;
+      if (side[i] == 0) {
+        if (!(x[i] >= l[i] - tol)) next[i] = -1;
+        else if (x[i] > u[i] + tol) next[i] = 1;
+      } else {
+        rt_real g = q[i];
+        for (k = 0; k < 4; ++k) g += H[i * 4 + k] * x[k];
+        if (side[i] * g > tol * (1 + RFABS(q[i]))) next[i] = 0;
+      }
+      same = same && next[i] == side[i];
+    }
+    if (same) {
+      for (i = 0; i < 4; ++i) {
+        x[i] = CLIP(x[i], l[i], u[i]);
+        side_out[i] = side[i];
+      }
+      return 1;
+    }
+    for (i = 0; i < 4; ++i) side[i] = next[i];
+  }
+  return 0;
+}
+
+/* The previous step's active set, then the bounds binding now, then the active-set iteration
+ * from the binding bounds: SQPAllocator._guess_active_set. */
 static int guess_active_set(const rtalloc_problem *p, const rtalloc_settings *cfg,
                             rtalloc_state *st, const rt_real H[16], const rt_real g[4],
                             const rt_real dl[4], const rt_real du[4], const rt_real z[4],
@@ -471,6 +526,9 @@ static int guess_active_set(const rtalloc_problem *p, const rtalloc_settings *cf
     for (j = 0; j < 4; ++j) same = same && st->side[j] == binding[j];
     if (any && same) break; /* the second guess is the first: already rejected */
   }
+  if (active_set_iteration(H, g, dl, du, binding, cfg->constraint_tolerance,
+                           RTALLOC_ACTIVE_SET_PASSES, d, st->side))
+    return 1;
   return 0;
 }
 
@@ -480,7 +538,7 @@ static int qp_step(const rtalloc_settings *cfg, rtalloc_state *st, const rt_real
                    const rt_real g[4], const rt_real dl[4], const rt_real du[4], rt_real d[4],
                    int *iters) {
   rt_real Pu[10], x[4], y[4], xr[4];
-  int side[4], status, j, finite = 1;
+  int side[4], side2[4], status, j, finite = 1;
   Pu[0] = H[0];
   Pu[1] = H[1];
   Pu[2] = H[5];
@@ -517,7 +575,10 @@ static int qp_step(const rtalloc_settings *cfg, rtalloc_state *st, const rt_real
     st->qp_y[j] = y[j];
     side[j] = (x[j] - dl[j] < -y[j]) ? -1 : ((du[j] - x[j] < y[j]) ? 1 : 0);
   }
-  if (solve_on_active_set(H, g, dl, du, side, cfg->refine_tolerance, xr))
+  /* The exact refinement on OSQP's active set; when that set is not quite right, the
+   * active-set iteration from it (sqp._qp_step). */
+  if (active_set_iteration(H, g, dl, du, side, cfg->refine_tolerance, RTALLOC_ACTIVE_SET_PASSES,
+                           xr, side2))
     for (j = 0; j < 4; ++j) x[j] = xr[j];
   for (j = 0; j < 4; ++j) {
     if (!(dl[j] - cfg->constraint_tolerance <= x[j] && x[j] <= du[j] + cfg->constraint_tolerance))

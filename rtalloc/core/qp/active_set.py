@@ -48,3 +48,54 @@ def solve_on_active_set(
             return None
         y[i] = -grad
     return x, y
+
+
+def active_set_iteration(
+    P: list[list[float]],
+    q: list[float],
+    l: list[float],  # noqa: E741
+    u: list[float],
+    side: list[int],
+    tol: float,
+    max_iterations: int,
+) -> tuple[list[float], list[int]] | None:
+    """The box QP by a primal-dual active-set iteration from the guess ``side``.
+
+    Each pass solves the QP on the current active set (free components from their linear
+    system, the others at their bounds), frees every bound whose multiplier has the wrong sign
+    and fixes every free component that left the box at the bound it crossed. When a pass
+    changes nothing, the point satisfies exactly the KKT conditions :func:`solve_on_active_set`
+    checks (to ``tol``), so it is the QP's unique solution: ``(x, side)``. ``None`` after
+    ``max_iterations`` passes (the iteration can cycle on hard problems) or when a free block is
+    not positive definite. Components with ``l == u`` stay fixed.
+    """
+    n = len(q)
+    side = [-1 if l[i] == u[i] else side[i] for i in range(n)]
+    for _ in range(max_iterations):
+        x = [l[i] if side[i] < 0 else (u[i] if side[i] > 0 else 0.0) for i in range(n)]
+        free = [i for i in range(n) if side[i] == 0]
+        if free:
+            fixed = [j for j in range(n) if side[j] != 0]
+            rhs = [-(q[i] + sum(P[i][j] * x[j] for j in fixed)) for i in free]
+            sol = solve_spd([[P[i][j] for j in free] for i in free], rhs)
+            if sol is None:
+                return None
+            for i, v in zip(free, sol, strict=True):
+                x[i] = v
+        new = side[:]
+        for i in range(n):
+            if l[i] == u[i]:
+                continue
+            if side[i] == 0:
+                if not x[i] >= l[i] - tol:  # NaN also leaves the free set
+                    new[i] = -1
+                elif x[i] > u[i] + tol:
+                    new[i] = 1
+            else:
+                grad = sum(P[i][j] * x[j] for j in range(n)) + q[i]
+                if side[i] * grad > tol * (1.0 + abs(q[i])):
+                    new[i] = 0  # the bound pulls inwards: free it
+        if new == side:
+            return [min(max(x[i], l[i]), u[i]) for i in range(n)], side
+        side = new
+    return None

@@ -129,16 +129,21 @@ class CasadiAllocator:
 
 
 def time_method(fn, taus, prevs) -> tuple[np.ndarray, np.ndarray]:
+    """Latency of ``fn(tau, zeta_prev)`` alone: inputs split into row arrays beforehand, the
+    answers kept as they are and stacked afterwards."""
+    rows = list(zip(list(taus), list(prevs), strict=True))
+    ts, out = [], []
+    clock = time.perf_counter
     gc.disable()
     try:
-        ts, zs = np.empty(len(taus)), np.empty((len(taus), 4))
-        for k in range(len(taus)):
-            t0 = time.perf_counter()
-            zs[k] = fn(taus[k], prevs[k])
-            ts[k] = time.perf_counter() - t0
+        for tau, prev in rows:
+            t0 = clock()
+            z = fn(tau, prev)
+            ts.append(clock() - t0)
+            out.append(z)
     finally:
         gc.enable()
-    return ts * 1e6, zs
+    return np.array(ts) * 1e6, np.array(out)
 
 
 def time_in_c(alloc: SQPAllocator, taus: np.ndarray, prevs: np.ndarray) -> tuple[np.ndarray, ...]:

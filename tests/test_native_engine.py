@@ -16,6 +16,7 @@ from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings, vir
 from rtalloc.core.allocation_model import jacobian
 from rtalloc.core.bounds import per_sample_box
 from rtalloc.core.native import NativeUnavailableError
+from rtalloc.core.native.build import EXTENSION_NAME, LIBRARY_NAME
 from rtalloc.core.result import AllocationStatus
 
 P = QuadParams()
@@ -203,7 +204,9 @@ def test_concurrent_first_uses_build_one_library(tmp_path: Path) -> None:
     outs = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
     assert len({o[0] for o in outs}) == 1  # the same answer from the same library
-    libs = list((tmp_path / "native").glob("*/librtalloc_native.so"))
+    libs = [
+        p for p in (tmp_path / "native").glob("*/*") if p.name in (EXTENSION_NAME, LIBRARY_NAME)
+    ]
     assert len(libs) == 1
     assert not list((tmp_path / "native").glob("*/.build-*"))  # no half-built leftovers
 
@@ -261,3 +264,19 @@ def test_rate_smoothing_shrinks_the_largest_step(engine: str) -> None:
 
     plain, smoothed = largest_step(0.0), largest_step(0.5)
     assert smoothed < 0.8 * plain, (plain, smoothed)
+
+
+def test_extension_and_ctypes_calls_agree() -> None:
+    """The extension's hot call and the ctypes path give identical results, for any input
+    layout (lists, strided views, other dtypes)."""
+    fast = SQPAllocator(P, B, engine="native")
+    slow = SQPAllocator(P, B, engine="native")
+    slow._native.caller = None  # type: ignore[union-attr]  # force the ctypes path
+    taus, prevs = random_cases(300, seed=9)
+    for k, (tau, prev) in enumerate(zip(taus, prevs, strict=True)):
+        layouts = (tau, tau.tolist(), np.repeat(tau, 2)[::2], tau.astype(np.float32))
+        t = layouts[k % 4]
+        a, b = fast.allocate(t, prev), slow.allocate(t, prev)
+        assert a.status == b.status and a.iterations == b.iterations
+        np.testing.assert_array_equal(a.zeta, b.zeta)
+        assert a.residual == b.residual and a.box_relaxed == b.box_relaxed

@@ -647,6 +647,18 @@ class SQPAllocator(AllocatorBase):
         assert native is not None
         if zeta_prev is None:
             raise ValueError("the SQP needs zeta_prev (start point and centre of the rate box)")
+        budget = math.inf if deadline is None else deadline - t0
+        caller = native.caller
+        if caller is not None:
+            try:
+                result: AllocationResult = caller(tau, zeta_prev, budget)
+            except TypeError:  # not float64 vectors: the checked conversion, then again
+                tau_v = np.ascontiguousarray(as_vector(tau, 3, "tau"))
+                prev_v = np.ascontiguousarray(as_vector(zeta_prev, 4, "zeta_prev"))
+                result = caller(tau_v, prev_v, budget)
+            if result.status is AllocationStatus.INVALID_INPUT:
+                self._native_invalid(tau, zeta_prev)
+            return result
         buf = native.inputs
         # Fast path for float64 vectors; anything else through the checked conversion.
         if type(tau) is np.ndarray and tau.shape == (3,) and tau.dtype == np.float64:
@@ -661,11 +673,9 @@ class SQPAllocator(AllocatorBase):
             buf[3:7] = zeta_prev
         else:
             buf[3:7] = as_vector(zeta_prev, 4, "zeta_prev")
-        code = native.solve(math.inf if deadline is None else deadline - t0)
+        code = native.solve(budget)
         if code == _NATIVE_INVALID:
-            if self.on_invalid == "raise":
-                self._check_inputs(tau, zeta_prev)  # raises the Python engine's error
-            log.warning("non-finite allocator input; holding the previous reference")
+            self._native_invalid(tau, zeta_prev)
         info = native.info
         return AllocationResult(
             native.output.copy(),
@@ -678,6 +688,12 @@ class SQPAllocator(AllocatorBase):
             self.clock() - t0,
             bool(info.box_relaxed),
         )
+
+    def _native_invalid(self, tau: ArrayLike, zeta_prev: ArrayLike) -> None:
+        """Invalid input seen by the native engine: the Python engine's error, or its warning."""
+        if self.on_invalid == "raise":
+            self._check_inputs(tau, zeta_prev)  # raises the Python engine's error
+        log.warning("non-finite allocator input; holding the previous reference")
 
     def _iterate(
         self,

@@ -2,11 +2,14 @@
 
 The library is ``rtalloc_sqp.c`` + ``rtalloc_qp.c`` + ``rtalloc_timing.c`` with an OSQP workspace
 generated for the 4-variable box QP (:func:`osqp_workspace`), built by the system C compiler
-(``$CC``, else ``cc``) with ``-O2``. It lands in ``<cache>/native/<key>/librtalloc_native.so``,
-where the key hashes the C sources, the OSQP version, the OSQP settings, the precision and the
-compiler's version line, so a change of any of them builds a new library and never loads a stale
-one. The cache is ``$RTALLOC_CACHE_DIR``, else ``$XDG_CACHE_HOME/rtalloc``, else
-``~/.cache/rtalloc``.
+(``$CC``, else ``cc``) with ``-O2``, together with ``rtalloc_pyext.c`` (the hot call as a CPython
+extension type) when Python's and numpy's headers are there: one shared object that is both an
+extension module and a plain C library, so ctypes and the extension share one OSQP workspace.
+It lands in ``<cache>/native/<key>/_rtalloc_native<EXT_SUFFIX>`` (or ``librtalloc_native.so``
+without the headers), where the key hashes the C sources, the OSQP, numpy and Python versions,
+the OSQP settings, the precision and the compiler's version line, so a change of any of them
+builds a new library and never loads a stale one. The cache is ``$RTALLOC_CACHE_DIR``, else
+``$XDG_CACHE_HOME/rtalloc``, else ``~/.cache/rtalloc``.
 
 Concurrent first uses (several processes, e.g. campaign workers) take an exclusive ``flock`` on
 ``<key>.lock``; the one that builds writes into a private temporary folder and renames the
@@ -20,6 +23,8 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
+import sysconfig
 import tempfile
 from importlib import resources
 from pathlib import Path
@@ -28,7 +33,9 @@ from rtalloc.core.qp.osqp_solver import OSQPSettings
 
 #: The C sources of the native library (``rtalloc/core/csrc``).
 NATIVE_SOURCES = ("rtalloc_embedded.h", "rtalloc_sqp.c", "rtalloc_qp.c", "rtalloc_timing.c")
+EXTENSION_SOURCE = "rtalloc_pyext.c"
 LIBRARY_NAME = "librtalloc_native.so"
+EXTENSION_NAME = "_rtalloc_native" + (sysconfig.get_config_var("EXT_SUFFIX") or ".so")
 
 
 class NativeUnavailableError(RuntimeError):
@@ -88,10 +95,12 @@ def _compiler_version(cc: str) -> str:
 
 
 def cache_key(single_precision: bool, osqp_settings: OSQPSettings, cc: str) -> str:
+    import numpy
     import osqp
 
     h = hashlib.sha256()
-    for name in NATIVE_SOURCES:
+    h.update(f"python {sys.version} numpy {numpy.__version__}".encode())
+    for name in (*NATIVE_SOURCES, EXTENSION_SOURCE):
         h.update(name.encode())
         h.update(source_text(name).encode())
     h.update(f"osqp {osqp.__version__} {osqp_settings!r} float={single_precision}".encode())
@@ -105,23 +114,37 @@ def library_path(single_precision: bool = False, osqp_settings: OSQPSettings | N
     cc = compiler()
     key = cache_key(single_precision, osqp_settings, cc)
     root = cache_dir() / "native"
-    target = root / key / LIBRARY_NAME
-    if target.exists():
-        return target
+    folder = root / key
+    found = _built(folder)
+    if found is not None:
+        return found
     root.mkdir(parents=True, exist_ok=True)
     with open(root / f"{key}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if not target.exists():  # another process may have built it while we waited
-            _build(target, cc, single_precision, osqp_settings)
-    return target
+        found = _built(folder)  # another process may have built it while we waited
+        if found is None:
+            found = _build(folder, cc, single_precision, osqp_settings)
+    return found
 
 
-def _build(target: Path, cc: str, single_precision: bool, osqp_settings: OSQPSettings) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
+def _built(folder: Path) -> Path | None:
+    for name in (EXTENSION_NAME, LIBRARY_NAME):
+        if (folder / name).exists():
+            return folder / name
+    return None
+
+
+def is_extension(path: Path) -> bool:
+    """True when the built library is also the CPython extension module."""
+    return path.name == EXTENSION_NAME
+
+
+def _build(folder: Path, cc: str, single_precision: bool, osqp_settings: OSQPSettings) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
         work = Path(tmp)
         osqp_workspace(work / "osqp", osqp_settings, single_precision)
-        for name in NATIVE_SOURCES:
+        for name in (*NATIVE_SOURCES, EXTENSION_SOURCE):
             (work / name).write_text(source_text(name))
         sources = sorted(str(p) for p in (work / "osqp" / "src").glob("*.c"))
         sources += [str(work / "osqp" / "workspace.c")]
@@ -130,11 +153,26 @@ def _build(target: Path, cc: str, single_precision: bool, osqp_settings: OSQPSet
         includes += ["-I", str(work / "osqp" / "inc" / "public")]
         includes += ["-I", str(work / "osqp" / "inc" / "private")]
         defines = ["-DRTALLOC_SINGLE_PRECISION"] if single_precision else []
+        base = [cc, "-O2", "-fPIC", "-shared", *defines, *includes]
+        errors = []
+        if not single_precision:  # the extension passes doubles
+            import numpy
+
+            py_inc = ["-I", sysconfig.get_paths()["include"], "-I", numpy.get_include()]
+            out = work / EXTENSION_NAME
+            cmd = [*base, *py_inc, *sources, str(work / EXTENSION_SOURCE), "-o", str(out), "-lm"]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode == 0:
+                os.replace(out, folder / EXTENSION_NAME)
+                return folder / EXTENSION_NAME
+            errors.append(proc.stderr)  # e.g. no Python headers: the plain library will do
         out = work / LIBRARY_NAME
-        cmd = [cc, "-O2", "-fPIC", "-shared", *defines, *includes, *sources, "-o", str(out), "-lm"]
+        cmd = [*base, *sources, "-o", str(out), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise NativeUnavailableError(
-                f"building the native allocator failed ({' '.join(cmd[:3])} ...):\n{proc.stderr}"
+                f"building the native allocator failed ({' '.join(cmd[:3])} ...):\n"
+                + "\n".join([*errors, proc.stderr])
             )
-        os.replace(out, target)
+        os.replace(out, folder / LIBRARY_NAME)
+        return folder / LIBRARY_NAME

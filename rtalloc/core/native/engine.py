@@ -1,24 +1,31 @@
-"""ctypes binding of the native SQP (``rtalloc_solve`` in ``csrc/rtalloc_sqp.c``).
+"""Python binding of the native SQP (``rtalloc_solve`` in ``csrc/rtalloc_sqp.c``).
 
-Chosen by measurement over a CPython extension module: ``ctypes.PyDLL`` with the argument
-pointers built once costs about 1 us per call here, a small share of a 2-5 us allocation, needs
-no Python headers and keeps the GIL (so two Python threads cannot enter the shared OSQP
-workspace at once). Each call writes into buffers allocated at construction; the only new
-objects per call are the returned ``zeta`` array and the :class:`AllocationResult`.
+The problem, settings and warm-start state are ctypes structures owned here (built once, changed
+between calls through ctypes). The call itself goes, by measurement, through the small CPython
+extension type of ``csrc/rtalloc_pyext.c`` when it was built (Python and numpy headers present):
+it reads ``tau`` and ``zeta_prev`` straight from float64 arrays and builds the
+:class:`AllocationResult` in C, about 1 us of overhead on this machine, against about 4-6 us for
+the same call through ctypes (argument conversion, a numpy copy in and out, six reads of the
+info structure and the result built in Python). Without the headers the ctypes path is used.
+Both keep the GIL (``ctypes.PyDLL``; the extension does not release it), so two Python threads
+never enter the shared OSQP workspace at once.
 """
 
 from __future__ import annotations
 
 import ctypes
+import importlib.machinery
+import importlib.util
 import math
-from typing import TYPE_CHECKING
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from rtalloc.core.inputs import MAX_ACCELERATION
-from rtalloc.core.native.build import library_path
-from rtalloc.core.result import AllocationStatus
+from rtalloc.core.native.build import is_extension, library_path
+from rtalloc.core.result import AllocationResult, AllocationStatus
 
 if TYPE_CHECKING:
     from rtalloc.core.bounds import AllocationBounds
@@ -103,13 +110,23 @@ STATUSES = (
 HESSIAN_CODES = {"exact": 0, "gauss-newton": 1}
 
 _LIBRARY: ctypes.PyDLL | None = None
+_EXTENSION: ModuleType | None = None
 
 
 def load_library() -> ctypes.PyDLL:
-    """The native library, built on first use (one per process)."""
-    global _LIBRARY
+    """The native library, built on first use (one per process), and its extension module
+    when it is one (:data:`_EXTENSION`)."""
+    global _LIBRARY, _EXTENSION
     if _LIBRARY is None:
-        lib = ctypes.PyDLL(str(library_path()))
+        path = library_path()
+        if is_extension(path):
+            loader = importlib.machinery.ExtensionFileLoader("_rtalloc_native", str(path))
+            spec = importlib.util.spec_from_file_location("_rtalloc_native", path, loader=loader)
+            assert spec is not None
+            module = importlib.util.module_from_spec(spec)
+            loader.exec_module(module)
+            _EXTENSION = module
+        lib = ctypes.PyDLL(str(path))  # the same loaded object: one OSQP workspace
         lib.rtalloc_solve.restype = ctypes.c_int
         lib.rtalloc_monotonic.restype = ctypes.c_double
         lib.rtalloc_state_reset.restype = None
@@ -190,6 +207,17 @@ class NativeSQP:
         )
         self._out_ref = ctypes.byref(self._out)
         self._info_ref = ctypes.byref(self.info)
+        #: ``caller(tau, zeta_prev, budget) -> AllocationResult`` (float64 arrays of shape (3,)
+        #: and (4,); TypeError otherwise), or None without the extension.
+        self.caller: Any = None
+        if _EXTENSION is not None:
+            self.caller = _EXTENSION.Caller(
+                ctypes.addressof(self.problem),
+                ctypes.addressof(self.settings),
+                ctypes.addressof(self.state),
+                AllocationResult,
+                STATUSES,
+            )
 
     def solve(self, budget: float) -> int:
         """Run ``rtalloc_solve`` on :attr:`inputs`; ``budget`` seconds (inf: none)."""

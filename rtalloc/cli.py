@@ -140,9 +140,11 @@ def fresh_directory(base: Path, stem: str) -> Path:
 
 def summary_table(runs: dict) -> str:
     """One line per method: tracking, bounds, smoothness and cost."""
+    w = max([20, *(len(m) for m in runs)])
     head = (
-        f"{'method':<20} {'rms err':>8} {'max err':>8} {'land':>6} {'max ang':>19} "
-        f"{'out/rate':>8} {'TV trans':>9} {'alloc p50/p99':>14} {'its':>7} {'x RT':>6}"
+        f"{'method':<{w}} {'rms err':>8} {'max err':>8} {'land':>6} {'max ang':>19} "
+        f"{'out/rate':>8} {'TV trans':>9} {'step th':>7} {'psi@bd':>6} {'yaw rv':>6} "
+        f"{'alloc p50/p99':>14} {'its':>7} {'x RT':>6}"
     )
     lines = [head, "-" * len(head)]
     for m, r in runs.items():
@@ -152,17 +154,21 @@ def summary_table(runs: dict) -> str:
         at, it = x.allocation_time_us, x.sqp_iterations
         rt = math.nan if x.real_time_factor is None else x.real_time_factor
         lines.append(
-            f"{m:<20} {x.rms_position_error_norm_m:8.3f} "
+            f"{m:<{w}} {x.rms_position_error_norm_m:8.3f} "
             f"{max(x.max_abs_position_error_m):8.3f} {x.landing_error_m:6.3f} "
             f"{ang:>19} {x.samples_outside_bounds:>3}/{x.samples_over_rate_limit:<4} "
-            f"{tv:9.1f} {at['p50']:6.0f}/{at['p99']:<7.0f} "
+            f"{tv:9.1f} {x.max_abs_reference_rate_deg_per_sample[1]:7.2f} "
+            f"{x.time_at_yaw_bound_s:6.1f} {x.yaw_reversals:6d} "
+            f"{at['p50']:6.0f}/{at['p99']:<7.0f} "
             f"{it['p50']:3.0f}/{int(it['max']):<3d} {rt:6.1f}"
         )
     lines.append(
         "errors in m (norm); max ang = max |phi_r|/|theta_r|/|psi_r| in deg; out/rate = samples "
         "outside Table II / over its rate limits; TV trans = total variation of phi_r + theta_r "
-        "in the hover-straight transitions [deg]; alloc in us; its = SQP iterations p50/max; "
-        "x RT = simulated seconds per wall second"
+        "in the hover-straight transitions [deg]; step th = largest per-sample step of theta_r "
+        "[deg]; psi@bd = time psi_r sits at a yaw bound [s]; yaw rv = reversals of psi_r's "
+        "direction; alloc in us; its = SQP iterations p50/max; x RT = simulated seconds per wall "
+        "second"
     )
     return "\n".join(lines)
 

@@ -10,6 +10,7 @@ to wall time. This is ``rtalloc run``; the outputs are those of ``rtalloc simula
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,12 +40,18 @@ def loop_config(rate: float, motor_time_constant: float = 0.0) -> SimulationConf
     return SimulationConfig(control_period=control, attitude_period=attitude, plant=plant)
 
 
+#: Share of the period an allocation always gets, even on a tick that started late.
+MIN_BUDGET_FRACTION = 0.05
+
+
 class RealTimeStep:
     """The step of a :class:`FixedRateLoop` that flies a :class:`ClosedLoop` in real time.
 
     Tick ``k`` flies control sample ``k - offset``: skipped ticks are first flown on the held
     references (:meth:`ClosedLoop.hold`); the allocator gets the deadline
-    ``tick start + allocation_fraction * period`` (the closed forms ignore it). Each sample is
+    ``tick start + allocation_fraction * period``, but at least
+    :data:`MIN_BUDGET_FRACTION` of the period from the moment it is called (the closed forms
+    ignore it). Each sample is
     recorded into ``recorder``; the step returns False (stop) once the recorder is full.
     """
 
@@ -56,6 +63,7 @@ class RealTimeStep:
         self.offset = 0
         self.period = closed.config.control_period
         self.budget = allocation_fraction * self.period
+        self.floor = MIN_BUDGET_FRACTION * self.period
 
     def __call__(self, k: int, deadline: float) -> bool | None:
         closed = self.closed
@@ -64,7 +72,11 @@ class RealTimeStep:
             closed.hold(behind)  # ticks skipped after an overrun
         x_before = list(closed.plant.state_values())
         t = closed.time
-        closed.step(deadline=deadline - self.period + self.budget)
+        # A tick that starts late still gives the allocator a small budget from now: with a
+        # zero budget it could only hold the last reference (a flagged fallback), while its own
+        # bounded worst case (SQPSettings.realtime) keeps the overrun small.
+        alloc_deadline = max(deadline - self.period + self.budget, time.perf_counter() + self.floor)
+        closed.step(deadline=alloc_deadline)
         rec = self.recorder
         rec.record(closed, x_before, t)
         return rec.n < rec.arrays["t"].shape[0]

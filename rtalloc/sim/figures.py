@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -188,3 +189,35 @@ def write_figures(
         fig.suptitle("Fig. 9: control efforts, bounded yaw (dotted: physical limits)")
         written.append(_save(fig, out_dir / "fig9_control_efforts.png"))
     return written
+
+
+def options_figure(
+    pairs: Mapping[str, tuple[SimulationLog, SimulationLog]],
+    bounds: AllocationBounds,
+    options: Any,
+    path: Path,
+) -> Path:
+    """The problem options against the paper's problem, per SQP method: the yaw reference (a
+    free yaw parked at its bound, or pulled back) and the per-sample steps of the roll and pitch
+    references (``pairs``: method -> (paper-problem log, log with options))."""
+    fig = _figure(2, height=2.6)
+    ax_yaw, ax_step = fig.subplots(2, 1, sharex=True)
+    for k, (name, (paper, opt)) in enumerate(pairs.items()):
+        color = f"C{2 * k}"
+        for log, style, label in ((paper, ":", "paper problem"), (opt, "-", "with options")):
+            ax_yaw.plot(
+                log["t"], np.rad2deg(log["zeta"][:, 2]), style, color=color,
+                label=f"{name}, {label}",
+            )  # fmt: skip
+            step = np.rad2deg(np.abs(np.diff(log["zeta"][:, :2], axis=0)).max(axis=1))
+            ax_step.plot(log["t"][1:], step, style, color=color, linewidth=0.8)
+    _bound_lines(ax_yaw, float(np.rad2deg(bounds.lower[2])), float(np.rad2deg(bounds.upper[2])))
+    ax_yaw.set_ylabel(r"$\psi_r$ [deg]")
+    ax_step.set_ylabel(r"max($|\Delta\phi_r|, |\Delta\theta_r|$) [deg/sample]")
+    ax_step.set_xlabel("t [s]")
+    ax_yaw.legend(fontsize=7, ncol=2)
+    fig.suptitle(
+        f"Problem options: yaw preference {options.yaw_preference:g}, "
+        f"rate smoothing {options.rate_smoothing:g} (dotted: the paper's problem)"
+    )
+    return _save(fig, path)

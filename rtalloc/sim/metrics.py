@@ -88,6 +88,11 @@ class RunMetrics:
     samples_outside_bounds: int
     samples_over_rate_limit: int
     total_variation_deg: list[float]
+    #: Reversals of the yaw reference's direction from one sample to the next (steps above
+    #: 1e-4 deg): chatter shows as many.
+    yaw_reversals: int
+    #: Time the yaw reference spends at a yaw magnitude bound [s] (free yaw parked there).
+    time_at_yaw_bound_s: float
     #: ``windows_s``, ``total_variation_deg`` and ``max_step_deg`` in the transition windows.
     transitions: dict[str, Any]
     #: ``p50``, ``p99``, ``max``.
@@ -106,6 +111,14 @@ class RunMetrics:
         if self.wall_time_s is None:
             del out["wall_time_s"], out["real_time_factor"]
         return out
+
+
+def yaw_reversals(psi: NDArray[np.float64], threshold: float = math.radians(1e-4)) -> int:
+    """How often the yaw reference changes direction between consecutive samples, counting
+    only steps larger than ``threshold`` [rad] (rounding is not chatter)."""
+    steps = np.diff(psi)
+    signs = np.sign(steps[np.abs(steps) > threshold])
+    return int(np.count_nonzero(signs[1:] != signs[:-1])) if signs.size > 1 else 0
 
 
 def compute_metrics(
@@ -161,6 +174,13 @@ def compute_metrics(
         "samples_outside_bounds": outside,
         "samples_over_rate_limit": over_rate,
         "total_variation_deg": smoothness(t, angles)["total_variation_deg"],
+        "yaw_reversals": yaw_reversals(zeta[:, 2]),
+        "time_at_yaw_bound_s": float(
+            np.count_nonzero(
+                (zeta[:, 2] <= bounds.lower[2] + 1e-9) | (zeta[:, 2] >= bounds.upper[2] - 1e-9)
+            )
+            * (dt if math.isfinite(dt) else 0.0)
+        ),
         "transitions": {
             "windows_s": [list(w) for w in transitions],
             **smoothness(t, angles, transitions),

@@ -67,6 +67,10 @@ def make_allocator(
     return method_spec(name).make(params, bounds, settings, qp, yaw, options)
 
 
+#: Name suffix of the paper-problem run flown next to a run with problem options.
+BASELINE_SUFFIX = "-paper-problem"
+
+
 @dataclass
 class MethodRun:
     """One method's log, metrics and wall time."""
@@ -107,12 +111,12 @@ def run_scenarios(
     is_paper = trajectory is None
     trajectory = trajectory or paper_trajectory()
     chosen = tuple(methods) if methods is not None else scenario_methods(scenario)
-    runs: dict[str, MethodRun] = {}
-    for method in chosen:
-        alloc = make_allocator(method, params, bounds, settings, qp, options=options)
-        cb = None if progress is None else (lambda k, n, m=method: progress(m, k, n))
+
+    def fly(method: str, name: str, opts: SQPOptions | None) -> MethodRun:
+        alloc = make_allocator(method, params, bounds, settings, qp, options=opts)
+        cb = None if progress is None else (lambda k, n: progress(name, k, n))
         t0 = time.perf_counter()
-        log = simulate(alloc, trajectory, params, config, duration, method, cb)
+        log = simulate(alloc, trajectory, params, config, duration, name, cb)
         wall = time.perf_counter() - t0
         metrics = compute_metrics(
             log,
@@ -121,7 +125,19 @@ def run_scenarios(
             transitions=PAPER_TRANSITIONS if is_paper else (),
             wall_time=wall,
         )
-        runs[method] = MethodRun(method, log, metrics, wall, engine_of(alloc))
+        return MethodRun(name, log, metrics, wall, engine_of(alloc))
+
+    runs: dict[str, MethodRun] = {}
+    for method in chosen:
+        runs[method] = fly(method, method, options)
+    # With problem options, each SQP method also flies the paper's problem: the comparison.
+    baselines: dict[str, MethodRun] = {}
+    if options is not None and (options.yaw_preference or options.rate_smoothing):
+        for method in chosen:
+            if method.startswith("sqp"):
+                name = f"{method}{BASELINE_SUFFIX}"
+                baselines[name] = fly(method, name, SQPOptions(engine=options.engine))
+    runs.update(baselines)
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -137,7 +153,14 @@ def run_scenarios(
         )
         write_json(out_dir / "metrics.json", doc)
         if figures:
-            from rtalloc.sim.figures import write_figures
+            from rtalloc.sim.figures import options_figure, write_figures
 
-            write_figures({m: r.log for m, r in runs.items()}, bounds, params, out_dir)
+            paper_runs = {m: r.log for m, r in runs.items() if m not in baselines}
+            write_figures(paper_runs, bounds, params, out_dir)
+            if baselines and options is not None:
+                pairs = {
+                    m[: -len(BASELINE_SUFFIX)]: (r.log, runs[m[: -len(BASELINE_SUFFIX)]].log)
+                    for m, r in baselines.items()
+                }
+                options_figure(pairs, bounds, options, out_dir / "fig_options.png")
     return runs

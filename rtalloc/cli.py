@@ -286,22 +286,73 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _codegen_settings(args: argparse.Namespace) -> SQPSettings | None:
+    """The baked settings: Table I (None: codegen's default for the precision) or the real-time
+    limits, with the float tolerances for --float."""
+    from rtalloc.embedded.codegen import reference_settings
+
+    limits: dict[str, float] = {}
+    if args.realtime:
+        limits |= {"max_iterations": 10, "max_function_evaluations": 30}
+    if args.float and (args.realtime or args.target != "host"):
+        limits |= {"optimality_tolerance": 1e-4, "constraint_tolerance": 1e-4}
+        limits |= {"function_tolerance": 1e-5}
+    return reference_settings(**limits) if limits else None
+
+
+def _codegen_target(args: argparse.Namespace) -> int:
+    """Cross-compile for a Cortex-M, replay 500 samples of a saturating circle under QEMU."""
+    from rtalloc.embedded import cortexm
+
+    yaw = None if args.yaw is None else math.radians(args.yaw)
+    if args.float and yaw is None:
+        yaw = 0.0  # float cannot pin free yaw's flat valley to Python's choice: compare fixed
+    bounds = AllocationBounds.paper(sample_time=args.sample_time)
+    settings = _codegen_settings(args) or SQPSettings()
+    py = SQPAllocator(QuadParams(), bounds, yaw=yaw, settings=settings, engine="python")
+    t = np.arange(500) * args.sample_time
+    taus = np.column_stack([-4.3 * np.cos(1.2 * t), -4.3 * np.sin(1.2 * t), np.sin(0.5 * t)])
+    prev, prevs, zetas = py.hover_zeta(), [], []
+    for tau in taus:
+        prevs.append(prev)
+        prev = py.allocate(tau, prev).zeta
+        zetas.append(prev)
+    tol = 1e-3 if args.float else 1e-6
+    try:
+        built = cortexm.build(
+            args.out, args.target, taus, prevs, zetas, tol, bounds=bounds, yaw=yaw,
+            settings=settings, single_precision=args.float,
+        )  # fmt: skip
+        fp = built.footprint
+        print(
+            f"{args.target} ({'float' if args.float else 'double'}): {built.elf}\n"
+            f"  allocator flash {fp['flash_bytes']} B, static RAM {fp['static_ram_bytes']} B"
+        )
+        run = cortexm.run(built)
+    except (OSError, RuntimeError, ValueError, subprocess.TimeoutExpired) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    mean_us, max_us = run.microseconds(built.target.clock_mhz)
+    print(
+        f"  QEMU {built.target.machine}: {run.rows} samples, max |zeta - Python| "
+        f"{run.max_abs_diff:.1e} (tolerance {tol:g}), {run.mismatches} mismatches; stack "
+        f"{run.stack_bytes} B\n"
+        f"  instructions per allocation: mean {run.instructions_mean}, max "
+        f"{run.instructions_max} (~{mean_us:.0f} / {max_us:.0f} us at "
+        f"{built.target.clock_mhz:g} MHz, one cycle per instruction)"
+    )
+    return 0 if run.mismatches == 0 else 1
+
+
 def _codegen(args: argparse.Namespace) -> int:
     from rtalloc.embedded.codegen import generate, record_replay, reference_settings
 
+    if args.target != "host":
+        return _codegen_target(args)
     yaw = None if args.yaw is None else math.radians(args.yaw)
     bounds = AllocationBounds.paper(sample_time=args.sample_time)
     out = Path(args.out)
-    settings = None
-    if args.realtime:
-        limits: dict[str, float] = {"max_iterations": 10, "max_function_evaluations": 30}
-        if args.float:
-            limits |= {
-                "optimality_tolerance": 1e-4,
-                "constraint_tolerance": 1e-4,
-                "function_tolerance": 1e-5,
-            }
-        settings = reference_settings(**limits)
+    settings = _codegen_settings(args)
     try:
         result = generate(
             out,
@@ -479,6 +530,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="bake the real-time limits (10 iterations, 30 evaluations of B) "
         "instead of Table I's (400, 100)",
+    )
+    g.add_argument(
+        "--target",
+        choices=["host", "cortex-m4f", "cortex-m7"],
+        default="host",
+        help="host: build with CMake here; cortex-m4f / cortex-m7: cross-compile the C allocator "
+        "with a replay harness (arm-none-eabi-gcc) and run it on QEMU's MPS2 board",
     )
     g.set_defaults(func=_codegen)
     return ap

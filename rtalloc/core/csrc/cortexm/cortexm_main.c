@@ -1,0 +1,131 @@
+/*
+ * Replay harness for a Cortex-M under QEMU (MPS2 board, semihosting; no libc I/O): runs the
+ * baked allocator (rtalloc_allocate) over the recorded samples of rtalloc_samples.h, compares
+ * with the recorded host/Python results and prints one line:
+ *
+ *   rows N max_abs_diff_e12 D mismatches M instr_mean I instr_max J stack_bytes S
+ *
+ * max_abs_diff in units of 1e-12; instructions per allocation from SysTick with QEMU's -icount
+ * (calibrated on a loop of known length); stack high-water mark of the allocations by painting.
+ * Exits with a run-time error report (QEMU exit status 1) on a mismatch beyond the tolerance.
+ */
+#include <stdint.h>
+
+#include "rtalloc_embedded.h"
+#include "rtalloc_samples.h"
+
+#define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
+#define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
+#define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
+#define CPACR (*(volatile uint32_t *)0xE000ED88u)
+#define STACK_PAINT 0xA5A5A5A5u
+#define PAINT_WORDS 4096 /* 16 KiB below the current stack pointer */
+
+extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss, _estack;
+
+static int semihost(int op, void *arg) {
+  register int r0 __asm__("r0") = op;
+  register void *r1 __asm__("r1") = arg;
+  __asm__ volatile("bkpt 0xAB" : "+r"(r0) : "r"(r1) : "memory");
+  return r0;
+}
+
+static void put(const char *s) { semihost(0x04, (void *)s); }
+
+static void put_uint(unsigned long long v) {
+  char buf[24];
+  int i = 22;
+  buf[23] = 0;
+  do {
+    buf[i--] = (char)('0' + v % 10);
+    v /= 10;
+  } while (v && i >= 0);
+  put(&buf[i + 1]);
+}
+
+static void stop(int ok) {
+  /* SYS_EXIT with ADP_Stopped_ApplicationExit (QEMU exits 0) or RunTimeErrorUnknown (1). */
+  semihost(0x18, (void *)(uintptr_t)(ok ? 0x20026 : 0x20023));
+  for (;;) {
+  }
+}
+
+static uint32_t ticks_now(void) { return SYST_CVR; }
+static uint32_t ticks_since(uint32_t start) { return (start - SYST_CVR) & 0xFFFFFFu; }
+
+static uint32_t calibration_ticks(uint32_t n) { /* 2 instructions per iteration */
+  uint32_t t0 = ticks_now();
+  __asm__ volatile("1: subs %0, %0, #1\n bne 1b\n" : "+r"(n) : : "cc");
+  return ticks_since(t0);
+}
+
+int main(void) {
+  static rt_real out[4];
+  rtalloc_info info;
+  double worst = 0, ipt;
+  unsigned long long total = 0, worst_ticks = 0;
+  uint32_t k, j, mismatches = 0, cal;
+  volatile uint32_t *sp, *lowest;
+  SYST_RVR = 0xFFFFFFu;
+  SYST_CVR = 0;
+  SYST_CSR = 5; /* enable, processor clock */
+  cal = calibration_ticks(2000000u);
+  ipt = cal ? 4000000.0 / (double)cal : 0.0; /* instructions per SysTick tick */
+  __asm__ volatile("mov %0, sp" : "=r"(sp));
+  for (k = 1; k <= PAINT_WORDS; ++k) sp[-(int32_t)k - 16] = STACK_PAINT;
+  rtalloc_reset();
+  for (k = 0; k < RTALLOC_SAMPLES; ++k) {
+    rt_real tau[3], prev[4];
+    uint32_t t0, dt;
+    for (j = 0; j < 3; ++j) tau[j] = (rt_real)rtalloc_samples[k][j];
+    for (j = 0; j < 4; ++j) prev[j] = (rt_real)rtalloc_samples[k][3 + j];
+    t0 = ticks_now();
+    rtalloc_allocate(tau, prev, out, &info);
+    dt = ticks_since(t0);
+    total += dt;
+    if (dt > worst_ticks) worst_ticks = dt;
+    for (j = 0; j < 4; ++j) {
+      double d = (double)out[j] - rtalloc_samples[k][7 + j];
+      if (d < 0) d = -d;
+      if (d > worst) worst = d;
+      if (!(d <= RTALLOC_REPLAY_TOLERANCE)) ++mismatches;
+    }
+  }
+  lowest = sp - 16 - PAINT_WORDS;
+  while (lowest < sp && *lowest == STACK_PAINT) ++lowest;
+  put("rows ");
+  put_uint(RTALLOC_SAMPLES);
+  put(" max_abs_diff_e12 ");
+  put_uint((unsigned long long)(worst * 1e12));
+  put(" mismatches ");
+  put_uint(mismatches);
+  put(" instr_mean ");
+  put_uint((unsigned long long)((double)total * ipt / RTALLOC_SAMPLES));
+  put(" instr_max ");
+  put_uint((unsigned long long)((double)worst_ticks * ipt));
+  put(" stack_bytes ");
+  put_uint((unsigned long long)((uintptr_t)sp - (uintptr_t)lowest));
+  put("\n");
+  stop(mismatches == 0);
+  return 0;
+}
+
+void Reset_Handler(void) {
+  uint32_t *src = &_sidata, *dst = &_sdata;
+  while (dst < &_edata) *dst++ = *src++;
+  for (dst = &_sbss; dst < &_ebss;) *dst++ = 0;
+  CPACR |= 0xFu << 20; /* full access to CP10/CP11: the FPU */
+  __asm__ volatile("dsb\n isb");
+  main();
+  stop(1);
+}
+
+static void Fault_Handler(void) {
+  put("fault\n");
+  stop(0);
+}
+
+__attribute__((section(".isr_vector"), used)) static void (*const vectors[16])(void) = {
+    (void (*)(void))(&_estack), Reset_Handler, Fault_Handler, Fault_Handler, Fault_Handler,
+    Fault_Handler, Fault_Handler, 0, 0, 0, 0, Fault_Handler, Fault_Handler, 0, Fault_Handler,
+    Fault_Handler};

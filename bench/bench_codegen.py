@@ -24,7 +24,7 @@ import numpy as np
 from bench_allocators import reference_sequence, smooth_taus
 from machine_info import machine
 
-from rtalloc import AllocationBounds, QuadParams, SQPAllocator, virtual_control
+from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings, virtual_control
 from rtalloc.embedded.codegen import CAllocator, generate, reference_settings
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -68,33 +68,30 @@ def main(argv: list[str] | None = None) -> int:
             c_us = res["ns"] / 1e3
             rows.append(
                 {
-                    "method": "C allocator (GN, timed in C)",
+                    "method": "baked C allocator (exact, timed in C)",
                     **stats(c_us),
                     "iterations_max": int(res["iterations"].max()),
                     "zeta": res["zeta"],
                 }
             )
+            gn = SQPSettings(hessian="gauss-newton")
             for label, qp, settings in (
                 ("Python SQP + generated OSQP (exact)", f"osqp-codegen:{tmp}", None),
-                ("Python SQP + OSQP (exact)", "osqp", None),
-                (
-                    "Python SQP + generated OSQP (GN, the C reference)",
-                    f"osqp-codegen:{tmp}",
-                    reference_settings(),
-                ),
-                ("Python SQP + OSQP (GN, the C reference)", "osqp", reference_settings()),
+                ("Python SQP + OSQP (exact, the C reference)", "osqp", reference_settings()),
+                ("Python SQP + generated OSQP (GN)", f"osqp-codegen:{tmp}", gn),
+                ("Python SQP + OSQP (GN)", "osqp", gn),
             ):
-                alloc = SQPAllocator(params, bounds, settings=settings, qp=qp)
+                alloc = SQPAllocator(params, bounds, settings=settings, qp=qp, engine="python")
                 us, z = time_python(alloc, taus, prevs)
                 rows.append({"method": label, **stats(us), "zeta": z})
         finally:
             gc.enable()
         fp = built.footprint
-    ref = rows[4]["zeta"]  # Python GN with the regular OSQP back end: the C allocator's reference
+    ref = rows[2]["zeta"]  # the Python engine with the regular OSQP back end: the C reference
     for r in rows:
         z = r.pop("zeta")
-        r["max_abs_zeta_diff_vs_python_gn"] = float(np.abs(z - ref).max())
-        r["max_abs_B_diff_vs_python_gn"] = float(
+        r["max_abs_zeta_diff_vs_reference"] = float(np.abs(z - ref).max())
+        r["max_abs_B_diff_vs_reference"] = float(
             max(
                 np.abs(virtual_control(a, params) - virtual_control(b, params)).max()
                 for a, b in zip(z, ref, strict=True)
@@ -102,12 +99,12 @@ def main(argv: list[str] | None = None) -> int:
         )
     out = {"machine": machine(), "samples": args.samples, "footprint": fp, "rows": rows}
     print(f"machine: {out['machine']}; smooth sequence, {args.samples} samples\n")
-    print("| method | p50 [us] | p99 [us] | max [us] | max abs zeta diff vs Python GN |")
+    print("| method | p50 [us] | p99 [us] | max [us] | max abs zeta diff vs the C reference |")
     print("|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['method']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['max_us']:.1f} | "
-            f"{r['max_abs_zeta_diff_vs_python_gn']:.1e} |"
+            f"{r['max_abs_zeta_diff_vs_reference']:.1e} |"
         )
     c_ok = rows[0]["p99_us"] <= 20.0
     py_ok = rows[1]["p50_us"] <= 60.0

@@ -286,6 +286,54 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _campaign(args: argparse.Namespace) -> int:
+    from rtalloc.campaign import SpecError, load_spec
+    from rtalloc.campaign.runner import run_campaign
+
+    try:
+        spec = load_spec(args.spec)
+    except SpecError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    flights = spec.cases * len(spec.methods)
+    where = args.scheduler or f"an embedded LocalCluster ({args.workers or 'one per core'} workers)"
+    print(
+        f"campaign: {spec.cases} cases x {len(spec.methods)} methods = {flights} flights on {where}"
+    )
+    try:
+        summary = run_campaign(
+            spec, out, scheduler=args.scheduler, workers=args.workers,
+            progress=None if not args.quiet else False,
+        )  # fmt: skip
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for m, s in summary["methods"].items():
+        rms = s.get("rms_error_m", {})
+        print(
+            f"  {m:<20} flights {s['flights']:5d}  failed {s['failed']:3d}  crashed "
+            f"{s['crashed']:3d}  rms median {rms.get('median', math.nan):.3f} m, p90 "
+            f"{rms.get('p90', math.nan):.3f} m"
+        )
+    for pair, c in summary["paired"].items():
+        if c.get("cases"):
+            lo, hi = c["ci95"]
+            print(
+                f"  {pair}: first lower RMS in {100 * c['fraction_a_better']:.0f} % of "
+                f"{c['cases']} cases (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)"
+            )
+    t = summary["timing"]
+    print(
+        f"{summary['flights']}/{summary['planned']} flights in {out}/ (flights.parquet, "
+        f"summary.json, fig_campaign_*.png); {t['flights_per_second']:.2f} flights/s"
+    )
+    if summary.get("interrupted"):
+        print("interrupted: finished flights kept; run the same command again to resume")
+        return 130
+    return 0
+
+
 def _codegen_settings(args: argparse.Namespace) -> SQPSettings | None:
     """The baked settings: Table I (None: codegen's default for the precision) or the real-time
     limits, with the float tolerances for --float."""
@@ -510,6 +558,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no live statistics")
     add_sqp_options(r)
     r.set_defaults(func=_run)
+
+    c = sub.add_parser(
+        "campaign",
+        help="fly many flights under wind, model error and noise on Dask",
+        description="Sample the spec's paired cases, fly every method on each on a Dask cluster "
+        "(embedded LocalCluster by default), and write flights.parquet, summary.json and "
+        "figures to --out. Re-running the same command resumes; Ctrl-C keeps finished flights.",
+    )
+    c.add_argument("spec", help="campaign spec (TOML, see rtalloc.campaign.spec)")
+    c.add_argument("--out", required=True, help="output folder (resumed if it holds this spec)")
+    c.add_argument("--scheduler", default=None, help="tcp://HOST:8786 of a running Dask scheduler")
+    c.add_argument(
+        "--workers", type=number(1, 1024, integer=True), default=None,
+        help="workers of the embedded cluster (default: one per core)",
+    )  # fmt: skip
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=_campaign)
 
     g = sub.add_parser(
         "codegen",

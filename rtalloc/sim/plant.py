@@ -68,11 +68,16 @@ class PlantConfig:
         follow their command instantly.
     ground : bool
         Enforce the ground plane ``z >= 0`` (default True).
+    drag_linear, drag_quadratic : float
+        Translational drag ``F = -(c1 + c2 |v_rel|) v_rel`` [N s/m, N s^2/m^2] on the velocity
+        relative to the air (:attr:`QuadrotorPlant.wind`); 0 (default, as in the paper): none.
     """
 
     physics_dt: float = 1e-3
     motor_time_constant: float = 0.0
     ground: bool = True
+    drag_linear: float = 0.0
+    drag_quadratic: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.physics_dt) and self.physics_dt > 0.0):
@@ -81,6 +86,15 @@ class PlantConfig:
             raise ValueError(
                 f"motor_time_constant must be finite and >= 0, got {self.motor_time_constant!r}"
             )
+        if 0.0 < self.motor_time_constant < self.physics_dt:
+            raise ValueError(
+                f"motor_time_constant {self.motor_time_constant!r} s is below the physics step "
+                f"{self.physics_dt!r} s, where RK4 is unstable: use 0 (no lag) or a lag >= the step"
+            )
+        for name in ("drag_linear", "drag_quadratic"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
 
 
 def _rk4(f: Callable[..., list[float]], x: list[float], h: float, *args: float) -> list[float]:
@@ -137,6 +151,11 @@ class QuadrotorPlant:
         self._inv_tm = 0.0 if tm == 0.0 else 1.0 / tm
         self._cmd = [0.0, 0.0, 0.0, 0.0]
         self._saturated = False
+        self._c1 = self.config.drag_linear / p.mass
+        self._c2 = self.config.drag_quadratic / p.mass
+        self._drag = self._c1 > 0.0 or self._c2 > 0.0
+        #: Wind velocity [m/s, world xyz], held until changed (drag acts on v - wind).
+        self.wind: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.time = 0.0
         self._x: list[float] = [0.0] * STATE_SIZE
         if state is not None:
@@ -241,13 +260,19 @@ class QuadrotorPlant:
         sp, cp = math.sin(psi), math.cos(psi)
         Ixx, Iyy, Izz, Jr = self._Ixx, self._Iyy, self._Izz, self._Jr
         e = sf * q + cf * r
+        ax = ay = az = 0.0
+        if self._drag:
+            w = self.wind
+            vx, vy, vz = x[3] - w[0], x[4] - w[1], x[5] - w[2]
+            k = -(self._c1 + self._c2 * math.sqrt(vx * vx + vy * vy + vz * vz))
+            ax, ay, az = k * vx, k * vy, k * vz
         return [
             x[3],
             x[4],
             x[5],
-            (sp * sf + cp * st * cf) * f,  # eq 1, row 1
-            (-cp * sf + sp * st * cf) * f,  # eq 1, row 2
-            ct * cf * f - self._g,  # eq 1, row 3
+            (sp * sf + cp * st * cf) * f + ax,  # eq 1, row 1 (+ drag)
+            (-cp * sf + sp * st * cf) * f + ay,  # eq 1, row 2
+            ct * cf * f - self._g + az,  # eq 1, row 3
             p + e * st / ct,  # eq 3
             cf * q - sf * r,
             e / ct,

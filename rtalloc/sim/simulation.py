@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,6 +23,7 @@ from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.params import QuadParams
 from rtalloc.core.result import AllocationResult
 from rtalloc.sim.control import AttitudeController, ControllerConfig, PositionController
+from rtalloc.sim.disturbances import Disturbances
 from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
 from rtalloc.sim.trajectory import Trajectory
 
@@ -121,11 +122,14 @@ class ClosedLoop:
         Vehicle parameters of the plant and the controllers.
     config : SimulationConfig, optional
         Rates and gains.
+    disturbances : Disturbances, optional
+        Wind, drag, model error (the plant flies ``plant_params``, the controllers and the
+        allocator keep ``params``), sensor noise and initial offsets; None: the paper's case.
 
     Notes
     -----
     The allocator starts from its level hover reference (``allocator.hover_zeta()``), the plant
-    landed at the trajectory's start point.
+    landed at the trajectory's start point (plus the initial offset).
     """
 
     def __init__(
@@ -134,15 +138,35 @@ class ClosedLoop:
         trajectory: Trajectory,
         params: QuadParams,
         config: SimulationConfig | None = None,
+        disturbances: Disturbances | None = None,
     ) -> None:
         self.config = config if config is not None else SimulationConfig()
         cfg = self.config
         self.allocator = allocator
         self.trajectory = trajectory
         self.params = params
-        self.plant = QuadrotorPlant(params, cfg.plant)
+        dist = disturbances
+        plant_cfg = cfg.plant
+        if dist is not None:
+            plant_cfg = replace(
+                plant_cfg,
+                drag_linear=dist.drag_linear,
+                drag_quadratic=dist.drag_quadratic,
+                motor_time_constant=plant_cfg.motor_time_constant
+                if dist.motor_time_constant is None
+                else dist.motor_time_constant,
+            )
+        plant_params = params if dist is None or dist.plant_params is None else dist.plant_params
+        self.plant = QuadrotorPlant(plant_params, plant_cfg)
         start = trajectory.sample(0.0)
-        self.plant.reset([start[0], start[1], max(start[2], 0.0)] + [0.0] * 9)
+        x0 = [start[0], start[1], start[2]] + [0.0] * 9
+        if dist is not None:
+            for i, v in enumerate(dist.initial_offset):
+                x0[i] += v
+        x0[2] = max(x0[2], 0.0)
+        self.plant.reset(x0)
+        self._wind = None if dist is None else dist.wind_field(cfg.control_period)
+        self._sensors = None if dist is None else dist.sensor_stream()
         self.position_controller = PositionController(cfg.controller.position, cfg.control_period)
         self.attitude_controller = AttitudeController(
             cfg.controller.attitude, params, cfg.attitude_period
@@ -168,7 +192,11 @@ class ClosedLoop:
         t = self.time
         x = self.plant.state_values()
         ref = self.trajectory.sample(t)
-        tau = self.position_controller.update(ref, x[0:3], x[3:6], self._saturated)
+        if self._sensors is None:
+            pos, vel = x[0:3], x[3:6]
+        else:
+            pos, vel = self._sensors.position_velocity(x)
+        tau = self.position_controller.update(ref, pos, vel, self._saturated)
         result = self.allocator.allocate(tau, self.zeta, deadline=deadline)
         self._saturated = result.residual > self._sat_tol
         self.zeta = result.zeta
@@ -184,10 +212,16 @@ class ClosedLoop:
         skips ticks, so that the plant stays in step with the wall clock."""
         angles = self.zeta[:3].tolist()
         u1 = float(self.zeta[3])
-        plant, att = self.plant, self.attitude_controller
+        plant, att, sensors = self.plant, self.attitude_controller, self._sensors
+        if self._wind is not None:
+            plant.wind = self._wind.velocity(self.k)
         for _ in range(samples * self._n_att):
             x = plant.state_values()
-            u2, u3, u4 = att.update(angles, x[6:9], x[9:12], plant.rotors_saturated)
+            if sensors is None:
+                att_m, rates_m = x[6:9], x[9:12]
+            else:
+                att_m, rates_m = sensors.attitude_rates(x)
+            u2, u3, u4 = att.update(angles, att_m, rates_m, plant.rotors_saturated)
             plant.set_command(u1, u2, u3, u4)
             for _ in range(self._n_phys):
                 plant.step()
@@ -263,6 +297,7 @@ def simulate(
     duration: float | None = None,
     method: str = "",
     progress: Callable[[int, int], None] | None = None,
+    disturbances: Disturbances | None = None,
 ) -> SimulationLog:
     """Fly ``trajectory`` in closed loop with ``allocator`` as fast as possible.
 
@@ -274,13 +309,15 @@ def simulate(
         Name stored in the log.
     progress : callable, optional
         Called as ``progress(done, total)`` about a hundred times.
+    disturbances : Disturbances, optional
+        Wind, model error, sensors, initial offsets (see :class:`ClosedLoop`).
 
     Returns
     -------
     SimulationLog
         ``round(duration / control_period) + 1`` samples, from ``t = 0`` to ``duration``.
     """
-    loop = ClosedLoop(allocator, trajectory, params, config)
+    loop = ClosedLoop(allocator, trajectory, params, config, disturbances)
     T = trajectory.duration if duration is None else float(duration)
     if not (math.isfinite(T) and T >= 0.0):
         raise ValueError(f"duration must be finite and >= 0, got {duration!r}")

@@ -1,0 +1,11 @@
+"""Campaigns: many flights of several methods under wind, model error and sensor noise, on Dask.
+
+:mod:`.spec` reads and checks the TOML spec and samples the paired cases; :mod:`.runner` flies
+them on a Dask cluster (embedded or remote), one Parquet row per flight, resumable;
+:mod:`.results` writes ``flights.parquet``, ``summary.json`` (with paired comparisons) and the
+figures.
+"""
+
+from rtalloc.campaign.spec import CampaignSpec, SpecError, load_spec, parse_spec
+
+__all__ = ["CampaignSpec", "SpecError", "load_spec", "parse_spec"]

@@ -1,0 +1,220 @@
+"""Campaign outputs: ``flights.parquet``, ``summary.json`` and the figures.
+
+The paired comparison of two methods A and B uses the cases both flew without error: the
+fraction of cases where A's RMS error is lower than B's, with a 95 % percentile-bootstrap
+interval (2,000 resamples of the cases, seeded), and the median of the differences.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtalloc.campaign.spec import CampaignSpec
+
+#: Columns summarised per method.
+METRICS = (
+    "rms_error_m",
+    "max_error_m",
+    "samples_outside_bounds",
+    "samples_over_rate_limit",
+    "saturation_time_s",
+    "alloc_p50_us",
+    "alloc_p99_us",
+    "fallbacks",
+)
+
+
+def _ok(rows: list[dict[str, Any]], method: str) -> list[dict[str, Any]]:
+    return [r for r in rows if r["method"] == method and not r.get("error")]
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return {}
+    return {
+        "median": float(np.median(v)),
+        "p90": float(np.percentile(v, 90)),
+        "max": float(v.max()),
+        "mean": float(v.mean()),
+    }
+
+
+def paired(rows: list[dict[str, Any]], a: str, b: str, seed: int = 0) -> dict[str, Any]:
+    """A vs B on the cases both flew: P(rms_A < rms_B) with a bootstrap interval. A flight
+    that failed counts as infinitely bad (a crash is the worst outcome, not a missing one)."""
+
+    def rms(r: dict[str, Any]) -> float:
+        return math.inf if r.get("error") else float(r["rms_error_m"])
+
+    ra = {r["case"]: rms(r) for r in rows if r["method"] == a}
+    rb = {r["case"]: rms(r) for r in rows if r["method"] == b}
+    cases = sorted(set(ra) & set(rb))
+    if not cases:
+        return {"cases": 0}
+    da = np.array([ra[c] for c in cases])
+    db = np.array([rb[c] for c in cases])
+    wins = (da < db).astype(float)
+    finite = np.isfinite(da) & np.isfinite(db)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(cases), size=(2000, len(cases)))
+    boot = wins[idx].mean(axis=1)
+    return {
+        "cases": len(cases),
+        "fraction_a_better": float(wins.mean()),
+        "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+        "median_rms_difference_m": float(np.median(da[finite] - db[finite]))
+        if finite.any()
+        else math.nan,
+    }
+
+
+def summarise(
+    spec: CampaignSpec, rows: list[dict[str, Any]], wall_time: float, workers: int
+) -> dict[str, Any]:
+    methods: dict[str, Any] = {}
+    for m in spec.methods:
+        ok = _ok(rows, m)
+        all_m = [r for r in rows if r["method"] == m]
+        methods[m] = {
+            "flights": len(all_m),
+            "failed": len(all_m) - len(ok),
+            "crashed": int(sum(bool(r.get("crashed")) for r in all_m)),
+            "engine": sorted({r.get("engine", "") for r in ok}),
+            **{k: _stats([r[k] for r in ok]) for k in METRICS},
+        }
+    comparisons = {
+        f"{a} vs {b}": paired(rows, a, b, spec.seed)
+        for i, a in enumerate(spec.methods)
+        for b in spec.methods[i + 1 :]
+    }
+    flight_time = float(sum(r.get("flight_time_s", 0.0) for r in rows))
+    return {
+        "schema": "rtalloc.campaign/1",
+        "flights": len(rows),
+        "planned": spec.cases * len(spec.methods),
+        "methods": methods,
+        "paired": comparisons,
+        "timing": {
+            "wall_time_s": wall_time,
+            "workers": workers,
+            "flight_cpu_time_s": flight_time,
+            "flights_per_second": len(rows) / wall_time if wall_time > 0 else math.nan,
+        },
+        "failures": [
+            {"case": r["case"], "method": r["method"], "error": r["error"]}
+            for r in rows
+            if r.get("error")
+        ][:50],
+    }
+
+
+def write_results(
+    spec: CampaignSpec, rows: list[dict[str, Any]], out: Path, wall_time: float, workers: int
+) -> dict[str, Any]:
+    from rtalloc.campaign.runner import write_rows
+
+    rows = sorted(rows, key=lambda r: (r["case"], spec.methods.index(r["method"])))
+    if rows:
+        write_rows(out / "flights.parquet", rows)
+    summary = summarise(spec, rows, wall_time, workers)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if rows:
+        write_figures(spec, rows, out)
+    return summary
+
+
+def write_figures(spec: CampaignSpec, rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    """Box plots per method, error against wind intensity and mass error, worst cases."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    written = []
+    methods = list(spec.methods)
+    fig = Figure(figsize=(10, 6), layout="constrained")
+    FigureCanvasAgg(fig)
+    axs = fig.subplots(2, 2)
+    for ax, key, label, log in (
+        (axs[0, 0], "rms_error_m", "RMS position error [m]", True),
+        (axs[0, 1], "max_error_m", "max position error [m]", True),
+        (axs[1, 0], "saturation_time_s", "time saturated [s]", False),
+        (axs[1, 1], "violations", "samples outside Table II or its rate limits", False),
+    ):
+        data = [
+            [
+                r["samples_outside_bounds"] + r["samples_over_rate_limit"]
+                if key == "violations"
+                else r[key]
+                for r in _ok(rows, m)
+            ]
+            or [math.nan]
+            for m in methods
+        ]
+        ax.boxplot(data, showfliers=True)
+        ax.set_xticks(range(1, len(methods) + 1), methods, fontsize=8)
+        ax.set_ylabel(label)
+        if log:
+            ax.set_yscale("log")
+    fig.suptitle(f"{spec.cases} paired cases per method")
+    written.append(out / "fig_campaign_box.png")
+    fig.savefig(written[-1], dpi=100)
+
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    FigureCanvasAgg(fig)
+    a1, a2 = fig.subplots(1, 2)
+    for k, m in enumerate(methods):
+        ok = _ok(rows, m)
+        wind = [r["wind_speed"] + 0.1 * r["w20"] for r in ok]
+        mass = [100 * (r["mass_scale"] - 1.0) for r in ok]
+        rms = [r["rms_error_m"] for r in ok]
+        a1.scatter(wind, rms, s=10, color=f"C{k}", label=m)
+        a2.scatter(mass, rms, s=10, color=f"C{k}", label=m)
+    a1.set_xlabel("mean wind + turbulence sigma_w [m/s]")
+    a2.set_xlabel("mass error [%]")
+    for a in (a1, a2):
+        a.set_ylabel("RMS position error [m]")
+    a1.legend(fontsize=8)
+    written.append(out / "fig_campaign_sensitivity.png")
+    fig.savefig(written[-1], dpi=100)
+    written.append(_worst_cases(spec, rows, out / "fig_campaign_worst.png"))
+    return written
+
+
+def _worst_cases(spec: CampaignSpec, rows: list[dict[str, Any]], path: Path) -> Path:
+    """Each method's worst case (largest RMS error), re-flown here with its log, overlaid on
+    the reference in the horizontal plane."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from rtalloc.campaign.runner import fly
+
+    fig = Figure(figsize=(6 * len(spec.methods), 5), layout="constrained")
+    FigureCanvasAgg(fig)
+    axs = np.atleast_1d(fig.subplots(1, len(spec.methods)))
+    for ax, m in zip(axs, spec.methods, strict=True):
+        ok = _ok(rows, m)
+        if not ok:
+            continue
+        worst = max(ok, key=lambda r: r["rms_error_m"])
+        case = {k: worst[k] for k in worst if k in spec.case(0)}
+        again = fly(spec, case, m, log=True)
+        log = again.get("_log")
+        if log is None:
+            continue
+        ax.plot(log["position_ref"][:, 0], log["position_ref"][:, 1], "k:", label="reference")
+        for other in spec.methods:
+            r = fly(spec, case, other, log=True) if other != m else again
+            if r.get("_log") is not None:
+                ax.plot(r["_log"]["position"][:, 0], r["_log"]["position"][:, 1], label=other)
+        ax.set_title(f"worst case of {m}: case {worst['case']}, rms {worst['rms_error_m']:.2f} m")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.axis("equal")
+        ax.legend(fontsize=8)
+    fig.savefig(path, dpi=100)
+    return path

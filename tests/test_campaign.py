@@ -1,0 +1,207 @@
+"""Campaigns on Dask: a real scheduler and two workers on loopback against the embedded cluster,
+resume after an interruption, failing cases recorded, malformed specs, the paired statistic."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from rtalloc.campaign import SpecError, load_spec, parse_spec
+from rtalloc.campaign.results import paired
+from rtalloc.campaign.runner import run_campaign
+from rtalloc.cli import main
+
+SPEC = """
+[campaign]
+cases = 4
+seed = 3
+methods = ["analytic-saturated", "sqp-bounded-yaw"]
+duration = 6.0
+batch = 2
+
+[wind]
+mean = [0.0, 3.0]
+turbulence = "light"
+
+[model_error]
+mass = 0.1
+motor_time_constant = [0.0, 0.03]
+
+[sensors]
+position_noise = 0.02
+attitude_noise = 0.003
+"""
+#: Columns that are timings (differ between runs) rather than results.
+TIMING = {"flight_time_s", "alloc_p50_us", "alloc_p99_us"}
+
+
+def _rows(folder: Path) -> list[dict]:
+    rows = pq.read_table(folder / "flights.parquet").to_pylist()
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def spec_file(tmp_path: Path) -> Path:
+    p = tmp_path / "spec.toml"
+    p.write_text(SPEC)
+    return p
+
+
+def test_real_dask_cluster_gives_the_rows_of_the_embedded_one(tmp_path: Path, spec_file) -> None:
+    port = _free_port()
+    bindir = Path(sys.executable).parent
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    procs = [
+        subprocess.Popen(
+            [
+                str(bindir / "dask"),
+                "scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--no-dashboard",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+    ]
+    try:
+        address = f"tcp://127.0.0.1:{port}"
+        for _ in range(2):
+            procs.append(
+                subprocess.Popen(
+                    [
+                        str(bindir / "dask"),
+                        "worker",
+                        address,
+                        "--nworkers",
+                        "1",
+                        "--nthreads",
+                        "1",
+                        "--no-dashboard",
+                    ],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    env=env,
+                )
+            )
+        from distributed import Client
+
+        deadline = time.monotonic() + 60
+        while True:  # wait for both workers
+            try:
+                with Client(address, timeout=5) as c:
+                    if len(c.scheduler_info()["workers"]) == 2:
+                        break
+            except OSError:
+                pass
+            assert time.monotonic() < deadline, "the Dask cluster did not come up"
+            time.sleep(0.5)
+        remote = tmp_path / "remote"
+        argv = ["campaign", str(spec_file), "--out", str(remote), "--scheduler", address]
+        assert main([*argv, "--quiet"]) == 0
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+    local = tmp_path / "local"
+    assert main(["campaign", str(spec_file), "--out", str(local), "--workers", "2", "--quiet"]) == 0
+    a, b = _rows(remote), _rows(local)
+    assert len(a) == 8 and a == b  # same seeds, same metrics, whichever cluster flew them
+    summary = json.loads((local / "summary.json").read_text())
+    assert summary["flights"] == 8 and summary["timing"]["workers"] == 2
+    assert set(summary["paired"]) == {"analytic-saturated vs sqp-bounded-yaw"}
+    for name in ("fig_campaign_box.png", "fig_campaign_sensitivity.png", "fig_campaign_worst.png"):
+        assert (local / name).stat().st_size > 5_000
+
+
+def test_interrupted_campaign_resumes_and_keeps_finished_rows(tmp_path: Path) -> None:
+    spec = load_spec_text(SPEC)
+    out = tmp_path / "run"
+    calls = []
+
+    def stop_after_first(done: int, total: int) -> None:
+        calls.append(done)
+        raise KeyboardInterrupt
+
+    first = run_campaign(spec, out, workers=1, progress=False, on_batch=stop_after_first)
+    assert first["interrupted"] and 0 < first["flights"] < 8
+    kept = {(r["case"], r["method"]): r for r in _rows(out)}
+    second = run_campaign(spec, out, workers=1, progress=False)
+    assert not second["interrupted"] and second["flights"] == 8
+    rows = {(r["case"], r["method"]): r for r in _rows(out)}
+    assert all(rows[k] == v for k, v in kept.items())  # finished rows were not flown again
+    assert second["timing"]["wall_time_s"] > 0
+    # Another spec in the same folder is refused, not mixed in.
+    with pytest.raises(ValueError, match="another spec"):
+        run_campaign(load_spec_text(SPEC.replace("seed = 3", "seed = 4")), out, workers=1)
+
+
+def test_a_failing_case_is_recorded_and_the_campaign_goes_on(tmp_path: Path) -> None:
+    text = SPEC.replace("mass = 0.1", "mass = [-2.5, 0.0]")  # some cases get a negative mass
+    summary = run_campaign(load_spec_text(text), tmp_path, workers=1, progress=False)
+    rows = pq.read_table(tmp_path / "flights.parquet").to_pylist()
+    failed = [r for r in rows if r["error"]]
+    assert len(rows) == 8 and 0 < len(failed) < 8
+    assert all("mass" in r["error"] and r["crashed"] for r in failed)
+    assert summary["methods"]["sqp-bounded-yaw"]["failed"] == len(failed) // 2
+    assert summary["failures"][0]["error"].startswith("ValueError")
+
+
+def load_spec_text(text: str):
+    import tomllib
+
+    return parse_spec(tomllib.loads(text))
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[campaign]\nseed = 1\n", "[campaign] cases: required"),
+        ("[campaign]\ncases = 'ten'\n", "[campaign] cases: expected an integer"),
+        ("[campaign]\ncases = 2\nmethods = ['sqp-warp']\n", "unknown method 'sqp-warp'"),
+        ("[campaign]\ncases = 2\n[wind]\nturbulence = 'gale'\n", "[wind] turbulence"),
+        ("[campaign]\ncases = 2\n[wind]\nmean = [3, 1]\n", "[wind] mean: need finite lo <= hi"),
+        ("[campaign]\ncases = 2\n[model_error]\nmas = 0.1\n", "[model_error] mas: unknown key"),
+        ("[campaign]\ncases = 2\n[windd]\n", "unknown table [windd]"),
+        ("[campaign\ncases = 2\n", "not valid TOML"),
+    ],
+)
+def test_malformed_specs_give_one_line_naming_the_key(
+    tmp_path: Path, capsys, text, message
+) -> None:
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(SpecError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        load_spec(p)
+    assert main(["campaign", str(p), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err
+
+
+def test_paired_statistic() -> None:
+    rows = [{"case": i, "method": "a", "rms_error_m": 1.0, "error": ""} for i in range(10)]
+    rows += [{"case": i, "method": "b", "rms_error_m": 2.0 if i < 7 else 0.5, "error": ""}
+             for i in range(10)]  # fmt: skip
+    rows[3]["error"] = "ValueError: boom"  # a crash of a counts as a loss for a
+    r = paired(rows, "a", "b")
+    assert r["cases"] == 10 and r["fraction_a_better"] == pytest.approx(0.6)
+    lo, hi = r["ci95"]
+    assert lo < 0.6 < hi and 0.0 <= lo and hi <= 1.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,12 +37,23 @@ def _key(path: str | None) -> bytes | None:
 def _sitl(args: argparse.Namespace) -> int:
     from firmware_bridge.flavors import get_flavor
     from firmware_bridge.sitl import SitlConfig, SitlPeer
+    from rtalloc.sim.disturbances import INTENSITY_W20, Disturbances, DrydenTurbulence
 
+    turbulence = None
+    if args.turbulence != "none":
+        turbulence = DrydenTurbulence(
+            INTENSITY_W20[args.turbulence], 5.0, max(1.0, math.hypot(*args.wind[:2]))
+        )
+    dist = Disturbances(
+        wind_mean=tuple(args.wind), turbulence=turbulence, drag_linear=args.drag[0],
+        drag_quadratic=args.drag[1], seed=args.seed,
+    )  # fmt: skip
     cfg = SitlConfig(
         rate=args.rate,
         signing_key=_key(args.signing_key),
         motor_time_constant=args.motor_lag,
         spool_up=not args.no_spool_up,
+        disturbances=dist if dist.has_wind or args.drag != [0.0, 0.0] else None,
     )
     peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
     print(f"SITL peer ({args.flavor}) on {', '.join(args.connect)}; Ctrl-C stops", flush=True)
@@ -134,6 +146,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--motor-lag", type=TIME_CONSTANT, default=0.0, help="motor time constant [s]")
     s.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
     s.add_argument("--duration", type=DURATION, default=None, help="stop after this long [s]")
+    s.add_argument(
+        "--wind", type=number(-50.0, 50.0), nargs=3, default=[0.0, 0.0, 0.0],
+        metavar=("VX", "VY", "VZ"), help="mean wind [m/s], world frame z up (default calm)",
+    )  # fmt: skip
+    s.add_argument(
+        "--turbulence", choices=["none", "light", "moderate", "severe"], default="none",
+        help="Dryden turbulence intensity (MIL-F-8785C)",
+    )  # fmt: skip
+    s.add_argument(
+        "--drag", type=number(0.0, 10.0), nargs=2, default=[0.0, 0.0], metavar=("C1", "C2"),
+        help="drag F = -(C1 + C2 |v|) v [N s/m, N s^2/m^2] (default none)",
+    )  # fmt: skip
+    s.add_argument("--seed", type=number(0, 2**31 - 1, integer=True), default=0,
+                   help="seed of the turbulence")  # fmt: skip
     s.add_argument(
         "--no-spool-up",
         action="store_true",

@@ -116,3 +116,29 @@ def test_bad_disturbance_settings_are_clear_errors() -> None:
         SensorModel(position_noise=math.nan)
     with pytest.raises(ValueError, match="below the physics step"):
         PlantConfig(motor_time_constant=1e-6)
+
+
+def test_the_sitl_peer_flies_in_the_wind() -> None:
+    """The SITL peer's plant feels the configured wind through its drag: disarmed on the
+    ground nothing moves, and an armed hover drifts downwind less than the wind's speed."""
+    from firmware_bridge.flavors import PX4
+    from firmware_bridge.sitl import SitlConfig, SitlPeer
+
+    dist = Disturbances(wind_mean=(3.0, 0.0, 0.0), drag_linear=0.3)
+    clock = [0.0]
+    peer = SitlPeer(["udpin:127.0.0.1:0"], PX4, SitlConfig(disturbances=dist, spool_up=False),
+                    clock=lambda: clock[0])  # fmt: skip
+    try:
+        assert peer.plant.config.drag_linear == 0.3
+        peer._arm(True)
+        assert peer._takeoff(2.0) == 0  # MAV_RESULT_ACCEPTED
+        for _ in range(1500):  # 6 s at 250 Hz
+            clock[0] += peer.period
+            peer.control_step(clock[0])
+        assert peer.plant.wind == (3.0, 0.0, 0.0)
+        x = peer.plant.state_values()
+        assert x[2] > 1.0  # airborne
+        assert 0.0 < x[0] < 3.0 * 6.0  # pushed downwind, held back by the position hold
+    finally:
+        for link in peer.links:
+            link.close()

@@ -25,6 +25,7 @@ from firmware_bridge.sitl.telemetry import TelemetryScheduler, send_message
 from rtalloc.core.params import QuadParams
 from rtalloc.rt.realtime import FixedRateLoop
 from rtalloc.sim.control import AttitudeController, default_attitude_gains
+from rtalloc.sim.disturbances import Disturbances
 from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
 
 log = logging.getLogger(__name__)
@@ -64,6 +65,10 @@ class SitlConfig:
         On a ``tcpin`` link, bytes wait this long before they are parsed, and bytes still
         waiting when the client disconnects are lost (ArduPilot SITL; default 20 ms for
         ArduPilot, None = off for PX4).
+    disturbances : Disturbances, optional
+        Wind (mean, Dryden turbulence, gusts; time from boot), drag and a plant vehicle that
+        differs from ``params`` (:mod:`rtalloc.sim.disturbances`); sensor models are not
+        applied (the peer reports its true state, as an ideal estimator would).
     """
 
     rate: float = 250.0
@@ -76,6 +81,7 @@ class SitlConfig:
     initial_yaw: float = 0.0
     unanswered_param_every: int | None = None
     tcp_parse_delay: float | None = -1.0  # -1: the flavor's default
+    disturbances: Disturbances | None = None
 
     def resolved(self, flavor: Flavor) -> SitlConfig:
         """The flavor's defaults where a field was left at its marker."""
@@ -116,10 +122,21 @@ class SitlPeer:
                 link.tcp.parse_delay = cfg.tcp_parse_delay
         self.period = 1.0 / cfg.rate
         physics_dt = self.period / max(1, round(self.period / 1e-3))
-        self.plant = QuadrotorPlant(
-            self.params,
-            PlantConfig(physics_dt=physics_dt, motor_time_constant=cfg.motor_time_constant),
+        dist = cfg.disturbances
+        plant_params = (
+            self.params if dist is None or dist.plant_params is None else dist.plant_params
         )
+        self.plant = QuadrotorPlant(
+            plant_params,
+            PlantConfig(
+                physics_dt=physics_dt,
+                motor_time_constant=cfg.motor_time_constant,
+                drag_linear=0.0 if dist is None else dist.drag_linear,
+                drag_quadratic=0.0 if dist is None else dist.drag_quadratic,
+            ),
+        )
+        self._wind = None if dist is None else dist.wind_field(self.period)
+        self._tick = 0
         self._n_phys = round(self.period / physics_dt)
         if cfg.initial_yaw:
             x0 = [0.0] * 12
@@ -361,6 +378,9 @@ class SitlPeer:
 
     def control_step(self, now: float) -> None:
         """One inner-loop period: choose references, attitude PID, fly the plant."""
+        if self._wind is not None:
+            self.plant.wind = self._wind.velocity(self._tick)
+        self._tick += 1
         x = self.plant.state_values()
         if not self.armed:
             self.reference, self.reference_thrust = (0.0, 0.0, x[8]), 0.0

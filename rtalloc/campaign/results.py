@@ -115,7 +115,12 @@ def summarise(
 
 
 def write_results(
-    spec: CampaignSpec, rows: list[dict[str, Any]], out: Path, wall_time: float, workers: int
+    spec: CampaignSpec,
+    rows: list[dict[str, Any]],
+    out: Path,
+    wall_time: float,
+    workers: int,
+    figures: bool = True,
 ) -> dict[str, Any]:
     from rtalloc.campaign.runner import write_rows
 
@@ -124,7 +129,7 @@ def write_results(
         write_rows(out / "flights.parquet", rows)
     summary = summarise(spec, rows, wall_time, workers)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if rows:
+    if rows and figures:
         write_figures(spec, rows, out)
     return summary
 

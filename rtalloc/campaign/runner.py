@@ -212,10 +212,12 @@ def run_campaign(
     workers: int | None = None,
     progress: bool | None = None,
     on_batch: Callable[[int, int], None] | None = None,
+    figures: bool = True,
 ) -> dict[str, Any]:
     """Fly every flight of ``spec`` not already in ``out_dir/parts`` and write the outputs
     (:func:`rtalloc.campaign.results.write_results`). Returns the summary, with
     ``"interrupted": True`` after Ctrl-C (the finished rows are kept)."""
+    import dask
     from distributed import Client, LocalCluster, as_completed
 
     from rtalloc.campaign.results import write_results
@@ -240,6 +242,9 @@ def run_campaign(
     bar = Progress(total, total - len(todo), progress)
     try:
         if todo:
+            # Dask's statistical profiler samples the worker's stacks every 10 ms and competes
+            # with the flights for the GIL; the campaign does not need it.
+            dask.config.set({"distributed.worker.profile.enabled": False})
             if scheduler is None:
                 cluster = LocalCluster(
                     n_workers=n_workers,
@@ -276,6 +281,7 @@ def run_campaign(
         if cluster is not None:
             cluster.close()
     rows = read_parts(parts)
-    summary = write_results(spec, rows, out, wall_time=time.perf_counter() - t0, workers=n_workers)
+    wall = time.perf_counter() - t0
+    summary = write_results(spec, rows, out, wall_time=wall, workers=n_workers, figures=figures)
     summary["interrupted"] = interrupted
     return summary

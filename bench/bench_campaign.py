@@ -6,7 +6,8 @@ one to two local workers, and flights per second per core with each SQP engine.
   campaigns of N and 2N cases on a one-worker embedded cluster: the difference of the two
   campaigns' wall times over the N extra cases is the campaign's cost per flight, without what
   is paid once per campaign (cluster start-up, the worker importing rtalloc, the summary).
-* ``scaling``: the campaign's flights per second with 1 and 2 workers (figures off).
+* ``scaling``: the campaign's marginal flights per second (the same N-to-2N difference) with 1
+  and 2 workers (figures off).
 * ``engines``: the full 100 s paper flight with disturbances, in-process, per engine.
 
     python bench/bench_campaign.py [--cases N]
@@ -104,8 +105,10 @@ def main(argv: list[str] | None = None) -> int:
         plain = (time.perf_counter() - t0) / len(flights)
         one, n1 = campaign_time(spec, 1)
         one_double, n1d = campaign_time(double, 1)
+        two, n2 = campaign_time(spec, 2)
         two_double, n2d = campaign_time(double, 2)
         marginal = (one_double - one) / (n1d - n1)
+        marginal_two = (two_double - two) / (n2d - n2)
         fixed = one - n1 * marginal
         reps.append(
             {
@@ -113,8 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                 "campaign_marginal_s_per_flight": marginal,
                 "fixed_cost_per_campaign_s": fixed,
                 "overhead_fraction": marginal / plain - 1.0,
-                "throughput_ratio_2_vs_1": (n2d / (two_double - fixed))
-                / (n1d / (one_double - fixed)),
+                # Marginal throughput: flights per second beyond the once-per-campaign costs.
+                "throughput_ratio_2_vs_1": marginal / marginal_two,
             }
         )
     med = {k: float(np.median([r[k] for r in reps])) for k in reps[0]}

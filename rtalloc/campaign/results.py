@@ -191,35 +191,43 @@ def write_figures(spec: CampaignSpec, rows: list[dict[str, Any]], out: Path) -> 
 
 
 def _worst_cases(spec: CampaignSpec, rows: list[dict[str, Any]], path: Path) -> Path:
-    """Each method's worst case (largest RMS error), re-flown here with its log, overlaid on
-    the reference in the horizontal plane."""
+    """Each method's worst case (largest RMS error), flown again here with logs for every
+    method: the horizontal paths against the reference, and the position error over time."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     from rtalloc.campaign.runner import fly
 
-    fig = Figure(figsize=(6 * len(spec.methods), 5), layout="constrained")
+    n = len(spec.methods)
+    fig = Figure(figsize=(6 * n, 8), layout="constrained")
     FigureCanvasAgg(fig)
-    axs = np.atleast_1d(fig.subplots(1, len(spec.methods)))
-    for ax, m in zip(axs, spec.methods, strict=True):
+    axs = np.array(fig.subplots(2, n)).reshape(2, n)
+    for col, m in enumerate(spec.methods):
         ok = _ok(rows, m)
         if not ok:
             continue
         worst = max(ok, key=lambda r: r["rms_error_m"])
-        case = {k: worst[k] for k in worst if k in spec.case(0)}
-        again = fly(spec, case, m, log=True)
-        log = again.get("_log")
-        if log is None:
-            continue
-        ax.plot(log["position_ref"][:, 0], log["position_ref"][:, 1], "k:", label="reference")
+        case = {k: worst[k] for k in spec.case(0)}
+        top, bottom = axs[0, col], axs[1, col]
+        drawn_ref = False
         for other in spec.methods:
-            r = fly(spec, case, other, log=True) if other != m else again
-            if r.get("_log") is not None:
-                ax.plot(r["_log"]["position"][:, 0], r["_log"]["position"][:, 1], label=other)
-        ax.set_title(f"worst case of {m}: case {worst['case']}, rms {worst['rms_error_m']:.2f} m")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.axis("equal")
-        ax.legend(fontsize=8)
+            log = fly(spec, case, other, log=True).get("_log")
+            if log is None:
+                continue
+            if not drawn_ref:
+                ref = log["position_ref"]
+                top.plot(ref[:, 0], ref[:, 1], "k:", label="reference")
+                drawn_ref = True
+            top.plot(log["position"][:, 0], log["position"][:, 1], label=other)
+            err = np.linalg.norm(log["position_ref"] - log["position"], axis=1)
+            bottom.semilogy(log["t"], np.maximum(err, 1e-4), label=other)
+        top.set_title(f"worst case of {m}: case {worst['case']}, rms {worst['rms_error_m']:.2f} m")
+        top.set_xlabel("x [m]")
+        top.set_ylabel("y [m]")
+        top.axis("equal")
+        top.legend(fontsize=8)
+        bottom.set_xlabel("t [s]")
+        bottom.set_ylabel("|position error| [m]")
+        bottom.legend(fontsize=8)
     fig.savefig(path, dpi=100)
     return path

@@ -135,7 +135,9 @@ def test_sigterm_stops_streaming_lands_and_exits_cleanly(rig) -> None:
     mon = monitor(mport)
     d = daemon("px4", f"udpout:127.0.0.1:{port}", "--time-scale", "5")
     assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
-    mon.pump(2.0)
+    # 2.5 s in OFFBOARD: about 1 s of spool-up, then the logged flight (50 Hz). With 2 s the
+    # log held 50 +- 1 samples, so a loaded machine could miss the bar below.
+    mon.pump(2.5)
     d.send_signal(signal.SIGTERM)
     code, out = finish(d, 10)
     assert code == 0, out
@@ -143,7 +145,7 @@ def test_sigterm_stops_streaming_lands_and_exits_cleanly(rig) -> None:
     assert summary["outcome"] == "signal"
     msgs = read_tlog(tmp / "logs" / "bridge.tlog")
     assert msgs and any(m.get_type() == "COMMAND_LONG" and m.command == 21 for m in msgs)
-    assert np.load(tmp / "logs" / "bridge.npz")["t"].size > 50
+    assert np.load(tmp / "logs" / "bridge.npz")["t"].size > 50  # flown and logged
     mon.pump(1.5)  # the mode shows in the next 1 Hz heartbeat
     assert mon.modes[-1] == PX4.land_mode
 

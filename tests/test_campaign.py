@@ -205,3 +205,29 @@ def test_paired_statistic() -> None:
     assert r["cases"] == 10 and r["fraction_a_better"] == pytest.approx(0.6)
     lo, hi = r["ci95"]
     assert lo < 0.6 < hi and 0.0 <= lo and hi <= 1.0
+
+
+def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
+    """SIGINT to the real command mid-campaign: exit 130, finished flights kept; the same
+    command again completes the campaign."""
+    import signal
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SPEC.replace("cases = 4", "cases = 10").replace("batch = 2", "batch = 1"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "rtalloc", "campaign", str(spec), "--out", str(out), "--quiet",
+           "--workers", "1"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list((out / "parts").glob("*.parquet")):  # wait for the first finished flight
+        assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stdout + stderr
+    assert "interrupted" in stdout
+    kept = len(pq.read_table(out / "flights.parquet"))
+    assert 0 < kept < 20
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert len(pq.read_table(out / "flights.parquet")) == 20

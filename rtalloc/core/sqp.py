@@ -449,8 +449,11 @@ class SQPAllocator(AllocatorBase):
         Hs[10] += shift
         Hs[15] += shift
         is_pd = cholesky4(Hs) is not None
-        H = self._make_positive_definite(H, z, sj, grad, lo, hi)
-        return H, cholesky4(H), is_pd
+        H, L, exact_kept = self._make_positive_definite(H, z, sj, grad, lo, hi)
+        # Decoupling only the bounds that hold gave a PD matrix: the exact curvature among the
+        # other components is PD, so there is no saddle to look for at the next first-order
+        # point either (the saddle check only looks at components strictly inside the box).
+        return H, L, is_pd or exact_kept
 
     def _gauss_newton_matrix(
         self, sj: tuple[float, ...]
@@ -506,8 +509,9 @@ class SQPAllocator(AllocatorBase):
         grad: list[float],
         lo: list[float],
         hi: list[float],
-    ) -> list[float]:
-        """Repair an indefinite exact Hessian (large residual, or free yaw's flat direction).
+    ) -> tuple[list[float], list[float] | None, bool]:
+        """Repair an indefinite exact Hessian (large residual, or free yaw's flat direction):
+        ``(H, cholesky(H), exact curvature kept)``.
 
         Components at a bound whose gradient pushes outwards stay there in the QP whatever their
         curvature, so they are decoupled and keep only their Gauss-Newton diagonal (as in
@@ -524,9 +528,10 @@ class SQPAllocator(AllocatorBase):
             for j in range(4):
                 if binding[j]:
                     _decouple(Hd, j, gn[5 * j])
-            if cholesky4(Hd) is not None:
-                return Hd
-        return gn
+            Ld = cholesky4(Hd)
+            if Ld is not None:
+                return Hd, Ld, True
+        return gn, cholesky4(gn), False
 
     def _negative_curvature(
         self, z: list[float], sj: tuple[float, ...], lo: list[float], hi: list[float]

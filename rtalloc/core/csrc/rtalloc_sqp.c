@@ -349,10 +349,13 @@ static int hessian_matrix(const rtalloc_problem *p, const rtalloc_settings *cfg,
       any = 1;
     }
   if (any && cholesky4(Hs, L)) {
+    /* The exact curvature with only the holding bounds decoupled is PD: no saddle among the
+     * other components either (sqp._exact_matrix). */
     for (j = 0; j < 16; ++j) H[j] = Hs[j];
-  } else {
-    for (j = 0; j < 16; ++j) H[j] = gn[j];
+    *have_L = 1;
+    return 1;
   }
+  for (j = 0; j < 16; ++j) H[j] = gn[j];
   *have_L = cholesky4(H, L);
   return pd;
 }

@@ -29,7 +29,12 @@ def solve_on_active_set(
     free = [i for i in range(n) if side[i] == 0]
     if free:
         fixed = [j for j in range(n) if side[j] != 0]
-        rhs = [-(q[i] + sum(P[i][j] * x[j] for j in fixed)) for i in free]
+        rhs = []
+        for i in free:
+            Pi, acc = P[i], 0.0
+            for j in fixed:
+                acc += Pi[j] * x[j]
+            rhs.append(-(q[i] + acc))
         sol = solve_spd([[P[i][j] for j in free] for i in free], rhs)
         if sol is None:
             return None
@@ -41,7 +46,10 @@ def solve_on_active_set(
     for i in range(n):
         if side[i] == 0:
             continue
-        grad = sum(P[i][j] * x[j] for j in range(n)) + q[i]
+        Pi, grad = P[i], 0.0
+        for j in range(n):
+            grad += Pi[j] * x[j]
+        grad += q[i]
         # At a lower bound the objective must not decrease inwards (grad >= 0), at an upper
         # bound not decrease outwards (grad <= 0).
         if l[i] != u[i] and side[i] * grad > tol * (1.0 + abs(q[i])):

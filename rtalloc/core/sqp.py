@@ -73,7 +73,7 @@ from rtalloc.core.native.engine import STATUSES as NATIVE_STATUSES
 from rtalloc.core.native.engine import NativeSQP
 from rtalloc.core.params import QuadParams
 from rtalloc.core.qp import BoxQPSolver, make_box_qp_solver
-from rtalloc.core.qp.active_set import active_set_iteration, solve_on_active_set
+from rtalloc.core.qp.active_set import active_set_iteration, solve_on_active_set4
 from rtalloc.core.result import AllocationResult, AllocationStatus
 from rtalloc.core.small_linalg import cholesky4, cholesky4_solve, solve_spd
 
@@ -439,6 +439,13 @@ class SQPAllocator(AllocatorBase):
         L = cholesky4(H)
         if L is not None:
             return H, L, True
+        Hr, L, exact_kept = self._make_positive_definite(H, z, sj, grad, lo, hi)
+        if exact_kept:
+            # Decoupling only the bounds that hold gave a PD matrix: the exact curvature among
+            # the other components is PD, so there is no saddle to look for at the next
+            # first-order point either (the saddle check looks only at components strictly
+            # inside the box).
+            return Hr, L, True
         # No curvature below the second-order check's threshold (see _negative_curvature)
         # also counts as PD for skipping that check: free yaw's flat direction is often a
         # hair negative, which is not a saddle.
@@ -448,12 +455,7 @@ class SQPAllocator(AllocatorBase):
         Hs[5] += shift
         Hs[10] += shift
         Hs[15] += shift
-        is_pd = cholesky4(Hs) is not None
-        H, L, exact_kept = self._make_positive_definite(H, z, sj, grad, lo, hi)
-        # Decoupling only the bounds that hold gave a PD matrix: the exact curvature among the
-        # other components is PD, so there is no saddle to look for at the next first-order
-        # point either (the saddle check only looks at components strictly inside the box).
-        return H, L, is_pd or exact_kept
+        return Hr, L, cholesky4(Hs) is not None
 
     def _gauss_newton_matrix(
         self, sj: tuple[float, ...]
@@ -482,12 +484,11 @@ class SQPAllocator(AllocatorBase):
         ]
         if self.yaw is not None:
             binding[2] = -1  # the fixed yaw's step box is the point 0
-        rows = [H[0:4], H[4:8], H[8:12], H[12:16]]
         tol = self.settings.constraint_tolerance
         for side in (self._side, binding):
             if not any(side):
                 continue
-            sol = solve_on_active_set(rows, grad, dl, du, side, tol)
+            sol = solve_on_active_set4(H, grad, dl, du, side, tol)
             if sol is not None:
                 self._side = side
                 return [min(max(v, a), b) for v, a, b in zip(sol[0], dl, du, strict=True)]
@@ -495,6 +496,7 @@ class SQPAllocator(AllocatorBase):
                 break
         # Neither guess: iterate the active set from the binding bounds (a few exact solves of
         # at most 4x4, each far cheaper than the back end) before calling the back end.
+        rows = [H[0:4], H[4:8], H[8:12], H[12:16]]
         found = active_set_iteration(rows, grad, dl, du, binding, tol, _ACTIVE_SET_PASSES)
         if found is None:
             return None
@@ -519,18 +521,21 @@ class SQPAllocator(AllocatorBase):
         what gives fast local convergence with a large residual. If the free block is still
         indefinite, this iteration uses the Gauss-Newton matrix, which is always PD.
         """
-        gn = self._gauss_newton(sj)
         binding = [
             (z[j] <= lo[j] and grad[j] > 0.0) or (z[j] >= hi[j] and grad[j] < 0.0) for j in range(4)
         ]
         if any(binding):
             Hd = H[:]
+            w = self._wh
             for j in range(4):
                 if binding[j]:
-                    _decouple(Hd, j, gn[5 * j])
+                    # The Gauss-Newton diagonal entry (as in _gauss_newton).
+                    a, b, c = sj[3 + j], sj[7 + j], sj[11 + j]
+                    _decouple(Hd, j, a * a + b * b + c * c + w[j])
             Ld = cholesky4(Hd)
             if Ld is not None:
                 return Hd, Ld, True
+        gn = self._gauss_newton(sj)
         return gn, cholesky4(gn), False
 
     def _negative_curvature(

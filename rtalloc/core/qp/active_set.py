@@ -58,6 +58,46 @@ def solve_on_active_set(
     return x, y
 
 
+def solve_on_active_set4(
+    H: list[float],
+    q: list[float],
+    l: list[float],  # noqa: E741
+    u: list[float],
+    side: list[int],
+    tol: float,
+) -> tuple[list[float], list[float]] | None:
+    """:func:`solve_on_active_set` for 4 variables with ``H`` row-major flat (the SQP's hot
+    path): the same operations in the same order, without building rows."""
+    x = [l[i] if side[i] < 0 else (u[i] if side[i] > 0 else 0.0) for i in range(4)]
+    free = [i for i in range(4) if side[i] == 0]
+    if free:
+        fixed = [j for j in range(4) if side[j] != 0]
+        rhs = []
+        for i in free:
+            acc = 0.0
+            for j in fixed:
+                acc += H[4 * i + j] * x[j]
+            rhs.append(-(q[i] + acc))
+        sol = solve_spd([[H[4 * i + j] for j in free] for i in free], rhs)
+        if sol is None:
+            return None
+        for i, v in zip(free, sol, strict=True):
+            if not (l[i] - tol <= v <= u[i] + tol):  # also rejects NaN
+                return None
+            x[i] = v
+    y = [0.0, 0.0, 0.0, 0.0]
+    x0, x1, x2, x3 = x
+    for i in range(4):
+        if side[i] == 0:
+            continue
+        k = 4 * i
+        grad = 0.0 + H[k] * x0 + H[k + 1] * x1 + H[k + 2] * x2 + H[k + 3] * x3 + q[i]
+        if l[i] != u[i] and side[i] * grad > tol * (1.0 + abs(q[i])):
+            return None
+        y[i] = -grad
+    return x, y
+
+
 def active_set_iteration(
     P: list[list[float]],
     q: list[float],

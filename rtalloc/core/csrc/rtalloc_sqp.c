@@ -415,38 +415,51 @@ static int interior_step(const rtalloc_problem *p, const rt_real L[10], const rt
   return 1;
 }
 
-/* The box QP solved exactly on the active set `side`, kept only if it is a KKT point:
- * qp.active_set.solve_on_active_set. */
-static int solve_on_active_set(const rt_real H[16], const rt_real q[4], const rt_real l[4],
-                               const rt_real u[4], const int side[4], rt_real tol, rt_real x[4]) {
+/* The QP's minimiser with the bounds in `side` held: the free components from their linear
+ * system, rejected (0) when the free block is not PD or a free component lies more than `tol`
+ * outside its bounds (tol < 0: no check). qp.active_set._on_active_set. */
+static int on_active_set(const rt_real H[16], const rt_real q[4], const rt_real l[4],
+                         const rt_real u[4], const int side[4], rt_real tol, rt_real x[4]) {
   int free_idx[4], nf = 0, i, j;
   rt_real A[16], rhs[4], sol[4];
   for (i = 0; i < 4; ++i) {
     x[i] = side[i] < 0 ? l[i] : (side[i] > 0 ? u[i] : 0);
     if (side[i] == 0) free_idx[nf++] = i;
   }
-  if (nf > 0) {
-    for (i = 0; i < nf; ++i) {
-      rt_real acc = q[free_idx[i]];
-      for (j = 0; j < 4; ++j)
-        if (side[j] != 0) acc += H[free_idx[i] * 4 + j] * x[j];
-      rhs[i] = -acc;
-      for (j = 0; j < nf; ++j) A[i * nf + j] = H[free_idx[i] * 4 + free_idx[j]];
-    }
-    if (!solve_spd(nf, A, rhs, sol)) return 0;
-    for (i = 0; i < nf; ++i) {
-      int k = free_idx[i];
-      if (!(l[k] - tol <= sol[i] && sol[i] <= u[k] + tol)) return 0;
-      x[k] = sol[i];
-    }
+  if (nf == 0) return 1;
+  for (i = 0; i < nf; ++i) {
+    rt_real acc = q[free_idx[i]];
+    for (j = 0; j < 4; ++j)
+      if (side[j] != 0) acc += H[free_idx[i] * 4 + j] * x[j];
+    rhs[i] = -acc;
+    for (j = 0; j < nf; ++j) A[i * nf + j] = H[free_idx[i] * 4 + free_idx[j]];
   }
-  for (i = 0; i < 4; ++i) {
-    rt_real g;
-    if (side[i] == 0) continue;
-    g = q[i];
-    for (j = 0; j < 4; ++j) g += H[i * 4 + j] * x[j];
-    if (l[i] != u[i] && side[i] * g > tol * (1 + RFABS(q[i]))) return 0;
+  if (!solve_spd(nf, A, rhs, sol)) return 0;
+  for (i = 0; i < nf; ++i) {
+    int k = free_idx[i];
+    if (tol >= 0 && !(l[k] - tol <= sol[i] && sol[i] <= u[k] + tol)) return 0;
+    x[k] = sol[i];
   }
+  return 1;
+}
+
+/* The gradient of the QP at x, component i. */
+static rt_real qp_gradient(const rt_real H[16], const rt_real q[4], const rt_real x[4], int i) {
+  rt_real g = q[i];
+  int k;
+  for (k = 0; k < 4; ++k) g += H[i * 4 + k] * x[k];
+  return g;
+}
+
+/* The box QP solved exactly on the active set `side`, kept only if it is a KKT point:
+ * qp.active_set.solve_on_active_set. */
+static int solve_on_active_set(const rt_real H[16], const rt_real q[4], const rt_real l[4],
+                               const rt_real u[4], const int side[4], rt_real tol, rt_real x[4]) {
+  int i;
+  if (!on_active_set(H, q, l, u, side, tol, x)) return 0;
+  for (i = 0; i < 4; ++i)
+    if (side[i] != 0 && l[i] != u[i] && side[i] * qp_gradient(H, q, x, i) > tol * (1 + RFABS(q[i])))
+      return 0;
   return 1;
 }
 
@@ -456,26 +469,10 @@ static int solve_on_active_set(const rt_real H[16], const rt_real q[4], const rt
 static int active_set_iteration(const rt_real H[16], const rt_real q[4], const rt_real l[4],
                                 const rt_real u[4], const int side_in[4], rt_real tol,
                                 int passes, rt_real x[4], int side_out[4]) {
-  int side[4], next[4], free_idx[4], nf, i, j, k, pass, same;
-  rt_real A[16], rhs[4], sol[4];
+  int side[4], next[4], i, pass, same;
   for (i = 0; i < 4; ++i) side[i] = l[i] == u[i] ? -1 : side_in[i];
   for (pass = 0; pass < passes; ++pass) {
-    nf = 0;
-    for (i = 0; i < 4; ++i) {
-      x[i] = side[i] < 0 ? l[i] : (side[i] > 0 ? u[i] : 0);
-      if (side[i] == 0) free_idx[nf++] = i;
-    }
-    if (nf > 0) {
-      for (i = 0; i < nf; ++i) {
-        rt_real acc = q[free_idx[i]];
-        for (j = 0; j < 4; ++j)
-          if (side[j] != 0) acc += H[free_idx[i] * 4 + j] * x[j];
-        rhs[i] = -acc;
-        for (j = 0; j < nf; ++j) A[i * nf + j] = H[free_idx[i] * 4 + free_idx[j]];
-      }
-      if (!solve_spd(nf, A, rhs, sol)) return 0;
-      for (i = 0; i < nf; ++i) x[free_idx[i]] = sol[i];
-    }
+    if (!on_active_set(H, q, l, u, side, -1, x)) return 0;
     same = 1;
     for (i = 0; i < 4; ++i) {
       next[i] = side[i];
@@ -483,10 +480,8 @@ static int active_set_iteration(const rt_real H[16], const rt_real q[4], const r
       if (side[i] == 0) {
         if (!(x[i] >= l[i] - tol)) next[i] = -1;
         else if (x[i] > u[i] + tol) next[i] = 1;
-      } else {
-        rt_real g = q[i];
-        for (k = 0; k < 4; ++k) g += H[i * 4 + k] * x[k];
-        if (side[i] * g > tol * (1 + RFABS(q[i]))) next[i] = 0;
+      } else if (side[i] * qp_gradient(H, q, x, i) > tol * (1 + RFABS(q[i]))) {
+        next[i] = 0;
       }
       same = same && next[i] == side[i];
     }

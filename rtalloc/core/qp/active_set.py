@@ -10,6 +10,8 @@ by the SQP to reuse the previous step's active set before calling a QP solver at
 
 from __future__ import annotations
 
+import math
+
 from rtalloc.core.small_linalg import solve_spd
 
 
@@ -25,31 +27,14 @@ def solve_on_active_set(
     guess is not the solution (to ``tol``). ``y = -(P x + q)`` on active bounds, 0 elsewhere.
     A component with ``l == u`` is an equality: any multiplier sign is accepted."""
     n = len(q)
-    x = [l[i] if side[i] < 0 else (u[i] if side[i] > 0 else 0.0) for i in range(n)]
-    free = [i for i in range(n) if side[i] == 0]
-    if free:
-        fixed = [j for j in range(n) if side[j] != 0]
-        rhs = []
-        for i in free:
-            Pi, acc = P[i], 0.0
-            for j in fixed:
-                acc += Pi[j] * x[j]
-            rhs.append(-(q[i] + acc))
-        sol = solve_spd([[P[i][j] for j in free] for i in free], rhs)
-        if sol is None:
-            return None
-        for i, v in zip(free, sol, strict=True):
-            if not (l[i] - tol <= v <= u[i] + tol):  # also rejects NaN
-                return None
-            x[i] = v
+    x = _on_active_set(P, q, l, u, side, tol)
+    if x is None:
+        return None
     y = [0.0] * n
     for i in range(n):
         if side[i] == 0:
             continue
-        Pi, grad = P[i], 0.0
-        for j in range(n):
-            grad += Pi[j] * x[j]
-        grad += q[i]
+        grad = _row_dot(P[i], x) + q[i]
         # At a lower bound the objective must not decrease inwards (grad >= 0), at an upper
         # bound not decrease outwards (grad <= 0).
         if l[i] != u[i] and side[i] * grad > tol * (1.0 + abs(q[i])):
@@ -120,16 +105,9 @@ def active_set_iteration(
     n = len(q)
     side = [-1 if l[i] == u[i] else side[i] for i in range(n)]
     for _ in range(max_iterations):
-        x = [l[i] if side[i] < 0 else (u[i] if side[i] > 0 else 0.0) for i in range(n)]
-        free = [i for i in range(n) if side[i] == 0]
-        if free:
-            fixed = [j for j in range(n) if side[j] != 0]
-            rhs = [-(q[i] + sum(P[i][j] * x[j] for j in fixed)) for i in free]
-            sol = solve_spd([[P[i][j] for j in free] for i in free], rhs)
-            if sol is None:
-                return None
-            for i, v in zip(free, sol, strict=True):
-                x[i] = v
+        x = _on_active_set(P, q, l, u, side, math.inf)
+        if x is None:
+            return None
         new = side[:]
         for i in range(n):
             if l[i] == u[i]:
@@ -140,10 +118,50 @@ def active_set_iteration(
                 elif x[i] > u[i] + tol:
                     new[i] = 1
             else:
-                grad = sum(P[i][j] * x[j] for j in range(n)) + q[i]
+                grad = _row_dot(P[i], x) + q[i]
                 if side[i] * grad > tol * (1.0 + abs(q[i])):
                     new[i] = 0  # the bound pulls inwards: free it
         if new == side:
             return [min(max(x[i], l[i]), u[i]) for i in range(n)], side
         side = new
     return None
+
+
+def _row_dot(row: list[float], x: list[float]) -> float:
+    acc = 0.0
+    for a, b in zip(row, x, strict=True):
+        acc += a * b
+    return acc
+
+
+def _on_active_set(
+    P: list[list[float]],
+    q: list[float],
+    l: list[float],  # noqa: E741
+    u: list[float],
+    side: list[int],
+    tol: float,
+) -> list[float] | None:
+    """The QP's minimiser with the bounds in ``side`` held (free components from their linear
+    system); ``None`` when the free block is not positive definite or a free component lies
+    more than ``tol`` outside its bounds (``inf``: no check)."""
+    n = len(q)
+    x = [l[i] if side[i] < 0 else (u[i] if side[i] > 0 else 0.0) for i in range(n)]
+    free = [i for i in range(n) if side[i] == 0]
+    if not free:
+        return x
+    fixed = [j for j in range(n) if side[j] != 0]
+    rhs = []
+    for i in free:
+        Pi, acc = P[i], 0.0
+        for j in fixed:
+            acc += Pi[j] * x[j]
+        rhs.append(-(q[i] + acc))
+    sol = solve_spd([[P[i][j] for j in free] for i in free], rhs)
+    if sol is None:
+        return None
+    for i, v in zip(free, sol, strict=True):
+        if not (l[i] - tol <= v <= u[i] + tol) and tol != math.inf:  # also rejects NaN
+            return None
+        x[i] = v
+    return x

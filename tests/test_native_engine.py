@@ -76,11 +76,11 @@ def test_native_matches_python(hessian: str, yaw: float | None) -> None:
 
 
 def test_native_converges_on_random_commands_to_a_kkt_point() -> None:
-    """10,000 random commands with Table I's limits. Measured: 9,998 converge (the Python
-    engine fails on the same two). Both stop near the optimum (optimality 1.2e-6 and 3.8e-5):
-    one where f's rounding hides the last decrease (residual 11 m/s^2), one crawling along a
-    nearly flat valley of roll, pitch and free yaw. Where it converged, the optimality the C code
-    reports agrees with an independent numpy computation."""
+    """10,000 random commands with Table I's limits. Measured: 9,999 converge (the Python
+    engine fails on the same one): a crawl along the curved valley of exact solutions that free
+    yaw leaves, where the tie-break's choice lies far from the start (optimality 3.8e-5 when the
+    evaluation limit stops it). Where it converged, the optimality the C code reports agrees
+    with an independent numpy computation."""
     alloc = SQPAllocator(P, B, engine="native")
     taus, prevs = random_cases(10_000, seed=11)
     converged, worst, worst_other = 0, 0.0, 0.0
@@ -94,7 +94,7 @@ def test_native_converges_on_random_commands_to_a_kkt_point() -> None:
                 worst = max(worst, projected_gradient(alloc, tau, r.zeta, prev, lo, hi))
         else:
             worst_other = max(worst_other, r.optimality)
-    assert converged >= 9_998, converged
+    assert converged >= 9_999, converged
     assert worst <= 1e-6, worst
     assert worst_other <= 1e-4, worst_other
 

@@ -95,6 +95,8 @@ EngineKind = Literal["auto", "native", "python"]
 _MAX_BFGS_RESTARTS = 3
 _HESSIANS = ("gauss-newton", "bfgs", "exact")
 _NATIVE_INVALID = 6  # RTALLOC_STATUS_INVALID_INPUT
+#: Relative size of f's rounding (a few units in the last place) for the line search.
+_ROUNDING = 8.0 * 2.220446049250313e-16
 #: KKT tolerance of the exact refinement of a back end's answer (OSQPSettings.refine_tolerance).
 _REFINE_TOLERANCE = 1e-9
 #: Passes of the active-set iteration tried before the QP back end.
@@ -751,7 +753,10 @@ class SQPAllocator(AllocatorBase):
             if step is None:  # no descent direction in the box
                 return self._final_status(AllocationStatus.STEP_TOLERANCE, run, True), run
             d, slope = step
-            trial = self._line_search(tau, z, z0, d, f, slope, lo, hi, run.nfev)
+            # With the exact curvature PD, a decrease smaller than f's rounding is accepted: near
+            # the optimum at a large residual the last Newton step is invisible in f.
+            allowance = _ROUNDING * abs(f) if exact_pd and -slope < _ROUNDING * abs(f) else 0.0
+            trial = self._line_search(tau, z, z0, d, f, slope, lo, hi, run.nfev, allowance)
             run.nfev = trial.nfev
             if trial.z is None:
                 # No decrease along a negative-curvature direction: a local minimum after all.
@@ -921,9 +926,11 @@ class SQPAllocator(AllocatorBase):
         lo: list[float],
         hi: list[float],
         nfev: int,
+        allowance: float = 0.0,
     ) -> _Trial:
         """Armijo backtracking along ``d`` (eq 17); trial points stay in the box because it is
-        convex. ``_Trial.z`` is None when no point was accepted within the evaluation limit."""
+        convex. ``allowance``: an increase of f this small is accepted (rounding). ``_Trial.z``
+        is None when no point was accepted within the evaluation limit."""
         cfg = self.settings
         z_0, z_1, z_2, z_3 = z
         alpha = 1.0
@@ -936,7 +943,7 @@ class SQPAllocator(AllocatorBase):
                     zt[j] = hi[j]
             f_t, sj_t, grad_t = self._evaluate(tau, zt, z0)
             nfev += 1
-            if f_t <= f + cfg.armijo * alpha * slope and (slope < 0.0 or f_t < f):
+            if f_t <= f + cfg.armijo * alpha * slope + allowance and (slope < 0.0 or f_t < f):
                 return _Trial(zt, f_t, sj_t, grad_t, nfev)
             alpha *= cfg.backtrack
         return _Trial(None, f, (), [], nfev)

@@ -22,6 +22,12 @@
 
 /* Passes of the active-set iteration before OSQP (sqp._ACTIVE_SET_PASSES). */
 #define RTALLOC_ACTIVE_SET_PASSES 6
+/* Relative size of f's rounding for the line search (sqp._ROUNDING). */
+#ifdef RTALLOC_SINGLE_PRECISION
+#define RTALLOC_ROUNDING (8 * (rt_real)1.1920929e-07)
+#else
+#define RTALLOC_ROUNDING (8 * 2.220446049250313e-16)
+#endif
 #define CLIP(v, a, b) ((v) < (a) ? (a) : ((v) > (b) ? (b) : (v)))
 
 static int is_finite(rt_real v) { return v == v && v - v == 0; }
@@ -647,7 +653,7 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
   c->nfev = 1;
   *optimality = box_optimality(z, cur->grad, lo, hi);
   for (;;) {
-    rt_real slope, alpha = 1;
+    rt_real slope, alpha = 1, allowance;
     int escaping = 0, have_d = 0, have_L = 0, accepted = 0, stop;
     if (*optimality <= cfg->optimality_tolerance) {
       /* A first-order point: converged unless a saddle (skipped when the exact Hessian was PD
@@ -677,12 +683,17 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
     }
     if (!descent_step(have_d, escaping, H, cur->grad, dl, du, d, &slope))
       return final_status(RTALLOC_STATUS_STEP_TOLERANCE, c, 1);
-    /* Armijo backtracking (eq 17); the box is convex, the clip guards against rounding. */
+    /* Armijo backtracking (eq 17); the box is convex, the clip guards against rounding. With
+     * the exact curvature PD, a decrease below f's rounding is accepted (sqp._iterate). */
+    allowance = (exact_pd && -slope < RTALLOC_ROUNDING * RFABS(cur->f))
+                    ? RTALLOC_ROUNDING * RFABS(cur->f)
+                    : 0;
     while (c->nfev < cfg->max_function_evaluations) {
       for (j = 0; j < 4; ++j) zt[j] = CLIP(z[j] + alpha * d[j], lo[j], hi[j]);
       objective(p, tau, zt, z0, &trial);
       ++c->nfev;
-      if (trial.f <= cur->f + cfg->armijo * alpha * slope && (slope < 0 || trial.f < cur->f)) {
+      if (trial.f <= cur->f + cfg->armijo * alpha * slope + allowance &&
+          (slope < 0 || trial.f < cur->f)) {
         accepted = 1;
         break;
       }

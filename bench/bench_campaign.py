@@ -46,7 +46,7 @@ def cluster_startup() -> float:
     from distributed import Client, LocalCluster
 
     t0 = time.perf_counter()
-    cluster = LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None,
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=":0",
                            silence_logs=40)  # fmt: skip
     client = Client(cluster)
     client.close()
@@ -62,7 +62,7 @@ def task_overhead(n: int = 300) -> float:
     """Seconds per Dask task round trip for a no-op on one warm worker (submit to result)."""
     from distributed import Client, LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None,
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=":0",
                       silence_logs=40) as cluster, Client(cluster) as client:  # fmt: skip
         client.gather(client.map(_noop, range(20), pure=False))  # warm
         t0 = time.perf_counter()

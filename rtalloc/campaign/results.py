@@ -9,12 +9,36 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rtalloc.campaign.flight import fly
 from rtalloc.campaign.spec import CampaignSpec
+
+
+def read_parts(parts: Path) -> list[dict[str, Any]]:
+    import pyarrow.parquet as pq
+
+    rows: list[dict[str, Any]] = []
+    for f in sorted(parts.glob("*.parquet")):
+        rows.extend(pq.read_table(f).to_pylist())
+    return rows
+
+
+def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Rows to Parquet, atomically (a temporary file renamed into place)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
+    table = pa.Table.from_pylist(clean)
+    tmp = path.with_suffix(".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
 
 #: Columns summarised per method.
 METRICS = (
@@ -122,8 +146,6 @@ def write_results(
     workers: int,
     figures: bool = True,
 ) -> dict[str, Any]:
-    from rtalloc.campaign.runner import write_rows
-
     rows = sorted(rows, key=lambda r: (r["case"], spec.methods.index(r["method"])))
     if rows:
         write_rows(out / "flights.parquet", rows)
@@ -196,9 +218,15 @@ def _worst_cases(spec: CampaignSpec, rows: list[dict[str, Any]], path: Path) -> 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from rtalloc.campaign.runner import fly
-
     n = len(spec.methods)
+    logs: dict[tuple[int, str], Any] = {}  # methods often share their worst case: fly it once
+
+    def log_of(case: dict[str, Any], method: str) -> Any:
+        key = (case["case"], method)
+        if key not in logs:
+            logs[key] = fly(spec, case, method, log=True).get("_log")
+        return logs[key]
+
     fig = Figure(figsize=(6 * n, 8), layout="constrained")
     FigureCanvasAgg(fig)
     axs = np.array(fig.subplots(2, n)).reshape(2, n)
@@ -211,7 +239,7 @@ def _worst_cases(spec: CampaignSpec, rows: list[dict[str, Any]], path: Path) -> 
         top, bottom = axs[0, col], axs[1, col]
         drawn_ref = False
         for other in spec.methods:
-            log = fly(spec, case, other, log=True).get("_log")
+            log = log_of(case, other)
             if log is None:
                 continue
             if not drawn_ref:

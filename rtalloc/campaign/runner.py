@@ -18,99 +18,16 @@ import math
 import os
 import sys
 import time
-import traceback
 from collections.abc import Callable, Iterable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from rtalloc.campaign.flight import flight_key, fly
+from rtalloc.campaign.results import read_parts, write_results, write_rows
+from rtalloc.campaign.spec import CampaignSpec
 
-from rtalloc.campaign.spec import CampaignSpec, disturbances_of, trajectory_of
-from rtalloc.core.bounds import AllocationBounds
-from rtalloc.core.params import QuadParams
-from rtalloc.sim.methods import SQPOptions, engine_of
-from rtalloc.sim.metrics import compute_metrics
-from rtalloc.sim.scenarios import is_fixed_yaw, make_allocator
-from rtalloc.sim.simulation import SimulationConfig, simulate
-
-#: Position error beyond which a flight counts as lost [m].
-LOST_ERROR = 5.0
-#: Residual above which a sample counts as saturated [m/s^2].
-SATURATED_RESIDUAL = 1e-3
-
-
-def flight_key(case: int, method: str) -> str:
-    return f"{case}:{method}"
-
-
-#: The result columns of every row (NaN / empty for a flight that failed).
-RESULT_COLUMNS: dict[str, Any] = {
-    "engine": "",
-    "rms_error_m": math.nan,
-    "max_error_m": math.nan,
-    "landing_error_m": math.nan,
-    "samples_outside_bounds": -1,
-    "samples_over_rate_limit": -1,
-    "saturation_time_s": math.nan,
-    "alloc_p50_us": math.nan,
-    "alloc_p99_us": math.nan,
-    "fallbacks": -1,
-    "crashed": True,
-    "ground_strike": False,
-    "flight_time_s": math.nan,
-    "error": "",
-    "traceback": "",
-}
-
-
-def fly(spec: CampaignSpec, case: dict[str, Any], method: str, log: bool = False) -> dict[str, Any]:
-    """One flight of ``method`` on ``case``: its row (case parameters, metrics, error). Every
-    row has the same columns; a flight that raised counts as crashed, with its error."""
-    row: dict[str, Any] = {"method": method, **case, **RESULT_COLUMNS}
-    t0 = time.perf_counter()
-    try:
-        params = QuadParams()
-        config = SimulationConfig()
-        bounds = AllocationBounds.paper().rescaled(config.control_period)
-        trajectory = trajectory_of(spec, case)
-        duration = spec.duration if spec.duration is not None else trajectory.duration
-        dist = disturbances_of(case, params, duration, spec.sensors)
-        options = SQPOptions(engine=spec.engine)  # type: ignore[arg-type]  # checked in the spec
-        alloc = make_allocator(method, params, bounds, options=options)
-        flight = simulate(alloc, trajectory, params, config, duration, method, disturbances=dist)
-        m = compute_metrics(flight, bounds, fixed_yaw=is_fixed_yaw(method))
-        err = flight["position_ref"] - flight["position"]
-        norm = np.linalg.norm(err, axis=1)
-        z_ref, z = flight["position_ref"][:, 2], flight["position"][:, 2]
-        # Back on the ground after having flown, while the reference is well above it.
-        flown = np.maximum.accumulate(z) > 0.3
-        ground_strike = bool(np.any((z <= 1e-6) & (z_ref > 0.5) & flown))
-        row.update(
-            engine=engine_of(alloc),
-            rms_error_m=m.rms_position_error_norm_m,
-            max_error_m=float(norm.max()),
-            landing_error_m=m.landing_error_m,
-            samples_outside_bounds=m.samples_outside_bounds,
-            samples_over_rate_limit=m.samples_over_rate_limit,
-            saturation_time_s=float(np.count_nonzero(flight["residual"] > SATURATED_RESIDUAL))
-            * config.control_period,
-            alloc_p50_us=m.allocation_time_us["p50"],
-            alloc_p99_us=m.allocation_time_us["p99"],
-            fallbacks=m.fallback_samples,
-            crashed=bool(ground_strike or norm.max() > LOST_ERROR or not np.isfinite(norm).all()),
-            ground_strike=ground_strike,
-            flight_time_s=time.perf_counter() - t0,
-        )
-        if log:
-            row["_log"] = flight
-    except Exception as exc:  # a failing case is recorded, never fatal
-        row.update(
-            error=f"{type(exc).__name__}: {exc}",
-            traceback=traceback.format_exc(limit=3),
-            flight_time_s=time.perf_counter() - t0,
-        )
-    return row
+__all__ = ["fly", "fly_batch", "plan", "run_campaign"]
 
 
 def fly_batch(
@@ -156,27 +73,6 @@ def _spec_fingerprint(spec: CampaignSpec) -> str:
     ).hexdigest()
 
 
-def read_parts(parts: Path) -> list[dict[str, Any]]:
-    import pyarrow.parquet as pq
-
-    rows: list[dict[str, Any]] = []
-    for f in sorted(parts.glob("*.parquet")):
-        rows.extend(pq.read_table(f).to_pylist())
-    return rows
-
-
-def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
-    """Rows to Parquet, atomically (a temporary file renamed into place)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
-    table = pa.Table.from_pylist(clean)
-    tmp = path.with_suffix(".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
-
-
 class Progress:
     """``done/total flights, rate, ETA`` on one stderr line (interactive stderr only)."""
 
@@ -220,8 +116,6 @@ def run_campaign(
     import dask
     from distributed import Client, LocalCluster, as_completed
 
-    from rtalloc.campaign.results import write_results
-
     out = Path(out_dir)
     parts = out / "parts"
     parts.mkdir(parents=True, exist_ok=True)
@@ -250,7 +144,7 @@ def run_campaign(
                     n_workers=n_workers,
                     threads_per_worker=1,
                     processes=True,
-                    dashboard_address=None,
+                    dashboard_address=":0",  # a free port: campaigns side by side never clash
                     silence_logs=40,
                 )
                 client = Client(cluster)

@@ -94,7 +94,6 @@ EngineKind = Literal["auto", "native", "python"]
 #: Times a stalled BFGS iteration is restarted from the Gauss-Newton matrix per sample.
 _MAX_BFGS_RESTARTS = 3
 _HESSIANS = ("gauss-newton", "bfgs", "exact")
-_NATIVE_INVALID = 6  # RTALLOC_STATUS_INVALID_INPUT
 #: Relative size of f's rounding (a few units in the last place) for the line search.
 _ROUNDING = 8.0 * 2.220446049250313e-16
 #: KKT tolerance of the exact refinement of a back end's answer (OSQPSettings.refine_tolerance).
@@ -686,7 +685,7 @@ class SQPAllocator(AllocatorBase):
         else:
             buf[3:7] = as_vector(zeta_prev, 4, "zeta_prev")
         code = native.solve(budget)
-        if code == _NATIVE_INVALID:
+        if NATIVE_STATUSES[code] is AllocationStatus.INVALID_INPUT:
             self._native_invalid(tau, zeta_prev)
         info = native.info
         return AllocationResult(

@@ -11,7 +11,6 @@
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
-#include <time.h>
 #define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
 #include <numpy/arrayobject.h>
 
@@ -38,11 +37,7 @@ static int read_vector(PyObject *o, npy_intp n, double *out, const char *name) {
   return 1;
 }
 
-static double now(void) {
-  struct timespec t;
-  clock_gettime(CLOCK_MONOTONIC, &t);
-  return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
-}
+double rtalloc_monotonic(void); /* rtalloc_timing.c, in the same shared object */
 
 static PyObject *caller_call(PyObject *self_, PyObject *const *args, size_t nargsf,
                              PyObject *kwnames) {
@@ -61,7 +56,7 @@ static PyObject *caller_call(PyObject *self_, PyObject *const *args, size_t narg
     return NULL;
   budget = PyFloat_AsDouble(args[2]);
   if (budget == -1.0 && PyErr_Occurred()) return NULL;
-  t0 = now();
+  t0 = rtalloc_monotonic();
   code = rtalloc_solve(self->problem, self->settings, self->state, tau, prev, budget, out, &info);
   zeta = PyArray_SimpleNew(1, dims, NPY_DOUBLE);
   if (!zeta) return NULL;
@@ -74,7 +69,7 @@ static PyObject *caller_call(PyObject *self_, PyObject *const *args, size_t narg
   fields[4] = PyLong_FromLong(info.function_evaluations);
   fields[5] = PyFloat_FromDouble(info.residual);
   fields[6] = PyFloat_FromDouble(info.optimality);
-  fields[7] = PyFloat_FromDouble(now() - t0);
+  fields[7] = PyFloat_FromDouble(rtalloc_monotonic() - t0);
   fields[8] = info.box_relaxed ? Py_True : Py_False;
   Py_INCREF(fields[8]);
   result = NULL;

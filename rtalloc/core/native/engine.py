@@ -16,7 +16,6 @@ from __future__ import annotations
 import ctypes
 import importlib.machinery
 import importlib.util
-import math
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
@@ -230,6 +229,5 @@ class NativeSQP:
         self.lib.rtalloc_state_reset(ctypes.byref(self.state))
 
     def set_yaw_target(self, yaw_target: float) -> None:
-        if not math.isfinite(yaw_target):
-            raise ValueError(f"yaw_target must be finite, got {yaw_target}")
+        """The yaw preference's heading [rad] (checked by the caller)."""
         self.problem.yaw_target = yaw_target

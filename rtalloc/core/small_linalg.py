@@ -122,3 +122,48 @@ def _solve_spd_small(n: int, A: list[list[float]], b: list[float]) -> list[float
     x2 = y2 / l22
     x1 = (y1 - l21 * x2) / l11
     return [(y0 - l10 * x1 - l20 * x2) / l00, x1, x2]
+
+
+def solve_spd_principal4(
+    H: list[float], idx: tuple[int, ...], b: list[float]
+) -> list[float] | None:
+    """Solve ``H[idx, idx] x = b`` for the principal block of a symmetric row-major 4x4 ``H``
+    (``idx`` ascending, 1 to 4 indices): :func:`solve_spd` on that block, the same operations in
+    the same order, without building the block (the SQP's active-set solves run this on every
+    saturated step). ``None`` if the block is not positive definite."""
+    n = len(idx)
+    if n == 4:
+        L4 = cholesky4(H)
+        return None if L4 is None else cholesky4_solve(L4, b)
+    i0 = idx[0]
+    a = H[5 * i0]
+    if not a > 0.0:  # also catches NaN
+        return None
+    l00 = math.sqrt(a)
+    if n == 1:
+        return [b[0] / l00 / l00]
+    i1 = idx[1]
+    r1 = 4 * i1
+    l10 = H[r1 + i0] / l00
+    a = H[r1 + i1] - l10 * l10
+    if not a > 0.0:
+        return None
+    l11 = math.sqrt(a)
+    if n == 2:
+        y0 = b[0] / l00
+        y1 = (b[1] - l10 * y0) / l11
+        x1 = y1 / l11
+        return [(y0 - l10 * x1) / l00, x1]
+    r2 = 4 * idx[2]
+    l20 = H[r2 + i0] / l00
+    l21 = (H[r2 + i1] - l20 * l10) / l11
+    a = H[r2 + idx[2]] - l20 * l20 - l21 * l21
+    if not a > 0.0:
+        return None
+    l22 = math.sqrt(a)
+    y0 = b[0] / l00
+    y1 = (b[1] - l10 * y0) / l11
+    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
+    x2 = y2 / l22
+    x1 = (y1 - l21 * x2) / l11
+    return [(y0 - l10 * x1 - l20 * x2) / l00, x1, x2]

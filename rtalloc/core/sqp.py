@@ -477,22 +477,17 @@ class SQPAllocator(AllocatorBase):
         hi: list[float],
     ) -> list[float] | None:
         """The QP step from a guessed active set, if KKT-verified (see ``active_set_guess``)."""
-        binding = [
-            -1
-            if (z[j] <= lo[j] and grad[j] > 0.0)
-            else (1 if (z[j] >= hi[j] and grad[j] < 0.0) else 0)
-            for j in range(4)
-        ]
+        binding = _binding_sides(z, grad, lo, hi)
         if self.yaw is not None:
             binding[2] = -1  # the fixed yaw's step box is the point 0
         tol = self.settings.constraint_tolerance
         for side in (self._side, binding):
-            if not any(side):
+            if not (side[0] or side[1] or side[2] or side[3]):
                 continue
             sol = solve_on_active_set4(H, grad, dl, du, side, tol)
             if sol is not None:
                 self._side = side
-                return [min(max(v, a), b) for v, a, b in zip(sol[0], dl, du, strict=True)]
+                return _clip4(sol[0], dl, du)
             if side == binding:
                 break
         # Neither guess: iterate the active set from the binding bounds (a few exact solves of
@@ -522,10 +517,8 @@ class SQPAllocator(AllocatorBase):
         what gives fast local convergence with a large residual. If the free block is still
         indefinite, this iteration uses the Gauss-Newton matrix, which is always PD.
         """
-        binding = [
-            (z[j] <= lo[j] and grad[j] > 0.0) or (z[j] >= hi[j] and grad[j] < 0.0) for j in range(4)
-        ]
-        if any(binding):
+        binding = _binding_sides(z, grad, lo, hi)
+        if binding[0] or binding[1] or binding[2] or binding[3]:
             Hd = H[:]
             w = self._wh
             for j in range(4):
@@ -1135,3 +1128,35 @@ def _box_optimality(z: list[float], grad: list[float], lo: list[float], hi: list
         if gap > worst:
             worst = gap
     return worst
+
+
+def _binding_sides(
+    z: list[float], grad: list[float], lo: list[float], hi: list[float]
+) -> list[int]:
+    """The bounds that hold at ``z``: -1 at a lower bound the gradient pushes against (it
+    points into the box), +1 likewise at an upper bound, 0 elsewhere."""
+    z0, z1, z2, z3 = z
+    g0, g1, g2, g3 = grad
+    return [
+        -1 if (z0 <= lo[0] and g0 > 0.0) else (1 if (z0 >= hi[0] and g0 < 0.0) else 0),
+        -1 if (z1 <= lo[1] and g1 > 0.0) else (1 if (z1 >= hi[1] and g1 < 0.0) else 0),
+        -1 if (z2 <= lo[2] and g2 > 0.0) else (1 if (z2 >= hi[2] and g2 < 0.0) else 0),
+        -1 if (z3 <= lo[3] and g3 > 0.0) else (1 if (z3 >= hi[3] and g3 < 0.0) else 0),
+    ]
+
+
+def _clip4(x: list[float], lo: list[float], hi: list[float]) -> list[float]:
+    """``[min(max(x_j, lo_j), hi_j)]`` for 4 floats, unrolled with the builtins' semantics."""
+    x0, x1, x2, x3 = x
+    a0, a1, a2, a3 = lo
+    b0, b1, b2, b3 = hi
+    m0 = a0 if a0 > x0 else x0
+    m1 = a1 if a1 > x1 else x1
+    m2 = a2 if a2 > x2 else x2
+    m3 = a3 if a3 > x3 else x3
+    return [
+        b0 if b0 < m0 else m0,
+        b1 if b1 < m1 else m1,
+        b2 if b2 < m2 else m2,
+        b3 if b3 < m3 else m3,
+    ]

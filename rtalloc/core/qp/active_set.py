@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from rtalloc.core.small_linalg import solve_spd
+from rtalloc.core.small_linalg import solve_spd, solve_spd_principal4
 
 
 def solve_on_active_set(
@@ -52,18 +52,24 @@ def solve_on_active_set4(
     tol: float,
 ) -> tuple[list[float], list[float]] | None:
     """:func:`solve_on_active_set` for 4 variables with ``H`` row-major flat (the SQP's hot
-    path): the same operations in the same order, without building rows."""
-    x = [l[i] if side[i] < 0 else (u[i] if side[i] > 0 else 0.0) for i in range(4)]
-    free = [i for i in range(4) if side[i] == 0]
+    path): the same operations in the same order, without building rows or the free block."""
+    s0, s1, s2, s3 = side
+    x = [
+        l[0] if s0 < 0 else (u[0] if s0 > 0 else 0.0),
+        l[1] if s1 < 0 else (u[1] if s1 > 0 else 0.0),
+        l[2] if s2 < 0 else (u[2] if s2 > 0 else 0.0),
+        l[3] if s3 < 0 else (u[3] if s3 > 0 else 0.0),
+    ]
+    free, fixed = _PARTITIONS[(s0 != 0) | (s1 != 0) << 1 | (s2 != 0) << 2 | (s3 != 0) << 3]
     if free:
-        fixed = [j for j in range(4) if side[j] != 0]
         rhs = []
         for i in free:
             acc = 0.0
+            k = 4 * i
             for j in fixed:
-                acc += H[4 * i + j] * x[j]
+                acc += H[k + j] * x[j]
             rhs.append(-(q[i] + acc))
-        sol = solve_spd([[H[4 * i + j] for j in free] for i in free], rhs)
+        sol = solve_spd_principal4(H, free, rhs)
         if sol is None:
             return None
         for i, v in zip(free, sol, strict=True):
@@ -72,15 +78,23 @@ def solve_on_active_set4(
             x[i] = v
     y = [0.0, 0.0, 0.0, 0.0]
     x0, x1, x2, x3 = x
-    for i in range(4):
-        if side[i] == 0:
-            continue
+    for i in fixed:
         k = 4 * i
         grad = 0.0 + H[k] * x0 + H[k + 1] * x1 + H[k + 2] * x2 + H[k + 3] * x3 + q[i]
         if l[i] != u[i] and side[i] * grad > tol * (1.0 + abs(q[i])):
             return None
         y[i] = -grad
     return x, y
+
+
+#: (free indices, fixed indices) of a 4-variable active set, by its bitmask of fixed components.
+_PARTITIONS = tuple(
+    (
+        tuple(i for i in range(4) if not mask >> i & 1),
+        tuple(i for i in range(4) if mask >> i & 1),
+    )
+    for mask in range(16)
+)
 
 
 def active_set_iteration(

@@ -423,14 +423,10 @@ class SQPAllocator(AllocatorBase):
         ]  # fmt: skip
 
     def _exact_matrix(
-        self,
-        z: list[float],
-        sj: tuple[float, ...],
-        grad: list[float],
-        lo: list[float],
-        hi: list[float],
+        self, z: list[float], sj: tuple[float, ...], binding: list[int]
     ) -> tuple[list[float], list[float] | None, bool]:
-        """The exact Hessian, repaired where it is not PD: ``(H, cholesky(H), exact_is_pd)``."""
+        """The exact Hessian, repaired where it is not PD: ``(H, cholesky(H) or None,
+        exact_is_pd)``; ``binding`` as :func:`_binding_sides` at ``z``."""
         H = self._exact_hessian(z, sj)
         if self.yaw is not None:
             # A fixed yaw's step is 0, so its Hessian row and column do not change the QP
@@ -440,7 +436,7 @@ class SQPAllocator(AllocatorBase):
         L = cholesky4(H)
         if L is not None:
             return H, L, True
-        Hr, L, exact_kept = self._make_positive_definite(H, z, sj, grad, lo, hi)
+        Hr, L, exact_kept = self._make_positive_definite(H, sj, binding)
         if exact_kept:
             # Decoupling only the bounds that hold gave a PD matrix: the exact curvature among
             # the other components is PD, so there is no saddle to look for at the next
@@ -472,13 +468,12 @@ class SQPAllocator(AllocatorBase):
         grad: list[float],
         dl: list[float],
         du: list[float],
-        z: list[float],
-        lo: list[float],
-        hi: list[float],
+        binding: list[int],
     ) -> list[float] | None:
-        """The QP step from a guessed active set, if KKT-verified (see ``active_set_guess``)."""
-        binding = _binding_sides(z, grad, lo, hi)
+        """The QP step from a guessed active set, if KKT-verified (see ``active_set_guess``);
+        ``binding``: the bounds that hold at the iterate (:func:`_binding_sides`)."""
         if self.yaw is not None:
+            binding = binding[:]
             binding[2] = -1  # the fixed yaw's step box is the point 0
         tol = self.settings.constraint_tolerance
         for side in (self._side, binding):
@@ -500,24 +495,21 @@ class SQPAllocator(AllocatorBase):
         return found[0]
 
     def _make_positive_definite(
-        self,
-        H: list[float],
-        z: list[float],
-        sj: tuple[float, ...],
-        grad: list[float],
-        lo: list[float],
-        hi: list[float],
+        self, H: list[float], sj: tuple[float, ...], binding: list[int]
     ) -> tuple[list[float], list[float] | None, bool]:
         """Repair an indefinite exact Hessian (large residual, or free yaw's flat direction):
-        ``(H, cholesky(H), exact curvature kept)``.
+        ``(H, cholesky(H) or None, exact curvature kept)``.
 
         Components at a bound whose gradient pushes outwards stay there in the QP whatever their
         curvature, so they are decoupled and keep only their Gauss-Newton diagonal (as in
         projected Newton methods); the free components keep their exact curvature, which is
         what gives fast local convergence with a large residual. If the free block is still
         indefinite, this iteration uses the Gauss-Newton matrix, which is always PD.
+
+        The factor is None when a decoupled component rules out the interior Newton step: its
+        Newton component is ``-g_j / H_jj``, which points out of the box at the bound it holds
+        (a fixed yaw's component is not checked by that step, so it does not count).
         """
-        binding = _binding_sides(z, grad, lo, hi)
         if binding[0] or binding[1] or binding[2] or binding[3]:
             Hd = H[:]
             w = self._wh
@@ -528,7 +520,10 @@ class SQPAllocator(AllocatorBase):
                     _decouple(Hd, j, a * a + b * b + c * c + w[j])
             Ld = cholesky4(Hd)
             if Ld is not None:
-                return Hd, Ld, True
+                interior_possible = not (
+                    binding[0] or binding[1] or binding[3] or (binding[2] and self.yaw is None)
+                )
+                return Hd, (Ld if interior_possible else None), True
         gn = self._gauss_newton(sj)
         return gn, cholesky4(gn), False
 
@@ -740,8 +735,9 @@ class SQPAllocator(AllocatorBase):
             if stop is not None:
                 return self._final_status(stop, run, f < f_start), run
             run.iterations += 1
-            H, L, exact_pd = hessian.matrix(self, z, sj, grad, lo, hi)
-            step = self._find_step(escape, H, L, grad, z, lo, hi, time_left, run)
+            binding = _binding_sides(z, grad, lo, hi)
+            H, L, exact_pd = hessian.matrix(self, z, sj, binding)
+            step = self._find_step(escape, H, L, grad, z, binding, lo, hi, time_left, run)
             if step is None:  # no descent direction in the box
                 return self._final_status(AllocationStatus.STEP_TOLERANCE, run, True), run
             d, slope = step
@@ -804,6 +800,7 @@ class SQPAllocator(AllocatorBase):
         L: list[float] | None,
         grad: list[float],
         z: list[float],
+        binding: list[int],
         lo: list[float],
         hi: list[float],
         time_left: float | None,
@@ -821,7 +818,7 @@ class SQPAllocator(AllocatorBase):
         if d is None and cfg.interior_step and L is not None:
             d = self._interior_step(L, grad, dl, du)
         if d is None and cfg.active_set_guess:
-            d = self._guess_active_set(H, grad, dl, du, z, lo, hi)
+            d = self._guess_active_set(H, grad, dl, du, binding)
         if d is None:
             d, its = self._qp_step(H, grad, dl, du, time_left)
             run.qp_iterations += its
@@ -998,21 +995,16 @@ def _descent_step(
 
 
 class _Hessian:
-    """A Hessian strategy: the QP matrix of an iteration, its Cholesky factor and whether the
-    exact Hessian was PD (``matrix``), plus ``start`` (per sample), ``update`` (after a step) and
+    """A Hessian strategy: the QP matrix of an iteration, its Cholesky factor (None: no
+    interior Newton step) and whether the exact Hessian was PD (``matrix``; ``binding`` as
+    :func:`_binding_sides`), plus ``start`` (per sample), ``update`` (after a step) and
     ``restart`` (on a stall; True if it restarted)."""
 
     def start(self, alloc: SQPAllocator, sj: tuple[float, ...]) -> None:
         pass
 
     def matrix(
-        self,
-        alloc: SQPAllocator,
-        z: list[float],
-        sj: tuple[float, ...],
-        grad: list[float],
-        lo: list[float],
-        hi: list[float],
+        self, alloc: SQPAllocator, z: list[float], sj: tuple[float, ...], binding: list[int]
     ) -> tuple[list[float], list[float] | None, bool]:
         raise NotImplementedError
 
@@ -1027,26 +1019,14 @@ class _Hessian:
 
 class _ExactHessian(_Hessian):
     def matrix(
-        self,
-        alloc: SQPAllocator,
-        z: list[float],
-        sj: tuple[float, ...],
-        grad: list[float],
-        lo: list[float],
-        hi: list[float],
+        self, alloc: SQPAllocator, z: list[float], sj: tuple[float, ...], binding: list[int]
     ) -> tuple[list[float], list[float] | None, bool]:
-        return alloc._exact_matrix(z, sj, grad, lo, hi)
+        return alloc._exact_matrix(z, sj, binding)
 
 
 class _GaussNewtonHessian(_Hessian):
     def matrix(
-        self,
-        alloc: SQPAllocator,
-        z: list[float],
-        sj: tuple[float, ...],
-        grad: list[float],
-        lo: list[float],
-        hi: list[float],
+        self, alloc: SQPAllocator, z: list[float], sj: tuple[float, ...], binding: list[int]
     ) -> tuple[list[float], list[float] | None, bool]:
         return alloc._gauss_newton_matrix(sj)
 
@@ -1064,13 +1044,7 @@ class _BFGSHessian(_Hessian):
         self.restarts = 0
 
     def matrix(
-        self,
-        alloc: SQPAllocator,
-        z: list[float],
-        sj: tuple[float, ...],
-        grad: list[float],
-        lo: list[float],
-        hi: list[float],
+        self, alloc: SQPAllocator, z: list[float], sj: tuple[float, ...], binding: list[int]
     ) -> tuple[list[float], list[float] | None, bool]:
         if alloc.yaw is not None:
             _decouple(self.H, 2, self.H[10])

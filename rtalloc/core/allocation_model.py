@@ -11,7 +11,8 @@ so that ``B(zeta) = R(phi, theta, psi) e3 U1/m - g e3`` with ``R = Rz(psi) Ry(th
 The allocation problem (eqs 4-6) is ``min 1/2 ||tau - B(zeta)||^2``; its gradient needs the
 Jacobian ``dB/dzeta`` and its exact Hessian needs ``sum_i s_i d2B_i/dzeta2`` with ``s = tau - B``.
 
-:func:`evaluate` and :func:`curvature` work on plain floats (the SQP hot path); the numpy
+:func:`residual_terms`, :func:`evaluate` and :func:`curvature` work on plain floats (the SQP hot
+path); the numpy
 functions below wrap them for tests, analysis and callers with arrays.
 """
 
@@ -25,10 +26,19 @@ from numpy.typing import ArrayLike, NDArray
 from rtalloc.core.params import QuadParams
 
 
-def evaluate(
-    phi: float, theta: float, psi: float, thrust: float, mass: float, g: float
+def residual_terms(
+    t1: float,
+    t2: float,
+    t3: float,
+    phi: float,
+    theta: float,
+    psi: float,
+    thrust: float,
+    mass: float,
+    g: float,
 ) -> tuple[float, ...]:
-    """``B(zeta)`` and ``dB/dzeta`` as 15 floats: ``B1, B2, B3`` then ``J`` row-major (3 x 4).
+    """``s = tau - B(zeta)`` and ``J = dB/dzeta`` as 15 floats: ``s1, s2, s3`` then ``J``
+    row-major (3 x 4); the SQP's evaluation (``s`` is formed here, so no second tuple is built).
 
     Plain floats: for a 4-variable problem this is several times faster than numpy calls.
     """
@@ -42,9 +52,9 @@ def evaluate(
     ny = -cp * sf + sp * st * cf
     nz = ct * cf
     return (
-        nx * a,
-        ny * a,
-        nz * a - g,
+        t1 - nx * a,
+        t2 - ny * a,
+        t3 - (nz * a - g),
         (sp * cf - cp * st * sf) * a,  # dB1/dphi
         cp * ct * cf * a,  # dB1/dtheta
         (cp * sf - sp * st * cf) * a,  # dB1/dpsi
@@ -58,6 +68,14 @@ def evaluate(
         0.0,
         nz * inv_m,
     )
+
+
+def evaluate(
+    phi: float, theta: float, psi: float, thrust: float, mass: float, g: float
+) -> tuple[float, ...]:
+    """``B(zeta)`` and ``dB/dzeta`` as 15 floats: ``B1, B2, B3`` then ``J`` row-major (3 x 4)."""
+    v = residual_terms(0.0, 0.0, 0.0, phi, theta, psi, thrust, mass, g)
+    return (-v[0], -v[1], -v[2], *v[3:])
 
 
 def curvature(

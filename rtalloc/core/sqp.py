@@ -64,7 +64,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from rtalloc.core.allocation_model import curvature, evaluate
+from rtalloc.core.allocation_model import curvature, residual_terms
 from rtalloc.core.allocator_base import AllocatorBase, InvalidInputPolicy
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.inputs import as_vector
@@ -356,15 +356,15 @@ class SQPAllocator(AllocatorBase):
         self, tau: tuple[float, float, float], z: list[float], z0: list[float]
     ) -> tuple[float, tuple[float, ...], list[float]]:
         """``f(z)``, ``(s1, s2, s3, J row-major...)`` and ``grad f(z)``."""
-        v = evaluate(z[0], z[1], z[2], z[3], self._mass, self._g)
-        s1, s2, s3 = tau[0] - v[0], tau[1] - v[1], tau[2] - v[2]
+        sj = residual_terms(tau[0], tau[1], tau[2], z[0], z[1], z[2], z[3], self._mass, self._g)
+        s1, s2, s3 = sj[0], sj[1], sj[2]
         w = self._w
         d0, d1, d2, d3 = z[0] - z0[0], z[1] - z0[1], z[2] - z0[2], z[3] - z0[3]
         grad = [
-            w[0] * d0 - (s1 * v[3] + s2 * v[7] + s3 * v[11]),
-            w[1] * d1 - (s1 * v[4] + s2 * v[8] + s3 * v[12]),
-            w[2] * d2 - (s1 * v[5] + s2 * v[9] + s3 * v[13]),
-            w[3] * d3 - (s1 * v[6] + s2 * v[10] + s3 * v[14]),
+            w[0] * d0 - (s1 * sj[3] + s2 * sj[7] + s3 * sj[11]),
+            w[1] * d1 - (s1 * sj[4] + s2 * sj[8] + s3 * sj[12]),
+            w[2] * d2 - (s1 * sj[5] + s2 * sj[9] + s3 * sj[13]),
+            w[3] * d3 - (s1 * sj[6] + s2 * sj[10] + s3 * sj[14]),
         ]
         f = 0.5 * (
             s1 * s1
@@ -380,7 +380,7 @@ class SQPAllocator(AllocatorBase):
             e = z[2] - self._yaw_target
             grad[2] += yw * e
             f += 0.5 * yw * e * e
-        return f, (s1, s2, s3, *v[3:]), grad
+        return f, sj, grad
 
     def _gauss_newton(self, sj: tuple[float, ...]) -> list[float]:
         """``J'J + W`` row-major (``sj`` as returned by :meth:`_evaluate`)."""
@@ -922,14 +922,22 @@ class SQPAllocator(AllocatorBase):
         is None when no point was accepted within the evaluation limit."""
         cfg = self.settings
         z_0, z_1, z_2, z_3 = z
+        d_0, d_1, d_2, d_3 = d
+        lo_0, lo_1, lo_2, lo_3 = lo
+        hi_0, hi_1, hi_2, hi_3 = hi
         alpha = 1.0
         while nfev < cfg.max_function_evaluations:
-            zt = [z_0 + alpha * d[0], z_1 + alpha * d[1], z_2 + alpha * d[2], z_3 + alpha * d[3]]
-            for j in range(4):  # guard against rounding past a bound
-                if zt[j] < lo[j]:
-                    zt[j] = lo[j]
-                elif zt[j] > hi[j]:
-                    zt[j] = hi[j]
+            # Clipped: a guard against rounding past a bound.
+            a0 = z_0 + alpha * d_0
+            a1 = z_1 + alpha * d_1
+            a2 = z_2 + alpha * d_2
+            a3 = z_3 + alpha * d_3
+            zt = [
+                lo_0 if a0 < lo_0 else (hi_0 if a0 > hi_0 else a0),
+                lo_1 if a1 < lo_1 else (hi_1 if a1 > hi_1 else a1),
+                lo_2 if a2 < lo_2 else (hi_2 if a2 > hi_2 else a2),
+                lo_3 if a3 < lo_3 else (hi_3 if a3 > hi_3 else a3),
+            ]
             f_t, sj_t, grad_t = self._evaluate(tau, zt, z0)
             nfev += 1
             if f_t <= f + cfg.armijo * alpha * slope + allowance and (slope < 0.0 or f_t < f):

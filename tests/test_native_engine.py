@@ -76,27 +76,23 @@ def test_native_matches_python(hessian: str, yaw: float | None) -> None:
 
 
 def test_native_converges_on_random_commands_to_a_kkt_point() -> None:
-    """10,000 random commands with Table I's limits. Measured: 9,999 converge (the Python
-    engine fails on the same one): a crawl along the curved valley of exact solutions that free
-    yaw leaves, where the tie-break's choice lies far from the start (optimality 3.8e-5 when the
-    evaluation limit stops it). Where it converged, the optimality the C code reports agrees
-    with an independent numpy computation."""
+    """10,000 random commands with Table I's limits: all converge (9,999 before the valley
+    jump: one crawled along the curved valley of exact solutions that free yaw leaves, see
+    rtalloc.core.valley), and the optimality the C code reports agrees with an independent
+    numpy computation."""
     alloc = SQPAllocator(P, B, engine="native")
     taus, prevs = random_cases(10_000, seed=11)
-    converged, worst, worst_other = 0, 0.0, 0.0
+    worst, iterations = 0.0, []
     for k, (tau, prev) in enumerate(zip(taus, prevs, strict=True)):
         r = alloc.allocate(tau, prev)
-        if r.status == AllocationStatus.CONVERGED:
-            converged += 1
-            assert r.optimality <= 1e-6
-            if k % 20 == 0:  # the independent check on a sample
-                lo, hi = box(prev, None)
-                worst = max(worst, projected_gradient(alloc, tau, r.zeta, prev, lo, hi))
-        else:
-            worst_other = max(worst_other, r.optimality)
-    assert converged >= 9_999, converged
+        assert r.status == AllocationStatus.CONVERGED, (k, r)
+        assert r.optimality <= 1e-6
+        iterations.append(r.iterations)
+        if k % 20 == 0 or k == 6870:  # the independent check on a sample, and the old crawl
+            lo, hi = box(prev, None)
+            worst = max(worst, projected_gradient(alloc, tau, r.zeta, prev, lo, hi))
     assert worst <= 1e-6, worst
-    assert worst_other <= 1e-4, worst_other
+    assert max(iterations) <= 40, max(iterations)
 
 
 def test_native_and_python_reject_the_same_input() -> None:

@@ -76,6 +76,7 @@ from rtalloc.core.qp import BoxQPSolver, make_box_qp_solver
 from rtalloc.core.qp.active_set import active_set_iteration, solve_on_active_set4
 from rtalloc.core.result import AllocationResult, AllocationStatus
 from rtalloc.core.small_linalg import cholesky4, cholesky4_solve, solve_spd
+from rtalloc.core.valley import valley_point
 
 log = logging.getLogger(__name__)
 _warned_fallback = False
@@ -102,6 +103,9 @@ _REFINE_TOLERANCE = 1e-9
 _ACTIVE_SET_PASSES = 6
 #: Slope along a saddle-escape direction treated as zero (rounding) when choosing its sign.
 _FLAT_SLOPE = 1e-12
+#: Iterations after which a free-yaw iteration that has not converged tries the valley point
+#: (:mod:`rtalloc.core.valley`): a sample needing this many is usually crawling along it.
+_VALLEY_ITERATION = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -716,7 +720,7 @@ class SQPAllocator(AllocatorBase):
         last_step = math.inf
         hessian = self._hessian_strategy
         hessian.start(self, sj)
-        exact_pd = False
+        exact_pd = valley_tried = False
         optimality = _box_optimality(z, grad, lo, hi)
         while True:
             run.z, run.sj, run.optimality = z, sj, optimality
@@ -734,6 +738,17 @@ class SQPAllocator(AllocatorBase):
                 stop, time_left = self._stop_reason(last_step, stalls, run, deadline)
             if stop is not None:
                 return self._final_status(stop, run, f < f_start), run
+            if run.iterations == _VALLEY_ITERATION and not valley_tried:
+                valley_tried = True
+                jump = self._valley_jump(tau, z0, lo, hi, f, run)
+                if jump is not None:
+                    zt, f, sj, grad = jump
+                    last_step = max(
+                        abs(zt[0] - z[0]), abs(zt[1] - z[1]), abs(zt[2] - z[2]), abs(zt[3] - z[3])
+                    )
+                    z, stalls = zt, 0
+                    optimality = _box_optimality(z, grad, lo, hi)
+                    continue
             run.iterations += 1
             binding = _binding_sides(z, grad, lo, hi)
             H, L, exact_pd = hessian.matrix(self, z, sj, binding)
@@ -762,6 +777,28 @@ class SQPAllocator(AllocatorBase):
             # A stall: neither the objective nor the optimality measure is still improving.
             small_change = abs(f_prev - f) <= cfg.function_tolerance * max(1.0, f_prev)
             stalls = stalls + 1 if small_change and optimality > 0.99 * opt_prev else 0
+
+    def _valley_jump(
+        self,
+        tau: tuple[float, float, float],
+        z0: list[float],
+        lo: list[float],
+        hi: list[float],
+        f: float,
+        run: _Run,
+    ) -> tuple[list[float], float, tuple[float, ...], list[float]] | None:
+        """The valley point (free yaw) evaluated, if it lowers ``f``: ``(z, f, sj, grad)``."""
+        if self.yaw is not None:
+            return None
+        z = valley_point(
+            tau, z0, lo, hi, self._w, self._yaw_w, self._yaw_target, self._mass, self._g
+        )
+        if z is None:
+            return None
+        z = _clip4(z, lo, hi)  # guards against rounding past a bound
+        f_v, sj, grad = self._evaluate(tau, z, z0)
+        run.nfev += 1
+        return (z, f_v, sj, grad) if f_v < f else None
 
     @staticmethod
     def _final_status(stop: AllocationStatus, run: _Run, improved: bool) -> AllocationStatus:

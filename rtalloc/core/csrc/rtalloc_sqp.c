@@ -13,15 +13,24 @@
 #define RSIN sinf
 #define RCOS cosf
 #define RFABS fabsf
+#define RASIN asinf
+#define RATAN2 atan2f
 #else
 #define RSQRT sqrt
 #define RSIN sin
 #define RCOS cos
 #define RFABS fabs
+#define RASIN asin
+#define RATAN2 atan2
 #endif
 
 /* Passes of the active-set iteration before OSQP (sqp._ACTIVE_SET_PASSES). */
 #define RTALLOC_ACTIVE_SET_PASSES 6
+/* Iterations after which a free-yaw iteration tries the valley point (sqp._VALLEY_ITERATION),
+ * and the valley search's grid and golden-section steps (valley.GRID_INTERVALS, GOLDEN_STEPS). */
+#define RTALLOC_VALLEY_ITERATION 8
+#define RTALLOC_VALLEY_GRID 32
+#define RTALLOC_VALLEY_GOLDEN_STEPS 60
 /* Relative size of f's rounding for the line search (sqp._ROUNDING). */
 #ifdef RTALLOC_SINGLE_PRECISION
 #define RTALLOC_ROUNDING (8 * (rt_real)1.1920929e-07)
@@ -158,6 +167,91 @@ static rt_real box_optimality(const rt_real z[4], const rt_real g[4], const rt_r
     if (gap > worst) worst = gap;
   }
   return worst;
+}
+
+/* ---- the valley of exact solutions with free yaw (rtalloc.core.valley) ------------------- */
+
+/* (phi, theta) pointing the thrust along n at yaw psi: valley.valley_angles. */
+static void valley_angles(rt_real psi, const rt_real n[3], rt_real *phi, rt_real *theta) {
+  rt_real sp = RSIN(psi), cp = RCOS(psi);
+  rt_real sin_phi = sp * n[0] - cp * n[1];
+  sin_phi = sin_phi > 1 ? 1 : (sin_phi < -1 ? -1 : sin_phi);
+  *phi = RASIN(sin_phi);
+  *theta = RATAN2(cp * n[0] + sp * n[1], n[2]);
+}
+
+/* The tie-break at the valley's point of yaw psi, INFINITY outside the box: valley_point's
+ * cost. */
+static rt_real valley_cost(const rtalloc_problem *p, rt_real psi, const rt_real n[3],
+                           const rt_real z0[4], const rt_real lo[4], const rt_real hi[4]) {
+  const rt_real *w = p->weight;
+  rt_real phi, theta, d0, d1, d2, e;
+  valley_angles(psi, n, &phi, &theta);
+  if (!(lo[0] <= phi && phi <= hi[0] && lo[1] <= theta && theta <= hi[1])) return INFINITY;
+  d0 = phi - z0[0];
+  d1 = theta - z0[1];
+  d2 = psi - z0[2];
+  e = psi - p->yaw_target;
+  return w[0] * d0 * d0 + w[1] * d1 * d1 + w[2] * d2 * d2 + p->yaw_weight * e * e;
+}
+
+/* The valley point with the smallest tie-break inside the box; 0 if there is none:
+ * valley.valley_point. */
+static int valley_point(const rtalloc_problem *p, const rt_real tau[3], const rt_real z0[4],
+                        const rt_real lo[4], const rt_real hi[4], rt_real z[4]) {
+  const rt_real inv_phi = (rt_real)0.6180339887498949;
+  rt_real ax = tau[0], ay = tau[1], az = tau[2] + p->g, n[3], norm, thrust, width;
+  rt_real best_cost = INFINITY, psi, psi_cost, a, b, x1, x2, c1, c2;
+  int k, best = 0;
+  norm = RSQRT(ax * ax + ay * ay + az * az);
+  if (!(az > 0 && lo[2] < hi[2])) return 0;
+  thrust = p->mass * norm;
+  if (!(lo[3] <= thrust && thrust <= hi[3])) return 0;
+  n[0] = ax / norm;
+  n[1] = ay / norm;
+  n[2] = az / norm;
+  width = (hi[2] - lo[2]) / RTALLOC_VALLEY_GRID;
+  for (k = 0; k <= RTALLOC_VALLEY_GRID; ++k) {
+    rt_real c = valley_cost(p, lo[2] + k * width, n, z0, lo, hi);
+    if (c < best_cost) {
+      best = k;
+      best_cost = c;
+    }
+  }
+  if (best_cost == INFINITY) return 0;
+  /* Golden section on the grid intervals either side of the best grid point. */
+  a = lo[2] + (best > 0 ? best - 1 : 0) * width;
+  b = lo[2] + (best < RTALLOC_VALLEY_GRID ? best + 1 : RTALLOC_VALLEY_GRID) * width;
+  psi = lo[2] + best * width;
+  psi_cost = best_cost;
+  x1 = b - inv_phi * (b - a);
+  x2 = a + inv_phi * (b - a);
+  c1 = valley_cost(p, x1, n, z0, lo, hi);
+  c2 = valley_cost(p, x2, n, z0, lo, hi);
+  for (k = 0; k < RTALLOC_VALLEY_GOLDEN_STEPS; ++k) {
+    if (c1 <= c2) {
+      b = x2;
+      x2 = x1;
+      c2 = c1;
+      x1 = b - inv_phi * (b - a);
+      c1 = valley_cost(p, x1, n, z0, lo, hi);
+    } else {
+      a = x1;
+      x1 = x2;
+      c1 = c2;
+      x2 = a + inv_phi * (b - a);
+      c2 = valley_cost(p, x2, n, z0, lo, hi);
+    }
+  }
+  if (c1 < psi_cost && c1 <= c2)
+    psi = x1;
+  else if (c2 < psi_cost)
+    psi = x2;
+  valley_angles(psi, n, &z[0], &z[1]);
+  z[2] = psi;
+  z[3] = thrust;
+  for (k = 0; k < 4; ++k) z[k] = CLIP(z[k], lo[k], hi[k]);
+  return 1;
 }
 
 /* ---- small linear algebra (rtalloc.core.small_linalg) ------------------------------------ */
@@ -646,7 +740,7 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
                    rt_real *optimality) {
   point trial;
   rt_real H[16], L[10], d[4], dl[4], du[4], zt[4], f_start, last_step = INFINITY;
-  int j, stalls = 0, exact_pd = 0;
+  int j, stalls = 0, exact_pd = 0, valley_tried = 0;
   for (j = 0; j < 4; ++j) z[j] = z0[j];
   objective(p, tau, z, z0, cur);
   f_start = cur->f;
@@ -663,6 +757,27 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
     }
     stop = stop_reason(cfg, st, last_step, stalls, c, deadline);
     if (stop >= 0) return final_status(stop, c, cur->f < f_start);
+    if (c->iterations == RTALLOC_VALLEY_ITERATION && !valley_tried) {
+      /* Crawling along the curved valley of exact solutions: jump to its best point if that
+       * lowers f (SQPAllocator._valley_jump). */
+      valley_tried = 1;
+      if (!p->fixed_yaw && valley_point(p, tau, z0, lo, hi, zt)) {
+        objective(p, tau, zt, z0, &trial);
+        ++c->nfev;
+        if (trial.f < cur->f) {
+          last_step = 0;
+          for (j = 0; j < 4; ++j) {
+            rt_real step = RFABS(zt[j] - z[j]);
+            if (step > last_step) last_step = step;
+            z[j] = zt[j];
+          }
+          *cur = trial;
+          *optimality = box_optimality(z, cur->grad, lo, hi);
+          stalls = 0;
+          continue;
+        }
+      }
+    }
     ++c->iterations;
     exact_pd = hessian_matrix(p, cfg, z, cur, lo, hi, H, L, &have_L);
     for (j = 0; j < 4; ++j) {

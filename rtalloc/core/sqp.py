@@ -39,6 +39,12 @@ Tie-break: with free yaw, eq 10 has 3 equations for 4 unknowns, so minimisers fo
 smoothest reference, and keep every Hessian PD. At the default ``tie_break = 1e-8`` the primary
 residual moves by ~1e-8 m/s^2 (tested against an independent solver to 1e-6).
 
+Valley jump: that curve is curved, so straight steps along it leave it and are cut short by the
+residual's curvature, and the iteration can crawl toward the tie-break's choice. With free yaw,
+after 8 iterations without convergence the SQP computes the curve's point with the smallest
+tie-break inside the box (:mod:`rtalloc.core.valley`, no evaluation of ``B``) and moves there if
+that lowers ``f`` (one evaluation); Newton steps converge from it.
+
 Stopping rules (defaults = Table I): first-order optimality ``||zeta - P(zeta - g)||_inf`` below
 ``optimality_tolerance`` ("converged"); at most ``max_iterations`` iterations and
 ``max_function_evaluations`` evaluations of ``B``; a step shorter than ``step_tolerance``
@@ -1127,9 +1133,16 @@ def _curvature_threshold(H: list[float], indices: Iterable[int]) -> float:
 
 def _decouple(H: list[float], j: int, diagonal: float) -> None:
     """Zero row and column ``j`` of the row-major 4x4 ``H`` in place, then set ``H[j, j]``."""
-    for k in range(4):
-        H[4 * j + k] = H[4 * k + j] = 0.0
+    a, b, c, d, e, f = _OFF_DIAGONAL[j]
+    H[a] = H[b] = H[c] = H[d] = H[e] = H[f] = 0.0
     H[5 * j] = diagonal
+
+
+#: Flat indices of row and column ``j`` of a row-major 4x4 matrix, its diagonal excluded.
+_OFF_DIAGONAL = tuple(
+    tuple(sorted(({4 * j + k for k in range(4)} | {4 * k + j for k in range(4)}) - {5 * j}))
+    for j in range(4)
+)
 
 
 def _box_optimality(z: list[float], grad: list[float], lo: list[float], hi: list[float]) -> float:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from rtalloc import AllocationBounds, QuadParams, SQPAllocator, virtual_control
+from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings, virtual_control
 from rtalloc.core.bounds import per_sample_box
 from rtalloc.core.result import AllocationStatus
 from rtalloc.core.valley import valley_point
@@ -116,3 +116,30 @@ def test_the_crawl_converges_after_the_valley_jump(engine: str) -> None:
     f = 0.5 * float(s @ s) + 0.5 * tie_break(r.zeta, z0)
     # The best point of the valley (an independent dense scan) bounds the optimum from above.
     assert f <= 0.5 * dense_valley_minimum(tau, z0, lo, hi) + 1e-15
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"settings": SQPSettings.realtime()}, {"yaw_preference": 1e-3, "rate_smoothing": 1e-3}],
+)
+def test_both_engines_jump_the_same_way(options: dict) -> None:
+    """On the random commands that reach the valley jump (8 iterations), the C and Python
+    engines take the same iterations and evaluations and return the same reference."""
+    rng = np.random.default_rng(3)
+    taus = rng.uniform(-15.0, 15.0, (3000, 3))
+    prevs = rng.uniform(B.lower, B.upper, (3000, 4))
+    py = SQPAllocator(P, B, engine="python", **options)
+    na = SQPAllocator(P, B, engine="native", **options)
+    jumped = 0
+    for tau, prev in zip(taus, prevs, strict=True):
+        a, c = py.allocate(tau, prev), na.allocate(tau, prev)  # both keep their warm starts
+        if a.iterations < 8:
+            continue
+        jumped += 1
+        assert (c.status, c.iterations, c.function_evaluations) == (
+            a.status,
+            a.iterations,
+            a.function_evaluations,
+        )
+        np.testing.assert_allclose(c.zeta, a.zeta, atol=1e-12)
+    assert jumped >= 2, jumped

@@ -158,6 +158,13 @@ class SQPSettings:
         exactly on that guess and keep it only if it satisfies the QP's KKT conditions, so the
         answer is the QP solution either way. In a saturated stretch the same bounds stay
         active from sample to sample and the back end is skipped. Off: as ``interior_step``.
+    predicted_start : bool
+        In a closed loop (``zeta_prev`` is this allocator's last answer), also evaluate the
+        reference extrapolated one sample, ``2 zeta_prev - zeta_prev_before``, clipped to the
+        box, and start there when its objective is lower (one more evaluation of ``B``). On a
+        smooth reference one Newton step then usually converges. The problem, its tie-break
+        centre and the fallback point stay those of ``zeta_prev``. Off: always start at
+        ``zeta_prev``.
     """
 
     max_iterations: int = 400
@@ -174,6 +181,7 @@ class SQPSettings:
     interior_step: bool = True
     active_set_guess: bool = True
     second_order: bool = True
+    predicted_start: bool = True
 
     def __post_init__(self) -> None:
         if self.hessian not in _HESSIANS:
@@ -291,6 +299,8 @@ class SQPAllocator(AllocatorBase):
         self._du = np.empty(4)
         # Active set of the last QP step (-1 lower, +1 upper, 0 free), the next first guess.
         self._side: list[int] = [0, 0, 0, 0]
+        # The last call's (zeta_prev, answer), for the closed-loop predicted start.
+        self._last: tuple[list[float], list[float]] | None = None
         self._hessian_strategy = _HESSIAN_STRATEGIES[self.settings.hessian]()
         self._native: NativeSQP | None = self._select_engine(engine, qp, clock)
         #: The engine that runs: "native" or "python".
@@ -349,6 +359,7 @@ class SQPAllocator(AllocatorBase):
     def reset(self) -> None:
         """Forget the warm starts (the remembered active set, the QP's iterate)."""
         self._side = [0, 0, 0, 0]
+        self._last = None
         if self._native is not None:
             self._native.reset()
         reset = getattr(self.qp, "reset", None)
@@ -626,6 +637,7 @@ class SQPAllocator(AllocatorBase):
             log.warning("non-finite allocator input; holding the previous reference")
             zeta, relaxed = self.safe_zeta(prev)
             status, run = AllocationStatus.INVALID_INPUT, _Run(prev.tolist(), math.inf)
+            self._last = None
         else:
             prev_l: list[float] = prev.tolist()
             lo, hi, relaxed = self._box_values(prev_l)
@@ -633,8 +645,10 @@ class SQPAllocator(AllocatorBase):
             z0 = [
                 a if p < a else (b if p > b else p) for p, a, b in zip(prev_l, lo, hi, strict=True)
             ]
-            status, run = self._iterate((t1, t2, t3), z0, lo, hi, deadline)
+            start = self._predicted_start(prev_l, lo, hi)
+            status, run = self._iterate((t1, t2, t3), z0, lo, hi, deadline, start)
             zeta = np.array(run.z)
+            self._last = (prev_l, run.z[:])
         return AllocationResult(
             zeta,
             status,
@@ -698,6 +712,29 @@ class SQPAllocator(AllocatorBase):
             bool(info.box_relaxed),
         )
 
+    def _predicted_start(
+        self, prev: list[float], lo: list[float], hi: list[float]
+    ) -> list[float] | None:
+        """Closed-loop warm start: when ``zeta_prev`` is this allocator's last answer, the
+        reference extrapolated one sample (``2 zeta_prev - the last call's zeta_prev``) clipped
+        to the box; None otherwise. On a smooth reference the optimum moves by about the same
+        step each sample, so this start is a step closer and one Newton step usually
+        converges."""
+        last = self._last
+        if last is None or prev != last[1] or not self.settings.predicted_start:
+            return None
+        before = last[0]
+        return _clip4(
+            [
+                2.0 * prev[0] - before[0],
+                2.0 * prev[1] - before[1],
+                2.0 * prev[2] - before[2],
+                2.0 * prev[3] - before[3],
+            ],
+            lo,
+            hi,
+        )
+
     def _native_invalid(self, tau: ArrayLike, zeta_prev: ArrayLike) -> None:
         """Invalid input seen by the native engine: the Python engine's error, or its warning."""
         if self.on_invalid == "raise":
@@ -711,8 +748,11 @@ class SQPAllocator(AllocatorBase):
         lo: list[float],
         hi: list[float],
         deadline: float | None,
+        start: list[float] | None = None,
     ) -> tuple[AllocationStatus, _Run]:
-        """The SQP iteration (eqs 11-17) from the feasible start ``z0``: ``(status, run)``.
+        """The SQP iteration (eqs 11-17) from the feasible start ``z0``, or from ``start`` (in
+        the box) when that has the lower ``f``: ``(status, run)``. ``z0`` stays the centre of
+        the tie-break and the point a deadline falls back to.
 
         Each pass: stop if first-order optimal (after the saddle check) or a stopping rule
         holds; else the Hessian strategy's matrix, a step from the chain (:meth:`_find_step`),
@@ -722,6 +762,11 @@ class SQPAllocator(AllocatorBase):
         f, sj, grad = self._evaluate(tau, z, z0)
         f_start = f
         run = _Run(z, math.inf, nfev=1)
+        if start is not None and start != z0:
+            f_p, sj_p, grad_p = self._evaluate(tau, start, z0)
+            run.nfev += 1
+            if f_p < f:
+                z, f, sj, grad = start, f_p, sj_p, grad_p
         stalls = 0
         last_step = math.inf
         hessian = self._hessian_strategy

@@ -146,6 +146,7 @@ def params_header(
 #define RTALLOC_INTERIOR_STEP {int(settings.interior_step)}
 #define RTALLOC_ACTIVE_SET_GUESS {int(settings.active_set_guess)}
 #define RTALLOC_SECOND_ORDER {int(settings.second_order)}
+#define RTALLOC_PREDICTED_START {int(settings.predicted_start)}
 #define RTALLOC_HESSIAN {HESSIAN_CODES[settings.hessian]} /* 0 exact, 1 Gauss-Newton */
 #define RTALLOC_REFINE_TOLERANCE {_c(osqp_settings.refine_tolerance)}
 

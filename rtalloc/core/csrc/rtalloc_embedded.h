@@ -74,6 +74,7 @@ typedef struct {
   int stall_iterations;
   int hessian; /* enum rtalloc_hessian */
   int interior_step, active_set_guess, second_order;
+  int predicted_start; /* closed loop: also try 2 zeta_prev - the last call's zeta_prev */
   rt_real optimality_tolerance, function_tolerance, constraint_tolerance, step_tolerance;
   rt_real armijo, backtrack;
   rt_real refine_tolerance; /* of the active-set refinement of an OSQP answer */
@@ -85,6 +86,8 @@ typedef struct {
   rt_real qp_x[4], qp_y[4]; /* OSQP warm start of this state */
   double qp_rho;         /* its ADMM step size (adapted by OSQP); 0: OSQP's initial value */
   double (*clock)(void); /* seconds, monotonic; NULL: budgets are ignored */
+  rt_real last_prev[4], last_out[4]; /* the last call's zeta_prev and answer */
+  int have_last;                     /* they are set (SQPAllocator._last) */
 } rtalloc_state;
 
 typedef struct {

@@ -54,6 +54,7 @@ void rtalloc_default_settings(rtalloc_settings *s) {
   s->interior_step = 1;
   s->active_set_guess = 1;
   s->second_order = 1;
+  s->predicted_start = 1;
   s->optimality_tolerance = (rt_real)1e-6;
   s->function_tolerance = (rt_real)1e-6;
   s->constraint_tolerance = (rt_real)1e-6;
@@ -70,6 +71,7 @@ void rtalloc_state_reset(rtalloc_state *st) {
     st->qp_x[j] = st->qp_y[j] = 0;
   }
   st->qp_rho = 0;
+  st->have_last = 0;
   if (g_qp_owner == st) g_qp_owner = 0;
 }
 
@@ -734,10 +736,12 @@ static int stop_reason(const rtalloc_settings *cfg, const rtalloc_state *st, rt_
   return -1;
 }
 
+/* The SQP iteration from z0, or from start (NULL: none) when its f is lower:
+ * SQPAllocator._iterate. */
 static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtalloc_state *st,
                    const rt_real tau[3], const rt_real z0[4], const rt_real lo[4],
-                   const rt_real hi[4], double deadline, rt_real z[4], point *cur, counters *c,
-                   rt_real *optimality) {
+                   const rt_real hi[4], double deadline, const rt_real *start, rt_real z[4],
+                   point *cur, counters *c, rt_real *optimality) {
   point trial;
   rt_real H[16], L[10], d[4], dl[4], du[4], zt[4], f_start, last_step = INFINITY;
   int j, stalls = 0, exact_pd = 0, valley_tried = 0;
@@ -745,6 +749,15 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
   objective(p, tau, z, z0, cur);
   f_start = cur->f;
   c->nfev = 1;
+  if (start && (start[0] != z0[0] || start[1] != z0[1] || start[2] != z0[2] ||
+                start[3] != z0[3])) {
+    objective(p, tau, start, z0, &trial);
+    ++c->nfev;
+    if (trial.f < cur->f) {
+      for (j = 0; j < 4; ++j) z[j] = start[j];
+      *cur = trial;
+    }
+  }
   *optimality = box_optimality(z, cur->grad, lo, hi);
   for (;;) {
     rt_real slope, alpha = 1, allowance;
@@ -878,8 +891,23 @@ int rtalloc_solve(const rtalloc_problem *p, const rtalloc_settings *cfg, rtalloc
     status = RTALLOC_STATUS_INVALID_INPUT;
     cur.s[0] = cur.s[1] = cur.s[2] = INFINITY;
   } else {
-    status = iterate(p, cfg, st, tau, z0, lo, hi, deadline, zeta_out, &cur, &c, &optimality);
+    /* Closed loop (zeta_prev is the last answer): the reference extrapolated one sample,
+     * clipped to the box (SQPAllocator._predicted_start). */
+    rt_real start[4], *use_start = 0;
+    if (cfg->predicted_start && st->have_last && zeta_prev[0] == st->last_out[0] &&
+        zeta_prev[1] == st->last_out[1] && zeta_prev[2] == st->last_out[2] &&
+        zeta_prev[3] == st->last_out[3]) {
+      for (j = 0; j < 4; ++j) start[j] = CLIP(2 * zeta_prev[j] - st->last_prev[j], lo[j], hi[j]);
+      use_start = start;
+    }
+    status = iterate(p, cfg, st, tau, z0, lo, hi, deadline, use_start, zeta_out, &cur, &c,
+                     &optimality);
+    for (j = 0; j < 4; ++j) {
+      st->last_prev[j] = zeta_prev[j];
+      st->last_out[j] = zeta_out[j];
+    }
   }
+  st->have_last = valid_tau && valid_prev;
   if (info) {
     info->status = status;
     info->iterations = c.iterations;

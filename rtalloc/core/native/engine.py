@@ -61,6 +61,7 @@ class Settings(ctypes.Structure):
         ("interior_step", ctypes.c_int),
         ("active_set_guess", ctypes.c_int),
         ("second_order", ctypes.c_int),
+        ("predicted_start", ctypes.c_int),
         ("optimality_tolerance", _real),
         ("function_tolerance", _real),
         ("constraint_tolerance", _real),
@@ -78,6 +79,9 @@ class State(ctypes.Structure):
         ("qp_y", _real * 4),
         ("qp_rho", ctypes.c_double),
         ("clock", ctypes.c_void_p),
+        ("last_prev", _real * 4),
+        ("last_out", _real * 4),
+        ("have_last", ctypes.c_int),
     ]
 
 
@@ -179,6 +183,7 @@ class NativeSQP:
             int(s.interior_step),
             int(s.active_set_guess),
             int(s.second_order),
+            int(s.predicted_start),
             s.optimality_tolerance,
             s.function_tolerance,
             s.constraint_tolerance,

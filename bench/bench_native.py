@@ -12,7 +12,12 @@ start points) and a random reference inside the bounds for random commands. Work
 Methods: ``native`` (``SQPAllocator(engine="native")``, timed from Python, the result object
 included), ``native, in C`` (the same C code timed inside C: no binding), ``python`` (the Python
 exact-Hessian engine) and ``casadi`` (CasADi's ``sqpmethod`` with qpOASES and the exact Hessian,
-its functions JIT-compiled with the system compiler when that works). Prints a markdown table per
+its functions JIT-compiled with the system compiler when that works), all started at
+``zeta_prev``. On the smooth sequences ``zeta_prev`` is the previous answer, as in a closed loop,
+so rtalloc's allocators also try their predicted start (``SQPSettings.predicted_start``): the
+rows ``python, start at zeta_prev`` (prediction off) and ``casadi, predicted start`` (CasADi
+given the same extrapolated start) separate the start from the solver. On random commands
+nothing is predicted. Prints a markdown table per
 workload with p50 / p99 / max latency in microseconds and the worst residual gap to the Python
 engine, then the ratios in the same run; writes ``bench/results/native.json``.
 
@@ -121,11 +126,32 @@ class CasadiAllocator:
         self.bounds = bounds
         self.lo, self.hi = np.empty(4), np.empty(4)
 
-    def allocate(self, tau: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    def allocate(
+        self, tau: np.ndarray, prev: np.ndarray, start: np.ndarray | None = None
+    ) -> np.ndarray:
         per_sample_box(self.bounds, prev, self.lo, self.hi)
         z0 = np.clip(prev, self.lo, self.hi)
-        r = self.solver(x0=z0, p=np.concatenate([tau, z0]), lbx=self.lo, ubx=self.hi)
+        x0 = z0 if start is None else np.clip(start, self.lo, self.hi)
+        r = self.solver(x0=x0, p=np.concatenate([tau, z0]), lbx=self.lo, ubx=self.hi)
         return np.clip(np.asarray(r["x"]).ravel(), self.lo, self.hi)
+
+
+class PredictedStart:
+    """CasADi with rtalloc's predicted start: ``2 zeta_prev - zeta_prev_before`` when
+    ``zeta_prev`` is the previous answer (the same rule as SQPSettings.predicted_start, without
+    the objective comparison)."""
+
+    def __init__(self, casadi: CasadiAllocator) -> None:
+        self.casadi = casadi
+        self.last: tuple[np.ndarray, np.ndarray] | None = None
+
+    def allocate(self, tau: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        start = None
+        if self.last is not None and np.array_equal(prev, self.last[1]):
+            start = 2.0 * prev - self.last[0]
+        z = self.casadi.allocate(tau, prev, start)
+        self.last = (prev, z)
+        return z
 
 
 def time_method(fn, taus, prevs) -> tuple[np.ndarray, np.ndarray]:
@@ -191,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
     workloads["random"] = random_case(n, bounds)
     native = SQPAllocator(params, bounds, engine="native")
     python = SQPAllocator(params, bounds, engine="python")
+    python_plain = SQPAllocator(
+        params, bounds, engine="python", settings=SQPSettings(predicted_start=False)
+    )
     casadi = None
     if not args.no_casadi:
         try:
@@ -200,9 +229,11 @@ def main(argv: list[str] | None = None) -> int:
     methods = {
         "native": lambda t, p: native.allocate(t, p).zeta,
         "python": lambda t, p: python.allocate(t, p).zeta,
+        "python, start at zeta_prev": lambda t, p: python_plain.allocate(t, p).zeta,
     }
     if casadi is not None:
         methods["casadi"] = casadi.allocate
+        methods["casadi, predicted start"] = None  # a fresh PredictedStart per workload
     doc: dict = {"machine": machine(), "samples": n, "workloads": {}}
     if casadi is not None:
         doc["casadi_jit"] = casadi.jit
@@ -215,8 +246,11 @@ def main(argv: list[str] | None = None) -> int:
         rows["native, in C"]["converged_fraction"] = float(np.mean(status == 0))
         res["native, in C"] = residuals(taus, zs, params)
         for mname, fn in methods.items():
-            if mname in ("native", "python"):
-                (native if mname == "native" else python).reset()
+            for alloc in (native, python, python_plain):
+                alloc.reset()
+            if fn is None:
+                assert casadi is not None
+                fn = PredictedStart(casadi).allocate
             us, zs = time_method(fn, taus, prevs)
             rows[mname] = stats(us)
             res[mname] = residuals(taus, zs, params)
@@ -237,10 +271,13 @@ def main(argv: list[str] | None = None) -> int:
             )
         if "casadi" in rows:
             c, nat, py = rows["casadi"], rows["native"], rows["python"]
+            plain, cp = rows["python, start at zeta_prev"], rows["casadi, predicted start"]
             print(
                 f"\nnative vs casadi: {c['p50_us'] / nat['p50_us']:.0f}x at p50, "
                 f"{c['p99_us'] / nat['p99_us']:.0f}x at p99; python vs casadi: "
-                f"{c['p50_us'] / py['p50_us']:.2f}x at p50"
+                f"{c['p50_us'] / py['p50_us']:.2f}x at p50; both started at zeta_prev: "
+                f"{c['p50_us'] / plain['p50_us']:.2f}x; both with the predicted start: "
+                f"{cp['p50_us'] / py['p50_us']:.2f}x"
             )
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "native.json").write_text(json.dumps(doc, indent=2))

@@ -64,7 +64,7 @@ def test_no_prediction_unless_zeta_prev_is_the_last_answer(engine) -> None:
     off = SQPAllocator(P, B, settings=SQPSettings(predicted_start=False), engine=engine)
     prev = on.hover_zeta()
     for k, tau in enumerate(taus):
-        fed = prev + 1e-9 if k % 2 else prev  # odd samples: not the last answer
+        fed = prev + 1e-6 if k % 2 else prev  # odd samples: not the last answer
         if k == 20:
             on.reset()
             off.reset()
@@ -97,3 +97,21 @@ def test_a_zero_budget_never_returns_a_point_worse_than_the_start(engine) -> Non
     # Lower f than the start point, whose tie-break is 0: so a lower residual too.
     start_residual = np.linalg.norm(taus[29] - virtual_control(np.clip(prev, lo, hi), P))
     assert r.residual < start_residual
+
+
+@pytest.mark.parametrize("engine", ["python", "native"])
+def test_the_last_answer_rounded_in_the_last_bit_still_predicts(engine) -> None:
+    """Another engine's answer to the same problem can differ in the last bits: it still
+    counts as the last answer, so replaying one engine's closed loop through the other takes the
+    same predicted starts."""
+    taus = circle24(20)
+    exact = SQPAllocator(P, B, engine=engine)
+    rounded = SQPAllocator(P, B, engine=engine)
+    prev_e = prev_r = exact.hover_zeta()
+    for tau in taus:
+        a = exact.allocate(tau, prev_e)
+        c = rounded.allocate(tau, prev_r)
+        assert c.function_evaluations == a.function_evaluations  # the same starts taken
+        # A last-bit change of zeta_prev moves the converged answer by far less than 1e-6.
+        np.testing.assert_allclose(c.zeta, a.zeta, rtol=0, atol=1e-8)
+        prev_e, prev_r = a.zeta, np.nextafter(c.zeta, np.inf)

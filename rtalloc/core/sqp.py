@@ -109,6 +109,10 @@ _REFINE_TOLERANCE = 1e-9
 _ACTIVE_SET_PASSES = 6
 #: Slope along a saddle-escape direction treated as zero (rounding) when choosing its sign.
 _FLAT_SLOPE = 1e-12
+#: Relative difference below which ``zeta_prev`` counts as the allocator's last answer for the
+#: predicted start: rounding (another engine's answer to the same problem differs in the last
+#: bits), not a different reference.
+_SAME_REFERENCE = 1e-9
 #: Iterations after which a free-yaw iteration that has not converged tries the valley point
 #: (:mod:`rtalloc.core.valley`): a sample needing this many is usually crawling along it.
 _VALLEY_ITERATION = 8
@@ -715,15 +719,20 @@ class SQPAllocator(AllocatorBase):
     def _predicted_start(
         self, prev: list[float], lo: list[float], hi: list[float]
     ) -> list[float] | None:
-        """Closed-loop warm start: when ``zeta_prev`` is this allocator's last answer, the
-        reference extrapolated one sample (``2 zeta_prev - the last call's zeta_prev``) clipped
-        to the box; None otherwise. On a smooth reference the optimum moves by about the same
-        step each sample, so this start is a step closer and one Newton step usually
-        converges."""
+        """Closed-loop warm start: when ``zeta_prev`` is this allocator's last answer (to
+        :data:`_SAME_REFERENCE`, so that engines whose answers differ in the last bits decide
+        alike), the reference extrapolated one sample (``2 zeta_prev - the last call's
+        zeta_prev``) clipped to the box; None otherwise. On a smooth reference the optimum moves
+        by about the same step each sample, so this start is a step closer and one Newton step
+        usually converges."""
         last = self._last
-        if last is None or prev != last[1] or not self.settings.predicted_start:
+        if last is None or not self.settings.predicted_start:
             return None
-        before = last[0]
+        before, answer = last
+        for j in range(4):
+            a = answer[j]
+            if not abs(prev[j] - a) <= _SAME_REFERENCE * (1.0 + abs(a)):
+                return None
         return _clip4(
             [
                 2.0 * prev[0] - before[0],

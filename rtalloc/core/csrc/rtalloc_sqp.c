@@ -26,6 +26,8 @@
 
 /* Passes of the active-set iteration before OSQP (sqp._ACTIVE_SET_PASSES). */
 #define RTALLOC_ACTIVE_SET_PASSES 6
+/* zeta_prev counts as the last answer for the predicted start (sqp._SAME_REFERENCE). */
+#define RTALLOC_SAME_REFERENCE 1e-9
 /* Iterations after which a free-yaw iteration tries the valley point (sqp._VALLEY_ITERATION),
  * and the valley search's grid and golden-section steps (valley.GRID_INTERVALS, GOLDEN_STEPS). */
 #define RTALLOC_VALLEY_ITERATION 8
@@ -894,9 +896,11 @@ int rtalloc_solve(const rtalloc_problem *p, const rtalloc_settings *cfg, rtalloc
     /* Closed loop (zeta_prev is the last answer): the reference extrapolated one sample,
      * clipped to the box (SQPAllocator._predicted_start). */
     rt_real start[4], *use_start = 0;
-    if (cfg->predicted_start && st->have_last && zeta_prev[0] == st->last_out[0] &&
-        zeta_prev[1] == st->last_out[1] && zeta_prev[2] == st->last_out[2] &&
-        zeta_prev[3] == st->last_out[3]) {
+    int same = cfg->predicted_start && st->have_last;
+    for (j = 0; j < 4 && same; ++j)
+      same = RFABS(zeta_prev[j] - st->last_out[j]) <=
+             (rt_real)RTALLOC_SAME_REFERENCE * (1 + RFABS(st->last_out[j]));
+    if (same) {
       for (j = 0; j < 4; ++j) start[j] = CLIP(2 * zeta_prev[j] - st->last_prev[j], lo[j], hi[j]);
       use_start = start;
     }

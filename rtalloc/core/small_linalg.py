@@ -60,7 +60,11 @@ def solve_spd(A: list[list[float]], b: list[float]) -> list[float] | None:
         L4 = cholesky4([v for row in A for v in row])
         return None if L4 is None else cholesky4_solve(L4, b)
     if n < 4:
-        return _solve_spd_small(n, A, b)
+        flat = [0.0] * 16
+        for i in range(n):
+            for j in range(i + 1):
+                flat[4 * i + j] = A[i][j]
+        return solve_spd_principal4(flat, _LEADING[n], b)
     L = [[0.0] * n for _ in range(n)]
     for i in range(n):
         Li = L[i]
@@ -88,40 +92,6 @@ def solve_spd(A: list[list[float]], b: list[float]) -> list[float] | None:
             acc -= L[k][i] * x[k]
         x[i] = acc / L[i][i]
     return x
-
-
-def _solve_spd_small(n: int, A: list[list[float]], b: list[float]) -> list[float] | None:
-    """:func:`solve_spd` for n = 1, 2, 3, unrolled: the same operations in the same order as
-    the general loop (and the C engine), without its list building (the active-set solves of a
-    saturated SQP step run several of these per iteration)."""
-    a = A[0][0]
-    if not a > 0.0:  # also catches NaN
-        return None
-    l00 = math.sqrt(a)
-    if n == 1:
-        return [b[0] / l00 / l00]
-    l10 = A[1][0] / l00
-    a = A[1][1] - l10 * l10
-    if not a > 0.0:
-        return None
-    l11 = math.sqrt(a)
-    if n == 2:
-        y0 = b[0] / l00
-        y1 = (b[1] - l10 * y0) / l11
-        x1 = y1 / l11
-        return [(y0 - l10 * x1) / l00, x1]
-    l20 = A[2][0] / l00
-    l21 = (A[2][1] - l20 * l10) / l11
-    a = A[2][2] - l20 * l20 - l21 * l21
-    if not a > 0.0:
-        return None
-    l22 = math.sqrt(a)
-    y0 = b[0] / l00
-    y1 = (b[1] - l10 * y0) / l11
-    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
-    x2 = y2 / l22
-    x1 = (y1 - l21 * x2) / l11
-    return [(y0 - l10 * x1 - l20 * x2) / l00, x1, x2]
 
 
 def solve_spd_principal4(
@@ -167,3 +137,7 @@ def solve_spd_principal4(
     x2 = y2 / l22
     x1 = (y1 - l21 * x2) / l11
     return [(y0 - l10 * x1 - l20 * x2) / l00, x1, x2]
+
+
+#: The leading indices ``(0, ..., n-1)`` of a principal block, by ``n``.
+_LEADING = ((), (0,), (0, 1), (0, 1, 2))

@@ -803,9 +803,7 @@ class SQPAllocator(AllocatorBase):
                 jump = self._valley_jump(tau, z0, lo, hi, f, run)
                 if jump is not None:
                     zt, f, sj, grad = jump
-                    last_step = max(
-                        abs(zt[0] - z[0]), abs(zt[1] - z[1]), abs(zt[2] - z[2]), abs(zt[3] - z[3])
-                    )
+                    last_step = _largest_change(z, zt)
                     z, stalls = zt, 0
                     optimality = _box_optimality(z, grad, lo, hi)
                     continue
@@ -827,9 +825,7 @@ class SQPAllocator(AllocatorBase):
                     return AllocationStatus.CONVERGED, run
                 return self._final_status(AllocationStatus.MAX_FUNCTION_EVALUATIONS, run, True), run
             zt, grad_t = trial.z, trial.grad
-            last_step = max(
-                abs(zt[0] - z[0]), abs(zt[1] - z[1]), abs(zt[2] - z[2]), abs(zt[3] - z[3])
-            )
+            last_step = _largest_change(z, zt)
             hessian.update(z, zt, grad, grad_t)
             f_prev, opt_prev = f, optimality
             f, z, sj, grad = trial.f, zt, trial.sj, grad_t
@@ -1214,6 +1210,13 @@ def _box_optimality(z: list[float], grad: list[float], lo: list[float], hi: list
         if gap > worst:
             worst = gap
     return worst
+
+
+def _largest_change(z: list[float], z_new: list[float]) -> float:
+    """``||z_new - z||_inf`` for 4 floats (the step length of the step-tolerance rule)."""
+    return max(
+        abs(z_new[0] - z[0]), abs(z_new[1] - z[1]), abs(z_new[2] - z[2]), abs(z_new[3] - z[3])
+    )
 
 
 def _binding_sides(

@@ -8,7 +8,9 @@ the same boxes and start points):
   a fast straight leg that saturates the Table II tilt bound);
 * ``random``: independent ``tau`` uniform in [-8, 8]^3 m/s^2 from hover.
 
-Prints a markdown table per workload and writes ``bench/results/allocators.json``.
+The SQP rows run the Python engine (``engine="python"``), so that its Hessians and QP back ends
+are compared on the same code; the ``SQP native`` rows are the same SQP in C. Prints a markdown
+table per workload and writes ``bench/results/allocators.json``.
 
     python bench/bench_allocators.py [--samples N] [--quick]
 """
@@ -98,7 +100,7 @@ def reference_sequence(taus: np.ndarray, params, bounds, chained: bool) -> np.nd
     hover = np.array([0.0, 0.0, 0.0, params.hover_thrust])
     if not chained:
         return np.tile(hover, (len(taus), 1))
-    ref = SQPAllocator(params, bounds)
+    ref = SQPAllocator(params, bounds, engine="python")
     prevs = np.empty((len(taus), 4))
     prev = hover
     for k, tau in enumerate(taus):
@@ -119,10 +121,25 @@ def methods(params: QuadParams, bounds: AllocationBounds, quick: bool):
 
     yield "closed form (eqs 22-24, yaw 0)", wrap(AnalyticAllocator(params, 0.0))
     yield "closed form, saturated", wrap(AnalyticAllocator(params, 0.0, bounds))
+    # The Python engine throughout, so that Hessians and QP back ends are compared on the same
+    # code; the native engine (the same SQP in C) in its own rows.
     for h in ("exact", "bfgs", "gauss-newton"):
-        yield f"SQP+OSQP {h}", wrap(SQPAllocator(params, bounds, settings=SQPSettings(hessian=h)))
+        settings = SQPSettings(hessian=h)  # type: ignore[arg-type]
+        yield (
+            f"SQP+OSQP {h}",
+            wrap(SQPAllocator(params, bounds, settings=settings, engine="python")),
+        )
+    for h in ("exact", "gauss-newton"):
+        settings = SQPSettings(hessian=h)  # type: ignore[arg-type]
+        yield (
+            f"SQP native {h}",
+            wrap(SQPAllocator(params, bounds, settings=settings, engine="native")),
+        )
     all_qp = SQPSettings(interior_step=False, active_set_guess=False)
-    yield "SQP+OSQP exact, every step a QP", wrap(SQPAllocator(params, bounds, settings=all_qp))
+    yield (
+        "SQP+OSQP exact, every step a QP",
+        wrap(SQPAllocator(params, bounds, settings=all_qp, engine="python")),
+    )
     if not quick:
         for solver in ("daqp", "quadprog", "proxqp"):
             yield (

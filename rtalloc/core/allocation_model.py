@@ -126,6 +126,17 @@ def curvature(
     )
 
 
+def attitude_for_direction(psi: float, nx: float, ny: float, nz: float) -> tuple[float, float]:
+    """``(phi, theta)`` that point the thrust along the unit vector ``n`` (``n_z > 0``) at yaw
+    ``psi``: eq 10 inverted. With ``R = Rz(psi) Ry(theta) Rx(phi)``, ``Rz(-psi) n = [sin theta
+    cos phi, -sin phi, cos theta cos phi]``, so ``phi = arcsin(sin psi n_x - cos psi n_y)`` and
+    ``theta = atan2(cos psi n_x + sin psi n_y, n_z)``."""
+    sp, cp = math.sin(psi), math.cos(psi)
+    sin_phi = sp * nx - cp * ny
+    sin_phi = 1.0 if sin_phi > 1.0 else (-1.0 if sin_phi < -1.0 else sin_phi)
+    return math.asin(sin_phi), math.atan2(cp * nx + sp * ny, nz)
+
+
 #: (row, column) of the 10 upper-triangle entries in the order :func:`curvature` returns them.
 UPPER_TRIANGLE = tuple((i, j) for i in range(4) for j in range(i, 4))
 

@@ -30,7 +30,7 @@ import time
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rtalloc.core.allocation_model import evaluate_into
+from rtalloc.core.allocation_model import attitude_for_direction, evaluate_into
 from rtalloc.core.allocator_base import AllocatorBase, InvalidInputPolicy, box_optimality
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
@@ -58,11 +58,7 @@ class _ClosedForm(AllocatorBase):
         norm = math.sqrt(ax * ax + ay * ay + az * az)
         if norm == 0.0:
             return np.array([0.0, 0.0, psi, 0.0])
-        nx, ny, nz = ax / norm, ay / norm, az / norm
-        sp, cp = math.sin(psi), math.cos(psi)
-        sin_phi = min(1.0, max(-1.0, sp * nx - cp * ny))
-        phi = math.asin(sin_phi)
-        theta = math.atan2(cp * nx + sp * ny, nz)
+        phi, theta = attitude_for_direction(psi, ax / norm, ay / norm, az / norm)
         return np.array([phi, theta, psi, m * norm])
 
     def allocate(

@@ -2,7 +2,8 @@
 
 With yaw free, an attainable command ``tau`` has a one-parameter family of exact solutions: the
 thrust direction ``n = (tau + g e3) / ||tau + g e3||`` and ``U1 = m ||tau + g e3||`` are fixed,
-and every yaw ``psi`` has its roll and pitch (the closed form of :mod:`rtalloc.core.analytic`)::
+and every yaw ``psi`` has its roll and pitch
+(eq 10 inverted, :func:`rtalloc.core.allocation_model.attitude_for_direction`)::
 
     phi(psi) = arcsin(sin psi n_x - cos psi n_y)
     theta(psi) = atan2(cos psi n_x + sin psi n_y, n_z)
@@ -22,21 +23,14 @@ from __future__ import annotations
 
 import math
 
+from rtalloc.core.allocation_model import attitude_for_direction
+
 #: Intervals of the grid over the yaw box.
 GRID_INTERVALS = 32
 #: Golden-section steps next to the best grid point (the bracket shrinks 0.618x per step:
 #: 60 steps take a grid interval of 0.01 rad below 1e-14).
 GOLDEN_STEPS = 60
 _INV_PHI = 0.6180339887498949  # (sqrt(5) - 1) / 2
-
-
-def valley_angles(psi: float, nx: float, ny: float, nz: float) -> tuple[float, float]:
-    """``(phi, theta)`` pointing the thrust along the unit vector ``n`` at yaw ``psi`` (eq 10
-    inverted; ``n_z > 0``)."""
-    sp, cp = math.sin(psi), math.cos(psi)
-    sin_phi = sp * nx - cp * ny
-    sin_phi = 1.0 if sin_phi > 1.0 else (-1.0 if sin_phi < -1.0 else sin_phi)
-    return math.asin(sin_phi), math.atan2(cp * nx + sp * ny, nz)
 
 
 def valley_point(
@@ -65,7 +59,7 @@ def valley_point(
 
     def cost(psi: float) -> float:
         """The tie-break at the curve's point of yaw ``psi``; inf outside the box."""
-        phi, theta = valley_angles(psi, nx, ny, nz)
+        phi, theta = attitude_for_direction(psi, nx, ny, nz)
         if not (lo[0] <= phi <= hi[0] and lo[1] <= theta <= hi[1]):
             return math.inf
         d0, d1, d2, e = phi - z0[0], theta - z0[1], psi - z0[2], psi - yaw_target
@@ -100,5 +94,5 @@ def valley_point(
         psi = x1
     elif c2 < psi_cost:
         psi = x2
-    phi, theta = valley_angles(psi, nx, ny, nz)
+    phi, theta = attitude_for_direction(psi, nx, ny, nz)
     return [phi, theta, psi, thrust]

@@ -175,7 +175,8 @@ static rt_real box_optimality(const rt_real z[4], const rt_real g[4], const rt_r
 
 /* ---- the valley of exact solutions with free yaw (rtalloc.core.valley) ------------------- */
 
-/* (phi, theta) pointing the thrust along n at yaw psi: valley.valley_angles. */
+/* (phi, theta) pointing the thrust along n at yaw psi:
+ * allocation_model.attitude_for_direction. */
 static void valley_angles(rt_real psi, const rt_real n[3], rt_real *phi, rt_real *theta) {
   rt_real sp = RSIN(psi), cp = RCOS(psi);
   rt_real sin_phi = sp * n[0] - cp * n[1];

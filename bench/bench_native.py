@@ -39,6 +39,7 @@ from machine_info import machine
 
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings, virtual_control
 from rtalloc.core.bounds import per_sample_box
+from rtalloc.core.native.engine import NativeSQPEngine
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DT = 0.01
@@ -173,8 +174,8 @@ def time_method(fn, taus, prevs) -> tuple[np.ndarray, np.ndarray]:
 
 
 def time_in_c(alloc: SQPAllocator, taus: np.ndarray, prevs: np.ndarray) -> tuple[np.ndarray, ...]:
-    native = alloc._native
-    assert native is not None
+    native = alloc.implementation
+    assert isinstance(native, NativeSQPEngine)
     n = len(taus)
     taus = np.ascontiguousarray(taus)
     prevs = np.ascontiguousarray(prevs)

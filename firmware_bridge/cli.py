@@ -12,6 +12,7 @@ from pathlib import Path
 
 from rtalloc.cli import parse_args, run_command
 from rtalloc.cli_args import DURATION, TIME_CONSTANT, number
+from rtalloc.core.sqp_settings import Engine
 
 CONNECTIONS = """connection strings (pymavlink/MAVProxy syntax):
   udpin:HOST:PORT    listen for UDP datagrams on HOST:PORT; reply to every sender of valid MAVLink
@@ -200,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--engine",
-        choices=["auto", "native", "python"],
+        choices=[e.value for e in Engine],
         default=None,
         help="SQP engine (default auto: native when available)",
     )

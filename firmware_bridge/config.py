@@ -18,6 +18,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from rtalloc.core.params import QuadParams
+from rtalloc.core.sqp_settings import engine_of
 
 #: Table II's U1 maximum (20 N) as a multiple of the paper vehicle's hover thrust.
 PAPER_THRUST_RATIO = 20.0 / (QuadParams().mass * QuadParams().g)
@@ -163,7 +164,7 @@ def validate(cfg: Any) -> None:
     if yaw_mode not in ("hold", "free"):
         raise ValueError(f"bridge option 'yaw_mode' must be 'hold' or 'free', got {yaw_mode!r}")
     engine = getattr(cfg, "engine", "auto")
-    if engine not in ("auto", "native", "python"):
-        raise ValueError(
-            f"bridge option 'engine' must be 'auto', 'native' or 'python', got {engine!r}"
-        )
+    try:
+        engine_of(engine)
+    except ValueError as exc:
+        raise ValueError(f"bridge option {exc}") from None

@@ -46,6 +46,7 @@ built-in position loop; their NED accelerations are allocated directly.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import signal
@@ -65,6 +66,7 @@ from firmware_bridge.link import MavLink, mavlink2
 from firmware_bridge.securing import SECURED, Securer
 from firmware_bridge.vehicle import Commander, StateFilter
 from rtalloc.core.bounds import AllocationBounds
+from rtalloc.core.native import NativeUnavailableError
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
@@ -171,6 +173,7 @@ class BridgeDaemon:
         self.loop_stats: LoopStats | None = None
         self.flightlog = FlightLog(self.log_dir, cfg.log_chunk_period)
         self.allocator: SQPAllocator | None = None
+        self._allocator_heading = math.nan
         self.bounds: AllocationBounds | None = None
         self._stop_reason: str | None = None
         self._signals = 0
@@ -361,7 +364,41 @@ class BridgeDaemon:
         ):
             self.outcome = "no position"
             return False
+        # Ready before armed: whatever loading the allocator takes happens now, never between
+        # the arming command and the first setpoint (PX4 leaves offboard after 1 s without one).
+        try:
+            self._prepare_allocator(self.vehicle.state.attitude[2])
+        except (NativeUnavailableError, ValueError) as exc:
+            self.outcome = f"allocator unavailable: {exc}"
+            return False
+        # The flight loop freezes the garbage collector after a full collection; collected and
+        # frozen now, that collection costs microseconds at take-off instead of tens of ms.
+        gc.collect()
+        gc.freeze()
         return not self._aborting()
+
+    def _prepare_allocator(self, heading: float) -> SQPAllocator:
+        """Construct the allocator for ``heading`` and warm it with one allocation at hover
+        (then forget that warm start)."""
+        cfg = self.config
+        self.bounds = bounds = self._flight_bounds(heading)
+        allocator = SQPAllocator(
+            self.params,
+            bounds,
+            yaw=heading if cfg.yaw_mode == "hold" else None,
+            settings=SQPSettings.realtime(),
+            on_invalid="hold",
+            engine=cfg.engine,
+            yaw_preference=cfg.yaw_preference,
+            yaw_target=heading,
+            rate_smoothing=cfg.rate_smoothing,
+        )
+        allocator.allocate((0.0, 0.0, 0.0), allocator.hover_zeta())
+        allocator.reset()
+        if self.allocator is None:
+            self.event(f"allocator ready: {allocator.name}, {allocator.engine} engine")
+        self.allocator, self._allocator_heading = allocator, heading
+        return allocator
 
     def _read_hover(self) -> bool:
         cfg, f = self.config, self.flavor
@@ -478,19 +515,13 @@ class BridgeDaemon:
         start = st.position
         heading = st.attitude[2]
         self._start_height = self.securer.start_height = start[2]
-        self.bounds = bounds = self._flight_bounds(heading)
-        self.allocator = allocator = SQPAllocator(
-            self.params,
-            bounds,
-            yaw=heading if cfg.yaw_mode == "hold" else None,
-            settings=SQPSettings.realtime(),
-            on_invalid="hold",
-            engine=cfg.engine,  # type: ignore[arg-type]
-            yaw_preference=cfg.yaw_preference,
-            yaw_target=heading,
-            rate_smoothing=cfg.rate_smoothing,
-        )
-        log.info("allocator: %s, %s engine", allocator.name, allocator.engine)
+        allocator = self.allocator
+        if allocator is None or heading != self._allocator_heading:
+            # The heading moved since setup (estimator drift on the ground): the same engine,
+            # already loaded, for the new yaw box (tens of microseconds, no compilation).
+            allocator = self._prepare_allocator(heading)
+        bounds = self.bounds
+        assert bounds is not None
         traj = self.trajectory
         T = duration if duration is not None else (traj.duration if traj else math.inf)
         n_rows = int(min(T, 3600.0) * cfg.rate) + 10
@@ -556,7 +587,9 @@ class BridgeDaemon:
             flog.maybe_write_chunk(t)
             return None
 
-        stats = FixedRateLoop(cfg.rate, step, spin_threshold=100e-6).run(duration=T)
+        # The first tick at once: the idle stream of the spool-up was sent one period ago.
+        loop = FixedRateLoop(cfg.rate, step, spin_threshold=100e-6, start_delay=0.0)
+        stats = loop.run(duration=T)
         self.loop_stats = stats
         return stats
 

@@ -31,6 +31,7 @@ from rtalloc.cli_args import (
     TIME_CONSTANT,
     number,
 )
+from rtalloc.core.sqp_settings import Engine
 from rtalloc.sim.methods import METHODS, SCENARIOS, SQPOptions
 
 if TYPE_CHECKING:
@@ -42,9 +43,9 @@ def add_sqp_options(p: argparse.ArgumentParser) -> None:
     """The SQP engine and problem options shared by allocate, simulate and run."""
     p.add_argument(
         "--engine",
-        choices=["auto", "native", "python"],
+        choices=[e.value for e in Engine],
         default="auto",
-        help="SQP engine: the C one (native, compiled on first use), the Python one, or auto "
+        help="SQP engine: the C one (native, built at install), the Python one, or auto "
         "(native when available; default)",
     )
     p.add_argument(

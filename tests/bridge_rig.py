@@ -4,6 +4,7 @@ daemon as separate processes, a ground-station-like monitor link, and log reader
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -27,13 +28,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def spawn(*args: str, preexec_fn: Callable[[], None] | None = None) -> subprocess.Popen:
+def spawn(
+    *args: str,
+    preexec_fn: Callable[[], None] | None = None,
+    env: dict[str, str] | None = None,
+) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "firmware_bridge", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         preexec_fn=preexec_fn,
+        env=None if env is None else {**os.environ, **env},
     )
 
 
@@ -74,13 +80,13 @@ class Monitor:
         self.link.close()
 
 
-def start_hop(rig, flavor: str):
+def start_hop(rig, flavor: str, env: dict[str, str] | None = None):
     """Peer, monitor and daemon flying the short HOP path; returns (daemon, monitor, tmp)."""
     peer, daemon, monitor, tmp = rig
     (tmp / "hop.csv").write_text(HOP)
     _, port, mport = peer(flavor)
     mon = monitor(mport)
-    d = daemon(flavor, f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"))
+    d = daemon(flavor, f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"), env=env)
     return d, mon, tmp
 
 
@@ -113,9 +119,9 @@ def rig(tmp_path: Path):
         assert "SITL peer" in proc.stdout.readline()
         return proc, p1, p2
 
-    def daemon(flavor: str, url: str, *extra: str, preexec_fn=None) -> subprocess.Popen:
+    def daemon(flavor: str, url: str, *extra: str, preexec_fn=None, env=None) -> subprocess.Popen:
         proc = spawn("run", "--connect", url, "--flavor", flavor, "--log-dir",
-                     str(tmp_path / "logs"), *extra, preexec_fn=preexec_fn)  # fmt: skip
+                     str(tmp_path / "logs"), *extra, preexec_fn=preexec_fn, env=env)  # fmt: skip
         procs.append(proc)
         return proc
 

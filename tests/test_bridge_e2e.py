@@ -268,3 +268,48 @@ def test_tcp_link_as_ardupilot_sitl_offers(rig, tmp_path: Path) -> None:
     log = np.load(tmp / "logs" / "bridge.npz")
     err = log["position_ref"] - log["position"]
     assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.06
+
+
+def setpoint_gaps_after_arming(msgs: list) -> tuple[float, list[float]]:
+    """(time from the vehicle's first armed heartbeat to the next setpoint, the gaps between
+    consecutive SET_ATTITUDE_TARGETs from then until the daemon's LAND command) [s]."""
+    armed_at = next(
+        m._timestamp
+        for m in msgs
+        if m.get_type() == "HEARTBEAT"
+        and m.get_srcComponent() == 1
+        and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    )
+    land_at = next(m._timestamp for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == 21)
+    times = [
+        m._timestamp
+        for m in msgs
+        if m.get_type() == "SET_ATTITUDE_TARGET" and armed_at <= m._timestamp < land_at
+    ]
+    return times[0] - armed_at, list(np.diff(times))
+
+
+def test_cold_first_flight_with_a_slow_compiler_has_no_setpoint_gap(rig, tmp_path: Path) -> None:
+    """A first flight on a fresh machine: an empty cache and a compiler that takes 3 s. The
+    engine is built at install, so nothing compiles; the allocator is made and warmed before
+    arming, so after the vehicle arms the setpoint stream never pauses (before: 8.3 s)."""
+    marker = tmp_path / "compiler-ran"
+    cc = tmp_path / "slow-cc"
+    cc.write_text(f'#!/bin/sh\ntouch {marker}\nsleep 3\nexec gcc "$@"\n')
+    cc.chmod(0o755)
+    env = {"CC": str(cc), "RTALLOC_CACHE_DIR": str(tmp_path / "empty-cache")}
+    d, _, tmp = start_hop(rig, "px4", env=env)
+    code, out = finish(d)
+    assert code == 0, out
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["outcome"] == "trajectory done"
+    ready = [t for t, e in summary["events"] if e.startswith("allocator ready")]
+    armed = [t for t, e in summary["events"] if e == "armed"]
+    assert ready and armed and ready[0] < armed[0]
+    first, gaps = setpoint_gaps_after_arming(read_tlog(tmp / "logs" / "bridge.tlog"))
+    period = 1.0 / 50.0  # the default rate
+    assert first < period + 0.01
+    # Scheduling jitter on a loaded 2-core machine is a few ms; a missed setpoint is a period.
+    assert max(gaps) < 1.5 * period, max(gaps)
+    assert float(np.percentile(gaps, 99)) < 1.2 * period
+    assert not marker.exists()

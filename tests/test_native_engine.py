@@ -1,4 +1,7 @@
-"""The native SQP engine (C, through ctypes) against the Python engine and against the maths."""
+"""The native SQP engine (C, the installed extension) against the Python engine and the maths.
+
+Every test names the engine it runs; a native case fails (never skips) when the extension is
+not installed."""
 
 from __future__ import annotations
 
@@ -16,7 +19,6 @@ from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings, vir
 from rtalloc.core.allocation_model import jacobian
 from rtalloc.core.bounds import per_sample_box
 from rtalloc.core.native import NativeUnavailableError
-from rtalloc.core.native.build import EXTENSION_NAME, LIBRARY_NAME
 from rtalloc.core.result import AllocationStatus
 
 P = QuadParams()
@@ -75,12 +77,13 @@ def test_native_matches_python(hessian: str, yaw: float | None) -> None:
         assert c.function_evaluations >= c.iterations + 1 and c.solve_time > 0.0
 
 
-def test_native_converges_on_random_commands_to_a_kkt_point() -> None:
-    """10,000 random commands with Table I's limits: all converge (9,999 before the valley
-    jump: one crawled along the curved valley of exact solutions that free yaw leaves, see
-    rtalloc.core.valley), and the optimality the C code reports agrees with an independent
-    numpy computation."""
-    alloc = SQPAllocator(P, B, engine="native")
+@pytest.mark.parametrize("engine", ["native", "python"])
+def test_both_engines_converge_on_random_commands_to_a_kkt_point(engine: str) -> None:
+    """10,000 random commands with Table I's limits: all converge in both engines (9,999
+    before the valley jump: one crawled along the curved valley of exact solutions that free
+    yaw leaves, see rtalloc.core.valley), and the optimality the engine reports agrees with an
+    independent numpy computation."""
+    alloc = SQPAllocator(P, B, engine=engine)
     taus, prevs = random_cases(10_000, seed=11)
     worst, iterations = 0.0, []
     for k, (tau, prev) in enumerate(zip(taus, prevs, strict=True)):
@@ -163,61 +166,54 @@ def _run(code: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_without_a_compiler_auto_warns_once_and_native_raises(tmp_path: Path) -> None:
-    env = {"RTALLOC_CACHE_DIR": str(tmp_path), "CC": "/nonexistent/cc"}
+def test_the_native_engine_needs_no_compiler_at_run_time(tmp_path: Path) -> None:
+    """Built at install: with no compiler on PATH and an empty cache, engine='native' loads
+    and allocates, and nothing is written to the cache."""
+    env = {"RTALLOC_CACHE_DIR": str(tmp_path / "cache"), "CC": "/nonexistent/cc", "PATH": ""}
     code = (
-        "import logging; logging.basicConfig()\n"
         "from rtalloc import SQPAllocator, QuadParams, AllocationBounds\n"
-        "a = SQPAllocator(QuadParams(), AllocationBounds.paper())\n"
-        "b = SQPAllocator(QuadParams(), AllocationBounds.paper())\n"
-        "print(a.engine, b.engine)\n"
-        "SQPAllocator(QuadParams(), AllocationBounds.paper(), engine='native')\n"
+        "a = SQPAllocator(QuadParams(), AllocationBounds.paper(), engine='native')\n"
+        "print(a.engine, a.allocate([6.0, 0.0, 0.0], a.hover_zeta()).status)\n"
     )
     out = _run(code, env)
-    assert out.stdout.split() == ["python", "python"]
-    assert out.stderr.count("native SQP engine unavailable") == 1
-    assert "NativeUnavailableError" in out.stderr and "no C compiler" in out.stderr
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["native", "converged"]
+    assert not (tmp_path / "cache").exists()
 
 
-def test_concurrent_first_uses_build_one_library(tmp_path: Path) -> None:
-    env = {"RTALLOC_CACHE_DIR": str(tmp_path)}
+def test_without_the_extension_auto_warns_once_and_native_raises() -> None:
+    """An install whose build had no compiler: auto uses Python (one warning per process) and
+    engine='native' is a clear error, not a crash."""
     code = (
+        "import logging, sys; logging.basicConfig()\n"
+        "sys.modules['rtalloc.core.native._rtalloc_native'] = None  # as if never built\n"
         "from rtalloc import SQPAllocator, QuadParams, AllocationBounds\n"
-        "from rtalloc.core.native import library_path\n"
-        "a = SQPAllocator(QuadParams(), AllocationBounds.paper(), engine='native')\n"
-        "print(a.allocate([6.0, 0.0, 0.0], a.hover_zeta()).zeta[1], library_path())\n"
+        "from rtalloc.core.native import available\n"
+        "a = SQPAllocator(QuadParams(), AllocationBounds.paper())\n"
+        "b = SQPAllocator(QuadParams(), AllocationBounds.paper())\n"
+        "print(a.engine, b.engine, available())\n"
+        "SQPAllocator(QuadParams(), AllocationBounds.paper(), engine='native')\n"
     )
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", code],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, **env},
-        )
-        for _ in range(4)
-    ]
-    outs = [p.communicate(timeout=120) for p in procs]
-    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
-    assert len({o[0] for o in outs}) == 1  # the same answer from the same library
-    libs = [
-        p for p in (tmp_path / "native").glob("*/*") if p.name in (EXTENSION_NAME, LIBRARY_NAME)
-    ]
-    assert len(libs) == 1
-    assert not list((tmp_path / "native").glob("*/.build-*"))  # no half-built leftovers
+    out = _run(code, {})
+    assert out.stdout.split() == ["python", "python", "False"]
+    assert out.stderr.count("native SQP engine unavailable") == 1
+    assert "NativeUnavailableError" in out.stderr and "not installed" in out.stderr
 
 
-def test_a_native_failure_is_a_clear_error(monkeypatch, caplog) -> None:
+@pytest.mark.parametrize(
+    "error", [NativeUnavailableError("not installed"), OSError("bad ELF"), RuntimeError("bug")]
+)
+def test_any_native_failure_falls_back_under_auto(monkeypatch, caplog, error) -> None:
     import rtalloc.core.sqp as sqp_module
 
     def broken(*args, **kwargs):
-        raise NativeUnavailableError("the compiler said no")
+        raise error
 
-    monkeypatch.setattr(sqp_module, "NativeSQP", broken)
+    monkeypatch.setattr(sqp_module, "NativeSQPEngine", broken)
     monkeypatch.setattr(sqp_module, "_warned_fallback", False)
     with caplog.at_level(logging.WARNING):
         assert SQPAllocator(P, B).engine == "python"
-    assert "the compiler said no" in caplog.text
+    assert str(error) in caplog.text
     with pytest.raises(NativeUnavailableError, match="not available"):
         SQPAllocator(P, B, engine="native")
 
@@ -262,17 +258,16 @@ def test_rate_smoothing_shrinks_the_largest_step(engine: str) -> None:
     assert smoothed < 0.8 * plain, (plain, smoothed)
 
 
-def test_extension_and_ctypes_calls_agree() -> None:
-    """The extension's hot call and the ctypes path give identical results, for any input
-    layout (lists, strided views, other dtypes)."""
+def test_native_input_layouts_give_the_float64_answer() -> None:
+    """Lists, strided views and other dtypes go through the checked conversion and give
+    exactly what contiguous float64 arrays give."""
     fast = SQPAllocator(P, B, engine="native")
     slow = SQPAllocator(P, B, engine="native")
-    slow._native.caller = None  # type: ignore[union-attr]  # force the ctypes path
     taus, prevs = random_cases(300, seed=9)
     for k, (tau, prev) in enumerate(zip(taus, prevs, strict=True)):
-        layouts = (tau, tau.tolist(), np.repeat(tau, 2)[::2], tau.astype(np.float32))
+        layouts = (tau.tolist(), np.repeat(tau, 2)[::2], tau.astype(np.float32), tuple(tau))
         t = layouts[k % 4]
-        a, b = fast.allocate(t, prev), slow.allocate(t, prev)
+        a, b = fast.allocate(np.asarray(t, dtype=np.float64), prev), slow.allocate(t, prev)
         assert a.status == b.status and a.iterations == b.iterations
         np.testing.assert_array_equal(a.zeta, b.zeta)
         assert a.residual == b.residual and a.box_relaxed == b.box_relaxed

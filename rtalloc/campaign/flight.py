@@ -65,7 +65,7 @@ def fly(spec: CampaignSpec, case: dict[str, Any], method: str, log: bool = False
         trajectory = trajectory_of(spec, case)
         duration = spec.duration if spec.duration is not None else trajectory.duration
         dist = disturbances_of(case, params, duration, spec.sensors)
-        options = SQPOptions(engine=spec.engine)  # type: ignore[arg-type]  # checked in the spec
+        options = SQPOptions(engine=spec.engine)
         alloc = make_allocator(method, params, bounds, options=options)
         flight = simulate(alloc, trajectory, params, config, duration, method, disturbances=dist)
         m = compute_metrics(flight, bounds, fixed_yaw=is_fixed_yaw(method))

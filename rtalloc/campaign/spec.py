@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 
 from rtalloc.core.params import QuadParams
+from rtalloc.core.sqp_settings import engine_of
 from rtalloc.sim.disturbances import (
     INTENSITY_W20,
     Disturbances,
@@ -185,8 +186,10 @@ def parse_spec(doc: dict[str, Any]) -> CampaignSpec:
                 f"[campaign] methods: unknown method {m!r} (known: {', '.join(METHODS)})"
             )
     engine = c.get("engine", "auto")
-    if engine not in ("auto", "native", "python"):
-        raise SpecError(f"[campaign] engine: expected auto, native or python, got {engine!r}")
+    try:
+        engine = engine_of(engine).value
+    except ValueError as exc:
+        raise SpecError(f"[campaign] {exc}") from None
     duration = c.get("duration")
     t = dict(doc.get("trajectory", {}))
     kind = t.get("kind", "paper")

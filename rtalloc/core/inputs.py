@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -23,7 +25,7 @@ def as_vector(value: ArrayLike, size: int, name: str) -> NDArray[np.float64]:
     return arr
 
 
-def is_acceleration(values: list[float]) -> bool:
+def is_acceleration(values: Sequence[float]) -> bool:
     """True when every entry is finite and within :data:`MAX_ACCELERATION`."""
     return all(-MAX_ACCELERATION <= v <= MAX_ACCELERATION for v in values)
 

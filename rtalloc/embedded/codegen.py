@@ -40,8 +40,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.inputs import MAX_ACCELERATION
-from rtalloc.core.native.build import osqp_workspace
 from rtalloc.core.native.engine import HESSIAN_CODES, STATUSES, Info
+from rtalloc.core.native.workspace import generate_workspace
 from rtalloc.core.params import QuadParams
 from rtalloc.core.qp.osqp_codegen_solver import SHARED_LIBRARY, find_shared_library
 from rtalloc.core.qp.osqp_solver import OSQPSettings
@@ -212,7 +212,7 @@ def generate(
     if yaw is not None and not (bounds.lower[2] <= yaw <= bounds.upper[2]):
         raise ValueError(f"fixed yaw {yaw} rad lies outside the yaw bounds")
     folder.mkdir(parents=True, exist_ok=True)
-    osqp_workspace(folder / "osqp", osqp_settings, single_precision)
+    generate_workspace(folder / "osqp", osqp_settings.as_kwargs(), single_precision)
     src = resources.files("rtalloc.core").joinpath("csrc")
     for name in QP_SOURCES + (SQP_SOURCES if c_library else ()):
         (folder / name).write_text(src.joinpath(name).read_text())

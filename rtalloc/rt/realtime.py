@@ -166,6 +166,10 @@ class FixedRateLoop:
         :func:`request_realtime`).
     on_tick : callable, optional
         Called as ``on_tick(stats)`` about once per second, in slack time (live statistics).
+    start_delay : float, optional
+        Time from :meth:`run` to the first tick [s]; default one period (time to settle). A
+        loop that takes over a stream already running (the bridge's idle setpoints) starts at
+        once (0), so the stream has no gap.
     """
 
     def __init__(
@@ -181,6 +185,7 @@ class FixedRateLoop:
         realtime_priority: int | None = None,
         cpu: int | None = None,
         on_tick: Callable[[LoopStats], None] | None = None,
+        start_delay: float | None = None,
     ) -> None:
         if not (math.isfinite(rate) and rate > 0.0):
             raise ValueError(f"rate must be finite and > 0, got {rate!r}")
@@ -202,6 +207,9 @@ class FixedRateLoop:
         self.realtime_priority = realtime_priority
         self.cpu = cpu
         self.on_tick = on_tick
+        if start_delay is not None and not (math.isfinite(start_delay) and start_delay >= 0.0):
+            raise ValueError(f"start_delay must be finite and >= 0, got {start_delay!r}")
+        self.start_delay = self.period if start_delay is None else float(start_delay)
 
     def _wait_until(self, target: float) -> float:
         clock = self.clock
@@ -236,7 +244,7 @@ class FixedRateLoop:
             gc.disable()
         clock, period, step = self.clock, self.period, self.step
         t_start = clock()
-        t0 = t_start + period  # first deadline one period out: time to settle
+        t0 = t_start + self.start_delay
         end = math.inf if duration is None else t0 + float(duration)
         limit = math.inf if max_steps is None else int(max_steps)
         k = 0

@@ -22,7 +22,7 @@ from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.analytic import ClosedFormAllocator, SaturatedClosedFormAllocator
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
-from rtalloc.core.sqp import EngineKind, SQPAllocator, SQPSettings
+from rtalloc.core.sqp import Engine, SQPAllocator, SQPSettings
 
 #: The paper's fixed yaw of scenario 1 [rad].
 PAPER_FIXED_YAW = math.radians(3.5)
@@ -34,7 +34,7 @@ class SQPOptions:
     this): the engine (see :class:`~rtalloc.core.sqp.SQPAllocator`), the yaw preference and
     the rate smoothing (0: the paper's problem)."""
 
-    engine: EngineKind = "auto"
+    engine: Engine | str = Engine.AUTO
     yaw_preference: float = 0.0
     rate_smoothing: float = 0.0
 

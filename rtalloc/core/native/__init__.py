@@ -1,10 +1,10 @@
-"""The native SQP engine: the C allocator of ``rtalloc/core/csrc`` compiled on first use.
+"""The native SQP engine: the C allocator of ``rtalloc/core/csrc``, built at install.
 
-:mod:`.build` compiles it (with the generated OSQP workspace) into a per-user cache;
-:mod:`.engine` calls it through ctypes for :class:`rtalloc.core.sqp.SQPAllocator`
-(``engine="native"``).
+:mod:`.engine` loads the extension module that ``setup.py`` builds and drives it for
+:class:`rtalloc.core.sqp.SQPAllocator` (``engine="native"``); :mod:`.workspace` generates OSQP's
+embedded workspace (at install, and for ``rtalloc codegen``).
 """
 
-from rtalloc.core.native.build import NativeUnavailableError, cache_dir, library_path
+from rtalloc.core.native.engine import NativeUnavailableError, available
 
-__all__ = ["NativeUnavailableError", "cache_dir", "library_path"]
+__all__ = ["NativeUnavailableError", "available"]

@@ -1,41 +1,44 @@
-"""Python binding of the native SQP (``rtalloc_solve`` in ``csrc/rtalloc_sqp.c``).
+"""The native SQP engine: ``rtalloc_solve`` of ``csrc/rtalloc_sqp.c``, built at install.
 
-The problem, settings and warm-start state are ctypes structures owned here (built once, changed
-between calls through ctypes). The call itself goes, by measurement, through the small CPython
-extension type of ``csrc/rtalloc_pyext.c`` when it was built (Python and numpy headers present):
-it reads ``tau`` and ``zeta_prev`` straight from float64 arrays and builds the
-:class:`AllocationResult` in C, about 1 us of overhead on this machine, against about 4-6 us for
-the same call through ctypes (argument conversion, a numpy copy in and out, six reads of the
-info structure and the result built in Python). Without the headers the ctypes path is used.
-Both keep the GIL (``ctypes.PyDLL``; the extension does not release it), so two Python threads
+``pip install`` compiles the C SQP, OSQP's generated workspace and the CPython call of
+``csrc/rtalloc_pyext.c`` into one extension module, ``rtalloc.core.native._rtalloc_native``
+(``setup.py``). Nothing is compiled at run time. The problem, settings and warm-start state are
+ctypes structures owned here (built once; the yaw target changes between calls); the extension's
+``Caller`` reads ``tau`` and ``zeta_prev`` straight from float64 arrays and builds the
+:class:`AllocationResult` in C, about 1 us of overhead on this machine. The same shared object
+is opened with ctypes (one OSQP workspace) for the state reset and for timing inside C. The GIL
+is held throughout (``ctypes.PyDLL``; the extension does not release it), so two Python threads
 never enter the shared OSQP workspace at once.
 """
 
 from __future__ import annotations
 
 import ctypes
-import importlib.machinery
-import importlib.util
+import importlib
+import math
 from types import ModuleType
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike
 
-from rtalloc.core.inputs import MAX_ACCELERATION
-from rtalloc.core.native.build import is_extension, library_path
+from rtalloc.core.engine.base import SQPEngine, SQPProblem
+from rtalloc.core.inputs import MAX_ACCELERATION, as_vector
 from rtalloc.core.result import AllocationResult, AllocationStatus
+from rtalloc.core.sqp_settings import Engine, Hessian, SQPSettings
 
-if TYPE_CHECKING:
-    from rtalloc.core.bounds import AllocationBounds
-    from rtalloc.core.params import QuadParams
-    from rtalloc.core.sqp import SQPSettings
-
+#: The installed extension module (setup.py).
+EXTENSION_MODULE = "rtalloc.core.native._rtalloc_native"
 _real = ctypes.c_double
-_CLOCK = ctypes.CFUNCTYPE(ctypes.c_double)
+
+
+class NativeUnavailableError(RuntimeError):
+    """The native engine is not installed here (the install had no working C compiler)."""
 
 
 class Problem(ctypes.Structure):
+    """``rtalloc_problem`` (rtalloc_embedded.h); the layout is checked against C by a test."""
+
     _fields_ = [
         ("mass", _real),
         ("g", _real),
@@ -53,6 +56,8 @@ class Problem(ctypes.Structure):
 
 
 class Settings(ctypes.Structure):
+    """``rtalloc_settings``."""
+
     _fields_ = [
         ("max_iterations", ctypes.c_int),
         ("max_function_evaluations", ctypes.c_int),
@@ -73,6 +78,8 @@ class Settings(ctypes.Structure):
 
 
 class State(ctypes.Structure):
+    """``rtalloc_state``."""
+
     _fields_ = [
         ("side", ctypes.c_int * 4),
         ("qp_x", _real * 4),
@@ -86,6 +93,8 @@ class State(ctypes.Structure):
 
 
 class Info(ctypes.Structure):
+    """``rtalloc_info``."""
+
     _fields_ = [
         ("status", ctypes.c_int),
         ("iterations", ctypes.c_int),
@@ -98,7 +107,7 @@ class Info(ctypes.Structure):
     ]
 
 
-#: C status codes (rtalloc_embedded.h) as AllocationStatus, indexed by code.
+#: C status codes (``enum rtalloc_status``) as AllocationStatus, indexed by code.
 STATUSES = (
     AllocationStatus.CONVERGED,
     AllocationStatus.FUNCTION_TOLERANCE,
@@ -110,26 +119,36 @@ STATUSES = (
     AllocationStatus.DEADLINE,
     AllocationStatus.FALLBACK,
 )
-HESSIAN_CODES = {"exact": 0, "gauss-newton": 1}
+#: ``enum rtalloc_hessian``: the Hessians the C SQP has.
+HESSIAN_CODES = {Hessian.EXACT: 0, Hessian.GAUSS_NEWTON: 1}
+#: The active-set refinement's KKT tolerance (OSQPSettings.refine_tolerance).
+REFINE_TOLERANCE = 1e-9
 
-_LIBRARY: ctypes.PyDLL | None = None
 _EXTENSION: ModuleType | None = None
+_LIBRARY: ctypes.PyDLL | None = None
+
+
+def extension() -> ModuleType:
+    """The installed extension module; :class:`NativeUnavailableError` when it is missing."""
+    global _EXTENSION
+    if _EXTENSION is None:
+        try:
+            _EXTENSION = importlib.import_module(EXTENSION_MODULE)
+        except ImportError as exc:
+            raise NativeUnavailableError(
+                f"the native engine is not installed ({exc}); reinstall rtalloc with a C "
+                "compiler (pip install -e .) or use engine='python'"
+            ) from exc
+    return _EXTENSION
 
 
 def load_library() -> ctypes.PyDLL:
-    """The native library, built on first use (one per process), and its extension module
-    when it is one (:data:`_EXTENSION`)."""
-    global _LIBRARY, _EXTENSION
+    """The extension's shared object through ctypes (the same loaded object: one workspace)."""
+    global _LIBRARY
     if _LIBRARY is None:
-        path = library_path()
-        if is_extension(path):
-            loader = importlib.machinery.ExtensionFileLoader("_rtalloc_native", str(path))
-            spec = importlib.util.spec_from_file_location("_rtalloc_native", path, loader=loader)
-            assert spec is not None
-            module = importlib.util.module_from_spec(spec)
-            loader.exec_module(module)
-            _EXTENSION = module
-        lib = ctypes.PyDLL(str(path))  # the same loaded object: one OSQP workspace
+        path = extension().__file__
+        assert path is not None
+        lib = ctypes.PyDLL(path)
         lib.rtalloc_solve.restype = ctypes.c_int
         lib.rtalloc_monotonic.restype = ctypes.c_double
         lib.rtalloc_state_reset.restype = None
@@ -137,102 +156,92 @@ def load_library() -> ctypes.PyDLL:
     return _LIBRARY
 
 
-class NativeSQP:
-    """One native allocator: its problem, settings and warm-start state in C structs.
+def available() -> bool:
+    """Whether the native engine is installed and loads."""
+    try:
+        load_library()
+    except (NativeUnavailableError, OSError):
+        return False
+    return True
 
-    ``solve(budget)`` reads ``tau`` and ``zeta_prev`` from :attr:`inputs` (7 doubles) and leaves
-    ``zeta`` in :attr:`output` and the counters in :attr:`info`.
-    """
 
-    def __init__(
-        self,
-        params: QuadParams,
-        bounds: AllocationBounds,
-        yaw: float | None,
-        settings: SQPSettings,
-        weights: list[float],
-        yaw_weight: float,
-        yaw_target: float,
-    ) -> None:
-        if settings.hessian not in HESSIAN_CODES:
-            raise ValueError(
-                "the native engine has the exact and Gauss-Newton Hessians, "
-                f"not {settings.hessian!r}"
-            )
+def c_settings(settings: SQPSettings) -> Settings:
+    """``settings`` as the C struct; ValueError for a Hessian the C SQP does not have."""
+    if settings.hessian not in HESSIAN_CODES:
+        raise ValueError(
+            f"the native engine has the exact and Gauss-Newton Hessians, not {settings.hessian!r}"
+        )
+    s = settings
+    return Settings(
+        s.max_iterations,
+        s.max_function_evaluations,
+        s.stall_iterations,
+        HESSIAN_CODES[s.hessian],
+        int(s.interior_step),
+        int(s.active_set_guess),
+        int(s.second_order),
+        int(s.predicted_start),
+        s.optimality_tolerance,
+        s.function_tolerance,
+        s.constraint_tolerance,
+        s.step_tolerance,
+        s.armijo,
+        s.backtrack,
+        REFINE_TOLERANCE,
+    )
+
+
+class NativeSQPEngine(SQPEngine):
+    """One native allocator: its problem, settings and warm-start state in C structs."""
+
+    kind = Engine.NATIVE
+
+    def __init__(self, problem: SQPProblem, settings: SQPSettings, yaw_target: float) -> None:
+        self.settings = c_settings(settings)
         self.lib = lib = load_library()
         self.problem = Problem(
-            params.mass,
-            params.g,
-            params.hover_thrust,
-            (_real * 4)(*bounds.lower.tolist()),
-            (_real * 4)(*bounds.upper.tolist()),
-            (_real * 4)(*bounds.rate.tolist()),
-            int(yaw is not None),
-            0.0 if yaw is None else float(yaw),
-            (_real * 4)(*weights),
-            yaw_weight,
+            problem.mass,
+            problem.g,
+            problem.hover_thrust,
+            (_real * 4)(*problem.lower),
+            (_real * 4)(*problem.upper),
+            (_real * 4)(*problem.rate),
+            int(problem.yaw is not None),
+            0.0 if problem.yaw is None else problem.yaw,
+            (_real * 4)(*problem.weights),
+            problem.yaw_weight,
             yaw_target,
             MAX_ACCELERATION,
-        )
-        s = settings
-        self.settings = Settings(
-            s.max_iterations,
-            s.max_function_evaluations,
-            s.stall_iterations,
-            HESSIAN_CODES[s.hessian],
-            int(s.interior_step),
-            int(s.active_set_guess),
-            int(s.second_order),
-            int(s.predicted_start),
-            s.optimality_tolerance,
-            s.function_tolerance,
-            s.constraint_tolerance,
-            s.step_tolerance,
-            s.armijo,
-            s.backtrack,
-            1e-9,
         )
         self.state = State()
         self.state.clock = ctypes.cast(lib.rtalloc_monotonic, ctypes.c_void_p).value
         lib.rtalloc_state_reset(ctypes.byref(self.state))
-        self.info = Info()
-        self._in = (_real * 7)()
-        self._out = (_real * 4)()
-        #: numpy views of the C buffers: tau (3) + zeta_prev (4), and zeta.
-        self.inputs: NDArray[np.float64] = np.ctypeslib.as_array(self._in)
-        self.output: NDArray[np.float64] = np.ctypeslib.as_array(self._out)
-        self._solve = lib.rtalloc_solve
-        self._args = (
-            ctypes.byref(self.problem),
-            ctypes.byref(self.settings),
-            ctypes.byref(self.state),
-            ctypes.byref(self._in),
-            ctypes.byref(self._in, 3 * 8),
-        )
-        self._out_ref = ctypes.byref(self._out)
-        self._info_ref = ctypes.byref(self.info)
         #: ``caller(tau, zeta_prev, budget) -> AllocationResult`` (float64 arrays of shape (3,)
-        #: and (4,); TypeError otherwise), or None without the extension.
-        self.caller: Any = None
-        if _EXTENSION is not None:
-            self.caller = _EXTENSION.Caller(
-                ctypes.addressof(self.problem),
-                ctypes.addressof(self.settings),
-                ctypes.addressof(self.state),
-                AllocationResult,
-                STATUSES,
-            )
-
-    def solve(self, budget: float) -> int:
-        """Run ``rtalloc_solve`` on :attr:`inputs`; ``budget`` seconds (inf: none)."""
-        p, s, st, tau, prev = self._args
-        return int(
-            self._solve(p, s, st, tau, prev, ctypes.c_double(budget), self._out_ref, self._info_ref)
+        #: and (4,); TypeError otherwise).
+        self.caller: Any = extension().Caller(
+            ctypes.addressof(self.problem),
+            ctypes.addressof(self.settings),
+            ctypes.addressof(self.state),
+            AllocationResult,
+            STATUSES,
         )
+
+    def allocate(
+        self, tau: ArrayLike, zeta_prev: ArrayLike, deadline: float | None, t0: float
+    ) -> AllocationResult | None:
+        budget = math.inf if deadline is None else deadline - t0
+        try:
+            result: AllocationResult = self.caller(tau, zeta_prev, budget)
+        except TypeError:  # not float64 vectors: the checked conversion, then again
+            tau_v = np.ascontiguousarray(as_vector(tau, 3, "tau"))
+            prev_v = np.ascontiguousarray(as_vector(zeta_prev, 4, "zeta_prev"))
+            result = self.caller(tau_v, prev_v, budget)
+        if result.status is AllocationStatus.INVALID_INPUT:
+            return None
+        return result
 
     def reset(self) -> None:
         self.lib.rtalloc_state_reset(ctypes.byref(self.state))
 
     def set_yaw_target(self, yaw_target: float) -> None:
-        """The yaw preference's heading [rad] (checked by the caller)."""
         self.problem.yaw_target = yaw_target

@@ -1,0 +1,91 @@
+"""The native SQP engine as an optional compiled extension, built at install time.
+
+``pip install .`` (or ``-e .``, or ``python -m build``) generates OSQP's embedded workspace for
+the 4-variable box QP (``rtalloc/core/native/workspace.py``, loaded by path: the package itself
+is not importable in the build environment) and compiles it with the C SQP of
+``rtalloc/core/csrc`` and the CPython call of ``rtalloc_pyext.c`` into
+``rtalloc.core.native._rtalloc_native``. The extension is optional: when the workspace cannot be
+generated or no compiler works, the install still succeeds, says so once, and
+``engine="auto"`` uses the Python engine. ``-ffp-contract=off``: no fused multiply-adds, so the
+native engine's results are the same bits on x86-64 and aarch64 (the cross-engine tests compare
+them bit for bit).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+HERE = Path(__file__).resolve().parent
+CSRC = HERE / "rtalloc" / "core" / "csrc"
+NATIVE = "rtalloc.core.native._rtalloc_native"
+#: Same code on every platform: no contraction of a*b+c into an FMA (gcc, clang).
+STRICT_FP = ["-ffp-contract=off"]
+
+
+def _warn(text: str) -> None:
+    print(f"rtalloc: {text}", file=sys.stderr)
+
+
+def _load_workspace_module():  # type: ignore[no-untyped-def]
+    path = CSRC.parent / "native" / "workspace.py"
+    spec = importlib.util.spec_from_file_location("_rtalloc_workspace", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+class BuildNative(build_ext):
+    """Generate the OSQP workspace, then build the extension; any failure leaves it out."""
+
+    def build_extension(self, ext: Extension) -> None:
+        if ext.name != NATIVE:
+            super().build_extension(ext)
+            return
+        try:
+            self._add_workspace(ext)
+            if self.compiler.compiler_type == "unix":
+                ext.extra_compile_args = [*ext.extra_compile_args, *STRICT_FP]
+            super().build_extension(ext)
+        except Exception as exc:  # optional: an install without it still works (Python engine)
+            if os.environ.get("RTALLOC_REQUIRE_NATIVE"):
+                raise
+            _warn(f"the native engine was not built ({exc}); engine='auto' will use Python")
+
+    def _add_workspace(self, ext: Extension) -> None:
+        import numpy
+
+        folder = Path(self.build_temp) / "osqp_workspace"
+        _load_workspace_module().generate_workspace(folder)
+        ext.sources = [
+            *ext.sources,
+            *sorted(str(p) for p in (folder / "src").glob("*.c")),
+            str(folder / "workspace.c"),
+        ]
+        ext.include_dirs = [
+            *ext.include_dirs,
+            str(CSRC),
+            str(folder),
+            str(folder / "inc" / "public"),
+            str(folder / "inc" / "private"),
+            numpy.get_include(),
+        ]
+
+
+native = Extension(
+    NATIVE,
+    sources=[
+        str((CSRC / name).relative_to(HERE))
+        for name in ("rtalloc_sqp.c", "rtalloc_qp.c", "rtalloc_timing.c", "rtalloc_pyext.c")
+    ],
+    libraries=["m"] if os.name == "posix" else [],
+    optional=True,
+)
+
+setup(ext_modules=[native], cmdclass={"build_ext": BuildNative})

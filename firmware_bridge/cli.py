@@ -10,8 +10,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from rtalloc.cli import parse_args, run_command
-from rtalloc.cli_args import DURATION, TIME_CONSTANT, number
+from rtalloc.cli_args import DURATION, TIME_CONSTANT, number, parse_args, run_command
 from rtalloc.core.sqp_settings import Engine
 
 CONNECTIONS = """connection strings (pymavlink/MAVProxy syntax):

@@ -1,32 +1,27 @@
 """The bridge daemon's options, validated (type and range) before anything connects.
 
-Each field of :class:`BridgeConfig` carries its range in its metadata; :func:`validate` checks
-every field against its annotated type and range and names the key in the error, so a TOML value
+Each field of :class:`BridgeConfig` carries its range or choices (:func:`rtalloc.core.options.
+option`, the mechanism the campaign specs use too); :func:`validate` checks every field against
+its annotated type and range and names the key in the error, so a TOML value
 of the wrong type (``rate = "50"``) or out of range (``hover_fraction = 5``) fails at start-up
 with one line, never after arming.
 """
 
 from __future__ import annotations
 
-import math
 import tomllib
-import typing
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from rtalloc.core.options import check_dataclass, check_keys, option
 from rtalloc.core.params import QuadParams
-from rtalloc.core.sqp_settings import engine_of
+from rtalloc.core.sqp_settings import Engine
 
 #: Table II's U1 maximum (20 N) as a multiple of the paper vehicle's hover thrust.
 PAPER_THRUST_RATIO = 20.0 / (QuadParams().mass * QuadParams().g)
-
-
-def _opt(default: Any, lo: float | None = None, hi: float | None = None, *, doc: str) -> Any:
-    """A field with an inclusive range ``[lo, hi]`` (None: unbounded on that side)."""
-    return field(default=default, metadata={"range": (lo, hi), "doc": doc})
 
 
 @dataclass
@@ -39,63 +34,66 @@ class BridgeConfig:
     (``thrust_max_ratio``), and never above the thrust that normalises to 1.
     """
 
-    rate: float = _opt(50.0, 1.0, 1000.0, doc="setpoint (outer loop) rate [Hz]")
-    system_id: int = _opt(1, 1, 255, doc="this end's MAVLink system id")
-    component_id: int = _opt(
+    rate: float = option(50.0, 1.0, 1000.0, doc="setpoint (outer loop) rate [Hz]")
+    system_id: int = option(1, 1, 255, doc="this end's MAVLink system id")
+    component_id: int = option(
         mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER, 1, 255, doc="this end's MAVLink component id"
     )
-    mass: float = _opt(
+    mass: float = option(
         QuadParams().mass, 0.01, 1000.0, doc="vehicle mass [kg] (scales U1 in the logs only)"
     )
-    hover_fraction: float | None = _opt(
+    hover_fraction: float | None = option(
         None,
         0.05,
         0.95,
         doc="hover throttle to assume when the vehicle's hover parameter cannot be read; "
         "unset: refuse to fly without it",
     )
-    thrust_max_ratio: float = _opt(
+    thrust_max_ratio: float = option(
         PAPER_THRUST_RATIO, 1.05, 10.0, doc="U1 upper bound as a multiple of the hover thrust"
     )
-    yaw_mode: str = _opt(
+    yaw_mode: str = option(
         "hold",
+        choices=("hold", "free"),
         doc="'hold': yaw fixed at the heading at take-off; 'free': yaw allocated within "
         "Table II's +-7 deg around that heading",
     )
-    engine: str = _opt(
-        "auto", doc="SQP engine: 'auto' (native when available), 'native' or 'python'"
+    engine: str = option(
+        "auto",
+        choices=[e.value for e in Engine],
+        doc="SQP engine: 'auto' (native when available), 'native' or 'python'",
     )
-    yaw_preference: float = _opt(
+    yaw_preference: float = option(
         0.0, 0.0, 1e3, doc="with yaw_mode 'free': pull toward the take-off heading (0: none)"
     )
-    rate_smoothing: float = _opt(0.0, 0.0, 1e3, doc="weight on reference changes (0: none)")
-    state_timeout: float = _opt(0.5, 0.05, 10.0, doc="position/attitude age that fails safe [s]")
-    heartbeat_timeout: float = _opt(3.0, 1.5, 60.0, doc="heartbeat silence that fails safe [s]")
-    failsafe_level_time: float = _opt(1.0, 0.0, 10.0, doc="level hover before LAND [s]")
-    prestream_time: float = _opt(1.2, 0.0, 10.0, doc="setpoints streamed before the switch [s]")
-    connect_timeout: float = _opt(60.0, 0.1, 3600.0, doc="wait for heartbeat and position [s]")
-    land_on_exit: bool = _opt(True, doc="ask for LAND at the end of the trajectory")
-    allocation_fraction: float = _opt(0.5, 0.01, 0.9, doc="share of the period for the SQP")
-    ack_timeout: float = _opt(1.0, 0.05, 10.0, doc="wait for one COMMAND_ACK [s]")
-    confirm_timeout: float = _opt(
+    rate_smoothing: float = option(0.0, 0.0, 1e3, doc="weight on reference changes (0: none)")
+    state_timeout: float = option(0.5, 0.05, 10.0, doc="position/attitude age that fails safe [s]")
+    heartbeat_timeout: float = option(3.0, 1.5, 60.0, doc="heartbeat silence that fails safe [s]")
+    failsafe_level_time: float = option(1.0, 0.0, 10.0, doc="level hover before LAND [s]")
+    prestream_time: float = option(1.2, 0.0, 10.0, doc="setpoints streamed before the switch [s]")
+    connect_timeout: float = option(60.0, 0.1, 3600.0, doc="wait for heartbeat and position [s]")
+    land_on_exit: bool = option(True, doc="ask for LAND at the end of the trajectory")
+    allocation_fraction: float = option(0.5, 0.01, 0.9, doc="share of the period for the SQP")
+    ack_timeout: float = option(1.0, 0.05, 10.0, doc="wait for one COMMAND_ACK [s]")
+    confirm_timeout: float = option(
         2.5, 1.1, 30.0, doc="wait for a command's effect in the 1 Hz heartbeat [s]"
     )
-    command_attempts: int = _opt(3, 1, 20, doc="sends of a command before giving up")
-    param_attempts: int = _opt(5, 1, 50, doc="requests of a parameter before giving up")
-    spool_up_time: float | None = _opt(
+    command_attempts: int = option(3, 1, 20, doc="sends of a command before giving up")
+    param_attempts: int = option(5, 1, 50, doc="requests of a parameter before giving up")
+    spool_up_time: float | None = option(
         None, 0.0, 30.0, doc="wait after arming before the trajectory starts [s]; unset: flavor's"
     )
-    liftoff_timeout: float = _opt(
+    liftoff_timeout: float = option(
         6.0, 0.5, 120.0, doc="trajectory time by which the vehicle must have lifted off [s]"
     )
-    max_position_error: float = _opt(
+    max_position_error: float = option(
         1.5, 0.05, 1000.0, doc="tracking error that, held for tracking_error_time, fails safe [m]"
     )
-    tracking_error_time: float = _opt(1.0, 0.0, 60.0, doc="see max_position_error [s]")
-    landing_timeout: float = _opt(30.0, 0.0, 600.0, doc="wait for disarm after LAND [s]")
-    max_distance: float = _opt(1.0e4, 1.0, 1.0e6, doc="plausible |position| [m]")
-    max_speed: float = _opt(50.0, 1.0, 1000.0, doc="plausible speed [m/s]")
-    log_chunk_period: float = _opt(1.0, 0.05, 60.0, doc="flight log written every [s]")
+    tracking_error_time: float = option(1.0, 0.0, 60.0, doc="see max_position_error [s]")
+    landing_timeout: float = option(30.0, 0.0, 600.0, doc="wait for disarm after LAND [s]")
+    max_distance: float = option(1.0e4, 1.0, 1.0e6, doc="plausible |position| [m]")
+    max_speed: float = option(50.0, 1.0, 1000.0, doc="plausible speed [m/s]")
+    log_chunk_period: float = option(1.0, 0.05, 60.0, doc="flight log written every [s]")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -110,61 +108,13 @@ class BridgeConfig:
         table = data.get("bridge", data)
         if not isinstance(table, dict):
             raise ValueError(f"{path}: [bridge] must be a table")
-        known = {f.name for f in fields(cls)}
-        unknown = set(table) - known
-        if unknown:
-            raise ValueError(f"unknown bridge options in {path}: {sorted(unknown)}")
+        check_keys(f"{path}: bridge option", table, [f.name for f in fields(cls)])
         table = dict(table)
         table.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**table)
 
 
-def _type_name(tp: Any) -> str:
-    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(
-        tp, str(tp)
-    )
-
-
 def validate(cfg: Any) -> None:
-    """Check every field of a dataclass against its annotation and ``metadata['range']``;
-    ``ValueError`` naming the first bad key."""
-    hints = typing.get_type_hints(type(cfg))
-    for f in fields(cfg):
-        value = getattr(cfg, f.name)
-        tp = hints[f.name]
-        args = typing.get_args(tp)
-        optional = type(None) in args
-        base = next((a for a in args if a is not type(None)), tp) if args else tp
-        if value is None:
-            if optional:
-                continue
-            raise ValueError(f"bridge option {f.name!r} must be set")
-        if base is bool:
-            ok = isinstance(value, bool)
-        elif base is int:
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif base is float:
-            ok = isinstance(value, int | float) and not isinstance(value, bool)
-        else:
-            ok = isinstance(value, base)
-        if not ok:
-            raise ValueError(
-                f"bridge option {f.name!r} must be {_type_name(base)}, got {value!r} "
-                f"({type(value).__name__})"
-            )
-        if base in (int, float):
-            if not math.isfinite(value):
-                raise ValueError(f"bridge option {f.name!r} must be finite, got {value!r}")
-            lo, hi = f.metadata.get("range", (None, None))
-            if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise ValueError(
-                    f"bridge option {f.name!r} must lie in [{lo}, {hi}], got {value!r}"
-                )
-    yaw_mode = getattr(cfg, "yaw_mode", "hold")
-    if yaw_mode not in ("hold", "free"):
-        raise ValueError(f"bridge option 'yaw_mode' must be 'hold' or 'free', got {yaw_mode!r}")
-    engine = getattr(cfg, "engine", "auto")
-    try:
-        engine_of(engine)
-    except ValueError as exc:
-        raise ValueError(f"bridge option {exc}") from None
+    """Check every option (type, finiteness, range or choices); ValueError
+    (:class:`~rtalloc.core.options.OptionError`) naming the first bad key."""
+    check_dataclass(cfg, "bridge option")

@@ -108,7 +108,8 @@ class BridgeDaemon:
         MAVLink 2 signing on both links.
     log_dir : path, optional
         Where ``bridge.tlog``, ``bridge.npz`` and ``bridge.json`` go. A folder that cannot be
-        written degrades logging (warned, counted); it never stops the flight.
+        created or written at start is a ValueError (nothing is sent to the vehicle); a write
+        that fails in flight degrades logging (warned, counted) and never stops the flight.
     """
 
     def __init__(
@@ -200,12 +201,8 @@ class BridgeDaemon:
             tlog = self.log_dir / "bridge.tlog"
             tlog.touch()
             return tlog
-        except OSError as exc:
-            log.warning("log folder %s unusable (%s): flying without logs", self.log_dir, exc)
-            self.events.append((0.0, f"logging disabled: {exc}"))
-            self.counts["log_errors"] = 1
-            self.log_dir = None
-            return None
+        except OSError as exc:  # a wrong setting at start: refuse before touching the vehicle
+            raise ValueError(f"log folder {self.log_dir} is unusable: {exc}") from exc
 
     def set_stage(self, stage: str) -> None:
         self.stage = stage

@@ -7,9 +7,9 @@ import math
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,6 +30,8 @@ from rtalloc.cli_args import (
     SAMPLE_TIME,
     TIME_CONSTANT,
     number,
+    parse_args,
+    run_command,
 )
 from rtalloc.core.sqp_settings import Engine
 from rtalloc.sim.methods import METHODS, SCENARIOS, SQPOptions
@@ -616,28 +618,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if isinstance(args, int):
         return args
     return run_command(args.func, args)
-
-
-def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> Any:
-    """The parsed arguments, or argparse's exit status (2 for bad input, 0 for --help) as an
-    int, so that ``main()`` returns instead of exiting."""
-    try:
-        return parser.parse_args(argv)
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 2
-
-
-def run_command(func: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
-    """Run a subcommand: bad input and environment problems end in one line on stderr and exit
-    status 2, Ctrl-C in 130; a traceback is left only for a bug."""
-    try:
-        return int(func(args))
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, OSError, RuntimeError, ImportError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
 
 
 if __name__ == "__main__":

@@ -1,4 +1,8 @@
-"""Readers for the real-autopilot packet captures in ``../shared/captures`` (pcap, Ethernet).
+"""Readers for the real-autopilot packet captures in ``tests/data`` (pcap, Ethernet, gzipped).
+
+The captures are copies of ``shared/captures`` (see its README: PX4 v1.15 and ArduCopter 4.7
+SITLs flown by the bridge daemon), compressed with ``gzip -9 -n`` and otherwise unchanged, so a
+fresh clone replays them.
 
 Only the standard library: pcap records, IPv4, UDP payloads and TCP streams reassembled per
 direction by sequence number (the captures are loopback, so there is no loss to repair, but
@@ -7,13 +11,14 @@ retransmitted segments are dropped by their sequence number).
 
 from __future__ import annotations
 
+import gzip
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
-CAPTURES = Path(__file__).resolve().parents[2] / "shared" / "captures"
-PX4_PCAP = CAPTURES / "px4-offboard-flight.pcap"
-ARDUPILOT_PCAP = CAPTURES / "arducopter-guided-flight.pcap"
+CAPTURES = Path(__file__).resolve().parent / "data"
+PX4_PCAP = CAPTURES / "px4-offboard-flight.pcap.gz"
+ARDUPILOT_PCAP = CAPTURES / "arducopter-guided-flight.pcap.gz"
 
 
 @dataclass
@@ -28,7 +33,7 @@ class Packet:
 
 
 def read_pcap(path: Path) -> list[Packet]:
-    data = path.read_bytes()
+    data = gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_bytes()
     magic, _, _, _, _, _, linktype = struct.unpack("<IHHiIII", data[:24])
     if magic != 0xA1B2C3D4 or linktype != 1:
         raise ValueError(f"{path}: not a little-endian Ethernet pcap")

@@ -22,3 +22,21 @@ def bounds() -> AllocationBounds:
 @pytest.fixture(scope="session")
 def hover(params: QuadParams) -> np.ndarray:
     return np.array([0.0, 0.0, 0.0, params.hover_thrust])
+
+
+#: Both SQP engines. Every SQP test names the one it runs; a native case fails (never skips)
+#: when the extension is not installed: SQPAllocator(engine="native") raises.
+ENGINES = ("python", "native")
+#: Every (engine, Hessian) pair an engine has (the C SQP has no BFGS).
+ENGINE_HESSIANS = [
+    (e, h)
+    for h in ("gauss-newton", "bfgs", "exact")
+    for e in ENGINES
+    if (e, h) != ("native", "bfgs")
+]
+
+
+@pytest.fixture(params=ENGINES)
+def engine(request: pytest.FixtureRequest) -> str:
+    """The SQP engine under test (the test runs once per engine)."""
+    return str(request.param)

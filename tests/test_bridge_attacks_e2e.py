@@ -10,10 +10,11 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
-from bridge_rig import HOP, finish, read_tlog, stage_of, start_hop, start_udpin_hop
+from bridge_rig import HOP, M, finish, read_tlog, stage_of, start_hop, start_udpin_hop
 
 from firmware_bridge.flavors import PX4
 from firmware_bridge.flightlog import read_flight_log
@@ -75,20 +76,29 @@ def test_full_disk_degrades_logging_and_the_flight_goes_on(rig) -> None:
     assert (tmp / "logs" / "bridge.tlog").stat().st_size <= 64_000
 
 
-def test_unwritable_log_folder_flies_without_logs(rig, tmp_path) -> None:
-    peer, _, _, tmp = rig
+@pytest.mark.parametrize("where", ["under a file", "under /proc", "a file"])
+def test_unusable_log_folder_is_refused_at_start(rig, tmp_path, where) -> None:
+    """A wrong setting at start: one line, exit 2, and the vehicle never hears from us."""
+    peer, _, monitor, tmp = rig
     (tmp / "hop.csv").write_text(HOP)
-    _, port, _ = peer("px4")
+    _, port, mport = peer("px4")
+    mon = monitor(mport)
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
+    log_dir = {"under a file": blocker / "logs", "under /proc": Path("/proc/rtalloc-logs"),
+               "a file": blocker}[where]  # fmt: skip
     d = subprocess.Popen(
         [sys.executable, "-m", "firmware_bridge", "run", "--connect", f"udpout:127.0.0.1:{port}",
-         "--trajectory", str(tmp / "hop.csv"), "--log-dir", str(blocker / "logs")],
+         "--trajectory", str(tmp / "hop.csv"), "--log-dir", str(log_dir)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    code, out = finish(d, 60)
-    assert code == 0, out
-    assert "flying without logs" in out and "outcome: trajectory done" in out
+    code, out = finish(d, 30)
+    assert code == 2, out
+    lines = [line for line in out.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: log folder"), out
+    assert "Traceback" not in out
+    mon.pump(0.5)
+    assert mon.last["HEARTBEAT"].base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED == 0
 
 
 FLOOD = """

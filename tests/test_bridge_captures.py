@@ -1,4 +1,5 @@
-"""Replays of whole sessions recorded with real autopilot SITLs (``../shared/captures``).
+"""Replays of whole sessions recorded with real autopilot SITLs (``tests/data``, from
+``shared/captures``).
 
 The PX4 session (UDP, one frame per datagram) goes through the link datagram by datagram; the
 ArduCopter session (TCP) goes through the link's stream scanner in arbitrary chunk sizes and is
@@ -20,10 +21,6 @@ from firmware_bridge import framing
 from firmware_bridge.flavors import ARDUPILOT, PX4
 from firmware_bridge.link import MavLink, mavlink2
 from firmware_bridge.vehicle import StateFilter
-
-pytestmark = pytest.mark.skipif(
-    not (PX4_PCAP.exists() and ARDUPILOT_PCAP.exists()), reason="shared/captures not present"
-)
 
 
 def _px4_datagrams() -> list[bytes]:

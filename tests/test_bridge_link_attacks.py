@@ -198,6 +198,7 @@ def test_reply_list_is_bounded() -> None:
     rx.close()
 
 
+@pytest.mark.e2e  # wall clock: a 1 ms poll budget against 5,000 queued datagrams
 def test_poll_returns_within_its_budget_under_a_flood() -> None:
     """The poll is bounded by time, not count: with far more queued than one budget can read,
     it returns (the budget is counted) and the next poll continues."""
@@ -216,6 +217,7 @@ def test_poll_returns_within_its_budget_under_a_flood() -> None:
     raw.close()
 
 
+@pytest.mark.e2e  # wall clock: the worst poll after the peer dropped the link
 def test_tcp_client_never_blocks_and_reconnects_in_the_background() -> None:
     srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     srv.bind(("127.0.0.1", 0))

@@ -207,6 +207,7 @@ def test_paired_statistic() -> None:
     assert lo < 0.6 < hi and 0.0 <= lo and hi <= 1.0
 
 
+@pytest.mark.e2e  # wall clock: SIGINT must land while flights are still running
 def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
     """SIGINT to the real command mid-campaign: exit 130, finished flights kept; the same
     command again completes the campaign."""

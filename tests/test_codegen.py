@@ -125,8 +125,8 @@ def test_invalid_input_gives_a_flagged_safe_output(free_build) -> None:
 
 
 def test_generated_qp_back_end_matches_osqp(free_build) -> None:
-    a = SQPAllocator(P, B, qp=f"osqp-codegen:{free_build}")
-    b = SQPAllocator(P, B)
+    a = SQPAllocator(P, B, qp=f"osqp-codegen:{free_build}", engine="python")
+    b = SQPAllocator(P, B, engine="python")  # the same engine, the Python OSQP back end
     assert a.name == "sqp-osqp-codegen-exact"
     prev = a.hover_zeta()
     rng = np.random.default_rng(4)

@@ -90,8 +90,8 @@ def test_sensor_noise_statistics_and_delay() -> None:
 
 def test_no_disturbances_is_the_paper_case_and_a_seed_reproduces() -> None:
     p, b = QuadParams(), AllocationBounds.paper()
-    plain = simulate(SQPAllocator(p, b), paper_trajectory(), p, duration=5.0)
-    none = simulate(SQPAllocator(p, b), paper_trajectory(), p, duration=5.0,
+    plain = simulate(SQPAllocator(p, b, engine="python"), paper_trajectory(), p, duration=5.0)
+    none = simulate(SQPAllocator(p, b, engine="python"), paper_trajectory(), p, duration=5.0,
                     disturbances=Disturbances())  # fmt: skip
     np.testing.assert_array_equal(plain["position"], none["position"])
     d = Disturbances(
@@ -101,8 +101,12 @@ def test_no_disturbances_is_the_paper_case_and_a_seed_reproduces() -> None:
         sensors=SensorModel(position_noise=0.02),
         seed=9,
     )
-    a = simulate(SQPAllocator(p, b), paper_trajectory(), p, duration=20.0, disturbances=d)
-    c = simulate(SQPAllocator(p, b), paper_trajectory(), p, duration=20.0, disturbances=d)
+    a = simulate(
+        SQPAllocator(p, b, engine="python"), paper_trajectory(), p, duration=20.0, disturbances=d
+    )
+    c = simulate(
+        SQPAllocator(p, b, engine="python"), paper_trajectory(), p, duration=20.0, disturbances=d
+    )
     np.testing.assert_array_equal(a["position"], c["position"])
     assert not np.array_equal(a["position"], plain["position"][: len(a["position"])])
 

@@ -139,8 +139,10 @@ B = AllocationBounds.paper()
 ALLOCATORS = [
     AnalyticAllocator(P, 0.0),
     AnalyticAllocator(P, 0.0, B, on_invalid="hold"),
-    SQPAllocator(P, B, on_invalid="hold"),
-    SQPAllocator(P, B, yaw=0.05, on_invalid="hold"),
+    # Both SQP engines, free and fixed yaw.
+    *(SQPAllocator(P, B, on_invalid="hold", engine=e) for e in ("python", "native")),
+    *(SQPAllocator(P, B, yaw=0.05, on_invalid="hold", engine=e) for e in ("python", "native")),
+    SQPAllocator(P, B, engine="native"),  # "raise": the same clean error from C's checks
 ]
 any_float = st.floats(allow_nan=True, allow_infinity=True)
 
@@ -172,3 +174,20 @@ def test_non_real_or_misshapen_input_is_a_value_error(bad) -> None:
     for alloc in ALLOCATORS:
         with pytest.raises(ValueError):
             alloc.allocate(bad, [0, 0, 0, 6.0])
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "--waypoints", "{wp}"],  # the last waypoint at t = 1e12 s, no --duration
+        ["simulate", "--duration", "1e6"],  # within --duration's range, but a 37 GiB log
+        ["run", "--rate", "1e5", "--duration", "86400"],
+    ],
+)
+def test_huge_flights_are_refused_in_one_line_before_anything_runs(argv, tmp_path, capsys):
+    wp = tmp_path / "far.csv"
+    wp.write_text("t,x,y,z\n0,0,0,0\n1e12,1,0,1\n")
+    args = [a.format(wp=wp) for a in argv] + ["--out", str(tmp_path / "out")]
+    assert rtalloc_cli.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "GiB" in err[0], err

@@ -19,17 +19,37 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def _top_level_imports(path: Path) -> set[str]:
-    """Modules imported at module level (not inside functions: those run later)."""
-    tree = ast.parse(path.read_text())
+def _imports(nodes: list[ast.stmt]) -> set[str]:
     found: set[str] = set()
-    for n in tree.body:  # `if TYPE_CHECKING:` blocks are not run, so not looked into
+    for n in nodes:
         if isinstance(n, ast.Import):
             found.update(a.name for a in n.names)
         elif isinstance(n, ast.ImportFrom) and n.module and n.level == 0:
             found.add(n.module)
             found.update(f"{n.module}.{a.name}" for a in n.names)
     return found
+
+
+def _is_type_checking(node: ast.stmt) -> bool:
+    return isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+
+
+def _top_level_imports(path: Path) -> set[str]:
+    """Modules imported at module level, ``if TYPE_CHECKING:`` blocks included: a cycle among
+    type-level imports is still a cycle of the design (not inside functions: those run later
+    and are a room's own business)."""
+    tree = ast.parse(path.read_text())
+    nodes = list(tree.body)
+    for n in tree.body:
+        if _is_type_checking(n):
+            assert isinstance(n, ast.If)
+            nodes.extend(n.body)
+    return _imports(nodes)
+
+
+def _all_imports(path: Path) -> set[str]:
+    """Every import anywhere in the module (functions too): what a room depends on."""
+    return _imports([n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.stmt)])
 
 
 def test_no_import_cycles() -> None:
@@ -81,19 +101,44 @@ def test_one_version_and_module_entry_point() -> None:
     assert "converged" in out.stdout
 
 
-#: Which rooms each room of rtalloc may import (dependencies point one way).
+#: Which rooms each room may import, in any import (dependencies point one way). A room is a
+#: sub-package (``rtalloc.core``, ``firmware_bridge.sitl``) or a package's own top-level
+#: modules (``firmware_bridge``); ``rtalloc.cli_args`` is the command lines' shared helpers.
 ALLOWED = {
-    "core": {"core"},
-    "sim": {"core", "sim"},
-    "rt": {"core", "sim", "rt"},
-    "embedded": {"core", "embedded"},
+    "rtalloc.core": set(),
+    "rtalloc.sim": {"rtalloc.core"},
+    "rtalloc.rt": {"rtalloc.core", "rtalloc.sim"},
+    "rtalloc.embedded": {"rtalloc.core"},
+    "rtalloc.campaign": {"rtalloc.core", "rtalloc.sim"},
+    "firmware_bridge.sitl": {"firmware_bridge", "rtalloc.core", "rtalloc.sim", "rtalloc.rt"},
+    # The daemon's modules; only its CLI starts the SITL peer (firmware-bridge sitl).
+    "firmware_bridge": {"rtalloc.core", "rtalloc.sim", "rtalloc.rt", "rtalloc.cli_args"},
 }
+#: Modules that wire rooms together (command lines, package front doors).
+WIRING = {"rtalloc", "rtalloc.cli", "rtalloc.__main__", "rtalloc.cli_args", "firmware_bridge.cli",
+          "firmware_bridge.__main__"}  # fmt: skip
 
 
-def test_rooms_depend_one_way() -> None:
-    for room, allowed in ALLOWED.items():
-        for path in (ROOT / "rtalloc" / room).rglob("*.py"):
-            for dep in _top_level_imports(path):
-                parts = dep.split(".")
-                if parts[0] == "rtalloc" and len(parts) > 1 and parts[1] in ALLOWED:
-                    assert parts[1] in allowed, f"{path.relative_to(ROOT)} imports {dep}"
+def _room(module: str) -> str | None:
+    parts = module.split(".")
+    if parts[0] not in PACKAGES:
+        return None
+    sub = ".".join(parts[:2])
+    return sub if sub in ALLOWED else (module if module in WIRING else parts[0])
+
+
+def test_every_room_depends_one_way() -> None:
+    seen = set()
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            module = _module_name(path)
+            room = _room(module)
+            if room in WIRING or room is None:
+                continue
+            seen.add(room)
+            for dep in _all_imports(path):
+                dep_room = _room(dep)
+                if dep_room is None or dep_room == room:
+                    continue
+                assert dep_room in ALLOWED[room], f"{path.relative_to(ROOT)} imports {dep}"
+    assert seen == set(ALLOWED)  # every room was checked

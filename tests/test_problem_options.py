@@ -27,7 +27,7 @@ def test_yaw_reversals_counts_direction_changes_above_rounding() -> None:
 def test_options_fly_next_to_the_paper_problem_and_show_their_effect(tmp_path: Path) -> None:
     """The first 30 s of the paper trajectory with free yaw: the yaw preference takes psi_r
     off its bound, and the comparison run, metrics and figure are written."""
-    opts = SQPOptions(yaw_preference=1e-3, rate_smoothing=5.0)
+    opts = SQPOptions(engine="native", yaw_preference=1e-3, rate_smoothing=5.0)
     runs = run_scenarios(
         "bounded-yaw", tmp_path, duration=30.0, options=opts, methods=["sqp-bounded-yaw"]
     )
@@ -42,7 +42,7 @@ def test_options_fly_next_to_the_paper_problem_and_show_their_effect(tmp_path: P
     )
     doc = json.loads((tmp_path / "metrics.json").read_text())
     assert set(doc["methods"]) == {"sqp-bounded-yaw", "sqp-bounded-yaw" + BASELINE_SUFFIX}
-    assert doc["methods"]["sqp-bounded-yaw"]["engine"] in ("native", "python")
+    assert doc["methods"]["sqp-bounded-yaw"]["engine"] == "native"
     assert (tmp_path / "fig_options.png").stat().st_size > 10_000
 
 

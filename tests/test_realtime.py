@@ -16,6 +16,7 @@ from rtalloc.cli import main
 from rtalloc.core.qp import OSQPBoxSolver
 from rtalloc.rt.realtime import FixedRateLoop, request_realtime
 from rtalloc.rt.realtime_sim import loop_config, run_realtime
+from rtalloc.sim.methods import SQPOptions
 from rtalloc.sim.scenarios import make_allocator
 from rtalloc.sim.simulation import ClosedLoop, LogRecorder
 from rtalloc.sim.trajectory import WaypointTrajectory
@@ -195,18 +196,22 @@ def test_osqp_time_limit_follows_the_remaining_budget(bounds: AllocationBounds) 
 
     qp = RecordingQP()
     settings = SQPSettings(interior_step=False, active_set_guess=False)
-    alloc = SQPAllocator(QuadParams(), bounds, settings=settings, qp=qp, clock=clock)
+    alloc = SQPAllocator(
+        QuadParams(), bounds, settings=settings, qp=qp, clock=clock, engine="python"
+    )
     r = alloc.allocate([6.0, 0.0, 0.0], [0, 0, 0, 6.4], budget=1e-3)
     assert qp.limits and all(lim is not None for lim in qp.limits)
     assert all(0.0 < lim <= 1e-3 for lim in qp.limits)
     assert qp.limits == sorted(qp.limits, reverse=True)  # shrinking with the budget
     assert r.status in ("converged", "deadline")
-    unbounded = SQPAllocator(QuadParams(), bounds, settings=settings, qp=RecordingQP())
+    unbounded = SQPAllocator(
+        QuadParams(), bounds, settings=settings, qp=RecordingQP(), engine="python"
+    )
     unbounded.allocate([6.0, 0.0, 0.0], [0, 0, 0, 6.4])
     assert set(unbounded.qp.limits) == {None}
 
 
-def test_closed_loop_allocates_nothing_per_step() -> None:
+def test_closed_loop_allocates_nothing_per_step(engine: str) -> None:
     """tracemalloc over 6,000 control steps at 1 kHz of an aggressive, saturating path: memory
     in use does not grow over the last 4,500 by more than 16 KB, under 4 bytes a step, where any
     object kept per step would show (bench/bench_loop.py measures 10,000 steps of the paper
@@ -214,7 +219,10 @@ def test_closed_loop_allocates_nothing_per_step() -> None:
     params = QuadParams()
     config = loop_config(1000.0)
     bounds = AllocationBounds.paper().rescaled(config.control_period)
-    alloc = make_allocator("sqp-bounded-yaw", params, bounds, SQPSettings.realtime())
+    alloc = make_allocator(
+        "sqp-bounded-yaw", params, bounds, SQPSettings.realtime(), options=SQPOptions(engine=engine)
+    )
+    assert getattr(alloc, "engine", None) == engine
     dash = WaypointTrajectory(
         [0.0, 1.0, 2.5, 4.0, 5.5], [[0, 0, 0], [0, 0, 1], [4, 3, 1], [0, 0, 1], [0, 0, 1]]
     )
@@ -244,6 +252,7 @@ def test_closed_loop_allocates_nothing_per_step() -> None:
     assert peak - mid < 64 * 1024, (mid, peak)  # transient objects only
 
 
+@pytest.mark.e2e  # wall clock: 2 s of real time at 250 Hz
 def test_real_time_smoke_run(tmp_path: Path) -> None:
     run = run_realtime(rate=250.0, duration=2.0, out_dir=tmp_path, figures=False)
     s = run.stats.summary()

@@ -1,10 +1,12 @@
 """SQP convergence: interior cases against the closed form, constrained cases against the KKT
-conditions and an independent solver (scipy), for every Hessian option."""
+conditions and an independent solver (scipy), for every Hessian option of both engines (each
+test names the engine it runs)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import ENGINE_HESSIANS
 from scipy.optimize import minimize
 
 from rtalloc import (
@@ -17,8 +19,6 @@ from rtalloc import (
     virtual_control,
 )
 from rtalloc.core.bounds import per_sample_box
-
-HESSIANS = ["exact", "bfgs", "gauss-newton"]
 
 
 def _settings(hessian: str) -> SQPSettings:
@@ -72,10 +72,12 @@ def _reference_residual(tau, lo, hi, params, starts) -> float:
     return best
 
 
-@pytest.mark.parametrize("hessian", HESSIANS)
-def test_interior_fixed_yaw_equals_closed_form(hessian, params, bounds) -> None:
+@pytest.mark.parametrize(("engine", "hessian"), ENGINE_HESSIANS)
+def test_interior_fixed_yaw_equals_closed_form(engine, hessian, params, bounds) -> None:
     rng = np.random.default_rng(11)
-    sqp = SQPAllocator(params, bounds, yaw=YAW, settings=SQPSettings(hessian=hessian))
+    sqp = SQPAllocator(
+        params, bounds, yaw=YAW, settings=SQPSettings(hessian=hessian), engine=engine
+    )
     closed = AnalyticAllocator(params, yaw=YAW)
     prev = np.array([0.0, 0.0, YAW, params.hover_thrust])
     for _ in range(40):
@@ -90,10 +92,10 @@ def test_interior_fixed_yaw_equals_closed_form(hessian, params, bounds) -> None:
         assert r.residual < 1e-6
 
 
-@pytest.mark.parametrize("hessian", HESSIANS)
-def test_interior_free_yaw_zero_residual(hessian, params, bounds) -> None:
+@pytest.mark.parametrize(("engine", "hessian"), ENGINE_HESSIANS)
+def test_interior_free_yaw_zero_residual(engine, hessian, params, bounds) -> None:
     rng = np.random.default_rng(12)
-    sqp = SQPAllocator(params, bounds, settings=SQPSettings(hessian=hessian))
+    sqp = SQPAllocator(params, bounds, settings=SQPSettings(hessian=hessian), engine=engine)
     prev = np.array([0.0, 0.0, 0.0, params.hover_thrust])
     for _ in range(40):
         tau = rng.uniform(-1.0, 1.0, size=3)  # reachable within one sample's rate box
@@ -123,12 +125,13 @@ def _constrained_cases(params: QuadParams, bounds: AllocationBounds):
         yield np.array(tau), tilted, tight
 
 
-@pytest.mark.parametrize("hessian", HESSIANS)
+@pytest.mark.parametrize(("engine", "hessian"), ENGINE_HESSIANS)
 @pytest.mark.parametrize("yaw", [None, YAW], ids=["free-yaw", "fixed-yaw"])
-def test_constrained_kkt_and_independent_solver(hessian, yaw, params, bounds) -> None:
-    sqp = SQPAllocator(params, bounds, yaw=yaw, settings=_settings(hessian))
+def test_constrained_kkt_and_independent_solver(engine, hessian, yaw, params, bounds) -> None:
+    settings = _settings(hessian)
     for tau, prev, b in _constrained_cases(params, bounds):
-        sqp_b = SQPAllocator(params, b, yaw=yaw, settings=sqp.settings)
+        sqp_b = SQPAllocator(params, b, yaw=yaw, settings=settings, engine=engine)
+        assert sqp_b.engine == engine
         if yaw is not None:
             prev = prev.copy()
             prev[2] = yaw
@@ -145,30 +148,35 @@ def test_constrained_kkt_and_independent_solver(hessian, yaw, params, bounds) ->
         assert abs(r.residual - ref) <= 1e-6
 
 
-def test_saturation_is_active_and_residual_positive(params, bounds) -> None:
-    r = SQPAllocator(params, bounds).allocate([6.0, 0.0, 0.0], [0, 0, 0, params.hover_thrust])
+def test_saturation_is_active_and_residual_positive(engine, params, bounds) -> None:
+    r = SQPAllocator(params, bounds, engine=engine).allocate(
+        [6.0, 0.0, 0.0], [0, 0, 0, params.hover_thrust]
+    )
     assert r.zeta[1] == pytest.approx(bounds.upper[1] * 1.0, abs=0) or r.zeta[1] == pytest.approx(
         bounds.rate[1]
     )
     assert r.residual > 1.0
 
 
-def test_gauss_newton_needs_more_iterations_with_large_residual(params, bounds) -> None:
+def test_gauss_newton_needs_more_iterations_with_large_residual(engine, params, bounds) -> None:
     """The reason the default is not Gauss-Newton: linear convergence at large residual."""
     prev = np.array([0.0, 0.0, 0.0, params.hover_thrust])
     tau = [20.0, -20.0, 30.0]
     its = {
-        h: SQPAllocator(params, bounds, settings=SQPSettings(hessian=h)).allocate(tau, prev)
-        for h in HESSIANS
+        h: SQPAllocator(params, bounds, settings=SQPSettings(hessian=h), engine=engine).allocate(
+            tau, prev
+        )
+        for e, h in ENGINE_HESSIANS
+        if e == engine
     }
     assert all(r.status == "converged" for r in its.values())
     assert its["gauss-newton"].iterations > 2 * its["exact"].iterations
 
 
-def test_tie_break_costs_less_than_1e6_in_residual(params, bounds) -> None:
+def test_tie_break_costs_less_than_1e6_in_residual(engine, params, bounds) -> None:
     """Free yaw, unsaturated: the tie-break's residual is far below 1e-6 (exact solution 0)."""
     rng = np.random.default_rng(5)
-    sqp = SQPAllocator(params, bounds)
+    sqp = SQPAllocator(params, bounds, engine=engine)
     worst = 0.0
     for _ in range(100):
         prev = np.array([*rng.uniform(-0.1, 0.1, 3), rng.uniform(4.0, 9.0)])
@@ -177,10 +185,12 @@ def test_tie_break_costs_less_than_1e6_in_residual(params, bounds) -> None:
     assert worst < 1e-6
 
 
-def test_larger_tie_break_weight_moves_residual(params, bounds) -> None:
+def test_larger_tie_break_weight_moves_residual(engine, params, bounds) -> None:
     """The tie-break is real: a large weight visibly biases the solution (sanity of the knob)."""
     prev = np.array([0.0, 0.0, 0.0, params.hover_thrust])
     tau = [0.5, -0.4, 0.2]
-    small = SQPAllocator(params, bounds).allocate(tau, prev)
-    large = SQPAllocator(params, bounds, settings=SQPSettings(tie_break=1e-1)).allocate(tau, prev)
+    small = SQPAllocator(params, bounds, engine=engine).allocate(tau, prev)
+    large = SQPAllocator(
+        params, bounds, settings=SQPSettings(tie_break=1e-1), engine=engine
+    ).allocate(tau, prev)
     assert small.residual < 1e-6 < large.residual

@@ -1,9 +1,11 @@
-"""Feasibility under random input (hypothesis), bad input, warm starting, back ends, silence."""
+"""Feasibility under random input (hypothesis), bad input, warm starting, back ends, silence; each
+test names the engine it runs (both where the engine has the feature)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import ENGINES
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -35,6 +37,7 @@ def bounds_strategy(draw) -> AllocationBounds:
     return AllocationBounds([a, c, e, u0], [b, d, f, u1], rate)
 
 
+@pytest.mark.parametrize("engine", ENGINES)
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     b=bounds_strategy(),
@@ -43,9 +46,13 @@ def bounds_strategy(draw) -> AllocationBounds:
     hessian=st.sampled_from(["exact", "bfgs", "gauss-newton"]),
     fixed_yaw=st.booleans(),
 )
-def test_result_always_finite_and_inside_box(b, tau, prev, hessian, fixed_yaw) -> None:
+def test_result_always_finite_and_inside_box(engine, b, tau, prev, hessian, fixed_yaw) -> None:
     yaw = 0.5 * (b.lower[2] + b.upper[2]) if fixed_yaw else None
-    alloc = SQPAllocator(PARAMS, b, yaw=yaw, settings=SQPSettings.realtime(hessian=hessian))
+    if engine == "native" and hessian == "bfgs":
+        hessian = "exact"  # the C SQP has no BFGS
+    settings = SQPSettings.realtime(hessian=hessian)
+    alloc = SQPAllocator(PARAMS, b, yaw=yaw, settings=settings, engine=engine)
+    assert alloc.engine == engine
     prev_a = np.array(prev)
     r = alloc.allocate(tau, prev_a)
     lo, hi = np.empty(4), np.empty(4)
@@ -62,8 +69,8 @@ def test_result_always_finite_and_inside_box(b, tau, prev, hessian, fixed_yaw) -
     assert r.iterations <= 10 and r.function_evaluations <= 30
 
 
-def test_bad_input_raises(bounds) -> None:
-    alloc = SQPAllocator(PARAMS, bounds)
+def test_bad_input_raises(engine, bounds) -> None:
+    alloc = SQPAllocator(PARAMS, bounds, engine=engine)
     hover = [0, 0, 0, PARAMS.hover_thrust]
     with pytest.raises(ValueError, match=r"tau must have shape \(3,\)"):
         alloc.allocate([1.0, 2.0, 3.0, 4.0], hover)
@@ -82,8 +89,8 @@ def test_bad_input_raises(bounds) -> None:
         SQPAllocator(PARAMS, bounds, qp="cvxopt")
 
 
-def test_hold_policy_returns_flagged_safe_output(bounds) -> None:
-    alloc = SQPAllocator(PARAMS, bounds, on_invalid="hold")
+def test_hold_policy_returns_flagged_safe_output(engine, bounds) -> None:
+    alloc = SQPAllocator(PARAMS, bounds, on_invalid="hold", engine=engine)
     prev = np.array([0.3, -0.3, 0.0, 25.0])  # outside the magnitude bounds
     r = alloc.allocate([np.nan, 0.0, 0.0], prev)
     assert r.status == "invalid_input" and r.is_fallback
@@ -106,7 +113,11 @@ def test_warm_start_reduces_osqp_iterations(bounds) -> None:
     for warm in (True, False):
         qp = OSQPBoxSolver(4, OSQPSettings(warm_starting=warm))
         alloc = SQPAllocator(
-            PARAMS, bounds, settings=SQPSettings(interior_step=False, active_set_guess=False), qp=qp
+            PARAMS,
+            bounds,
+            settings=SQPSettings(interior_step=False, active_set_guess=False),
+            qp=qp,
+            engine="python",  # a back-end object: only the Python engine drives one
         )
         prev = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
         total = 0
@@ -125,8 +136,8 @@ def test_qpsolvers_back_ends_agree_with_osqp(backend, bounds) -> None:
     hover = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
     for interior in (True, False):
         cfg = SQPSettings(interior_step=interior, active_set_guess=interior)
-        ref = SQPAllocator(PARAMS, bounds, settings=cfg)
-        other = SQPAllocator(PARAMS, bounds, settings=cfg, qp=backend)
+        ref = SQPAllocator(PARAMS, bounds, settings=cfg, engine="python")
+        other = SQPAllocator(PARAMS, bounds, settings=cfg, qp=backend, engine="python")
         for tau in cases:
             a, b = ref.allocate(tau, hover), other.allocate(tau, hover)
             assert b.status == "converged"
@@ -138,10 +149,13 @@ def test_qpsolvers_back_ends_agree_with_osqp(backend, bounds) -> None:
             )
 
 
-def test_osqp_is_silent(bounds, capfd) -> None:
+def test_osqp_is_silent(engine, bounds, capfd) -> None:
     """OSQP prints from C in some settings (polishing); the allocator must not."""
     alloc = SQPAllocator(
-        PARAMS, bounds, settings=SQPSettings(interior_step=False, active_set_guess=False)
+        PARAMS,
+        bounds,
+        settings=SQPSettings(interior_step=False, active_set_guess=False),
+        engine=engine,
     )
     prev = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
     for tau in _smooth_taus(200):
@@ -151,8 +165,8 @@ def test_osqp_is_silent(bounds, capfd) -> None:
     assert out == "" and err == ""
 
 
-def test_deadline_zero_budget_returns_flagged_fallback(bounds) -> None:
-    alloc = SQPAllocator(PARAMS, bounds)
+def test_deadline_zero_budget_returns_flagged_fallback(engine, bounds) -> None:
+    alloc = SQPAllocator(PARAMS, bounds, engine=engine)
     prev = np.array([0.3, 0.0, 0.0, 7.0])  # outside roll bound: fallback is its projection
     r = alloc.allocate([5.0, 0.0, 0.0], prev, budget=0.0)
     assert r.status == "fallback" and r.is_fallback and r.iterations == 0
@@ -166,23 +180,25 @@ def test_deadline_zero_budget_returns_flagged_fallback(bounds) -> None:
 
 
 def test_deadline_with_fake_clock_stops_with_best_iterate(bounds) -> None:
+    """An injected clock: only the Python engine takes one (the native one reads C's)."""
     ticks = iter(np.arange(0.0, 100.0, 1.0))
-    alloc = SQPAllocator(PARAMS, bounds, clock=lambda: float(next(ticks)))
+    alloc = SQPAllocator(PARAMS, bounds, clock=lambda: float(next(ticks)), engine="python")
     # t0 = 0; deadline 2.5: the clock passes it after a couple of iterations.
     r = alloc.allocate([20.0, -20.0, 30.0], [0, 0, 0, PARAMS.hover_thrust], deadline=2.5)
     assert r.status == "deadline"
     assert r.iterations >= 1
-    start = SQPAllocator(PARAMS, bounds).allocate(
+    start = SQPAllocator(PARAMS, bounds, engine="python").allocate(
         [20.0, -20.0, 30.0], [0, 0, 0, PARAMS.hover_thrust], budget=0.0
     )
     assert r.residual < start.residual
 
 
-def test_active_set_guess_gives_the_same_answers_with_fewer_qp_calls(bounds) -> None:
+def test_active_set_guess_gives_the_same_answers_with_fewer_qp_calls(engine, bounds) -> None:
     """The guessed active set is kept only when KKT-verified, so results match OSQP's."""
     runs = {}
     for guess in (True, False):
-        alloc = SQPAllocator(PARAMS, bounds, settings=SQPSettings(active_set_guess=guess))
+        settings = SQPSettings(active_set_guess=guess)
+        alloc = SQPAllocator(PARAMS, bounds, settings=settings, engine=engine)
         prev = np.array([0.0, 0.0, 0.0, PARAMS.hover_thrust])
         out = []
         for tau in _smooth_taus():

@@ -9,15 +9,32 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from firmware_bridge import frames
+from firmware_bridge.flavors import Flavor
 from firmware_bridge.link import MavLink, mavlink2
-
-if TYPE_CHECKING:
-    from firmware_bridge.sitl.peer import SitlPeer
+from rtalloc.sim.plant import QuadrotorPlant
 
 M = mavlink2
+
+
+class TelemetrySource(Protocol):
+    """What the builders read of a vehicle (the SITL peer is one): no import of the peer, so
+    the dependency points one way (peer -> telemetry)."""
+
+    armed: bool
+    custom_mode: int
+    flavor: Flavor
+    plant: QuadrotorPlant
+    reference: tuple[float, float, float]
+    reference_thrust: float
+
+    @property
+    def thrust_model(self) -> frames.ThrustModel: ...
+
+    def time_boot_ms(self) -> int: ...
+
 
 #: Default telemetry intervals [s] per message id.
 DEFAULT_INTERVALS: dict[int, float] = {
@@ -81,7 +98,7 @@ class TelemetryScheduler:
         return out
 
 
-def send_message(peer: SitlPeer, msg_id: int, links: Sequence[MavLink]) -> bool:
+def send_message(peer: TelemetrySource, msg_id: int, links: Sequence[MavLink]) -> bool:
     """Send message ``msg_id`` on ``links``; False if this peer cannot build it."""
     builder = BUILDERS.get(msg_id)
     if builder is None:
@@ -91,7 +108,7 @@ def send_message(peer: SitlPeer, msg_id: int, links: Sequence[MavLink]) -> bool:
     return True
 
 
-def heartbeat(peer: SitlPeer, mav: Any) -> None:
+def heartbeat(peer: TelemetrySource, mav: Any) -> None:
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     if peer.armed:
         base |= M.MAV_MODE_FLAG_SAFETY_ARMED
@@ -99,7 +116,7 @@ def heartbeat(peer: SitlPeer, mav: Any) -> None:
     mav.heartbeat_send(M.MAV_TYPE_QUADROTOR, peer.flavor.autopilot, base, peer.custom_mode, status)
 
 
-def _ned_state(peer: SitlPeer) -> tuple[tuple[float, ...], ...]:
+def _ned_state(peer: TelemetrySource) -> tuple[tuple[float, ...], ...]:
     """Position, velocity, Euler angles (NED) and FRD body rates of the plant."""
     x = peer.plant.state_values()
     pos = frames.world_to_ned(x[0], x[1], x[2])
@@ -109,28 +126,28 @@ def _ned_state(peer: SitlPeer) -> tuple[tuple[float, ...], ...]:
     return pos, vel, eul, rates
 
 
-def attitude(peer: SitlPeer, mav: Any) -> None:
+def attitude(peer: TelemetrySource, mav: Any) -> None:
     _, _, (r, p, y), (wr, wp, wy) = _ned_state(peer)
     mav.attitude_send(peer.time_boot_ms(), r, p, y, wr, wp, wy)
 
 
-def attitude_quaternion(peer: SitlPeer, mav: Any) -> None:
+def attitude_quaternion(peer: TelemetrySource, mav: Any) -> None:
     _, _, eul, (wr, wp, wy) = _ned_state(peer)
     q = frames.quaternion_from_euler(*eul)
     mav.attitude_quaternion_send(peer.time_boot_ms(), *q, wr, wp, wy, [0.0] * 4)
 
 
-def local_position(peer: SitlPeer, mav: Any) -> None:
+def local_position(peer: TelemetrySource, mav: Any) -> None:
     pos, vel, _, _ = _ned_state(peer)
     mav.local_position_ned_send(peer.time_boot_ms(), *pos, *vel)
 
 
-def sys_status(peer: SitlPeer, mav: Any) -> None:
+def sys_status(peer: TelemetrySource, mav: Any) -> None:
     sensors = 0x3F
     mav.sys_status_send(sensors, sensors, sensors, 100, 12600, 100, 90, 0, 0, 0, 0, 0, 0)
 
 
-def extended_sys_state(peer: SitlPeer, mav: Any) -> None:
+def extended_sys_state(peer: TelemetrySource, mav: Any) -> None:
     if peer.plant.on_ground:
         landed = M.MAV_LANDED_STATE_ON_GROUND
     elif peer.custom_mode == peer.flavor.land_mode:
@@ -140,18 +157,18 @@ def extended_sys_state(peer: SitlPeer, mav: Any) -> None:
     mav.extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, landed)
 
 
-def home_position(peer: SitlPeer, mav: Any) -> None:
+def home_position(peer: TelemetrySource, mav: Any) -> None:
     mav.home_position_send(HOME_LAT, HOME_LON, HOME_ALT, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
 
 
-def attitude_target(peer: SitlPeer, mav: Any) -> None:
+def attitude_target(peer: TelemetrySource, mav: Any) -> None:
     phi, theta, psi = peer.reference
     q = frames.attitude_quaternion_ned(phi, theta, psi)
     thrust = peer.thrust_model.to_normalised(peer.reference_thrust)
     mav.attitude_target_send(peer.time_boot_ms(), frames.IGNORE_BODY_RATES, q, 0, 0, 0, thrust)
 
 
-def autopilot_version(peer: SitlPeer, mav: Any) -> None:
+def autopilot_version(peer: TelemetrySource, mav: Any) -> None:
     caps = (
         M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
         | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
@@ -161,7 +178,7 @@ def autopilot_version(peer: SitlPeer, mav: Any) -> None:
     mav.autopilot_version_send(caps, 0x01000000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1)
 
 
-BUILDERS: dict[int, Callable[[SitlPeer, Any], None]] = {
+BUILDERS: dict[int, Callable[[TelemetrySource, Any], None]] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,
     M.MAVLINK_MSG_ID_ATTITUDE: attitude,
     M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: attitude_quaternion,

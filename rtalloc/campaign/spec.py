@@ -63,8 +63,9 @@ from typing import Any
 
 import numpy as np
 
+from rtalloc.core.options import OptionError, check_choice, check_keys, check_number
 from rtalloc.core.params import QuadParams
-from rtalloc.core.sqp_settings import engine_of
+from rtalloc.core.sqp_settings import Engine
 from rtalloc.sim.disturbances import (
     INTENSITY_W20,
     Disturbances,
@@ -102,7 +103,7 @@ _TABLES: dict[str, tuple[str, ...]] = {
 }
 
 
-class SpecError(ValueError):
+class SpecError(OptionError):
     """A malformed campaign spec; the message names the key."""
 
 
@@ -148,32 +149,30 @@ def _dist(table: str, key: str, value: Any) -> Dist:
 
 
 def _int(table: str, key: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise SpecError(f"[{table}] {key}: expected an integer in [{lo}, {hi}], got {value!r}")
-    return value
+    return int(check_number(f"[{table}]", key, value, lo, hi, integer=True))
 
 
 def _number(table: str, key: str, value: Any, lo: float, hi: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise SpecError(f"[{table}] {key}: expected a number, got {value!r}")
-    v = float(value)
-    if not (math.isfinite(v) and lo <= v <= hi):
-        raise SpecError(f"[{table}] {key}: expected a number in [{lo}, {hi}], got {value!r}")
-    return v
+    return float(check_number(f"[{table}]", key, value, lo, hi))
 
 
 def parse_spec(doc: dict[str, Any]) -> CampaignSpec:
     """A :class:`CampaignSpec` from a parsed TOML document; :class:`SpecError` names the key."""
+    try:
+        return _parse(doc)
+    except SpecError:
+        raise
+    except OptionError as exc:  # the shared checks' error, as the spec's own
+        raise SpecError(str(exc)) from None
+
+
+def _parse(doc: dict[str, Any]) -> CampaignSpec:
     for table, value in doc.items():
         if table not in _TABLES:
             raise SpecError(f"unknown table [{table}] (known: {', '.join(_TABLES)})")
         if not isinstance(value, dict):
             raise SpecError(f"[{table}] must be a table")
-        for key in value:
-            if key not in _TABLES[table]:
-                raise SpecError(
-                    f"[{table}] {key}: unknown key (known: {', '.join(_TABLES[table])})"
-                )
+        check_keys(f"[{table}]", value, _TABLES[table])
     c = doc.get("campaign", {})
     if "cases" not in c:
         raise SpecError("[campaign] cases: required (flights per method)")
@@ -185,16 +184,14 @@ def parse_spec(doc: dict[str, Any]) -> CampaignSpec:
             raise SpecError(
                 f"[campaign] methods: unknown method {m!r} (known: {', '.join(METHODS)})"
             )
-    engine = c.get("engine", "auto")
-    try:
-        engine = engine_of(engine).value
-    except ValueError as exc:
-        raise SpecError(f"[campaign] {exc}") from None
+    engine = check_choice(
+        "[campaign]", "engine", c.get("engine", "auto"), [e.value for e in Engine]
+    )
     duration = c.get("duration")
     t = dict(doc.get("trajectory", {}))
-    kind = t.get("kind", "paper")
-    if kind not in ("paper", "scaled", "random"):
-        raise SpecError(f"[trajectory] kind: expected paper, scaled or random, got {kind!r}")
+    kind = check_choice(
+        "[trajectory]", "kind", t.get("kind", "paper"), ("paper", "scaled", "random")
+    )
     traj: dict[str, Any] = {"kind": kind}
     if kind == "scaled":
         traj["time_scale"] = _dist("trajectory", "time_scale", t.get("time_scale", [1.0, 1.0]))
@@ -208,11 +205,7 @@ def parse_spec(doc: dict[str, Any]) -> CampaignSpec:
         if key in w:
             wind[key] = _dist("wind", key, w[key])
     if "turbulence" in w:
-        level = w["turbulence"]
-        if level != "none" and level not in INTENSITY_W20:
-            raise SpecError(
-                f"[wind] turbulence: expected none, light, moderate or severe, got {level!r}"
-            )
+        level = check_choice("[wind]", "turbulence", w["turbulence"], ("none", *INTENSITY_W20))
         if level != "none":
             wind["w20"] = INTENSITY_W20[level]
     sensors: dict[str, Any] = {}

@@ -229,12 +229,24 @@ class ClosedLoop:
 
 
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
+#: Largest in-memory log [bytes]: about 10 million samples (28 h at 100 Hz). Beyond it a clear
+#: error, not a MemoryError (or the machine's OOM killer) after minutes of flying.
+MAX_LOG_BYTES = 4 * 2**30
 
 
 class LogRecorder:
     """Preallocated per-sample arrays for a :class:`ClosedLoop`, filled by :meth:`record`."""
 
+    #: Bytes one sample takes in the log (the float fields, the status string, the flag).
+    SAMPLE_BYTES = sum(8 * math.prod(shape) for shape in LOG_FIELDS.values()) + 24 * 4 + 1
+
     def __init__(self, n: int) -> None:
+        if not 0 <= n <= MAX_LOG_BYTES // self.SAMPLE_BYTES:
+            raise ValueError(
+                f"a log of {n:.4g} samples would take {n * self.SAMPLE_BYTES / 2**30:.3g} GiB "
+                f"(at most {MAX_LOG_BYTES / 2**30:g} GiB, "
+                f"{MAX_LOG_BYTES // self.SAMPLE_BYTES:,} samples): shorten the duration"
+            )
         # np.full writes every page now (np.zeros would commit them lazily as the log fills).
         self.arrays: dict[str, NDArray] = {
             name: np.full((n, *shape), 0.0) for name, shape in LOG_FIELDS.items()

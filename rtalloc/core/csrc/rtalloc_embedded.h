@@ -9,7 +9,7 @@
  *   over the per-sample box max(lower, prev - rate) <= zeta <= min(upper, prev + rate),
  *   tau = desired world acceleration (m/s^2, z up), zeta0 = prev projected onto the box.
  *
- * It is step for step rtalloc.core.sqp.SQPAllocator (engine="python"): the exact Hessian with its
+ * It is step for step rtalloc.core.engine.python_sqp.PythonSQPEngine (engine="python"): the exact Hessian with its
  * positive-definite repair (or Gauss-Newton J'J + W), the second-order escape from saddles (a
  * cyclic-Jacobi eigen-solve of the free block), the interior Newton step, the KKT-verified
  * active-set guess, OSQP with the exact active-set refinement, the projected-gradient fallback,
@@ -67,7 +67,7 @@ typedef struct {
   rt_real max_acceleration; /* |tau_i| above this is invalid input */
 } rtalloc_problem;
 
-/* The iteration (defaults: Table I; see rtalloc.core.sqp.SQPSettings). */
+/* The iteration (defaults: Table I; see rtalloc.core.sqp_settings.SQPSettings). */
 typedef struct {
   int max_iterations;
   int max_function_evaluations;
@@ -87,7 +87,7 @@ typedef struct {
   double qp_rho;         /* its ADMM step size (adapted by OSQP); 0: OSQP's initial value */
   double (*clock)(void); /* seconds, monotonic; NULL: budgets are ignored */
   rt_real last_prev[4], last_out[4]; /* the last call's zeta_prev and answer */
-  int have_last;                     /* they are set (SQPAllocator._last) */
+  int have_last;                     /* they are set (PythonSQPEngine._last) */
 } rtalloc_state;
 
 typedef struct {

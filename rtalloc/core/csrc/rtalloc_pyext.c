@@ -121,8 +121,84 @@ static PyTypeObject CallerType = {
     .tp_doc = "Caller(problem_addr, settings_addr, state_addr, result_class, statuses)",
 };
 
+/* The C compiler's layout of the structs the Python side mirrors with ctypes:
+ * {struct: (sizeof, {field: offsetof})}, for the layout test (tests/test_native_build.py). */
+#define FIELD(T, f) Py_BuildValue("sn", #f, (Py_ssize_t)offsetof(T, f))
+static PyObject *struct_layout(const char *name, Py_ssize_t size, PyObject **fields, int n) {
+  PyObject *d = PyDict_New(), *out;
+  int k;
+  if (!d) return NULL;
+  for (k = 0; k < n; ++k) {
+    if (!fields[k] || PyDict_SetItem(d, PyTuple_GET_ITEM(fields[k], 0),
+                                     PyTuple_GET_ITEM(fields[k], 1)) < 0) {
+      for (; k < n; ++k) Py_XDECREF(fields[k]);
+      Py_DECREF(d);
+      return NULL;
+    }
+    Py_DECREF(fields[k]);
+  }
+  out = Py_BuildValue("s(nN)", name, size, d);
+  return out;
+}
+
+static PyObject *layout(PyObject *self, PyObject *unused) {
+  PyObject *problem[] = {
+      FIELD(rtalloc_problem, mass),       FIELD(rtalloc_problem, g),
+      FIELD(rtalloc_problem, hover_thrust), FIELD(rtalloc_problem, lower),
+      FIELD(rtalloc_problem, upper),      FIELD(rtalloc_problem, rate),
+      FIELD(rtalloc_problem, fixed_yaw),  FIELD(rtalloc_problem, yaw),
+      FIELD(rtalloc_problem, weight),     FIELD(rtalloc_problem, yaw_weight),
+      FIELD(rtalloc_problem, yaw_target), FIELD(rtalloc_problem, max_acceleration)};
+  PyObject *settings[] = {FIELD(rtalloc_settings, max_iterations),
+                          FIELD(rtalloc_settings, max_function_evaluations),
+                          FIELD(rtalloc_settings, stall_iterations),
+                          FIELD(rtalloc_settings, hessian),
+                          FIELD(rtalloc_settings, interior_step),
+                          FIELD(rtalloc_settings, active_set_guess),
+                          FIELD(rtalloc_settings, second_order),
+                          FIELD(rtalloc_settings, predicted_start),
+                          FIELD(rtalloc_settings, optimality_tolerance),
+                          FIELD(rtalloc_settings, function_tolerance),
+                          FIELD(rtalloc_settings, constraint_tolerance),
+                          FIELD(rtalloc_settings, step_tolerance),
+                          FIELD(rtalloc_settings, armijo),
+                          FIELD(rtalloc_settings, backtrack),
+                          FIELD(rtalloc_settings, refine_tolerance)};
+  PyObject *state[] = {FIELD(rtalloc_state, side),      FIELD(rtalloc_state, qp_x),
+                       FIELD(rtalloc_state, qp_y),      FIELD(rtalloc_state, qp_rho),
+                       FIELD(rtalloc_state, clock),     FIELD(rtalloc_state, last_prev),
+                       FIELD(rtalloc_state, last_out),  FIELD(rtalloc_state, have_last)};
+  PyObject *info[] = {FIELD(rtalloc_info, status),       FIELD(rtalloc_info, iterations),
+                      FIELD(rtalloc_info, qp_iterations), FIELD(rtalloc_info, qp_calls),
+                      FIELD(rtalloc_info, function_evaluations),
+                      FIELD(rtalloc_info, box_relaxed),   FIELD(rtalloc_info, residual),
+                      FIELD(rtalloc_info, optimality)};
+  PyObject *items[4], *result;
+  int k;
+  (void)self;
+  (void)unused;
+  items[0] = struct_layout("rtalloc_problem", sizeof(rtalloc_problem), problem, 12);
+  items[1] = struct_layout("rtalloc_settings", sizeof(rtalloc_settings), settings, 15);
+  items[2] = struct_layout("rtalloc_state", sizeof(rtalloc_state), state, 8);
+  items[3] = struct_layout("rtalloc_info", sizeof(rtalloc_info), info, 8);
+  result = PyDict_New();
+  for (k = 0; k < 4; ++k) {
+    if (!result || !items[k] ||
+        PyDict_SetItem(result, PyTuple_GET_ITEM(items[k], 0), PyTuple_GET_ITEM(items[k], 1)) < 0) {
+      Py_XDECREF(result);
+      result = NULL;
+    }
+  }
+  for (k = 0; k < 4; ++k) Py_XDECREF(items[k]);
+  return result;
+}
+
+static PyMethodDef methods[] = {
+    {"layout", layout, METH_NOARGS, "{struct: (sizeof, {field: offsetof})} as compiled."},
+    {NULL, NULL, 0, NULL}};
+
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "_rtalloc_native", "The native SQP's hot call.", -1, NULL,
+    PyModuleDef_HEAD_INIT, "_rtalloc_native", "The native SQP's hot call.", -1, methods,
     NULL,                  NULL,              NULL,                         NULL};
 
 PyMODINIT_FUNC PyInit__rtalloc_native(void) {

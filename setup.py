@@ -54,8 +54,8 @@ class BuildNative(build_ext):
                 ext.extra_compile_args = [*ext.extra_compile_args, *STRICT_FP]
             super().build_extension(ext)
         except Exception as exc:  # optional: an install without it still works (Python engine)
-            if os.environ.get("RTALLOC_REQUIRE_NATIVE"):
-                raise
+            if os.environ.get("RTALLOC_REQUIRE_NATIVE"):  # CI: a failed build fails the install
+                raise RuntimeError(f"the native engine failed to build: {exc}") from exc
             _warn(f"the native engine was not built ({exc}); engine='auto' will use Python")
 
     def _add_workspace(self, ext: Extension) -> None:

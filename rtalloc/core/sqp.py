@@ -164,24 +164,10 @@ class SQPAllocator(AllocatorBase):
         deadline: float | None = None,
         budget: float | None = None,
     ) -> AllocationResult:
-        """Allocate ``zeta = [phi, theta, psi, U1]`` for the desired acceleration ``tau``.
-
-        Parameters
-        ----------
-        tau : array_like, shape (3,)
-            Desired world acceleration [m/s^2], z up (eq 9).
-        zeta_prev : array_like, shape (4,)
-            Previous sample's reference: start point and centre of the rate box (eq 8).
-        deadline : float, optional
-            Absolute time on ``self.clock`` by which to return.
-        budget : float, optional
-            Seconds from now; combined with ``deadline`` the earlier one wins.
-
-        Returns
-        -------
-        AllocationResult
-            ``zeta`` is always finite and inside the per-sample box.
-        """
+        """``zeta = [phi, theta, psi, U1]`` for the desired world acceleration ``tau`` [m/s^2,
+        z up] from ``zeta_prev`` (start point and centre of the rate box, eq 8); ``deadline``
+        is absolute on :attr:`clock`, ``budget`` seconds from now (the earlier one wins).
+        ``zeta`` is always finite and inside the per-sample box."""
         t0 = self.clock()
         if budget is not None:
             budget_deadline = t0 + max(float(budget), 0.0)
@@ -198,14 +184,7 @@ class SQPAllocator(AllocatorBase):
         _, prev, _ = self._check_inputs(tau, zeta_prev)  # raises under "raise"
         log.warning("non-finite allocator input; holding the previous reference")
         zeta, relaxed = self.safe_zeta(prev)
+        status = AllocationStatus.INVALID_INPUT
         return AllocationResult(
-            zeta,
-            AllocationStatus.INVALID_INPUT,
-            0,
-            0,
-            0,
-            math.inf,
-            math.inf,
-            self.clock() - t0,
-            relaxed,
+            zeta, status, 0, 0, 0, math.inf, math.inf, self.clock() - t0, relaxed
         )

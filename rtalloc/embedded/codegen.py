@@ -30,7 +30,6 @@ import ctypes
 import math
 import re
 import shutil
-import subprocess
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -46,6 +45,7 @@ from rtalloc.core.params import QuadParams
 from rtalloc.core.qp.osqp_codegen_solver import SHARED_LIBRARY, find_shared_library
 from rtalloc.core.qp.osqp_solver import OSQPSettings
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
+from rtalloc.embedded.tools import run_tool
 
 #: Always written: the QP back end.
 QP_SOURCES = ("rtalloc_embedded.h", "rtalloc_qp.c", "CMakeLists.txt")
@@ -167,9 +167,7 @@ class CodegenResult:
 
 def footprint(static_library: Path) -> dict[str, int]:
     """``size`` of the static library: code (text), initialised data and zeroed data, bytes."""
-    out = subprocess.run(
-        ["size", "-t", str(static_library)], capture_output=True, text=True, check=True
-    ).stdout
+    out = run_tool(["size", "-t", str(static_library)]).stdout
     total = [line for line in out.splitlines() if "TOTALS" in line]
     text, data, bss = (int(v) for v in re.split(r"\s+", total[0].strip())[:3])
     return {
@@ -232,9 +230,7 @@ def generate(
         ["cmake", "-S", str(folder), "-B", str(build_dir), "-DCMAKE_BUILD_TYPE=Release", *flags],
         ["cmake", "--build", str(build_dir), "-j", "2"],
     ):
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stdout}\n{proc.stderr}")
+        run_tool(cmd)
     static = build_dir / STATIC_LIBRARY
     replay = build_dir / "rtalloc_replay" if c_library else None
     return CodegenResult(folder, build_dir / SHARED_LIBRARY, static, replay, footprint(static))

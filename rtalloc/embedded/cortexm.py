@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import re
 import shutil
-import subprocess
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -32,6 +31,7 @@ from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPSettings
 from rtalloc.embedded.codegen import generate
+from rtalloc.embedded.tools import STRICT_FP_FLAGS, run_tool
 
 
 @dataclass(frozen=True)
@@ -143,7 +143,8 @@ def build(
     includes = ["-I", str(folder), "-I", str(osqp)]
     includes += ["-I", str(osqp / "inc" / "public"), "-I", str(osqp / "inc" / "private")]
     defines = ["-DRTALLOC_SINGLE_PRECISION"] if single_precision else []
-    cflags = [*t.cflags, "-O2", "-ffunction-sections", "-fdata-sections", *defines, *includes]
+    cflags = [*t.cflags, "-O2", *STRICT_FP_FLAGS, "-ffunction-sections", "-fdata-sections"]
+    cflags += [*defines, *includes]
     lib_sources = [*sorted((osqp / "src").glob("*.c")), osqp / "workspace.c"]
     lib_sources += [folder / n for n in ALLOCATOR_SOURCES]
     objects = []
@@ -151,10 +152,10 @@ def build(
     obj_dir.mkdir(exist_ok=True)
     for source in lib_sources:
         obj = obj_dir / (source.stem + ".o")
-        _run([GCC, *cflags, "-c", str(source), "-o", str(obj)])
+        run_tool([GCC, *cflags, "-c", str(source), "-o", str(obj)])
         objects.append(obj)
     elf = folder / f"rtalloc_{target}.elf"
-    _run(
+    run_tool(
         [
             GCC, *cflags, "-nostartfiles", "--specs=nosys.specs", "-Wl,--gc-sections",
             "-T", str(folder / "cortexm.ld"), str(folder / "cortexm_main.c"),
@@ -164,15 +165,8 @@ def build(
     return TargetBuild(folder, elf, t, single_precision, _footprint(objects))
 
 
-def _run(cmd: list[str]) -> str:
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed:\n{proc.stdout}\n{proc.stderr}")
-    return proc.stdout
-
-
 def _footprint(objects: list[Path]) -> dict[str, int]:
-    out = _run(["arm-none-eabi-size", "-t", *map(str, objects)])
+    out = run_tool(["arm-none-eabi-size", "-t", *map(str, objects)]).stdout
     total = next(line for line in out.splitlines() if "TOTALS" in line)
     text, data, bss = (int(v) for v in re.split(r"\s+", total.strip())[:3])
     return {
@@ -193,14 +187,15 @@ def run(built: TargetBuild, timeout: float = 300.0) -> TargetRun:
         "-serial", "none", "-semihosting-config", "enable=on,target=native",
         "-icount", "shift=0", "-kernel", str(built.elf),
     ]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    proc = run_tool(cmd, timeout=timeout, check=False)
+    out = proc.stdout + proc.stderr  # semihosting output lands on QEMU's stderr
     m = re.search(
         r"rows (\d+) max_abs_diff_e12 (\d+) mismatches (\d+) instr_mean (\d+) instr_max (\d+) "
         r"stack_bytes (\d+)",
-        proc.stdout + proc.stderr,  # semihosting output lands on QEMU's stderr
+        out,
     )
     if m is None:
-        raise RuntimeError(f"the harness printed no result:\n{proc.stdout}\n{proc.stderr}")
+        raise RuntimeError(f"the harness printed no result:\n{out}")
     r = TargetRun(int(m[1]), int(m[2]) * 1e-12, int(m[3]), int(m[4]), int(m[5]), int(m[6]))
     if proc.returncode != 0 and r.mismatches == 0:
         raise RuntimeError(f"QEMU exited with {proc.returncode}:\n{proc.stderr}")

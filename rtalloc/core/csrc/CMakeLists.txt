@@ -26,6 +26,10 @@ add_library(rtalloc_embedded_shared SHARED ${OSQP_SOURCES} osqp/workspace.c rtal
 foreach(lib rtalloc_embedded rtalloc_embedded_shared)
   target_include_directories(${lib} PUBLIC . ${OSQP_INCLUDES})
   target_link_libraries(${lib} PUBLIC m)
+  # No fused multiply-adds: the same bits as the Python engine on every host (x86-64, aarch64).
+  if(CMAKE_C_COMPILER_ID MATCHES "GNU|Clang")
+    target_compile_options(${lib} PRIVATE -ffp-contract=off)
+  endif()
   if(RTALLOC_SINGLE_PRECISION)
     target_compile_definitions(${lib} PUBLIC RTALLOC_SINGLE_PRECISION)
   endif()

@@ -62,7 +62,10 @@ class BuildNative(build_ext):
         import numpy
 
         folder = Path(self.build_temp) / "osqp_workspace"
-        _load_workspace_module().generate_workspace(folder)
+        workspace = _load_workspace_module()
+        workspace.generate_workspace(folder)
+        digest = workspace.source_digest(lambda name: (CSRC / name).read_text())
+        ext.define_macros = [*ext.define_macros, ("RTALLOC_SOURCE_DIGEST", f'"{digest}"')]
         ext.sources = [
             *ext.sources,
             *sorted(str(p) for p in (folder / "src").glob("*.c")),

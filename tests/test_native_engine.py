@@ -271,3 +271,19 @@ def test_native_input_layouts_give_the_float64_answer() -> None:
         assert a.status == b.status and a.iterations == b.iterations
         np.testing.assert_array_equal(a.zeta, b.zeta)
         assert a.residual == b.residual and a.box_relaxed == b.box_relaxed
+
+
+def test_a_stale_extension_is_refused_not_run(monkeypatch, caplog) -> None:
+    """An extension built from other C sources than the installed ones (an editable install
+    whose rebuild failed) could mismatch the structs: refused, and auto uses Python."""
+    import rtalloc.core.native.engine as native_engine
+    import rtalloc.core.sqp as sqp_module
+
+    monkeypatch.setattr(native_engine, "_EXTENSION", None)
+    monkeypatch.setattr(native_engine, "source_digest", lambda read: "0123456789abcdef")
+    monkeypatch.setattr(sqp_module, "_warned_fallback", False)
+    with pytest.raises(NativeUnavailableError, match="stale build"):
+        native_engine.extension()
+    with caplog.at_level(logging.WARNING):
+        assert SQPAllocator(P, B).engine == "python"
+    assert "stale build" in caplog.text

@@ -16,6 +16,10 @@
 
 #include "rtalloc_embedded.h"
 
+#ifndef RTALLOC_SOURCE_DIGEST
+#define RTALLOC_SOURCE_DIGEST "unknown"
+#endif
+
 typedef struct {
   PyObject_HEAD vectorcallfunc vectorcall;
   rtalloc_problem *problem;
@@ -207,6 +211,11 @@ PyMODINIT_FUNC PyInit__rtalloc_native(void) {
   if (PyType_Ready(&CallerType) < 0) return NULL;
   m = PyModule_Create(&module);
   if (!m) return NULL;
+  /* What it was built from (setup.py): checked at load against the installed sources. */
+  if (PyModule_AddStringConstant(m, "source_digest", RTALLOC_SOURCE_DIGEST) < 0) {
+    Py_DECREF(m);
+    return NULL;
+  }
   Py_INCREF(&CallerType);
   if (PyModule_AddObject(m, "Caller", (PyObject *)&CallerType) < 0) {
     Py_DECREF(&CallerType);

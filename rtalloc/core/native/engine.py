@@ -16,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import importlib
 import math
+from importlib import resources
 from types import ModuleType
 from typing import Any
 
@@ -24,6 +25,7 @@ from numpy.typing import ArrayLike
 
 from rtalloc.core.engine.base import SQPEngine, SQPProblem
 from rtalloc.core.inputs import MAX_ACCELERATION, as_vector
+from rtalloc.core.native.workspace import source_digest
 from rtalloc.core.result import AllocationResult, AllocationStatus
 from rtalloc.core.sqp_settings import Engine, Hessian, SQPSettings
 
@@ -133,12 +135,21 @@ def extension() -> ModuleType:
     global _EXTENSION
     if _EXTENSION is None:
         try:
-            _EXTENSION = importlib.import_module(EXTENSION_MODULE)
+            module = importlib.import_module(EXTENSION_MODULE)
         except ImportError as exc:
             raise NativeUnavailableError(
                 f"the native engine is not installed ({exc}); reinstall rtalloc with a C "
                 "compiler (pip install -e .) or use engine='python'"
             ) from exc
+        csrc = resources.files("rtalloc.core").joinpath("csrc")
+        expected = source_digest(lambda name: csrc.joinpath(name).read_text())
+        built = getattr(module, "source_digest", None)
+        if built != expected:
+            raise NativeUnavailableError(
+                f"the installed native engine was built from other sources ({built} vs "
+                f"{expected}: a stale build); reinstall rtalloc (pip install -e .)"
+            )
+        _EXTENSION = module
     return _EXTENSION
 
 

@@ -9,8 +9,18 @@ they are :class:`rtalloc.core.qp.osqp_solver.OSQPSettings`' defaults without the
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Any
+
+#: The C files compiled into the extension, whose digest it carries (:func:`source_digest`).
+EXTENSION_SOURCES = (
+    "rtalloc_embedded.h",
+    "rtalloc_sqp.c",
+    "rtalloc_qp.c",
+    "rtalloc_timing.c",
+    "rtalloc_pyext.c",
+)
 
 #: OSQP settings of the installed native engine (OSQPSettings() without refine_tolerance).
 WORKSPACE_SETTINGS: dict[str, Any] = {
@@ -24,6 +34,17 @@ WORKSPACE_SETTINGS: dict[str, Any] = {
     "warm_starting": True,
     "scaling": 10,
 }
+
+
+def source_digest(read: Any) -> str:
+    """Digest of what the extension is built from: the C sources (``read(name) -> str``) and
+    the workspace's OSQP settings. Baked into the extension at build time and compared at load,
+    so a stale build left in the tree (an editable install rebuilt without a compiler) is
+    refused instead of run against structs it does not match."""
+    h = hashlib.sha256(repr(sorted(WORKSPACE_SETTINGS.items())).encode())
+    for name in EXTENSION_SOURCES:
+        h.update(name.encode() + b"\0" + read(name).encode() + b"\0")
+    return h.hexdigest()[:16]
 
 
 def generate_workspace(

@@ -46,7 +46,7 @@ def add_sqp_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--engine",
         choices=[e.value for e in Engine],
-        default="auto",
+        default=Engine.AUTO.value,
         help="SQP engine: the C one (native, built at install), the Python one, or auto "
         "(native when available; default)",
     )

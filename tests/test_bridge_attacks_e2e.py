@@ -97,7 +97,7 @@ def test_unusable_log_folder_is_refused_at_start(rig, tmp_path, where) -> None:
     lines = [line for line in out.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: log folder"), out
     assert "Traceback" not in out
-    mon.pump(0.5)
+    assert mon.wait_until(lambda m: "HEARTBEAT" in m.last, timeout=5.0)  # 1 Hz heartbeats
     assert mon.last["HEARTBEAT"].base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED == 0
 
 

@@ -115,7 +115,7 @@ class CampaignSpec:
     seed: int = 0
     methods: tuple[str, ...] = ("analytic-saturated", "sqp-bounded-yaw")
     duration: float | None = None
-    engine: str = "auto"
+    engine: str = Engine.AUTO.value
     batch: int = 0
     trajectory: dict[str, Any] = field(default_factory=lambda: {"kind": "paper"})
     wind: dict[str, Any] = field(default_factory=dict)
@@ -185,7 +185,7 @@ def _parse(doc: dict[str, Any]) -> CampaignSpec:
                 f"[campaign] methods: unknown method {m!r} (known: {', '.join(METHODS)})"
             )
     engine = check_choice(
-        "[campaign]", "engine", c.get("engine", "auto"), [e.value for e in Engine]
+        "[campaign]", "engine", c.get("engine", Engine.AUTO.value), [e.value for e in Engine]
     )
     duration = c.get("duration")
     t = dict(doc.get("trajectory", {}))

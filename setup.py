@@ -85,7 +85,13 @@ native = Extension(
     NATIVE,
     sources=[
         str((CSRC / name).relative_to(HERE))
-        for name in ("rtalloc_sqp.c", "rtalloc_qp.c", "rtalloc_timing.c", "rtalloc_pyext.c")
+        for name in (
+            "rtalloc_sqp.c",
+            "rtalloc_qp.c",
+            "rtalloc_timing.c",
+            "rtalloc_flight.c",
+            "rtalloc_pyext.c",
+        )
     ],
     libraries=["m"] if os.name == "posix" else [],
     optional=True,

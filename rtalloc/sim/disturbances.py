@@ -136,12 +136,20 @@ class Gust:
         a = self.amplitude
         return (k * a[0], k * a[1], k * a[2])
 
+    def velocities(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`velocity` at each time of ``t``, shape (len(t), 3)."""
+        s = (t - self.start) / self.duration
+        k = np.where((s >= 0.0) & (s <= 1.0), 0.5 * (1.0 - np.cos(2.0 * np.pi * s)), 0.0)
+        return k[:, None] * np.asarray(self.amplitude, dtype=float)
+
 
 class WindField:
     """Mean wind + turbulence + gusts, sampled at a fixed period (world frame, z up).
 
-    ``velocity(k)`` gives the wind at sample ``k`` (time ``k * dt``); the turbulence state
-    advances one sample per call with increasing ``k`` (calls must come in order).
+    ``velocity(k)`` gives the wind at sample ``k`` (time ``k * dt``) and ``samples(n)`` the
+    first ``n`` as an array; both read one sequence, generated in blocks as far as asked (the
+    Python and the compiled loop fly the same air). The random stream: the filters' stationary
+    start states, then per sample the filters' white noise in filter order.
     """
 
     def __init__(
@@ -156,43 +164,70 @@ class WindField:
         self.gusts = gusts
         self.dt = dt
         self.rng = np.random.default_rng(seed)
-        self._k = -1
         self._filters: list[_ShapingFilter] = []
-        self._states: list[NDArray[np.float64]] = []
+        self._states: list[list[float]] = []
         # Turbulence axes: u along the horizontal mean wind (x if calm), v across, w up.
         h = self.mean[:2]
         speed = float(np.hypot(*h))
         e_u = np.array([h[0], h[1], 0.0]) / speed if speed > 1e-9 else np.array([1.0, 0.0, 0.0])
         self._axes = np.column_stack([e_u, [-e_u[1], e_u[0], 0.0], [0.0, 0.0, 1.0]])
-        self._turb = np.zeros(3)
         if turbulence is not None and turbulence.w20 > 0.0:
             sigma, L = turbulence.scales()
             V = max(turbulence.airspeed, speed, 1.0)
             for i, order in enumerate((1, 2, 2)):
                 f = _ShapingFilter(order, float(sigma[i]), float(L[i]) / V, dt)
                 self._filters.append(f)
-                self._states.append(f.start(self.rng))
+                self._states.append(f.start(self.rng).tolist())
+        self._block = np.empty((0, 3))
 
     def velocity(self, k: int) -> tuple[float, float, float]:
-        while self._k < k:
-            self._advance()
-        t = k * self.dt
-        w = self.mean + self._axes @ self._turb
-        for g in self.gusts:
-            gx, gy, gz = g.velocity(t)
-            w = w + np.array([gx, gy, gz])
+        w = self.samples(k + 1)[k]
         return (float(w[0]), float(w[1]), float(w[2]))
 
-    def _advance(self) -> None:
-        self._k += 1
+    def samples(self, n: int) -> NDArray[np.float64]:
+        """The wind at samples ``0 .. n-1``, shape (n, 3) (a view: do not modify)."""
+        have = len(self._block)
+        if n > have:
+            grow = max(n, 2 * have, 256)
+            t: NDArray[np.float64] = np.arange(have, grow, dtype=np.float64) * self.dt
+            w = self.mean + self._turbulence(have, grow) @ self._axes.T
+            for g in self.gusts:
+                w = w + g.velocities(t)
+            self._block = np.concatenate([self._block, w])
+        return self._block[:n]
+
+    def _turbulence(self, begin: int, end: int) -> NDArray[np.float64]:
+        """Turbulence [u, v, w] at samples ``begin .. end-1``: each filter's state advances
+        one sample per sample after the first (plain floats: 2-state filters)."""
+        out = np.zeros((end - begin, 3))
         if not self._filters:
-            return
-        out = np.zeros(3)
-        for i, f in enumerate(self._filters):
-            if self._k > 0:
-                self._states[i] = f.Phi @ self._states[i] + f.L @ self.rng.standard_normal(len(f.C))
-            out[i] = float(f.C @ self._states[i])
-        self._turb = out
+            return out
+        steps = end - max(begin, 1)
+        noise = self.rng.standard_normal((steps, 5)).tolist() if steps > 0 else []
+        filters = [(f.Phi.tolist(), f.L.tolist(), f.C.tolist()) for f in self._filters]
+        rows = out.tolist()
+        j = 0
+        for k in range(begin, end):
+            row = rows[k - begin]
+            column = 0
+            for i, (Phi, L, C) in enumerate(filters):
+                x = self._states[i]
+                m = len(C)
+                if k > 0:
+                    e = noise[j][column : column + m]
+                    if m == 1:
+                        x = [Phi[0][0] * x[0] + L[0][0] * e[0]]
+                    else:
+                        x = [
+                            Phi[0][0] * x[0] + Phi[0][1] * x[1] + (L[0][0] * e[0] + L[0][1] * e[1]),
+                            Phi[1][0] * x[0] + Phi[1][1] * x[1] + (L[1][0] * e[0] + L[1][1] * e[1]),
+                        ]
+                    self._states[i] = x
+                column += m
+                row[i] = C[0] * x[0] + (C[1] * x[1] if m == 2 else 0.0)
+            if k > 0:
+                j += 1
+        return np.array(rows)
 
 
 @dataclass(frozen=True)

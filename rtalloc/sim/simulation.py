@@ -20,10 +20,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rtalloc.core.allocator_base import AllocatorBase
+from rtalloc.core.inputs import MAX_ACCELERATION, is_acceleration
 from rtalloc.core.params import QuadParams
 from rtalloc.core.result import AllocationResult
+from rtalloc.core.sqp_settings import Engine
 from rtalloc.sim.control import AttitudeController, ControllerConfig, PositionController
 from rtalloc.sim.disturbances import Disturbances
+from rtalloc.sim.native_loop import DONE, NativeFlight, is_finite_state, loop_for
 from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
 from rtalloc.sim.trajectory import Trajectory
 
@@ -100,6 +103,11 @@ class SimulationLog:
 
     arrays: dict[str, NDArray]
     method: str
+    #: Which loop flew: "native" (compiled, rtalloc.sim.native_loop) or "python".
+    loop: str = "python"
+    #: Why the flight ended early (the state became non-finite, or a command no allocator
+    #: takes), or None: flown to the end. The arrays stop before that sample.
+    crash: str | None = None
 
     def __getitem__(self, name: str) -> NDArray:
         return self.arrays[name]
@@ -107,6 +115,40 @@ class SimulationLog:
     @property
     def n(self) -> int:
         return int(self.arrays["t"].shape[0])
+
+
+class FlightLost(RuntimeError):
+    """The closed loop produced a command no allocator takes (beyond 1e6 m/s^2): recorded by
+    :func:`simulate` as a crash, like a non-finite state."""
+
+
+def plant_setup(
+    trajectory: Trajectory,
+    params: QuadParams,
+    config: SimulationConfig,
+    disturbances: Disturbances | None,
+) -> tuple[QuadParams, PlantConfig, list[float]]:
+    """The plant's vehicle (the model-error one if any), its options (drag, motor lag) and
+    its start state: landed at the trajectory's start plus the initial offset (12 entries)."""
+    dist = disturbances
+    plant_cfg = config.plant
+    if dist is not None:
+        plant_cfg = replace(
+            plant_cfg,
+            drag_linear=dist.drag_linear,
+            drag_quadratic=dist.drag_quadratic,
+            motor_time_constant=plant_cfg.motor_time_constant
+            if dist.motor_time_constant is None
+            else dist.motor_time_constant,
+        )
+    plant_params = params if dist is None or dist.plant_params is None else dist.plant_params
+    start = trajectory.sample(0.0)
+    x0 = [start[0], start[1], start[2]] + [0.0] * 9
+    if dist is not None:
+        for i, v in enumerate(dist.initial_offset):
+            x0[i] += v
+    x0[2] = max(x0[2], 0.0)
+    return plant_params, plant_cfg, x0
 
 
 class ClosedLoop:
@@ -146,24 +188,9 @@ class ClosedLoop:
         self.trajectory = trajectory
         self.params = params
         dist = disturbances
-        plant_cfg = cfg.plant
-        if dist is not None:
-            plant_cfg = replace(
-                plant_cfg,
-                drag_linear=dist.drag_linear,
-                drag_quadratic=dist.drag_quadratic,
-                motor_time_constant=plant_cfg.motor_time_constant
-                if dist.motor_time_constant is None
-                else dist.motor_time_constant,
-            )
-        plant_params = params if dist is None or dist.plant_params is None else dist.plant_params
+        plant_params, plant_cfg, x0 = plant_setup(trajectory, params, cfg, dist)
         self.plant = QuadrotorPlant(plant_params, plant_cfg)
         start = trajectory.sample(0.0)
-        x0 = [start[0], start[1], start[2]] + [0.0] * 9
-        if dist is not None:
-            for i, v in enumerate(dist.initial_offset):
-                x0[i] += v
-        x0[2] = max(x0[2], 0.0)
         self.plant.reset(x0)
         self._wind = None if dist is None else dist.wind_field(cfg.control_period)
         self._sensors = None if dist is None else dist.sensor_stream()
@@ -197,6 +224,8 @@ class ClosedLoop:
         else:
             pos, vel = self._sensors.position_velocity(x)
         tau = self.position_controller.update(ref, pos, vel, self._saturated)
+        if not is_acceleration(tau):
+            raise FlightLost(f"a command beyond {MAX_ACCELERATION:g} m/s^2 at t = {t:.3f} s")
         result = self.allocator.allocate(tau, self.zeta, deadline=deadline)
         self._saturated = result.residual > self._sat_tol
         self.zeta = result.zeta
@@ -253,6 +282,7 @@ class LogRecorder:
         }
         self.arrays["status"] = np.full(n, "", dtype="<U24")
         self.arrays["fallback"] = np.zeros(n, dtype=bool)
+        self.capacity = n
         self.n = 0
 
     def record(self, loop: ClosedLoop, x_before: list[float], t: float) -> None:
@@ -310,6 +340,7 @@ def simulate(
     method: str = "",
     progress: Callable[[int, int], None] | None = None,
     disturbances: Disturbances | None = None,
+    engine: Engine | str = Engine.AUTO,
 ) -> SimulationLog:
     """Fly ``trajectory`` in closed loop with ``allocator`` as fast as possible.
 
@@ -323,24 +354,107 @@ def simulate(
         Called as ``progress(done, total)`` about a hundred times.
     disturbances : Disturbances, optional
         Wind, model error, sensors, initial offsets (see :class:`ClosedLoop`).
+    engine : {"auto", "native", "python"}
+        The loop: ``"native"`` flies the whole loop compiled (:mod:`rtalloc.sim.native_loop`;
+        ValueError where it cannot fly this allocator), ``"python"`` the readable reference
+        (:class:`ClosedLoop`), ``"auto"`` native where it can. ``log.loop`` says which flew.
 
     Returns
     -------
     SimulationLog
-        ``round(duration / control_period) + 1`` samples, from ``t = 0`` to ``duration``.
+        ``round(duration / control_period) + 1`` samples, from ``t = 0`` to ``duration``, or
+        fewer when the flight crashed (``log.crash`` says why).
     """
-    loop = ClosedLoop(allocator, trajectory, params, config, disturbances)
+    cfg = config if config is not None else SimulationConfig()
     T = trajectory.duration if duration is None else float(duration)
     if not (math.isfinite(T) and T >= 0.0):
         raise ValueError(f"duration must be finite and >= 0, got {duration!r}")
-    n = round(T / loop.config.control_period) + 1
+    n = round(T / cfg.control_period) + 1
     rec = LogRecorder(n)
+    loop = loop_for(engine, allocator)
+    if loop is Engine.NATIVE:
+        crash = _fly_native(allocator, trajectory, params, cfg, disturbances, rec, progress)
+    else:
+        crash = _fly_python(allocator, trajectory, params, cfg, disturbances, rec, progress)
+    log = rec.log(method or getattr(allocator, "name", type(allocator).__name__))
+    log.loop, log.crash = loop.value, crash
+    return log
+
+
+def _fly_python(
+    allocator: AllocatorBase,
+    trajectory: Trajectory,
+    params: QuadParams,
+    cfg: SimulationConfig,
+    disturbances: Disturbances | None,
+    rec: LogRecorder,
+    progress: Callable[[int, int], None] | None,
+) -> str | None:
+    """:func:`simulate` on :class:`ClosedLoop`; returns the crash reason or None."""
+    loop = ClosedLoop(allocator, trajectory, params, cfg, disturbances)
+    n = rec.capacity
     every = max(1, n // 100)
     for k in range(n):
         x_before = list(loop.plant.state_values())
         t = loop.time
-        loop.step()
+        if not is_finite_state(x_before):
+            return f"non-finite state at t = {t:.3f} s"
+        try:
+            loop.step()
+        except FlightLost as exc:
+            return str(exc)
         rec.record(loop, x_before, t)
         if progress is not None and (k % every == 0 or k == n - 1):
             progress(k + 1, n)
-    return rec.log(method or getattr(allocator, "name", type(allocator).__name__))
+    return None
+
+
+def _fly_native(
+    allocator: AllocatorBase,
+    trajectory: Trajectory,
+    params: QuadParams,
+    cfg: SimulationConfig,
+    disturbances: Disturbances | None,
+    rec: LogRecorder,
+    progress: Callable[[int, int], None] | None,
+) -> str | None:
+    """:func:`simulate` in the compiled loop, fed the same reference, wind and sensor noise
+    the Python loop computes or draws (in its order); returns the crash reason or None."""
+    n = rec.capacity
+    dt = cfg.control_period
+    plant_params, plant_cfg, x0 = plant_setup(trajectory, params, cfg, disturbances)
+    ref = np.array([trajectory.sample(k * dt) for k in range(n)], dtype=np.float64)
+    wind = noise = None
+    sensors = None
+    if disturbances is not None:
+        field_ = disturbances.wind_field(dt)
+        if field_ is not None:
+            wind = field_.samples(n)
+        sensors = disturbances.sensors
+        if sensors is not None:  # Sensors' stream: 6 normals per control sample, 6 per attitude
+            n_att = _ratio("attitude", dt, cfg.attitude_period)
+            rng = np.random.default_rng(disturbances.seed + 1)
+            noise = rng.standard_normal((n, 6 + 6 * n_att))
+    flight = NativeFlight(
+        allocator,
+        (plant_params, plant_cfg),
+        cfg.controller,
+        (dt, cfg.attitude_period),
+        x0,
+        ref.reshape(n, 9),
+        wind,
+        noise,
+        sensors,
+    )
+    every = max(1, n // 100)
+    while flight.state.k < n:
+        _, end = flight.run(rec.arrays, min(n, flight.state.k + every))
+        rec.n = flight.state.k
+        if progress is not None and rec.n > 0:
+            progress(rec.n, n)
+        if end != DONE:
+            t = flight.state.k * dt
+            if is_finite_state(list(flight.state.x)):
+                return f"a command beyond {MAX_ACCELERATION:g} m/s^2 at t = {t:.3f} s"
+            return f"non-finite state at t = {t:.3f} s"
+    return None

@@ -15,6 +15,7 @@
 #include <numpy/arrayobject.h>
 
 #include "rtalloc_embedded.h"
+#include "rtalloc_flight.h"
 
 #ifndef RTALLOC_SOURCE_DIGEST
 #define RTALLOC_SOURCE_DIGEST "unknown"
@@ -177,23 +178,118 @@ static PyObject *layout(PyObject *self, PyObject *unused) {
                       FIELD(rtalloc_info, function_evaluations),
                       FIELD(rtalloc_info, box_relaxed),   FIELD(rtalloc_info, residual),
                       FIELD(rtalloc_info, optimality)};
-  PyObject *items[4], *result;
+  PyObject *flight_fields[] = {
+      FIELD(rtalloc_flight, mass),
+      FIELD(rtalloc_flight, g),
+      FIELD(rtalloc_flight, thrust_factor),
+      FIELD(rtalloc_flight, lb),
+      FIELD(rtalloc_flight, drag_factor),
+      FIELD(rtalloc_flight, Ixx),
+      FIELD(rtalloc_flight, Iyy),
+      FIELD(rtalloc_flight, Izz),
+      FIELD(rtalloc_flight, rotor_inertia),
+      FIELD(rtalloc_flight, w2_min),
+      FIELD(rtalloc_flight, w2_max),
+      FIELD(rtalloc_flight, physics_dt),
+      FIELD(rtalloc_flight, inv_tm),
+      FIELD(rtalloc_flight, c1),
+      FIELD(rtalloc_flight, c2),
+      FIELD(rtalloc_flight, ground),
+      FIELD(rtalloc_flight, inertia),
+      FIELD(rtalloc_flight, pos_kp),
+      FIELD(rtalloc_flight, pos_ki),
+      FIELD(rtalloc_flight, pos_kd),
+      FIELD(rtalloc_flight, pos_limit),
+      FIELD(rtalloc_flight, control_period),
+      FIELD(rtalloc_flight, att_kp),
+      FIELD(rtalloc_flight, att_ki),
+      FIELD(rtalloc_flight, att_kd),
+      FIELD(rtalloc_flight, att_limit),
+      FIELD(rtalloc_flight, attitude_period),
+      FIELD(rtalloc_flight, n_att),
+      FIELD(rtalloc_flight, n_phys),
+      FIELD(rtalloc_flight, saturation_tolerance),
+      FIELD(rtalloc_flight, allocator),
+      FIELD(rtalloc_flight, alloc_mass),
+      FIELD(rtalloc_flight, alloc_g),
+      FIELD(rtalloc_flight, yaw),
+      FIELD(rtalloc_flight, lower),
+      FIELD(rtalloc_flight, upper),
+      FIELD(rtalloc_flight, rate),
+      FIELD(rtalloc_flight, problem),
+      FIELD(rtalloc_flight, settings),
+      FIELD(rtalloc_flight, state),
+      FIELD(rtalloc_flight, zeta0),
+      FIELD(rtalloc_flight, x0),
+      FIELD(rtalloc_flight, n),
+      FIELD(rtalloc_flight, ref),
+      FIELD(rtalloc_flight, wind),
+      FIELD(rtalloc_flight, noise),
+      FIELD(rtalloc_flight, position_noise),
+      FIELD(rtalloc_flight, velocity_noise),
+      FIELD(rtalloc_flight, attitude_noise),
+      FIELD(rtalloc_flight, rate_noise),
+      FIELD(rtalloc_flight, position_bias),
+      FIELD(rtalloc_flight, velocity_bias),
+      FIELD(rtalloc_flight, attitude_bias),
+      FIELD(rtalloc_flight, rate_bias),
+      FIELD(rtalloc_flight, delay_samples),
+  };
+  PyObject *flight_log_fields[] = {
+      FIELD(rtalloc_flight_log, t),
+      FIELD(rtalloc_flight_log, position),
+      FIELD(rtalloc_flight_log, velocity),
+      FIELD(rtalloc_flight_log, position_ref),
+      FIELD(rtalloc_flight_log, velocity_ref),
+      FIELD(rtalloc_flight_log, attitude),
+      FIELD(rtalloc_flight_log, body_rates),
+      FIELD(rtalloc_flight_log, zeta),
+      FIELD(rtalloc_flight_log, tau),
+      FIELD(rtalloc_flight_log, controls),
+      FIELD(rtalloc_flight_log, rotor_speeds),
+      FIELD(rtalloc_flight_log, residual),
+      FIELD(rtalloc_flight_log, solve_time),
+      FIELD(rtalloc_flight_log, iterations),
+      FIELD(rtalloc_flight_log, qp_iterations),
+      FIELD(rtalloc_flight_log, status),
+  };
+  PyObject *flight_state_fields[] = {
+      FIELD(rtalloc_flight_state, x),
+      FIELD(rtalloc_flight_state, cmd),
+      FIELD(rtalloc_flight_state, wind),
+      FIELD(rtalloc_flight_state, rotors_saturated),
+      FIELD(rtalloc_flight_state, landed),
+      FIELD(rtalloc_flight_state, zeta),
+      FIELD(rtalloc_flight_state, pos_int),
+      FIELD(rtalloc_flight_state, att_int),
+      FIELD(rtalloc_flight_state, saturated),
+      FIELD(rtalloc_flight_state, line),
+      FIELD(rtalloc_flight_state, line_len),
+      FIELD(rtalloc_flight_state, line_head),
+      FIELD(rtalloc_flight_state, k),
+  };
+  PyObject *items[7], *result;
   int k;
   (void)self;
   (void)unused;
-  items[0] = struct_layout("rtalloc_problem", sizeof(rtalloc_problem), problem, 12);
-  items[1] = struct_layout("rtalloc_settings", sizeof(rtalloc_settings), settings, 15);
-  items[2] = struct_layout("rtalloc_state", sizeof(rtalloc_state), state, 8);
-  items[3] = struct_layout("rtalloc_info", sizeof(rtalloc_info), info, 8);
+#define LAYOUT(i, T, arr) items[i] = struct_layout(#T, sizeof(T), arr, (int)(sizeof arr / sizeof *arr))
+  LAYOUT(0, rtalloc_problem, problem);
+  LAYOUT(1, rtalloc_settings, settings);
+  LAYOUT(2, rtalloc_state, state);
+  LAYOUT(3, rtalloc_info, info);
+  LAYOUT(4, rtalloc_flight, flight_fields);
+  LAYOUT(5, rtalloc_flight_log, flight_log_fields);
+  LAYOUT(6, rtalloc_flight_state, flight_state_fields);
+#undef LAYOUT
   result = PyDict_New();
-  for (k = 0; k < 4; ++k) {
+  for (k = 0; k < 7; ++k) {
     if (!result || !items[k] ||
         PyDict_SetItem(result, PyTuple_GET_ITEM(items[k], 0), PyTuple_GET_ITEM(items[k], 1)) < 0) {
       Py_XDECREF(result);
       result = NULL;
     }
   }
-  for (k = 0; k < 4; ++k) Py_XDECREF(items[k]);
+  for (k = 0; k < 7; ++k) Py_XDECREF(items[k]);
   return result;
 }
 

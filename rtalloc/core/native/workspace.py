@@ -19,6 +19,8 @@ EXTENSION_SOURCES = (
     "rtalloc_sqp.c",
     "rtalloc_qp.c",
     "rtalloc_timing.c",
+    "rtalloc_flight.h",
+    "rtalloc_flight.c",
     "rtalloc_pyext.c",
 )
 

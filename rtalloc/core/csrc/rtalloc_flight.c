@@ -1,0 +1,436 @@
+/*
+ * rtalloc_fly: the closed loop of rtalloc/sim/simulation.py (ClosedLoop, simulate) in C.
+ * Each function names its Python twin; the expressions keep the Python order of operations
+ * (no FMA contraction: -ffp-contract=off), so both loops fly the same flight to rounding.
+ */
+#include "rtalloc_flight.h"
+
+#include <math.h>
+#include <string.h>
+
+double rtalloc_monotonic(void); /* rtalloc_timing.c */
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+#define MAX_ACCEL 1.0e6 /* rtalloc.core.inputs.MAX_ACCELERATION */
+
+/* ---- the plant (rtalloc/sim/plant.py, QuadrotorPlant) ---------------------------------- */
+typedef struct {
+  const rtalloc_flight *f;
+  rtalloc_flight_state *s;
+} plant_t;
+
+/* QuadrotorPlant.wrench: U1..U4 from rotor speeds (eq 2). */
+static void wrench(const rtalloc_flight *f, const double *w, double u[4]) {
+  double a = w[0] * w[0], b = w[1] * w[1], c = w[2] * w[2], d = w[3] * w[3];
+  u[0] = f->thrust_factor * (a + b + c + d);
+  u[1] = f->lb * (d - b);
+  u[2] = f->lb * (c - a);
+  u[3] = f->drag_factor * (b - a + d - c);
+}
+
+/* QuadrotorPlant._update_contact (and _lift_exceeds_weight). */
+static void update_contact(plant_t *pl) {
+  const rtalloc_flight *f = pl->f;
+  double *x = pl->s->x, u[4];
+  int lifts;
+  wrench(f, x + 12, u);
+  lifts = u[0] * cos(x[6]) * cos(x[7]) > f->mass * f->g;
+  pl->s->landed = f->ground && x[2] <= 0.0 && x[5] <= 0.0 && !lifts;
+}
+
+/* QuadrotorPlant.set_command: rotor speeds for U1..U4 (eq 2 inverted), saturated. */
+static void set_command(plant_t *pl, double u1, double u2, double u3, double u4) {
+  const rtalloc_flight *f = pl->f;
+  double t = u1 / (4.0 * f->thrust_factor);
+  double r = u2 / (2.0 * f->lb);
+  double s = u3 / (2.0 * f->lb);
+  double y = u4 / (4.0 * f->drag_factor);
+  double w2[4];
+  int i;
+  w2[0] = t - s - y;
+  w2[1] = t - r + y;
+  w2[2] = t + s - y;
+  w2[3] = t + r + y;
+  pl->s->rotors_saturated = 0;
+  for (i = 0; i < 4; ++i) {
+    double v = w2[i];
+    if (!(v >= f->w2_min)) { /* also NaN: the rotor stops at its minimum */
+      v = f->w2_min;
+      pl->s->rotors_saturated = 1;
+    } else if (v > f->w2_max) {
+      v = f->w2_max;
+      pl->s->rotors_saturated = 1;
+    }
+    pl->s->cmd[i] = sqrt(v);
+  }
+  if (f->inv_tm == 0.0)
+    for (i = 0; i < 4; ++i) pl->s->x[12 + i] = pl->s->cmd[i];
+  update_contact(pl);
+}
+
+/* QuadrotorPlant._rotor_terms: U1/m, U2, U3, U4 and the rotor speed sum. */
+static void rotor_terms(const rtalloc_flight *f, const double *x, double out[5]) {
+  double w1 = x[12], w2 = x[13], w3 = x[14], w4 = x[15];
+  double a1 = w1 * w1, a2 = w2 * w2, a3 = w3 * w3, a4 = w4 * w4;
+  out[0] = f->thrust_factor * (a1 + a2 + a3 + a4) / f->mass;
+  out[1] = f->lb * (a4 - a2);
+  out[2] = f->lb * (a3 - a1);
+  out[3] = f->drag_factor * (a2 + a4 - a1 - a3);
+  out[4] = w2 + w4 - w1 - w3;
+}
+
+/* QuadrotorPlant._rigid_body: the derivative of the first 12 states (eqs 1 and 3). */
+static void rigid_body(const plant_t *pl, const double *x, const double rt[5], double d[12]) {
+  const rtalloc_flight *f = pl->f;
+  double phi = x[6], theta = x[7], psi = x[8], p = x[9], q = x[10], r = x[11];
+  double sf = sin(phi), cf = cos(phi), st = sin(theta), ct = cos(theta);
+  double sp = sin(psi), cp = cos(psi);
+  double Ixx = f->Ixx, Iyy = f->Iyy, Izz = f->Izz, Jr = f->rotor_inertia;
+  double fs = rt[0], t2 = rt[1], t3 = rt[2], t4 = rt[3], w_sum = rt[4];
+  double e = sf * q + cf * r;
+  double ax = 0.0, ay = 0.0, az = 0.0;
+  if (f->c1 > 0.0 || f->c2 > 0.0) {
+    const double *w = pl->s->wind;
+    double vx = x[3] - w[0], vy = x[4] - w[1], vz = x[5] - w[2];
+    double k = -(f->c1 + f->c2 * sqrt(vx * vx + vy * vy + vz * vz));
+    ax = k * vx;
+    ay = k * vy;
+    az = k * vz;
+  }
+  d[0] = x[3];
+  d[1] = x[4];
+  d[2] = x[5];
+  d[3] = (sp * sf + cp * st * cf) * fs + ax;
+  d[4] = (-cp * sf + sp * st * cf) * fs + ay;
+  d[5] = ct * cf * fs - f->g + az;
+  d[6] = p + e * st / ct;
+  d[7] = cf * q - sf * r;
+  d[8] = e / ct;
+  d[9] = ((Iyy - Izz) * q * r - Jr * q * w_sum + t2) / Ixx;
+  d[10] = ((Izz - Ixx) * p * r + Jr * p * w_sum + t3) / Iyy;
+  d[11] = ((Ixx - Iyy) * p * q + t4) / Izz;
+}
+
+/* QuadrotorPlant.derivative: all 16 states (the rotor terms from x itself). */
+static void derivative(const plant_t *pl, const double *x, double d[16]) {
+  double rt[5];
+  int i;
+  rotor_terms(pl->f, x, rt);
+  rigid_body(pl, x, rt, d);
+  for (i = 0; i < 4; ++i)
+    d[12 + i] = pl->f->inv_tm == 0.0 ? 0.0 : (pl->s->cmd[i] - x[12 + i]) * pl->f->inv_tm;
+}
+
+/* _rk4 over the first m states (12: the rotor terms held; 16: with the motor lag). */
+static void rk4(plant_t *pl, int m, const double rt[5]) {
+  double h = pl->f->physics_dt, hh = 0.5 * h, h6 = h / 6.0;
+  double k1[16], k2[16], k3[16], k4[16], y[16];
+  double *x = pl->s->x;
+  int i;
+#define DERIV(xx, kk) (m == 12 ? rigid_body(pl, xx, rt, kk) : derivative(pl, xx, kk))
+  memcpy(y, x, sizeof y);
+  DERIV(x, k1);
+  for (i = 0; i < m; ++i) y[i] = x[i] + hh * k1[i];
+  DERIV(y, k2);
+  for (i = 0; i < m; ++i) y[i] = x[i] + hh * k2[i];
+  DERIV(y, k3);
+  for (i = 0; i < m; ++i) y[i] = x[i] + h * k3[i];
+  DERIV(y, k4);
+#undef DERIV
+  for (i = 0; i < m; ++i) x[i] = x[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]);
+}
+
+/* QuadrotorPlant._settle. */
+static void settle(double *x) {
+  x[3] = x[4] = x[5] = 0.0;
+  x[6] = x[7] = 0.0;
+  x[9] = x[10] = 0.0;
+}
+
+/* QuadrotorPlant.step (with _rest_step and _touch_down). */
+static void plant_step(plant_t *pl) {
+  const rtalloc_flight *f = pl->f;
+  double *x = pl->s->x, h = f->physics_dt;
+  if (pl->s->landed) {
+    double d[16];
+    int i;
+    settle(x);
+    derivative(pl, x, d);
+    x[11] += h * d[11];
+    x[8] += h * x[11];
+    for (i = 12; i < 16; ++i) x[i] += h * d[i];
+    update_contact(pl);
+    return;
+  }
+  if (f->inv_tm == 0.0) {
+    double rt[5];
+    rotor_terms(f, x, rt);
+    rk4(pl, 12, rt);
+  } else {
+    rk4(pl, 16, 0);
+  }
+  if (f->ground && x[2] <= 0.0) {
+    x[2] = 0.0;
+    if (x[5] < 0.0) x[5] = 0.0; /* inelastic impact */
+    update_contact(pl);
+    if (pl->s->landed) settle(x);
+  }
+}
+
+/* ---- the controllers (rtalloc/sim/control.py) ------------------------------------------ */
+/* _Integrator.update: clamped, conditional integration. */
+static void integrate(double v[3], const double e[3], const double limit[3], double dt,
+                      int saturated) {
+  int i;
+  for (i = 0; i < 3; ++i) {
+    double nv = v[i] + e[i] * dt, lim = limit[i];
+    if (saturated && fabs(nv) > fabs(v[i])) continue;
+    v[i] = nv > lim ? lim : (nv < -lim ? -lim : nv);
+  }
+}
+
+/* Python's float a % b for b > 0 (the sign of the divisor). */
+static double py_mod(double a, double b) {
+  double m = fmod(a, b);
+  if (m != 0.0) {
+    if ((b < 0.0) != (m < 0.0)) m += b;
+  } else {
+    m = copysign(0.0, b);
+  }
+  return m;
+}
+
+/* control.wrap_angle: a in [-pi, pi). */
+static double wrap_angle(double a) { return py_mod(a + M_PI, 2.0 * M_PI) - M_PI; }
+
+/* ---- the allocators -------------------------------------------------------------------- */
+/* allocation_model.attitude_for_direction, then the closed form's zeta (_ClosedForm). */
+static void closed_form(const rtalloc_flight *f, const double tau[3], double z[4]) {
+  double psi = f->yaw, ax = tau[0], ay = tau[1], az = tau[2] + f->alloc_g;
+  double norm = sqrt(ax * ax + ay * ay + az * az), sp, cp, nx, ny, nz, sin_phi;
+  if (norm == 0.0) {
+    z[0] = 0.0;
+    z[1] = 0.0;
+    z[2] = psi;
+    z[3] = 0.0;
+    return;
+  }
+  nx = ax / norm;
+  ny = ay / norm;
+  nz = az / norm;
+  sp = sin(psi);
+  cp = cos(psi);
+  sin_phi = sp * nx - cp * ny;
+  sin_phi = sin_phi > 1.0 ? 1.0 : (sin_phi < -1.0 ? -1.0 : sin_phi);
+  z[0] = asin(sin_phi);
+  z[1] = atan2(cp * nx + sp * ny, nz);
+  z[2] = psi;
+  z[3] = f->alloc_mass * norm;
+}
+
+/* AllocatorBase.residual_of: ||tau - B(zeta)|| (B as allocation_model.evaluate). */
+static double residual_of(const rtalloc_flight *f, const double tau[3], const double z[4]) {
+  double sf = sin(z[0]), cf = cos(z[0]), st = sin(z[1]), ct = cos(z[1]);
+  double sp = sin(z[2]), cp = cos(z[2]), a = z[3] / f->alloc_mass;
+  double nx = sp * sf + cp * st * cf, ny = -cp * sf + sp * st * cf, nz = ct * cf;
+  /* evaluate() negates 0 - n a, which is n a exactly. */
+  double d0 = tau[0] - nx * a, d1 = tau[1] - ny * a, d2 = tau[2] - (nz * a - f->alloc_g);
+  return sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+}
+
+/* bounds.per_sample_box_values with the closed form's fixed yaw, then np.clip. Returns 1 when
+ * a component was clipped (status "saturated"). */
+static int saturate(const rtalloc_flight *f, const double prev[4], double z[4]) {
+  int j, clipped = 0;
+  for (j = 0; j < 4; ++j) {
+    double p = prev[j], a = p - f->rate[j], b = p + f->rate[j], v;
+    if (a < f->lower[j]) a = f->lower[j];
+    if (b > f->upper[j]) b = f->upper[j];
+    if (!(a <= b)) a = b = p < f->lower[j] ? f->lower[j] : (p > f->upper[j] ? f->upper[j] : p);
+    if (j == 2) a = b = f->yaw;
+    v = z[j] < a ? a : z[j];
+    v = v > b ? b : v;
+    if (v != z[j]) clipped = 1;
+    z[j] = v;
+  }
+  return clipped;
+}
+
+/* ---- the loop (ClosedLoop.step, ClosedLoop.hold, simulate) ------------------------------- */
+static int finite_vector(const double *v, int n) {
+  int i;
+  for (i = 0; i < n; ++i)
+    if (!isfinite(v[i])) return 0;
+  return 1;
+}
+
+int rtalloc_flight_start(const rtalloc_flight *f, rtalloc_flight_state *s) {
+  plant_t pl;
+  memset(s, 0, sizeof *s);
+  if (f->n < 0 || !f->ref || f->n_att < 1 || f->n_phys < 1 || f->delay_samples < 0 ||
+      f->delay_samples > RTALLOC_FLIGHT_MAX_DELAY ||
+      (f->allocator == RTALLOC_FLIGHT_SQP && (!f->problem || !f->settings || !f->state)))
+    return RTALLOC_FLIGHT_BAD_INPUT;
+  memcpy(s->x, f->x0, sizeof s->x);
+  memcpy(s->zeta, f->zeta0, sizeof s->zeta);
+  pl.f = f;
+  pl.s = s;
+  update_contact(&pl);
+  return 0;
+}
+
+/* Sensors.position_velocity, with its delay line (a ring of delay_samples + 1 entries). */
+static void measure_position(const rtalloc_flight *f, rtalloc_flight_state *s,
+                             const double *noise, double pos[3], double vel[3]) {
+  const double *x = s->x;
+  int i, cap, oldest;
+  double *slot;
+  if (!noise) {
+    for (i = 0; i < 3; ++i) {
+      pos[i] = x[i];
+      vel[i] = x[3 + i];
+    }
+    return;
+  }
+  for (i = 0; i < 3; ++i) {
+    pos[i] = x[i] + f->position_bias[i] + f->position_noise * noise[i];
+    vel[i] = x[3 + i] + f->velocity_bias[i] + f->velocity_noise * noise[3 + i];
+  }
+  if (f->delay_samples == 0) return;
+  cap = f->delay_samples + 1;
+  slot = s->line[(s->line_head + s->line_len) % cap];
+  for (i = 0; i < 3; ++i) {
+    slot[i] = pos[i];
+    slot[3 + i] = vel[i];
+  }
+  if (s->line_len < cap)
+    ++s->line_len;
+  else
+    s->line_head = (s->line_head + 1) % cap; /* the oldest was overwritten */
+  oldest = s->line_head;
+  for (i = 0; i < 3; ++i) {
+    pos[i] = s->line[oldest][i];
+    vel[i] = s->line[oldest][3 + i];
+  }
+}
+
+/* The allocation of one sample: zeta_out, and the log's status, residual and counters. */
+static void allocate(const rtalloc_flight *f, rtalloc_flight_state *s, const double tau[3],
+                     double z[4], rtalloc_flight_log *log, int k) {
+  double t0 = rtalloc_monotonic();
+  int status;
+  if (f->allocator == RTALLOC_FLIGHT_SQP) {
+    rtalloc_info info;
+    status = rtalloc_solve(f->problem, f->settings, f->state, tau, s->zeta, INFINITY, z, &info);
+    log->residual[k] = info.residual;
+    log->iterations[k] = info.iterations;
+    log->qp_iterations[k] = info.qp_iterations;
+  } else {
+    closed_form(f, tau, z);
+    status = RTALLOC_STATUS_CONVERGED;
+    if (f->allocator == RTALLOC_FLIGHT_SATURATED && saturate(f, s->zeta, z))
+      status = RTALLOC_FLIGHT_SATURATED_STATUS;
+    log->residual[k] = residual_of(f, tau, z);
+    log->iterations[k] = 0;
+    log->qp_iterations[k] = 0;
+  }
+  log->solve_time[k] = rtalloc_monotonic() - t0;
+  log->status[k] = status;
+}
+
+/* ClosedLoop.hold(1): the attitude loop (eq 28) and the plant over one control period. */
+static void hold(const rtalloc_flight *f, rtalloc_flight_state *s, const double *noise) {
+  plant_t pl;
+  const double *zeta = s->zeta, *x = s->x;
+  int a, i, st;
+  pl.f = f;
+  pl.s = s;
+  for (a = 0; a < f->n_att; ++a) {
+    double att[3], rates[3], u[3], e[3], er[3], sf, cf, ct, ee;
+    if (noise) { /* Sensors.attitude_rates */
+      const double *nn = noise + 6 + 6 * a;
+      for (i = 0; i < 3; ++i) {
+        att[i] = x[6 + i] + f->attitude_bias[i] + f->attitude_noise * nn[i];
+        rates[i] = x[9 + i] + f->rate_bias[i] + f->rate_noise * nn[3 + i];
+      }
+    } else {
+      for (i = 0; i < 3; ++i) {
+        att[i] = x[6 + i];
+        rates[i] = x[9 + i];
+      }
+    }
+    /* AttitudeController.update with control.euler_rates. */
+    sf = sin(att[0]);
+    cf = cos(att[0]);
+    ct = cos(att[1]);
+    ee = sf * rates[1] + cf * rates[2];
+    er[0] = rates[0] + ee * sin(att[1]) / ct;
+    er[1] = cf * rates[1] - sf * rates[2];
+    er[2] = ee / ct;
+    e[0] = zeta[0] - att[0];
+    e[1] = zeta[1] - att[1];
+    e[2] = wrap_angle(zeta[2] - att[2]);
+    integrate(s->att_int, e, f->att_limit, f->attitude_period, s->rotors_saturated);
+    for (i = 0; i < 3; ++i)
+      u[i] = f->inertia[i] *
+             (f->att_kp[i] * e[i] - f->att_kd[i] * er[i] + f->att_ki[i] * s->att_int[i]);
+    set_command(&pl, zeta[3], u[0], u[1], u[2]);
+    for (st = 0; st < f->n_phys; ++st) plant_step(&pl);
+  }
+}
+
+int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc_flight_log *log,
+                       int k_end, int *end) {
+  int k, i, flown = 0;
+  int stride = 6 + 6 * f->n_att;
+  *end = RTALLOC_FLIGHT_DONE;
+  if (k_end > f->n) k_end = f->n;
+  for (k = s->k; k < k_end; ++k) {
+    const double *ref = f->ref + 9 * k;
+    const double *noise = f->noise ? f->noise + (size_t)stride * k : 0;
+    const double *x = s->x;
+    double pos[3], vel[3], e[3], tau[3], z[4], ctrl[4];
+    if (!finite_vector(x, 16)) {
+      *end = RTALLOC_FLIGHT_CRASHED;
+      break;
+    }
+    /* Row k: the state measured at t_k (simulate's x_before) and its commands. */
+    log->t[k] = k * f->control_period;
+    for (i = 0; i < 3; ++i) {
+      log->position[3 * k + i] = x[i];
+      log->velocity[3 * k + i] = x[3 + i];
+      log->attitude[3 * k + i] = x[6 + i];
+      log->body_rates[3 * k + i] = x[9 + i];
+      log->position_ref[3 * k + i] = ref[i];
+      log->velocity_ref[3 * k + i] = ref[3 + i];
+    }
+    for (i = 0; i < 4; ++i) log->rotor_speeds[4 * k + i] = x[12 + i];
+    measure_position(f, s, noise, pos, vel);
+    /* PositionController.update (eq 21). */
+    for (i = 0; i < 3; ++i) e[i] = ref[i] - pos[i];
+    integrate(s->pos_int, e, f->pos_limit, f->control_period, s->saturated);
+    for (i = 0; i < 3; ++i)
+      tau[i] = ref[6 + i] + f->pos_kp[i] * e[i] + f->pos_kd[i] * (ref[3 + i] - vel[i]) +
+               f->pos_ki[i] * s->pos_int[i];
+    if (!(finite_vector(tau, 3) && fabs(tau[0]) <= MAX_ACCEL && fabs(tau[1]) <= MAX_ACCEL &&
+          fabs(tau[2]) <= MAX_ACCEL)) {
+      *end = RTALLOC_FLIGHT_CRASHED; /* a command no allocator takes: the flight is lost */
+      break;
+    }
+    allocate(f, s, tau, z, log, k);
+    s->saturated = log->residual[k] > f->saturation_tolerance;
+    memcpy(s->zeta, z, sizeof z);
+    for (i = 0; i < 3; ++i) log->tau[3 * k + i] = tau[i];
+    for (i = 0; i < 4; ++i) log->zeta[4 * k + i] = z[i];
+    if (f->wind)
+      for (i = 0; i < 3; ++i) s->wind[i] = f->wind[3 * k + i];
+    hold(f, s, noise);
+    wrench(f, s->x + 12, ctrl);
+    for (i = 0; i < 4; ++i) log->controls[4 * k + i] = ctrl[i];
+    ++flown;
+  }
+  s->k = k;
+  return flown;
+}

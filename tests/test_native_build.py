@@ -31,6 +31,7 @@ from rtalloc.core.result import AllocationStatus
 from rtalloc.core.small_linalg import cholesky4, cholesky4_solve, solve_spd
 from rtalloc.core.sqp_settings import Hessian
 from rtalloc.core.valley import GOLDEN_STEPS, GRID_INTERVALS
+from rtalloc.sim import native_loop
 
 CSRC = resources.files("rtalloc.core").joinpath("csrc")
 
@@ -65,21 +66,45 @@ def test_the_native_engine_is_installed() -> None:
     assert SQPAllocator(QuadParams(), AllocationBounds.paper()).engine == "native"
 
 
-@pytest.mark.parametrize("mirror", [native.Problem, native.Settings, native.State, native.Info])
+MIRRORS = {
+    native.Problem: "rtalloc_problem",
+    native.Settings: "rtalloc_settings",
+    native.State: "rtalloc_state",
+    native.Info: "rtalloc_info",
+    native_loop.Flight: "rtalloc_flight",
+    native_loop.FlightLog: "rtalloc_flight_log",
+    native_loop.FlightState: "rtalloc_flight_state",
+}
+
+
+@pytest.mark.parametrize("mirror", list(MIRRORS), ids=list(MIRRORS.values()))
 def test_ctypes_structs_match_the_compiled_layout(mirror: type[ctypes.Structure]) -> None:
     layout = native.extension().layout()
-    c_name = {
-        native.Problem: "rtalloc_problem",
-        native.Settings: "rtalloc_settings",
-        native.State: "rtalloc_state",
-        native.Info: "rtalloc_info",
-    }[mirror]
+    c_name = MIRRORS[mirror]
     size, offsets = layout[c_name]
     assert ctypes.sizeof(mirror) == size
     names = [f[0] for f in mirror._fields_]
     assert sorted(names) == sorted(offsets)  # every C field mirrored, none invented
     for name in names:
         assert getattr(mirror, name).offset == offsets[name], name
+
+
+def test_flight_codes_match_the_header() -> None:
+    header = c_source("rtalloc_flight.h")
+    assert c_enum(header, "rtalloc_flight_allocator") == {
+        "RTALLOC_FLIGHT_CLOSED_FORM": native_loop.CLOSED_FORM,
+        "RTALLOC_FLIGHT_SATURATED": native_loop.SATURATED,
+        "RTALLOC_FLIGHT_SQP": native_loop.SQP,
+    }
+    assert c_enum(header, "rtalloc_flight_end") == {
+        "RTALLOC_FLIGHT_DONE": native_loop.DONE,
+        "RTALLOC_FLIGHT_CRASHED": native_loop.CRASHED,
+        "RTALLOC_FLIGHT_BAD_INPUT": native_loop.BAD_INPUT,
+    }
+    d = c_defines(header)
+    assert int(d["RTALLOC_FLIGHT_MAX_DELAY"]) == native_loop.MAX_DELAY
+    saturated = native_loop.FLIGHT_STATUSES[int(d["RTALLOC_FLIGHT_SATURATED_STATUS"])]
+    assert saturated is AllocationStatus.SATURATED
 
 
 def test_status_codes_match_the_header() -> None:

@@ -310,12 +310,15 @@ class QuadrotorPlant:
             self._rest_step(h)
             return
         x = self._x
-        if self._inv_tm == 0.0:
-            # Rotor speeds are constant over the step: the wrench is evaluated once and only
-            # the 12 rigid-body states are integrated.
-            new = _rk4(self._rigid_body, x, h, *self._rotor_terms(x))
-        else:
-            new = _rk4(self.derivative, x, h)
+        try:
+            if self._inv_tm == 0.0:
+                # Rotor speeds are constant over the step: the wrench is evaluated once and
+                # only the 12 rigid-body states are integrated.
+                new = _rk4(self._rigid_body, x, h, *self._rotor_terms(x))
+            else:
+                new = _rk4(self.derivative, x, h)
+        except ValueError:  # math.sin of an infinite angle: the state blew up in this step
+            new = [math.nan] * STATE_SIZE
         self._x = new
         self.time += h
         if self.config.ground and new[2] <= 0.0:

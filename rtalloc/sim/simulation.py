@@ -381,6 +381,11 @@ def simulate(
     return log
 
 
+def lost_state(t: float) -> str:
+    """The crash reason of a flight whose state became non-finite in the sample at ``t``."""
+    return f"non-finite state in the sample at t = {t:.3f} s"
+
+
 def _fly_python(
     allocator: AllocatorBase,
     trajectory: Trajectory,
@@ -397,12 +402,16 @@ def _fly_python(
     for k in range(n):
         x_before = list(loop.plant.state_values())
         t = loop.time
-        if not is_finite_state(x_before):
-            return f"non-finite state at t = {t:.3f} s"
         try:
             loop.step()
         except FlightLost as exc:
             return str(exc)
+        except ValueError:
+            # math.sin of an infinite angle: the state blew up within the sample.
+            if is_finite_state(loop.plant.state_values()):
+                raise
+        if not is_finite_state(loop.plant.state_values()):
+            return lost_state(t)
         rec.record(loop, x_before, t)
         if progress is not None and (k % every == 0 or k == n - 1):
             progress(k + 1, n)
@@ -456,5 +465,5 @@ def _fly_native(
             t = flight.state.k * dt
             if is_finite_state(list(flight.state.x)):
                 return f"a command beyond {MAX_ACCELERATION:g} m/s^2 at t = {t:.3f} s"
-            return f"non-finite state at t = {t:.3f} s"
+            return lost_state(t)
     return None

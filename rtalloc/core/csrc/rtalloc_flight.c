@@ -427,6 +427,10 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
     if (f->wind)
       for (i = 0; i < 3; ++i) s->wind[i] = f->wind[3 * k + i];
     hold(f, s, noise);
+    if (!finite_vector(s->x, 16)) {
+      *end = RTALLOC_FLIGHT_CRASHED; /* the state blew up within the sample: not logged */
+      break;
+    }
     wrench(f, s->x + 12, ctrl);
     for (i = 0; i < 4; ++i) log->controls[4 * k + i] = ctrl[i];
     ++flown;

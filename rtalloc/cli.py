@@ -47,8 +47,9 @@ def add_sqp_options(p: argparse.ArgumentParser) -> None:
         "--engine",
         choices=[e.value for e in Engine],
         default=Engine.AUTO.value,
-        help="SQP engine: the C one (native, built at install), the Python one, or auto "
-        "(native when available; default)",
+        help="engine: native (the SQP in C and, for simulate and campaign, the whole loop "
+        "compiled; built at install), python (the readable reference), or auto (native where "
+        "available; default)",
     )
     p.add_argument(
         "--yaw-preference",
@@ -215,8 +216,8 @@ def _simulate(args: argparse.Namespace) -> int:
         return 2
     print(summary_table(runs))
     engines = sorted({r.engine for r in runs.values()} - {"closed-form"})
-    if engines:
-        print(f"SQP engine: {', '.join(engines)}")
+    loops = sorted({r.log.loop for r in runs.values()})
+    print(f"loop: {', '.join(loops)}" + (f"; SQP engine: {', '.join(engines)}" if engines else ""))
     print(
         f"outputs in {out}/ (<method>.npz, metrics.json"
         + ("" if args.no_figures else ", fig*.png")
@@ -321,11 +322,16 @@ def _campaign(args: argparse.Namespace) -> int:
         )
     for pair, c in summary["paired"].items():
         if c.get("cases"):
-            lo, hi = c["ci95"]
-            print(
-                f"  {pair}: first lower RMS in {100 * c['fraction_a_better']:.0f} % of "
-                f"{c['cases']} cases (95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)"
-            )
+            for label, what in (("rms", "RMS"), ("max", "largest")):
+                w = c[f"{label}_a_better"]
+                lo, hi = w["ci95"]
+                dlo, dhi = c[f"median_{label}_difference_ci95_m"]
+                print(
+                    f"  {pair}: first lower {what} error in {100 * w['fraction']:.1f} % of "
+                    f"{c['cases']} cases (Wilson 95 % {100 * lo:.1f}-{100 * hi:.1f} %); median "
+                    f"difference {1e3 * c[f'median_{label}_difference_m']:+.2f} mm "
+                    f"(95 % {1e3 * dlo:+.2f} .. {1e3 * dhi:+.2f})"
+                )
     t = summary["timing"]
     print(
         f"{summary['flights']}/{summary['planned']} flights in {out}/ (flights.parquet, "

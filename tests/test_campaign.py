@@ -11,11 +11,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
 from rtalloc.campaign import SpecError, load_spec, parse_spec
-from rtalloc.campaign.results import paired
+from rtalloc.campaign.results import median_interval, paired, win_fraction
 from rtalloc.campaign.runner import run_campaign
 from rtalloc.cli import main
 
@@ -197,14 +198,37 @@ def test_malformed_specs_give_one_line_naming_the_key(
 
 
 def test_paired_statistic() -> None:
-    rows = [{"case": i, "method": "a", "rms_error_m": 1.0, "error": ""} for i in range(10)]
-    rows += [{"case": i, "method": "b", "rms_error_m": 2.0 if i < 7 else 0.5, "error": ""}
-             for i in range(10)]  # fmt: skip
+    rows = [{"case": i, "method": "a", "rms_error_m": 1.0, "max_error_m": 3.0, "error": ""}
+            for i in range(10)]  # fmt: skip
+    rows += [{"case": i, "method": "b", "rms_error_m": 2.0 if i < 7 else 0.5, "max_error_m": 1.0,
+              "error": ""} for i in range(10)]  # fmt: skip
     rows[3]["error"] = "ValueError: boom"  # a crash of a counts as a loss for a
     r = paired(rows, "a", "b")
     assert r["cases"] == 10 and r["fraction_a_better"] == pytest.approx(0.6)
     lo, hi = r["ci95"]
-    assert lo < 0.6 < hi and 0.0 <= lo and hi <= 1.0
+    # Wilson's interval for 6 of 10 (scipy.stats.binomtest): 0.313 .. 0.832.
+    assert (lo, hi) == pytest.approx((0.3127, 0.8318), abs=1e-4)
+    assert r["max_a_better"]["wins"] == 0  # a's largest error is always the larger one
+    # Every paired RMS difference (a crash excluded): 7 x -1.0, 2 x +0.5; its median and the
+    # sign test's interval for 9 differences (order statistics 2 and 8).
+    assert r["median_rms_difference_m"] == -1.0
+    assert r["median_rms_difference_ci95_m"] == [-1.0, 0.5]
+
+
+def test_win_fraction_stays_informative_when_every_case_wins() -> None:
+    """A percentile bootstrap of 24 wins in 24 collapses to [1, 1]; Wilson's does not."""
+    w = win_fraction(24, 24)
+    assert w["fraction"] == 1.0 and w["ci95"][1] == 1.0
+    assert w["ci95"][0] == pytest.approx(0.862, abs=1e-3)
+    assert win_fraction(0, 5)["ci95"][0] == 0.0
+
+
+def test_median_interval_covers_the_median_at_the_stated_rate() -> None:
+    rng = np.random.default_rng(4)
+    covered = sum(
+        lo <= 0.0 <= hi for lo, hi in (median_interval(rng.normal(size=41)) for _ in range(2000))
+    )
+    assert 0.94 <= covered / 2000 <= 0.985  # at least 95 % by construction (discrete law)
 
 
 @pytest.mark.e2e  # wall clock: SIGINT must land while flights are still running

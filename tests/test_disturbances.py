@@ -146,3 +146,21 @@ def test_the_sitl_peer_flies_in_the_wind() -> None:
     finally:
         for link in peer.links:
             link.close()
+
+
+def test_turbulence_in_c_and_in_python_is_the_same_air() -> None:
+    """The shaping filters run in C where the extension is installed and in plain floats
+    otherwise: the same bits, whether read all at once or sample by sample (blocks grow)."""
+    from rtalloc.sim.disturbances import INTENSITY_W20, Gust, WindField
+
+    def field(native: bool) -> WindField:
+        w = WindField((2.0, 1.0, 0.0), DrydenTurbulence(INTENSITY_W20["severe"], 5.0, 2.0),
+                      (Gust(3.0, 2.0, (1.0, 2.0, 3.0)),), 0.01, seed=4)  # fmt: skip
+        w.native = native
+        return w
+
+    c = field(True).samples(5000).copy()
+    python = field(False)
+    one_by_one = np.array([python.velocity(k) for k in range(5000)])
+    np.testing.assert_array_equal(c, one_by_one)
+    assert np.std(c[:, 2]) > 0.1  # it is turbulent

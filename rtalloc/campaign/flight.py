@@ -36,6 +36,7 @@ SATURATED_RESIDUAL = 1e-3
 #: The result columns of every row (NaN / empty for a flight that failed).
 RESULT_COLUMNS: dict[str, Any] = {
     "engine": "",
+    "loop": "",
     "rms_error_m": math.nan,
     "max_error_m": math.nan,
     "landing_error_m": math.nan,
@@ -48,6 +49,7 @@ RESULT_COLUMNS: dict[str, Any] = {
     "crashed": True,
     "ground_strike": False,
     "flight_time_s": math.nan,
+    "crash_reason": "",
     "error": "",
     "traceback": "",
 }
@@ -67,7 +69,10 @@ def fly(spec: CampaignSpec, case: dict[str, Any], method: str, log: bool = False
         dist = disturbances_of(case, params, duration, spec.sensors)
         options = SQPOptions(engine=spec.engine)
         alloc = make_allocator(method, params, bounds, options=options)
-        flight = simulate(alloc, trajectory, params, config, duration, method, disturbances=dist)
+        flight = simulate(
+            alloc, trajectory, params, config, duration, method, disturbances=dist,
+            engine=spec.engine,
+        )  # fmt: skip
         m = compute_metrics(flight, bounds, fixed_yaw=is_fixed_yaw(method))
         err = flight["position_ref"] - flight["position"]
         norm = np.linalg.norm(err, axis=1)
@@ -77,6 +82,8 @@ def fly(spec: CampaignSpec, case: dict[str, Any], method: str, log: bool = False
         ground_strike = bool(np.any((z <= 1e-6) & (z_ref > 0.5) & flown))
         row.update(
             engine=engine_of(alloc),
+            loop=flight.loop,
+            crash_reason=flight.crash or "",
             rms_error_m=m.rms_position_error_norm_m,
             max_error_m=float(norm.max()),
             landing_error_m=m.landing_error_m,
@@ -87,7 +94,12 @@ def fly(spec: CampaignSpec, case: dict[str, Any], method: str, log: bool = False
             alloc_p50_us=m.allocation_time_us["p50"],
             alloc_p99_us=m.allocation_time_us["p99"],
             fallbacks=m.fallback_samples,
-            crashed=bool(ground_strike or norm.max() > LOST_ERROR or not np.isfinite(norm).all()),
+            crashed=bool(
+                flight.crash is not None
+                or ground_strike
+                or norm.max() > LOST_ERROR
+                or not np.isfinite(norm).all()
+            ),
             ground_strike=ground_strike,
             flight_time_s=time.perf_counter() - t0,
         )

@@ -1,8 +1,9 @@
 """Campaign outputs: ``flights.parquet``, ``summary.json`` and the figures.
 
-The paired comparison of two methods A and B uses the cases both flew without error: the
-fraction of cases where A's RMS error is lower than B's, with a 95 % percentile-bootstrap
-interval (2,000 resamples of the cases, seeded), and the median of the differences.
+The paired comparison of two methods A and B uses the cases both flew: for the RMS and the
+largest position error, the fraction of cases where A's is lower, with its 95 % Wilson score
+interval, and the median of the paired differences with its distribution-free 95 % interval
+(order statistics from the sign test).
 """
 
 from __future__ import annotations
@@ -69,33 +70,60 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
+def median_interval(d: np.ndarray, level: float = 0.95) -> list[float]:
+    """Distribution-free interval of the median of ``d``: the order statistics
+    ``d_(l), d_(n+1-l)`` with ``l`` from the binomial(n, 1/2) law (the sign test's inversion),
+    covering the median with probability at least ``level``."""
+    from scipy.stats import binom
+
+    n = len(d)
+    if n == 0:
+        return [math.nan, math.nan]
+    s = np.sort(d)
+    lo = int(binom.ppf((1.0 - level) / 2.0, n, 0.5))  # P(X < lo) <= (1 - level) / 2
+    lo = max(lo, 1)
+    return [float(s[lo - 1]), float(s[n - lo])]
+
+
+def win_fraction(wins: int, n: int) -> dict[str, Any]:
+    """The fraction ``wins / n`` with its 95 % Wilson score interval (scipy's binomtest), which
+    stays informative at 0 or n wins (a bootstrap of the fraction collapses there)."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(wins, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return {"fraction": wins / n, "wins": wins, "ci95": [float(ci.low), float(ci.high)]}
+
+
 def paired(rows: list[dict[str, Any]], a: str, b: str, seed: int = 0) -> dict[str, Any]:
-    """A vs B on the cases both flew: P(rms_A < rms_B) with a bootstrap interval. A flight
-    that failed counts as infinitely bad (a crash is the worst outcome, not a missing one)."""
+    """A vs B on the cases both flew: for the RMS and the largest position error, the fraction
+    of cases where A's is lower (Wilson interval) and the median of the paired differences
+    A - B (distribution-free interval, over the cases where both flights have one). A flight
+    that failed counts as infinitely bad (a crash is the worst outcome, not a missing one).
+    ``seed`` is kept for the signature (the intervals are exact, not resampled)."""
 
-    def rms(r: dict[str, Any]) -> float:
-        return math.inf if r.get("error") else float(r["rms_error_m"])
+    def value(r: dict[str, Any], key: str) -> float:
+        return math.inf if r.get("error") else float(r[key])
 
-    ra = {r["case"]: rms(r) for r in rows if r["method"] == a}
-    rb = {r["case"]: rms(r) for r in rows if r["method"] == b}
-    cases = sorted(set(ra) & set(rb))
-    if not cases:
-        return {"cases": 0}
-    da = np.array([ra[c] for c in cases])
-    db = np.array([rb[c] for c in cases])
-    wins = (da < db).astype(float)
-    finite = np.isfinite(da) & np.isfinite(db)
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(cases), size=(2000, len(cases)))
-    boot = wins[idx].mean(axis=1)
-    return {
-        "cases": len(cases),
-        "fraction_a_better": float(wins.mean()),
-        "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
-        "median_rms_difference_m": float(np.median(da[finite] - db[finite]))
-        if finite.any()
-        else math.nan,
-    }
+    out: dict[str, Any] = {}
+    for key, label in (("rms_error_m", "rms"), ("max_error_m", "max")):
+        ra = {r["case"]: value(r, key) for r in rows if r["method"] == a}
+        rb = {r["case"]: value(r, key) for r in rows if r["method"] == b}
+        cases = sorted(set(ra) & set(rb))
+        if not cases:
+            return {"cases": 0}
+        da = np.array([ra[c] for c in cases])
+        db = np.array([rb[c] for c in cases])
+        finite = np.isfinite(da) & np.isfinite(db)
+        diff = da[finite] - db[finite]
+        win = win_fraction(int(np.count_nonzero(da < db)), len(cases))
+        out["cases"] = len(cases)
+        out[f"{label}_a_better"] = win
+        out[f"median_{label}_difference_m"] = float(np.median(diff)) if diff.size else math.nan
+        out[f"median_{label}_difference_ci95_m"] = median_interval(diff)
+    # The names of schema 1, kept: the RMS comparison.
+    out["fraction_a_better"] = out["rms_a_better"]["fraction"]
+    out["ci95"] = out["rms_a_better"]["ci95"]
+    return out
 
 
 def summarise(
@@ -110,6 +138,7 @@ def summarise(
             "failed": len(all_m) - len(ok),
             "crashed": int(sum(bool(r.get("crashed")) for r in all_m)),
             "engine": sorted({r.get("engine", "") for r in ok}),
+            "loop": sorted({r.get("loop", "") for r in ok}),
             **{k: _stats([r[k] for r in ok]) for k in METRICS},
         }
     comparisons = {

@@ -29,9 +29,11 @@ rate.
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -143,6 +145,23 @@ class Gust:
         return k[:, None] * np.asarray(self.amplitude, dtype=float)
 
 
+def _shaping_filter() -> Any:
+    """``rtalloc_shaping_filter`` of the native extension, or None without it."""
+    global _SHAPING
+    if _SHAPING is None:
+        from rtalloc.core.native.engine import available, load_library
+
+        _SHAPING = False
+        if available():
+            fn = load_library().rtalloc_shaping_filter
+            fn.restype = None
+            _SHAPING = fn
+    return _SHAPING or None
+
+
+_SHAPING: Any = None
+
+
 class WindField:
     """Mean wind + turbulence + gusts, sampled at a fixed period (world frame, z up).
 
@@ -179,6 +198,8 @@ class WindField:
                 self._filters.append(f)
                 self._states.append(f.start(self.rng).tolist())
         self._block = np.empty((0, 3))
+        #: Run the filters in C when the native extension is there (same bits as Python).
+        self.native = True
 
     def velocity(self, k: int) -> tuple[float, float, float]:
         w = self.samples(k + 1)[k]
@@ -198,12 +219,41 @@ class WindField:
 
     def _turbulence(self, begin: int, end: int) -> NDArray[np.float64]:
         """Turbulence [u, v, w] at samples ``begin .. end-1``: each filter's state advances
-        one sample per sample after the first (plain floats: 2-state filters)."""
+        one sample per sample after the first, driven by 5 normals per sample (1, 2, 2 in
+        filter order). In C where the native extension is installed, else in plain floats:
+        the same operations, the same bits (``tests/test_disturbances.py``)."""
         out = np.zeros((end - begin, 3))
         if not self._filters:
             return out
         steps = end - max(begin, 1)
-        noise = self.rng.standard_normal((steps, 5)).tolist() if steps > 0 else []
+        noise = self.rng.standard_normal((max(steps, 0), 5))
+        if self.native and _shaping_filter() is not None:
+            return self._turbulence_native(begin, end, noise, out)
+        return self._turbulence_python(begin, end, noise.tolist())
+
+    def _turbulence_native(
+        self, begin: int, end: int, noise: NDArray[np.float64], out: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        run = _shaping_filter()
+        assert run is not None
+        column = 0
+        p = ctypes.POINTER(ctypes.c_double)
+        for i, f in enumerate(self._filters):
+            m = len(f.C)
+            x = np.array(self._states[i], dtype=np.float64)
+            Phi, L = np.ascontiguousarray(f.Phi), np.ascontiguousarray(f.L)
+            C = np.ascontiguousarray(f.C, dtype=np.float64)
+            arrays = (Phi, L, C, x, noise)
+            pointers = [a.ctypes.data_as(p) for a in arrays]
+            run(begin, end, m, *pointers[:4], pointers[4], column, out[:, i:].ctypes.data_as(p), 3)
+            self._states[i] = x.tolist()
+            column += m
+        return out
+
+    def _turbulence_python(
+        self, begin: int, end: int, noise: list[list[float]]
+    ) -> NDArray[np.float64]:
+        out = np.zeros((end - begin, 3))
         filters = [(f.Phi.tolist(), f.L.tolist(), f.C.tolist()) for f in self._filters]
         rows = out.tolist()
         j = 0

@@ -38,6 +38,8 @@ _v3, _v4 = _d * 3, _d * 4
 
 #: Log status codes (``rtalloc_flight.h``): the C SQP's, then the saturated closed form's.
 FLIGHT_STATUSES = (*STATUSES, AllocationStatus.SATURATED)
+_STATUS_VALUES = np.array([s.value for s in FLIGHT_STATUSES])
+_FALLBACK_CODES = np.array([s in FALLBACK_STATUSES for s in FLIGHT_STATUSES])
 CLOSED_FORM, SATURATED, SQP = 0, 1, 2
 DONE, CRASHED, BAD_INPUT = 0, 1, 2
 MAX_DELAY = 100
@@ -262,10 +264,9 @@ class NativeFlight:
             ctypes.byref(self.flight), ctypes.byref(self.state), ctypes.byref(log), k_end,
             ctypes.byref(end),
         )  # fmt: skip
-        for k in range(k_begin, k_begin + flown):
-            status = FLIGHT_STATUSES[int(self.codes[k])]
-            arrays["status"][k] = status.value
-            arrays["fallback"][k] = status in FALLBACK_STATUSES
+        codes = self.codes[k_begin : k_begin + flown]
+        arrays["status"][k_begin : k_begin + flown] = _STATUS_VALUES[codes]
+        arrays["fallback"][k_begin : k_begin + flown] = _FALLBACK_CODES[codes]
         return flown, int(end.value)
 
 

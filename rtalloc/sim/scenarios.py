@@ -116,7 +116,8 @@ def run_scenarios(
         alloc = make_allocator(method, params, bounds, settings, qp, options=opts)
         cb = None if progress is None else (lambda k, n: progress(name, k, n))
         t0 = time.perf_counter()
-        log = simulate(alloc, trajectory, params, config, duration, name, cb)
+        engine = (opts or SQPOptions()).engine  # the same word picks the SQP engine and loop
+        log = simulate(alloc, trajectory, params, config, duration, name, cb, engine=engine)
         wall = time.perf_counter() - t0
         metrics = compute_metrics(
             log,
@@ -145,7 +146,10 @@ def run_scenarios(
             save_log(run.log, out_dir / f"{run.method}.npz")
         doc = metrics_document(
             "simulate",
-            {m: {**r.metrics.to_json(), "engine": r.engine} for m, r in runs.items()},
+            {
+                m: {**r.metrics.to_json(), "engine": r.engine, "loop": r.log.loop}
+                for m, r in runs.items()
+            },
             simulation_setup(config),
             bounds,
             scenario=scenario,

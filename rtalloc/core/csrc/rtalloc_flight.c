@@ -438,3 +438,28 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
   s->k = k;
   return flown;
 }
+
+/* WindField._turbulence's recursion for one Dryden shaping filter of order m (1 or 2), over
+ * samples begin .. end-1: x <- Phi x + L e (e: columns column.. of the noise rows, one row per
+ * sample after sample 0), out[(k - begin) * stride] = C x. Phi and L row-major m x m. The
+ * same operations in the same order as the Python loop, so the two give the same bits. */
+void rtalloc_shaping_filter(int begin, int end, int m, const double *Phi, const double *L,
+                            const double *C, double *x, const double *noise, int column,
+                            double *out, int stride) {
+  int k, j = 0;
+  for (k = begin; k < end; ++k) {
+    if (k > 0) {
+      const double *e = noise + 5 * j + column;
+      if (m == 1) {
+        x[0] = Phi[0] * x[0] + L[0] * e[0];
+      } else {
+        double a = Phi[0] * x[0] + Phi[1] * x[1] + (L[0] * e[0] + L[1] * e[1]);
+        double b = Phi[2] * x[0] + Phi[3] * x[1] + (L[2] * e[0] + L[3] * e[1]);
+        x[0] = a;
+        x[1] = b;
+      }
+      ++j;
+    }
+    out[(k - begin) * stride] = C[0] * x[0] + (m == 2 ? C[1] * x[1] : 0.0);
+  }
+}

@@ -104,6 +104,11 @@ int rtalloc_flight_start(const rtalloc_flight *f, rtalloc_flight_state *s);
 int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc_flight_log *log,
                        int k_end, int *end);
 
+/* One Dryden shaping filter's recursion over samples begin .. end-1 (WindField._turbulence). */
+void rtalloc_shaping_filter(int begin, int end, int m, const double *Phi, const double *L,
+                            const double *C, double *x, const double *noise, int column,
+                            double *out, int stride);
+
 #ifdef __cplusplus
 }
 #endif

@@ -26,6 +26,8 @@ from typing import Any
 from rtalloc.campaign.flight import flight_key, fly
 from rtalloc.campaign.results import read_parts, write_results, write_rows
 from rtalloc.campaign.spec import CampaignSpec
+from rtalloc.core.native import available as native_available
+from rtalloc.core.sqp_settings import Engine
 
 __all__ = ["fly", "fly_batch", "plan", "run_campaign"]
 
@@ -55,7 +57,10 @@ def auto_batch(spec: CampaignSpec, workers: int) -> int:
     if spec.batch:
         return spec.batch
     duration = spec.duration or 100.0
-    per_flight = duration / 30.0  # ~30x real time per flight on one core
+    # Measured per core (bench/bench_sim.py): the compiled loop about 1,000x real time, the
+    # Python loop about 30x.
+    speed = 30.0 if spec.engine == Engine.PYTHON.value or not native_available() else 1000.0
+    per_flight = duration / speed
     total = spec.cases * len(spec.methods)
     by_time = max(1, int(2.0 / per_flight))
     by_balance = max(1, total // max(1, 4 * workers))

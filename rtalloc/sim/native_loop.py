@@ -173,6 +173,8 @@ class NativeFlight:
         self.lib = load_library()
         self.lib.rtalloc_flight_start.restype = ctypes.c_int
         self.lib.rtalloc_flight_run.restype = ctypes.c_int
+        self.lib.rtalloc_flight_hold.restype = ctypes.c_int
+        self._run = self.lib.rtalloc_flight_run
         self.ref = np.ascontiguousarray(ref, dtype=np.float64)
         self.wind = None if wind is None else np.ascontiguousarray(wind, dtype=np.float64)
         self.noise = None if noise is None else np.ascontiguousarray(noise, dtype=np.float64)
@@ -251,23 +253,35 @@ class NativeFlight:
         else:
             f.allocator = CLOSED_FORM
 
-    def run(self, arrays: dict[str, NDArray], k_end: int) -> tuple[int, int]:
-        """Fly up to sample ``k_end`` into ``arrays`` (the log's, full length); returns
-        ``(samples flown, end code)``. Status strings and fallback flags are filled here."""
-        k_begin = self.state.k
-        log = FlightLog(
+    def attach(self, arrays: dict[str, NDArray]) -> None:
+        """Log into ``arrays`` (a :class:`LogRecorder`'s, at least ``n`` rows; row k = sample
+        k), from now on."""
+        self.arrays = arrays
+        self._log = FlightLog(
             *(arrays[name].ctypes.data_as(_p) for name in LOG_POINTERS),
             self.codes.ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
         )
-        end = ctypes.c_int(0)
-        flown = self.lib.rtalloc_flight_run(
-            ctypes.byref(self.flight), ctypes.byref(self.state), ctypes.byref(log), k_end,
-            ctypes.byref(end),
-        )  # fmt: skip
+        self._end = ctypes.c_int(0)
+        self._refs = (ctypes.byref(self.flight), ctypes.byref(self.state), ctypes.byref(self._log))
+
+    def run(self, k_end: int, budget: float = math.inf) -> tuple[int, int]:
+        """Fly up to sample ``k_end``, each allocation within ``budget`` seconds; returns
+        ``(samples flown, end code)``. Status strings and fallback flags are filled here."""
+        arrays = self.arrays
+        k_begin = self.state.k
+        f, st, log = self._refs
+        flown = self._run(f, st, log, k_end, ctypes.c_double(budget), ctypes.byref(self._end))
+        end = self._end
         codes = self.codes[k_begin : k_begin + flown]
         arrays["status"][k_begin : k_begin + flown] = _STATUS_VALUES[codes]
         arrays["fallback"][k_begin : k_begin + flown] = _FALLBACK_CODES[codes]
         return flown, int(end.value)
+
+    def hold(self, samples: int) -> None:
+        """:meth:`ClosedLoop.hold`: fly ``samples`` periods on the held reference, unlogged."""
+        f, st, _ = self._refs
+        if self.lib.rtalloc_flight_hold(f, st, samples) != 0:
+            raise ValueError("holding a flight with sensor noise is not supported")
 
 
 def is_finite_state(x: list[float]) -> bool:

@@ -456,8 +456,9 @@ def _fly_native(
         sensors,
     )
     every = max(1, n // 100)
+    flight.attach(rec.arrays)
     while flight.state.k < n:
-        _, end = flight.run(rec.arrays, min(n, flight.state.k + every))
+        _, end = flight.run(min(n, flight.state.k + every))
         rec.n = flight.state.k
         if progress is not None and rec.n > 0:
             progress(rec.n, n)

@@ -318,12 +318,12 @@ static void measure_position(const rtalloc_flight *f, rtalloc_flight_state *s,
 
 /* The allocation of one sample: zeta_out, and the log's status, residual and counters. */
 static void allocate(const rtalloc_flight *f, rtalloc_flight_state *s, const double tau[3],
-                     double z[4], rtalloc_flight_log *log, int k) {
+                     double z[4], rtalloc_flight_log *log, int k, double budget) {
   double t0 = rtalloc_monotonic();
   int status;
   if (f->allocator == RTALLOC_FLIGHT_SQP) {
     rtalloc_info info;
-    status = rtalloc_solve(f->problem, f->settings, f->state, tau, s->zeta, INFINITY, z, &info);
+    status = rtalloc_solve(f->problem, f->settings, f->state, tau, s->zeta, budget, z, &info);
     log->residual[k] = info.residual;
     log->iterations[k] = info.iterations;
     log->qp_iterations[k] = info.qp_iterations;
@@ -381,8 +381,18 @@ static void hold(const rtalloc_flight *f, rtalloc_flight_state *s, const double 
   }
 }
 
+int rtalloc_flight_hold(const rtalloc_flight *f, rtalloc_flight_state *s, int samples) {
+  int j;
+  if (f->noise) return -1; /* held samples would draw attitude noise only: not supported */
+  if (f->wind && s->k < f->n)
+    for (j = 0; j < 3; ++j) s->wind[j] = f->wind[3 * s->k + j];
+  for (j = 0; j < samples; ++j) hold(f, s, 0);
+  s->k += samples;
+  return 0;
+}
+
 int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc_flight_log *log,
-                       int k_end, int *end) {
+                       int k_end, double budget, int *end) {
   int k, i, flown = 0;
   int stride = 6 + 6 * f->n_att;
   *end = RTALLOC_FLIGHT_DONE;
@@ -419,7 +429,7 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
       *end = RTALLOC_FLIGHT_CRASHED; /* a command no allocator takes: the flight is lost */
       break;
     }
-    allocate(f, s, tau, z, log, k);
+    allocate(f, s, tau, z, log, k, budget);
     s->saturated = log->residual[k] > f->saturation_tolerance;
     memcpy(s->zeta, z, sizeof z);
     for (i = 0; i < 3; ++i) log->tau[3 * k + i] = tau[i];

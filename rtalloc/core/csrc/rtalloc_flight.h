@@ -99,10 +99,15 @@ typedef struct {
  * RTALLOC_FLIGHT_BAD_INPUT for an invalid configuration. */
 int rtalloc_flight_start(const rtalloc_flight *f, rtalloc_flight_state *s);
 
-/* Fly samples s->k .. k_end - 1 (at most f->n) into the log rows of the same index. Returns
+/* Fly samples s->k .. k_end - 1 (at most f->n) into the log rows of the same index, each
+ * allocation within budget seconds (INFINITY: none; the SQP needs its state's clock). Returns
  * the number flown and sets *end (RTALLOC_FLIGHT_CRASHED stops before the bad sample). */
 int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc_flight_log *log,
-                       int k_end, int *end);
+                       int k_end, double budget, int *end);
+
+/* ClosedLoop.hold: fly `samples` control periods on the held reference (a real-time loop's
+ * skipped ticks), unlogged. -1 for a flight with sensor noise (not supported), else 0. */
+int rtalloc_flight_hold(const rtalloc_flight *f, rtalloc_flight_state *s, int samples);
 
 /* One Dryden shaping filter's recursion over samples begin .. end-1 (WindField._turbulence). */
 void rtalloc_shaping_filter(int begin, int end, int m, const double *Phi, const double *L,

@@ -253,8 +253,11 @@ def test_closed_loop_allocates_nothing_per_step(engine: str) -> None:
 
 
 @pytest.mark.e2e  # wall clock: 2 s of real time at 250 Hz
-def test_real_time_smoke_run(tmp_path: Path) -> None:
-    run = run_realtime(rate=250.0, duration=2.0, out_dir=tmp_path, figures=False)
+@pytest.mark.parametrize("loop", ["native", "python"])
+def test_real_time_smoke_run(tmp_path: Path, loop: str) -> None:
+    run = run_realtime(rate=250.0, duration=2.0, out_dir=tmp_path, figures=False,
+                       options=SQPOptions(engine=loop))  # fmt: skip
+    assert run.log.loop == loop and run.engine == loop
     s = run.stats.summary()
     assert 490 <= s["steps"] + s["skipped"] <= 502  # every tick ran or was skipped
     assert s["wall_time_s"] == pytest.approx(2.0, abs=0.1)
@@ -276,3 +279,47 @@ def test_run_command(tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert "lateness p50/p99/max" in out and "sqp-fixed-yaw" in out
     assert main(["run", "--rate", "-5", "--quiet"]) == 2
+
+
+def test_native_real_time_step_flies_what_the_python_step_flies() -> None:
+    """The compiled per-tick step (NativeRealTimeStep) against RealTimeStep on a fake clock
+    with overruns (ticks 30-32 and 100-104 skipped: the plant is flown through them on the held
+    reference): the same ticks, the same rows, the same values. The closed form, so no
+    wall-clock deadline enters."""
+    from rtalloc.rt.realtime_sim import NativeRealTimeStep, RealTimeStep
+    from rtalloc.sim.native_loop import NativeFlight
+    from rtalloc.sim.simulation import plant_setup
+
+    params, config = QuadParams(), loop_config(250.0)
+    bounds = AllocationBounds.paper().rescaled(config.control_period)
+    traj = WaypointTrajectory([0.0, 1.0, 2.0, 3.0], [[0, 0, 0], [0, 0, 1], [1, 1, 1], [1, 1, 1]])
+    n = 250 * 2 + 2
+    logs = {}
+    for kind in ("python", "native"):
+        clock = FakeClock()
+        alloc = make_allocator("analytic-saturated", params, bounds)
+        if kind == "python":
+            inner = RealTimeStep(ClosedLoop(alloc, traj, params, config), LogRecorder(n))
+        else:
+            _, plant_cfg, x0 = plant_setup(traj, params, config, None)
+            ref = np.array([traj.sample(k * config.control_period) for k in range(n)])
+            periods = (config.control_period, config.attitude_period)
+            flight = NativeFlight(alloc, (params, plant_cfg), config.controller, periods, x0, ref)
+            inner = NativeRealTimeStep(flight, n, config.control_period, 0.5)
+
+        def step(k: int, deadline: float, inner=inner, clock=clock) -> bool | None:
+            if k in (29, 99):
+                clock.now += 0.013 if k == 29 else 0.021  # an overrun: later ticks skipped
+            return inner(k, deadline)
+
+        stats = make_loop(clock, step, rate=250.0).run(duration=2.0)
+        logs[kind] = (
+            inner.log("x") if isinstance(inner, NativeRealTimeStep) else inner.recorder.log("x"),
+            stats.skipped,
+        )
+    (py, py_skipped), (na, na_skipped) = logs["python"], logs["native"]
+    assert py_skipped == na_skipped == 8
+    assert py.n == na.n > 400 and na.loop == "native"
+    for name in ("t", "position", "velocity", "attitude", "zeta", "tau", "controls"):
+        np.testing.assert_array_equal(py[name], na[name], err_msg=name)
+    assert np.ptp(na["position"][:, 2]) > 0.5  # it flew

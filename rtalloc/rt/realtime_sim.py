@@ -15,16 +15,26 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPSettings
+from rtalloc.core.sqp_settings import Engine
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
 from rtalloc.sim.methods import SQPOptions, engine_of
 from rtalloc.sim.metrics import RunMetrics, compute_metrics
+from rtalloc.sim.native_loop import DONE, NativeFlight, loop_for
 from rtalloc.sim.outputs import metrics_document, save_log, simulation_setup, write_json
 from rtalloc.sim.plant import PlantConfig
 from rtalloc.sim.scenarios import PAPER_TRANSITIONS, is_fixed_yaw, make_allocator
-from rtalloc.sim.simulation import ClosedLoop, LogRecorder, SimulationConfig, SimulationLog
+from rtalloc.sim.simulation import (
+    ClosedLoop,
+    LogRecorder,
+    SimulationConfig,
+    SimulationLog,
+    plant_setup,
+)
 from rtalloc.sim.trajectory import Trajectory, paper_trajectory
 
 
@@ -82,6 +92,51 @@ class RealTimeStep:
         return rec.n < rec.arrays["t"].shape[0]
 
 
+class NativeRealTimeStep:
+    """:class:`RealTimeStep` with the closed loop compiled (:class:`NativeFlight`): the same
+    ticks, deadlines and held references, one call into C per tick. The C log is indexed by
+    control sample; :meth:`log` keeps the samples a tick flew, in order, as the Python step
+    records them."""
+
+    def __init__(
+        self, flight: NativeFlight, capacity: int, period: float, allocation_fraction: float
+    ) -> None:
+        self.flight = flight
+        self.full = LogRecorder(capacity)
+        flight.attach(self.full.arrays)
+        self.rows = np.zeros(capacity, dtype=np.intp)
+        self.count = 0
+        self.offset = 0
+        self.period = period
+        self.budget = allocation_fraction * period
+        self.floor = MIN_BUDGET_FRACTION * period
+        self.crash: str | None = None
+
+    def __call__(self, k: int, deadline: float) -> bool | None:
+        flight, state = self.flight, self.flight.state
+        behind = k - self.offset - state.k
+        if behind > 0:
+            flight.hold(behind)  # ticks skipped after an overrun
+        if state.k >= len(self.rows):
+            return False
+        now = time.perf_counter()
+        budget = max(deadline - self.period + self.budget, now + self.floor) - now
+        sample = state.k
+        flown, end = flight.run(sample + 1, budget)
+        if flown:
+            self.rows[self.count] = sample
+            self.count += 1
+        if end != DONE:
+            self.crash = f"the flight ended at sample {sample} (code {end})"
+            return False
+        return self.count < len(self.rows)
+
+    def log(self, method: str) -> SimulationLog:
+        rows = self.rows[: self.count]
+        arrays = {name: a[rows] for name, a in self.full.arrays.items()}
+        return SimulationLog(arrays, method, loop="native", crash=self.crash)
+
+
 @dataclass
 class RealTimeRun:
     """Outcome of :func:`run_realtime`."""
@@ -126,9 +181,20 @@ def run_realtime(
     allocator = make_allocator(
         method, params, bounds, settings or SQPSettings.realtime(), options=options
     )
-    closed = ClosedLoop(allocator, trajectory, params, config)
-    rec = LogRecorder(int(duration * rate) + 2)
-    step = RealTimeStep(closed, rec, allocation_fraction)
+    capacity = int(duration * rate) + 2
+    loop_kind = loop_for((options or SQPOptions()).engine, allocator)
+    step: RealTimeStep | NativeRealTimeStep
+    if loop_kind is Engine.NATIVE:
+        _, plant_cfg, x0 = plant_setup(trajectory, params, config, None)
+        times = np.arange(capacity) * config.control_period
+        ref = np.array([trajectory.sample(float(t)) for t in times], dtype=np.float64)
+        flight = NativeFlight(allocator, (params, plant_cfg), config.controller,
+                              (config.control_period, config.attitude_period), x0, ref)  # fmt: skip
+        step = NativeRealTimeStep(flight, capacity, config.control_period, allocation_fraction)
+    else:
+        rec = LogRecorder(capacity)
+        step = RealTimeStep(ClosedLoop(allocator, trajectory, params, config), rec,
+                            allocation_fraction)  # fmt: skip
 
     loop = FixedRateLoop(
         rate,
@@ -139,7 +205,7 @@ def run_realtime(
         on_tick=on_tick,
     )
     stats = loop.run(duration=duration)
-    log = rec.log(method)
+    log = step.log(method) if isinstance(step, NativeRealTimeStep) else rec.log(method)
     metrics = compute_metrics(
         log,
         bounds,
@@ -168,7 +234,7 @@ def write_outputs(
     save_log(run.log, out_dir / f"{run.method}.npz")
     doc = metrics_document(
         "real-time",
-        {run.method: {**run.metrics.to_json(), "engine": run.engine}},
+        {run.method: {**run.metrics.to_json(), "engine": run.engine, "loop": run.log.loop}},
         simulation_setup(config),
         bounds,
         trajectory=trajectory_name,

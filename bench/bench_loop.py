@@ -21,13 +21,16 @@ import time
 import tracemalloc
 from pathlib import Path
 
+import numpy as np
 from machine_info import machine
 
 from rtalloc import AllocationBounds, QuadParams, SQPSettings
 from rtalloc.rt.realtime import FixedRateLoop
-from rtalloc.rt.realtime_sim import RealTimeStep, loop_config
+from rtalloc.rt.realtime_sim import NativeRealTimeStep, RealTimeStep, loop_config
+from rtalloc.sim.methods import SQPOptions
+from rtalloc.sim.native_loop import NativeFlight
 from rtalloc.sim.scenarios import make_allocator
-from rtalloc.sim.simulation import ClosedLoop, LogRecorder
+from rtalloc.sim.simulation import ClosedLoop, LogRecorder, plant_setup
 from rtalloc.sim.trajectory import paper_trajectory
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -66,8 +69,41 @@ class LoopUnderTest:
             self.step.offset = k + 1
 
 
-def run_rate(rate: float, seconds: float, sample_rss: bool = False) -> dict:
-    body = LoopUnderTest(rate)
+class NativeLoopUnderTest:
+    """The compiled step of ``rtalloc run`` (:class:`NativeRealTimeStep`: the whole loop in C,
+    one call per tick), restarting the flight when the trajectory ends (the log is reused)."""
+
+    def __init__(self, rate: float) -> None:
+        self.params = QuadParams()
+        self.config = loop_config(rate)
+        bounds = AllocationBounds.paper().rescaled(self.config.control_period)
+        self.alloc = make_allocator("sqp-bounded-yaw", self.params, bounds, SQPSettings.realtime(),
+                                    options=SQPOptions(engine="native"))  # fmt: skip
+        self.traj = paper_trajectory()
+        self.n = int(self.traj.duration * rate) + 2
+        period = self.config.control_period
+        self.ref = np.array([self.traj.sample(k * period) for k in range(self.n)])
+        self.recorder = LogRecorder(self.n)
+        self.step = self._new_step()
+        self.t_start = time.perf_counter()
+
+    def _new_step(self) -> NativeRealTimeStep:
+        _, plant_cfg, x0 = plant_setup(self.traj, self.params, self.config, None)
+        cfg = self.config
+        flight = NativeFlight(self.alloc, (self.params, plant_cfg), cfg.controller,
+                              (cfg.control_period, cfg.attitude_period), x0, self.ref)  # fmt: skip
+        return NativeRealTimeStep(flight, self.n, cfg.control_period, 0.5, self.recorder)
+
+    def __call__(self, k: int, deadline: float) -> None:
+        self.step.count = 0  # the logging work without keeping the whole flight
+        self.step(k, deadline)
+        if self.step.flight.state.k >= self.n - 1:
+            self.step = self._new_step()
+            self.step.offset = k + 1
+
+
+def run_rate(rate: float, seconds: float, sample_rss: bool = False, loop: str = "python") -> dict:
+    body = LoopUnderTest(rate) if loop == "python" else NativeLoopUnderTest(rate)
     rss0 = rss_kib()
     samples: list[tuple[float, int]] = []
     last = [time.perf_counter()]
@@ -107,13 +143,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rates", type=float, nargs="*", default=[100.0, 250.0, 500.0, 1000.0])
     ap.add_argument("--long", type=float, default=0.0, help="extra 1 kHz run of this length [s]")
     ap.add_argument("--tracemalloc", action="store_true", help="traced memory over 10,000 steps")
+    ap.add_argument(
+        "--loops",
+        nargs="*",
+        default=["native", "python"],
+        choices=["native", "python"],
+        help="the compiled loop (one C call per tick) and/or the Python one",
+    )
     args = ap.parse_args(argv)
     out: dict = {"machine": machine(), "seconds": args.seconds, "rates": {}}
     print(f"machine: {out['machine']}; {args.seconds:g} s per rate, SQP bounded yaw in the loop\n")
     for rate in args.rates:
-        out["rates"][str(int(rate))] = run_rate(rate, args.seconds)
-    print("| rate [Hz] | lateness p50 / p99 / max [us] | compute p50 / p99 / max [us] | missed | "
-          "miss rate | RSS start / end [MiB] |")  # fmt: skip
+        for loop in args.loops:  # alternated per rate: the machine's drift hits both
+            out["rates"][f"{int(rate)} {loop}"] = run_rate(rate, args.seconds, loop=loop)
+    print("| rate [Hz] loop | lateness p50 / p99 / max [us] | compute p50 / p99 / max [us] | "
+          "missed | miss rate | RSS start / end [MiB] |")  # fmt: skip
     print("|---|---|---|---|---|---|")
     for rate, s in out["rates"].items():
         lat, comp = s["lateness_us"], s["compute_us"]
@@ -123,12 +167,16 @@ def main(argv: list[str] | None = None) -> int:
             f"{100 * s['miss_rate']:.3f} % | {s['rss_start_kib'] / 1024:.1f} / "
             f"{s['rss_end_kib'] / 1024:.1f} |"
         )
-    if "1000" in out["rates"]:
-        s = out["rates"]["1000"]
-        ok = s["lateness_us"]["p99"] <= 50.0 and s["miss_rate"] <= 0.001
-        print(
-            f"\n1 kHz target (p99 lateness <= 50 us, misses <= 0.1 %): {'met' if ok else 'NOT met'}"
-        )
+    for loop in args.loops:
+        if f"1000 {loop}" in out["rates"]:
+            s = out["rates"][f"1000 {loop}"]
+            ok = s["lateness_us"]["p99"] <= 50.0 and s["miss_rate"] <= 0.001
+            print(f"\n1 kHz target, {loop} loop (p99 lateness <= 50 us, misses <= 0.1 %): "
+                  f"{'met' if ok else 'NOT met'}")  # fmt: skip
+    if "1000 native" in out["rates"] and "1000 python" in out["rates"]:
+        na, py = out["rates"]["1000 native"], out["rates"]["1000 python"]
+        ratio = py["compute_us"]["p99"] / na["compute_us"]["p99"]
+        print(f"compute p99 at 1 kHz, python / native: {ratio:.1f}x")
     if args.tracemalloc:
         tm = traced_memory()
         out["tracemalloc"] = tm
@@ -137,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{tm['end_bytes']} B, peak {tm['peak_bytes']} B"
         )
     if args.long > 0:
-        s = run_rate(1000.0, args.long, sample_rss=True)
+        s = run_rate(1000.0, args.long, sample_rss=True, loop=args.loops[0])
         out["long_run"] = s
         rss = [r for _, r in s["rss_samples_kib"]]
         print(

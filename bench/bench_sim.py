@@ -1,9 +1,13 @@
 """Closed-loop simulation speed: wall time of each scenario and simulated seconds per wall second.
 
-Flies the paper trajectory (100 s) with each method of ``rtalloc simulate`` (no figures) and
-splits the wall time into allocation (the allocators' own ``solve_time``) and the rest (plant,
-PID loops, trajectory, logging). Target: the whole bounded-yaw scenario at least 20x faster
-than real time. Prints a markdown table and writes ``bench/results/sim.json``.
+Flies the paper trajectory (100 s) with each method of ``rtalloc simulate`` (no figures), in
+the compiled loop (``engine="native"``: the whole loop and the SQP in C) and in the Python loop
+(``engine="python"``, the SQP on its native engine too, so the rows differ only in the loop),
+nominal and with every disturbance of ``examples/campaign_quick.toml`` on (case 0), and splits
+the wall time into allocation (the allocators' own ``solve_time``) and the rest (plant, PID
+loops, trajectory, wind, logging). Runs alternate between the loops; the best of ``--repeat``
+is reported with the ratio in the same run. Target: the whole bounded-yaw scenario at least 20x
+faster than real time. Prints markdown tables and writes ``bench/results/sim.json``.
 
     python bench/bench_sim.py [--repeat N] [--duration S]
 """
@@ -20,12 +24,21 @@ import numpy as np
 from machine_info import machine
 
 from rtalloc import AllocationBounds, QuadParams
+from rtalloc.campaign.spec import disturbances_of, load_spec
+from rtalloc.sim.disturbances import Disturbances
+from rtalloc.sim.methods import SQPOptions
 from rtalloc.sim.scenarios import METHODS, SCENARIOS, make_allocator
 from rtalloc.sim.simulation import SimulationConfig, simulate
 from rtalloc.sim.trajectory import paper_trajectory
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGET = 20.0
+
+
+def quick_disturbances(params: QuadParams, duration: float) -> Disturbances:
+    """Case 0 of the quick campaign: the disturbances its flights see."""
+    spec = load_spec(Path(__file__).resolve().parents[1] / "examples" / "campaign_quick.toml")
+    return disturbances_of(spec.case(0), params, duration, spec.sensors)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,32 +50,44 @@ def main(argv: list[str] | None = None) -> int:
     bounds = AllocationBounds.paper().rescaled(config.control_period)
     traj = paper_trajectory()
     sim_time = traj.duration if args.duration is None else args.duration
+    dist = quick_disturbances(params, sim_time)
     rows = []
-    for method in METHODS:
-        walls, alloc = [], []
-        for _ in range(args.repeat):
-            allocator = make_allocator(method, params, bounds)
-            t0 = time.perf_counter()
-            log = simulate(allocator, traj, params, config, args.duration, method)
-            walls.append(time.perf_counter() - t0)
-            alloc.append(float(np.sum(log["solve_time"])))
-        best = int(np.argmin(walls))
-        rows.append(
-            {
-                "method": method,
-                "wall_s": walls[best],
-                "wall_all_s": walls,
-                "allocation_s": alloc[best],
-                "other_s": walls[best] - alloc[best],
-                "real_time_factor": sim_time / walls[best],
-            }
-        )
+    for air, disturbances in (("nominal", None), ("disturbed", dist)):
+        for method in METHODS:
+            walls: dict[str, list[float]] = {"native": [], "python": []}
+            alloc: dict[str, list[float]] = {"native": [], "python": []}
+            for _ in range(args.repeat):
+                for loop in ("native", "python"):  # alternated: the machine's drift hits both
+                    opts = SQPOptions(engine="native")
+                    allocator = make_allocator(method, params, bounds, options=opts)
+                    t0 = time.perf_counter()
+                    log = simulate(allocator, traj, params, config, args.duration, method,
+                                   disturbances=disturbances, engine=loop)  # fmt: skip
+                    walls[loop].append(time.perf_counter() - t0)
+                    alloc[loop].append(float(np.sum(log["solve_time"])))
+                    assert log.loop == loop
+            for loop in ("native", "python"):
+                best = int(np.argmin(walls[loop]))
+                rows.append(
+                    {
+                        "air": air,
+                        "method": method,
+                        "loop": loop,
+                        "wall_s": walls[loop][best],
+                        "wall_all_s": walls[loop],
+                        "allocation_s": alloc[loop][best],
+                        "other_s": walls[loop][best] - alloc[loop][best],
+                        "real_time_factor": sim_time / walls[loop][best],
+                    }
+                )
     scen = {
-        name: {
-            "wall_s": sum(r["wall_s"] for r in rows if r["method"] in ms),
-            "real_time_factor": sim_time / sum(r["wall_s"] for r in rows if r["method"] in ms),
+        f"{name} ({air}, {loop})": {
+            "wall_s": (w := sum(r["wall_s"] for r in rows if sel(r, ms, air, loop))),
+            "real_time_factor": sim_time * len(ms) / w,
         }
         for name, ms in SCENARIOS.items()
+        for air in ("nominal", "disturbed")
+        for loop in ("native", "python")
     }
     out = {
         "machine": machine(),
@@ -76,25 +101,31 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"machine: {out['machine']}")
     print(f"paper trajectory, {sim_time:g} s simulated; control 100 Hz, attitude 500 Hz, RK4 1 kHz")
-    print(f"best of {args.repeat} runs\n")
-    print("| method | wall [s] | allocation [s] | plant + control [s] | x real time |")
-    print("|---|---|---|---|---|")
+    print(f"best of {args.repeat} runs, the loops alternated\n")
+    print("| air | method | loop | wall [s] | allocation [s] | rest [s] | x real time | speed-up |")
+    print("|---|---|---|---:|---:|---:|---:|---:|")
     for r in rows:
+        py = next(q for q in rows if sel(q, [r["method"]], r["air"], "python"))
         print(
-            f"| {r['method']} | {r['wall_s']:.2f} | {r['allocation_s']:.2f} | "
-            f"{r['other_s']:.2f} | {r['real_time_factor']:.1f} |"
+            f"| {r['air']} | {r['method']} | {r['loop']} | {r['wall_s']:.3f} | "
+            f"{r['allocation_s']:.3f} | {r['other_s']:.3f} | {r['real_time_factor']:.0f} | "
+            f"{py['wall_s'] / r['wall_s']:.1f}x |"
         )
-    print("\n| scenario | wall [s] | x real time |")
-    print("|---|---|---|")
-    for name, s in scen.items():
-        print(f"| {name} | {s['wall_s']:.2f} | {s['real_time_factor']:.1f} |")
-    ok = scen["bounded-yaw"]["real_time_factor"] >= TARGET
+    print("\n| scenario (air, loop) | wall [s] | x real time per flight |")
+    print("|---|---:|---:|")
+    for name, sc in scen.items():
+        print(f"| {name} | {sc['wall_s']:.3f} | {sc['real_time_factor']:.0f} |")
+    ok = scen["bounded-yaw (nominal, native)"]["real_time_factor"] >= TARGET
     print(f"\nbounded-yaw target >= {TARGET:g}x real time: {'met' if ok else 'NOT met'}")
     RESULTS.mkdir(exist_ok=True)
     path = RESULTS / "sim.json"
     path.write_text(json.dumps(out, indent=2))
     print(f"wrote {path}")
     return 0
+
+
+def sel(r: dict, methods: list[str] | tuple[str, ...], air: str, loop: str) -> bool:
+    return r["method"] in methods and r["air"] == air and r["loop"] == loop
 
 
 if __name__ == "__main__":

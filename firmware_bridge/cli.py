@@ -54,6 +54,7 @@ def _sitl(args: argparse.Namespace) -> int:
         motor_time_constant=args.motor_lag,
         spool_up=not args.no_spool_up,
         disturbances=dist if dist.has_wind or args.drag != [0.0, 0.0] else None,
+        engine=args.engine,
     )
     peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
     print(f"SITL peer ({args.flavor}) on {', '.join(args.connect)}; Ctrl-C stops", flush=True)
@@ -164,6 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-spool-up",
         action="store_true",
         help="motors respond at once after arming (default: the flavor's spool-up delay)",
+    )
+    s.add_argument(
+        "--engine",
+        choices=[e.value for e in Engine],
+        default=Engine.AUTO.value,
+        help="the plant in C (native), in Python, or auto (native where installed)",
     )
     s.set_defaults(func=_sitl)
     r = sub.add_parser(

@@ -173,3 +173,40 @@ def test_the_loop_switch() -> None:
     for loop in ("python", "native"):
         with pytest.raises(ValueError, match="duration"):
             simulate(native_sqp, paper_trajectory(), P, duration=math.nan, engine=loop)
+
+
+def test_native_plant_is_the_python_plant() -> None:
+    """The SITL peer's plant in C against QuadrotorPlant: random wrench commands (saturating
+    rotors too), a motor lag, drag in a changing wind, a take-off and a touchdown; the same
+    bits every step, and the same ground contact flags."""
+    from rtalloc.sim.native_loop import NativePlant, make_plant
+    from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
+
+    cfg = PlantConfig(physics_dt=1e-3, motor_time_constant=0.02, drag_linear=0.1,
+                      drag_quadratic=0.05)  # fmt: skip
+    py, na = QuadrotorPlant(P, cfg), NativePlant(P, cfg)
+    rng = np.random.default_rng(8)
+    hover = P.hover_thrust
+    heights, grounded = [], []
+    for k in range(3000):
+        if k % 25 == 0:
+            u1 = hover * (1.6 if k < 1200 else 0.3 if k < 2200 else 1.0) + rng.normal(0, 2)
+            u = (u1, *rng.normal(0, 0.05, 3))
+            wind = tuple(rng.normal(0, 2, 3))
+            for plant in (py, na):
+                plant.wind = wind
+                plant.set_command(*u)
+            assert py.rotors_saturated == na.rotors_saturated
+        py.step()
+        na.step()
+        assert py.state_values() == na.state_values(), k
+        assert py.on_ground == na.on_ground
+        heights.append(py.state_values()[2])
+        grounded.append(py.on_ground)
+    top = int(np.argmax(heights))
+    assert heights[top] > 0.5 and grounded[0] and any(grounded[top:])  # took off, touched down
+    assert py.applied_wrench() == na.applied_wrench()
+    assert isinstance(make_plant(P, cfg, "native"), NativePlant)
+    assert isinstance(make_plant(P, cfg, "python"), QuadrotorPlant)
+    with pytest.raises(ValueError, match="below the ground"):
+        na.reset([0.0, 0.0, -1.0] + [0.0] * 9)

@@ -23,9 +23,11 @@ from firmware_bridge.sitl.parameters import ParameterServer
 from firmware_bridge.sitl.targets import AttitudeTargetInput
 from firmware_bridge.sitl.telemetry import TelemetryScheduler, send_message
 from rtalloc.core.params import QuadParams
+from rtalloc.core.sqp_settings import Engine
 from rtalloc.rt.realtime import FixedRateLoop
 from rtalloc.sim.control import AttitudeController, default_attitude_gains
 from rtalloc.sim.disturbances import Disturbances
+from rtalloc.sim.native_loop import NativePlant, make_plant
 from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
 
 log = logging.getLogger(__name__)
@@ -82,6 +84,7 @@ class SitlConfig:
     unanswered_param_every: int | None = None
     tcp_parse_delay: float | None = -1.0  # -1: the flavor's default
     disturbances: Disturbances | None = None
+    engine: str = Engine.AUTO.value
 
     def resolved(self, flavor: Flavor) -> SitlConfig:
         """The flavor's defaults where a field was left at its marker."""
@@ -126,15 +129,14 @@ class SitlPeer:
         plant_params = (
             self.params if dist is None or dist.plant_params is None else dist.plant_params
         )
-        self.plant = QuadrotorPlant(
-            plant_params,
-            PlantConfig(
-                physics_dt=physics_dt,
-                motor_time_constant=cfg.motor_time_constant,
-                drag_linear=0.0 if dist is None else dist.drag_linear,
-                drag_quadratic=0.0 if dist is None else dist.drag_quadratic,
-            ),
+        plant_cfg = PlantConfig(
+            physics_dt=physics_dt,
+            motor_time_constant=cfg.motor_time_constant,
+            drag_linear=0.0 if dist is None else dist.drag_linear,
+            drag_quadratic=0.0 if dist is None else dist.drag_quadratic,
         )
+        # The plant in C where the native extension is installed (engine "auto"), or Python.
+        self.plant: QuadrotorPlant | NativePlant = make_plant(plant_params, plant_cfg, cfg.engine)
         self._wind = None if dist is None else dist.wind_field(self.period)
         self._tick = 0
         self._n_phys = round(self.period / physics_dt)
@@ -392,8 +394,11 @@ class SitlPeer:
             self.reference, self.reference_thrust = angles, u1
             u2, u3, u4 = self.attitude.update(angles, x[6:9], x[9:12], self.plant.rotors_saturated)
             self.plant.set_command(u1, u2, u3, u4)
-        for _ in range(self._n_phys):
-            self.plant.step()
+        if isinstance(self.plant, NativePlant):
+            self.plant.steps(self._n_phys)  # one call into C
+        else:
+            for _ in range(self._n_phys):
+                self.plant.step()
         if self.armed:
             self._auto_disarm(now)
 

@@ -14,9 +14,17 @@ from typing import Any, Protocol
 from firmware_bridge import frames
 from firmware_bridge.flavors import Flavor
 from firmware_bridge.link import MavLink, mavlink2
-from rtalloc.sim.plant import QuadrotorPlant
 
 M = mavlink2
+
+
+class PlantView(Protocol):
+    """What the builders read of a plant (Python's or the native one)."""
+
+    def state_values(self) -> list[float]: ...
+
+    @property
+    def on_ground(self) -> bool: ...
 
 
 class TelemetrySource(Protocol):
@@ -26,9 +34,11 @@ class TelemetrySource(Protocol):
     armed: bool
     custom_mode: int
     flavor: Flavor
-    plant: QuadrotorPlant
     reference: tuple[float, float, float]
     reference_thrust: float
+
+    @property
+    def plant(self) -> PlantView: ...
 
     @property
     def thrust_model(self) -> frames.ThrustModel: ...

@@ -99,10 +99,15 @@ class NativeRealTimeStep:
     records them."""
 
     def __init__(
-        self, flight: NativeFlight, capacity: int, period: float, allocation_fraction: float
+        self,
+        flight: NativeFlight,
+        capacity: int,
+        period: float,
+        allocation_fraction: float,
+        recorder: LogRecorder | None = None,
     ) -> None:
         self.flight = flight
-        self.full = LogRecorder(capacity)
+        self.full = recorder if recorder is not None else LogRecorder(capacity)
         flight.attach(self.full.arrays)
         self.rows = np.zeros(capacity, dtype=np.intp)
         self.count = 0

@@ -18,7 +18,7 @@ import ctypes
 import math
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.analytic import ClosedFormAllocator, SaturatedClosedFormAllocator
@@ -29,7 +29,7 @@ from rtalloc.core.sqp import SQPAllocator
 from rtalloc.core.sqp_settings import Engine, engine_of
 from rtalloc.sim.control import ControllerConfig
 from rtalloc.sim.disturbances import SensorModel
-from rtalloc.sim.plant import PlantConfig
+from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
 
 _d = ctypes.c_double
 _i = ctypes.c_int
@@ -287,3 +287,82 @@ class NativeFlight:
 def is_finite_state(x: list[float]) -> bool:
     """Every entry of a plant state is finite (the loops stop a flight that is not)."""
     return all(map(math.isfinite, x))
+
+
+class NativePlant:
+    """:class:`~rtalloc.sim.plant.QuadrotorPlant` in C (the same code the compiled loop flies):
+    the interface the SITL peer uses, the same bits as the Python plant."""
+
+    def __init__(self, params: QuadParams, config: PlantConfig | None = None) -> None:
+        self.params = params
+        self.config = config if config is not None else PlantConfig()
+        self.lib = load_library()
+        for name in ("rtalloc_plant_reset", "rtalloc_plant_command", "rtalloc_plant_steps"):
+            getattr(self.lib, name).restype = None
+        self._flight = Flight()
+        NativeFlight._plant(self._flight, params, self.config)
+        self._state = FlightState()
+        self._refs = (ctypes.byref(self._flight), ctypes.byref(self._state))
+        self.time = 0.0
+        self.reset()
+
+    def reset(self, state: ArrayLike | None = None, time: float = 0.0) -> None:
+        """As :meth:`QuadrotorPlant.reset` (checked the same way)."""
+        checker = QuadrotorPlant(self.params, self.config, state)
+        x = (_d * 16)(*checker.state_values())
+        self.lib.rtalloc_plant_reset(*self._refs, x)
+        self.time = float(time)
+
+    def state_values(self) -> list[float]:
+        """The 16-entry state (a copy)."""
+        return list(self._state.x)
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        return np.array(self._state.x)
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self._state.landed)
+
+    @property
+    def rotors_saturated(self) -> bool:
+        return bool(self._state.rotors_saturated)
+
+    @property
+    def wind(self) -> tuple[float, float, float]:
+        w = self._state.wind
+        return (w[0], w[1], w[2])
+
+    @wind.setter
+    def wind(self, value: tuple[float, float, float]) -> None:
+        self._state.wind[:] = [float(v) for v in value]
+
+    def set_command(self, u1: float, u2: float, u3: float, u4: float) -> None:
+        c = ctypes.c_double
+        self.lib.rtalloc_plant_command(*self._refs, c(u1), c(u2), c(u3), c(u4))
+
+    def step(self) -> None:
+        self.steps(1)
+
+    def steps(self, n: int) -> None:
+        """``n`` RK4 steps of ``config.physics_dt`` (one call)."""
+        self.lib.rtalloc_plant_steps(*self._refs, n)
+        self.time += n * self.config.physics_dt
+
+    def applied_wrench(self) -> tuple[float, float, float, float]:
+        w = self._state.x
+        b, lb, d = self._flight.thrust_factor, self._flight.lb, self._flight.drag_factor
+        a1, a2, a3, a4 = w[12] * w[12], w[13] * w[13], w[14] * w[14], w[15] * w[15]
+        return (b * (a1 + a2 + a3 + a4), lb * (a4 - a2), lb * (a3 - a1), d * (a2 - a1 + a4 - a3))
+
+
+def make_plant(
+    params: QuadParams, config: PlantConfig, engine: Engine | str = Engine.AUTO
+) -> QuadrotorPlant | NativePlant:
+    """The plant for ``engine``: :class:`NativePlant` (native, or auto where the extension is
+    installed) or :class:`~rtalloc.sim.plant.QuadrotorPlant` (python, or auto without it)."""
+    kind = engine_of(engine)
+    if kind is Engine.NATIVE or (kind is Engine.AUTO and available()):
+        return NativePlant(params, config)
+    return QuadrotorPlant(params, config)

@@ -473,3 +473,28 @@ void rtalloc_shaping_filter(int begin, int end, int m, const double *Phi, const 
     out[(k - begin) * stride] = C[0] * x[0] + (m == 2 ? C[1] * x[1] : 0.0);
   }
 }
+
+/* ---- the plant alone (rtalloc.sim.native_loop.NativePlant: the SITL peer's plant) ------- */
+void rtalloc_plant_reset(const rtalloc_flight *f, rtalloc_flight_state *s, const double x[16]) {
+  plant_t pl;
+  pl.f = f;
+  pl.s = s;
+  memcpy(s->x, x, sizeof s->x);
+  update_contact(&pl);
+}
+
+void rtalloc_plant_command(const rtalloc_flight *f, rtalloc_flight_state *s, double u1, double u2,
+                           double u3, double u4) {
+  plant_t pl;
+  pl.f = f;
+  pl.s = s;
+  set_command(&pl, u1, u2, u3, u4);
+}
+
+void rtalloc_plant_steps(const rtalloc_flight *f, rtalloc_flight_state *s, int steps) {
+  plant_t pl;
+  int i;
+  pl.f = f;
+  pl.s = s;
+  for (i = 0; i < steps; ++i) plant_step(&pl);
+}

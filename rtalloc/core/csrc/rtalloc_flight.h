@@ -109,6 +109,13 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
  * skipped ticks), unlogged. -1 for a flight with sensor noise (not supported), else 0. */
 int rtalloc_flight_hold(const rtalloc_flight *f, rtalloc_flight_state *s, int samples);
 
+/* The plant alone (QuadrotorPlant.reset, set_command, step), on the plant fields of f and the
+ * x, cmd, wind, rotors_saturated and landed fields of s. */
+void rtalloc_plant_reset(const rtalloc_flight *f, rtalloc_flight_state *s, const double x[16]);
+void rtalloc_plant_command(const rtalloc_flight *f, rtalloc_flight_state *s, double u1, double u2,
+                           double u3, double u4);
+void rtalloc_plant_steps(const rtalloc_flight *f, rtalloc_flight_state *s, int steps);
+
 /* One Dryden shaping filter's recursion over samples begin .. end-1 (WindField._turbulence). */
 void rtalloc_shaping_filter(int begin, int end, int m, const double *Phi, const double *L,
                             const double *C, double *x, const double *noise, int column,

@@ -83,7 +83,7 @@ def campaign_time(spec, workers: int) -> tuple[float, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=8)
+    ap.add_argument("--cases", type=int, default=200)  # the compiled loop: 20 s flights are 15 ms
     ap.add_argument("--repeat", type=int, default=3, help="interleaved repetitions (median)")
     args = ap.parse_args(argv)
     doc = {**SPEC, "campaign": {**SPEC["campaign"], "cases": args.cases}}

@@ -310,6 +310,7 @@ def test_cold_first_flight_with_a_slow_compiler_has_no_setpoint_gap(rig, tmp_pat
     period = 1.0 / 50.0  # the default rate
     assert first < period + 0.01
     # Scheduling jitter on a loaded 2-core machine is a few ms; a missed setpoint is a period.
-    assert max(gaps) < 1.5 * period, max(gaps)
+    worst = int(np.argmax(gaps))
+    assert gaps[worst] < 1.5 * period, (gaps[worst], worst, len(gaps), summary["events"])
     assert float(np.percentile(gaps, 99)) < 1.2 * period
     assert not marker.exists()

@@ -32,6 +32,7 @@ from rtalloc.core.small_linalg import cholesky4, cholesky4_solve, solve_spd
 from rtalloc.core.sqp_settings import Hessian
 from rtalloc.core.valley import GOLDEN_STEPS, GRID_INTERVALS
 from rtalloc.sim import native_loop
+from rtalloc.sim.control import AntiWindup
 
 CSRC = resources.files("rtalloc.core").joinpath("csrc")
 
@@ -95,6 +96,11 @@ def test_flight_codes_match_the_header() -> None:
         "RTALLOC_FLIGHT_CLOSED_FORM": native_loop.CLOSED_FORM,
         "RTALLOC_FLIGHT_SATURATED": native_loop.SATURATED,
         "RTALLOC_FLIGHT_SQP": native_loop.SQP,
+        "RTALLOC_FLIGHT_TILT_LIMITED": native_loop.TILT_LIMITED,
+    }
+    assert c_enum(header, "rtalloc_flight_anti_windup") == {
+        "RTALLOC_FLIGHT_CONDITIONAL": native_loop.ANTI_WINDUP[AntiWindup.CONDITIONAL],
+        "RTALLOC_FLIGHT_BACK_CALCULATION": native_loop.ANTI_WINDUP[AntiWindup.BACK_CALCULATION],
     }
     assert c_enum(header, "rtalloc_flight_end") == {
         "RTALLOC_FLIGHT_DONE": native_loop.DONE,

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from rtalloc import AllocationBounds, QuadParams
+from rtalloc.sim.control import AntiWindup, ControllerConfig
 from rtalloc.sim.disturbances import (
     INTENSITY_W20,
     Disturbances,
@@ -26,8 +27,8 @@ from rtalloc.sim.disturbances import (
 from rtalloc.sim.methods import METHODS, SQPOptions
 from rtalloc.sim.native_loop import loop_for
 from rtalloc.sim.scenarios import make_allocator
-from rtalloc.sim.simulation import LOG_FIELDS, SimulationLog, simulate
-from rtalloc.sim.trajectory import WaypointTrajectory, paper_trajectory
+from rtalloc.sim.simulation import LOG_FIELDS, SimulationConfig, SimulationLog, simulate
+from rtalloc.sim.trajectory import ScaledTrajectory, WaypointTrajectory, paper_trajectory
 
 P = QuadParams()
 B = AllocationBounds.paper()
@@ -97,6 +98,25 @@ def test_disturbed_flight_native_loop_equals_python_loop(method: str) -> None:
     # The disturbances were really there: the flight differs from the nominal one.
     nominal = fly(method, "native", duration=25.0)
     assert np.max(np.abs(nominal["position"] - na["position"])) > 0.01
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_back_calculation_native_loop_equals_python_loop(method: str) -> None:
+    """The position loop's back-calculation anti-windup, disturbed, on a flight twice as fast
+    as the paper's (so every bounded method saturates and the unmet command feeds back)."""
+    cfg = SimulationConfig(controller=ControllerConfig(anti_windup=AntiWindup.BACK_CALCULATION))
+    fast = ScaledTrajectory(paper_trajectory(), 2.0)
+    d = disturbed(seed=11)
+    py = fly(method, "python", trajectory=fast, duration=20.0, disturbances=d, config=cfg)
+    na = fly(method, "native", trajectory=fast, duration=20.0, disturbances=d, config=cfg)
+    worst, where = worst_difference(py, na)
+    assert worst <= 1e-6, (worst, where)
+    np.testing.assert_array_equal(py["status"], na["status"])
+    if method != "analytic":
+        assert np.count_nonzero(na["residual"] > 1e-3) > 50  # the unmet part was not zero
+    # The mode changed the flight.
+    conditional = fly(method, "native", trajectory=fast, duration=20.0, disturbances=d)
+    assert np.max(np.abs(conditional["position"] - na["position"])) > 1e-3 or method == "analytic"
 
 
 @pytest.mark.parametrize("method", ["sqp-fixed-yaw", "sqp-bounded-yaw"])

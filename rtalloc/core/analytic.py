@@ -37,8 +37,9 @@ from rtalloc.core.params import QuadParams
 from rtalloc.core.result import AllocationResult, AllocationStatus
 
 
-class _ClosedForm(AllocatorBase):
-    """The exact inverse of eq 10 for a fixed yaw, shared by both closed forms."""
+class FixedYawAllocator(AllocatorBase):
+    """The exact inverse of eq 10 for a fixed yaw, shared by the closed forms and the
+    tilt-limited allocator (which limits ``tau`` before inverting)."""
 
     def __init__(
         self,
@@ -53,13 +54,22 @@ class _ClosedForm(AllocatorBase):
 
     def exact_zeta(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         """The unclipped closed-form ``zeta`` for ``tau`` (no checks)."""
-        m, g, psi = self._mass, self._g, self._yaw
-        ax, ay, az = float(tau[0]), float(tau[1]), float(tau[2]) + g
+        return self.zeta_for_force(float(tau[0]), float(tau[1]), float(tau[2]) + self._g)
+
+    def zeta_for_force(self, ax: float, ay: float, az: float) -> NDArray[np.float64]:
+        """``zeta`` whose thrust per unit mass is the specific force ``a = tau + g e3``."""
+        m, psi = self._mass, self._yaw
         norm = math.sqrt(ax * ax + ay * ay + az * az)
         if norm == 0.0:
             return np.array([0.0, 0.0, psi, 0.0])
         phi, theta = attitude_for_direction(psi, ax / norm, ay / norm, az / norm)
         return np.array([phi, theta, psi, m * norm])
+
+    def unclipped_zeta(self, tau: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
+        """``zeta`` before the per-sample box, and whether the strategy limited ``tau`` on the
+        way (the closed forms never do; :class:`~rtalloc.core.tilt_limited.TiltLimitedAllocator`
+        does)."""
+        return self.exact_zeta(tau), False
 
     def allocate(
         self,
@@ -92,8 +102,8 @@ class _ClosedForm(AllocatorBase):
                 time.perf_counter() - t0,
                 relaxed,
             )
-        zeta = self.exact_zeta(tau_arr)
-        status = AllocationStatus.CONVERGED
+        zeta, limited = self.unclipped_zeta(tau_arr)
+        status = AllocationStatus.SATURATED if limited else AllocationStatus.CONVERGED
         relaxed = False
         if self.bounds is not None:
             assert prev is not None
@@ -117,7 +127,7 @@ class _ClosedForm(AllocatorBase):
         )
 
 
-class ClosedFormAllocator(_ClosedForm):
+class ClosedFormAllocator(FixedYawAllocator):
     """Closed-form allocation with a fixed yaw (eqs 22-24, general fixed-yaw form): the exact
     inverse of eq 10, with no bounds.
 
@@ -146,7 +156,7 @@ class ClosedFormAllocator(_ClosedForm):
         return "analytic"
 
 
-class SaturatedClosedFormAllocator(_ClosedForm):
+class SaturatedClosedFormAllocator(FixedYawAllocator):
     """The closed form with its angles and thrust clipped to the per-sample box (eqs 7-8): the
     "saturate afterwards" practice the paper's introduction argues against.
 

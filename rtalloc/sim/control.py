@@ -1,14 +1,20 @@
 """The two PID layers of the paper's hierarchy (Fig. 2): position (eq 21) and attitude (eq 28).
 
-Both run on plain floats at fixed periods. Anti-windup is the same in both: the integral is
-clamped to a limit and, while the layer below reports saturation, it is not allowed to grow in
-magnitude (conditional integration).
+Both run on plain floats at fixed periods, with their integrals clamped to a limit. Anti-windup
+of the attitude loop, and of the position loop in the paper's configuration
+(:attr:`AntiWindup.CONDITIONAL`): while the layer below reports saturation, an integral is not
+allowed to grow in magnitude (conditional integration, switched on a flag). The position loop's
+other mode (:attr:`AntiWindup.BACK_CALCULATION`) uses what the allocator achieved instead: the
+part of the command it could not realise, ``tau - B(zeta)`` (eq 10), is fed back into the
+integral through a tracking gain, the same for every allocator (an exact allocator feeds back
+zero), so the integral unwinds in proportion to the unmet command rather than freezing.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 from rtalloc.core.params import QuadParams
 
@@ -67,6 +73,17 @@ def default_attitude_gains() -> PIDGains:
     )
 
 
+class AntiWindup(StrEnum):
+    """How the position loop's integral reacts to an allocation that misses ``tau``."""
+
+    #: The paper's controller: the integral does not grow while the residual exceeds
+    #: ``saturation_tolerance`` (conditional integration).
+    CONDITIONAL = "conditional"
+    #: Back-calculation: ``I += (e - k_b (tau - B(zeta))) dt``, per axis, with the tracking
+    #: gain ``k_b`` (default ``2 / kp``, the tracking anti-windup gain PX4's velocity loop uses).
+    BACK_CALCULATION = "back-calculation"
+
+
 @dataclass(frozen=True, slots=True)
 class ControllerConfig:
     """Gains and periods of the two loops.
@@ -77,12 +94,40 @@ class ControllerConfig:
         Gains of eq 21 and eq 28.
     saturation_tolerance : float
         Allocation residual ``||tau - B(zeta)||`` [m/s^2] above which the position loop treats
-        its command as saturated and stops its integrators from growing.
+        its command as saturated (conditional anti-windup only).
+    anti_windup : AntiWindup
+        The position loop's anti-windup; :meth:`paper` is the paper's configuration.
+    tracking_gain : tuple of 3 floats, optional
+        ``k_b`` of back-calculation per axis [s^2]; default ``2 / kp`` (0 where ``kp = 0``).
     """
 
     position: PIDGains = field(default_factory=default_position_gains)
     attitude: PIDGains = field(default_factory=default_attitude_gains)
     saturation_tolerance: float = 1e-3
+    anti_windup: AntiWindup = AntiWindup.CONDITIONAL
+    tracking_gain: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "anti_windup", AntiWindup(self.anti_windup))
+        if not (math.isfinite(self.saturation_tolerance) and self.saturation_tolerance >= 0.0):
+            raise ValueError(
+                f"saturation_tolerance must be finite and >= 0, got {self.saturation_tolerance!r}"
+            )
+        if self.tracking_gain is not None:
+            _triple("tracking_gain", self.tracking_gain)
+
+    @classmethod
+    def paper(cls) -> ControllerConfig:
+        """The paper's controller: default gains, conditional integration."""
+        return cls(anti_windup=AntiWindup.CONDITIONAL)
+
+    def tracking_gains(self) -> tuple[float, float, float]:
+        """``k_b`` per axis: :attr:`tracking_gain`, or ``2 / kp`` (0 where ``kp = 0``)."""
+        if self.tracking_gain is not None:
+            return self.tracking_gain
+        kp = self.position.kp
+        k = [2.0 / v if v > 0.0 else 0.0 for v in kp]
+        return k[0], k[1], k[2]
 
 
 class _Integrator:
@@ -103,8 +148,25 @@ class _Integrator:
             lim = self.limit[i]
             v[i] = lim if new > lim else (-lim if new < -lim else new)
 
+    def update_tracking(
+        self,
+        e: tuple[float, float, float],
+        excess: tuple[float, float, float],
+        gain: tuple[float, float, float],
+        dt: float,
+    ) -> None:
+        """Back-calculation: ``v += (e - gain * excess) dt``, clamped."""
+        v = self.value
+        for i in range(3):
+            new = v[i] + (e[i] - gain[i] * excess[i]) * dt
+            lim = self.limit[i]
+            v[i] = lim if new > lim else (-lim if new < -lim else new)
+
     def reset(self) -> None:
         self.value = [0.0, 0.0, 0.0]
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 class PositionController:
@@ -115,12 +177,25 @@ class PositionController:
     the allocator.
     """
 
-    def __init__(self, gains: PIDGains, period: float) -> None:
+    def __init__(
+        self,
+        gains: PIDGains,
+        period: float,
+        anti_windup: AntiWindup | str = AntiWindup.CONDITIONAL,
+        tracking_gain: tuple[float, float, float] = _ZERO3,
+    ) -> None:
         if not (math.isfinite(period) and period > 0.0):
             raise ValueError(f"period must be finite and > 0, got {period!r}")
         self.gains = gains
         self.period = float(period)
+        self.anti_windup = AntiWindup(anti_windup)
+        self.tracking_gain = tracking_gain
         self._int = _Integrator(gains.integral_limit)
+
+    @classmethod
+    def from_config(cls, config: ControllerConfig, period: float) -> PositionController:
+        """The position loop of ``config`` (gains and anti-windup)."""
+        return cls(config.position, period, config.anti_windup, config.tracking_gains())
 
     def reset(self) -> None:
         self._int.reset()
@@ -135,12 +210,17 @@ class PositionController:
         pos: tuple[float, ...] | list[float],
         vel: tuple[float, ...] | list[float],
         saturated: bool = False,
+        excess: tuple[float, float, float] = _ZERO3,
     ) -> tuple[float, float, float]:
         """``tau`` from the reference sample ``ref = (p_r, v_r, a_r)`` (9 floats) and the
-        measured position and velocity. ``saturated``: the previous command was not realised."""
+        measured position and velocity. What the previous allocation missed: ``saturated``
+        (conditional anti-windup) or ``excess = tau - B(zeta)`` (back-calculation)."""
         g = self.gains
         e = (ref[0] - pos[0], ref[1] - pos[1], ref[2] - pos[2])
-        self._int.update(*e, self.period, saturated)
+        if self.anti_windup is AntiWindup.CONDITIONAL:
+            self._int.update(*e, self.period, saturated)
+        else:
+            self._int.update_tracking(e, excess, self.tracking_gain, self.period)
         i = self._int.value
         out = []
         for k in range(3):

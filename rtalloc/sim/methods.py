@@ -6,8 +6,9 @@ allocator, and how to draw it. :mod:`rtalloc.sim.scenarios`, :mod:`rtalloc.sim.f
 real-time run and the command line all read :data:`METHODS`; a new method is one entry here.
 
 * ``fixed-yaw`` (scenario 1): yaw fixed at 3.5 deg; the closed form (eqs 22-24), the same angles
-  saturated to Table II afterwards (the practice the paper argues against), and SQP with
-  Table II on roll, pitch and thrust.
+  saturated to Table II afterwards (the practice the paper argues against), the PX4-style
+  tilt limit (:mod:`rtalloc.core.tilt_limited`: the baseline an autopilot user flies), and SQP
+  with Table II on roll, pitch and thrust.
 * ``bounded-yaw`` (scenario 2): SQP with every reference bounded by Table II, yaw free inside
   its bounds.
 """
@@ -23,6 +24,7 @@ from rtalloc.core.analytic import ClosedFormAllocator, SaturatedClosedFormAlloca
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import Engine, SQPAllocator, SQPSettings
+from rtalloc.core.tilt_limited import TiltLimitedAllocator
 
 #: The paper's fixed yaw of scenario 1 [rad].
 PAPER_FIXED_YAW = math.radians(3.5)
@@ -109,6 +111,13 @@ METHODS: dict[str, MethodSpec] = {
             True,
             lambda p, b, s, qp, yaw, o: SaturatedClosedFormAllocator(p, b, yaw),
             {"color": "tab:gray", "linestyle": ":", "label": "analytical, saturated"},
+        ),
+        MethodSpec(
+            "tilt-limited",
+            "fixed-yaw",
+            True,
+            lambda p, b, s, qp, yaw, o: TiltLimitedAllocator(p, b, yaw),
+            {"color": "tab:green", "linestyle": "-", "label": "tilt-limited (PX4)"},
         ),
         MethodSpec(
             "sqp-fixed-yaw",

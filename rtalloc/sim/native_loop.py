@@ -27,7 +27,8 @@ from rtalloc.core.params import QuadParams
 from rtalloc.core.result import FALLBACK_STATUSES, AllocationStatus
 from rtalloc.core.sqp import SQPAllocator
 from rtalloc.core.sqp_settings import Engine, engine_of
-from rtalloc.sim.control import ControllerConfig
+from rtalloc.core.tilt_limited import TiltLimitedAllocator
+from rtalloc.sim.control import AntiWindup, ControllerConfig
 from rtalloc.sim.disturbances import SensorModel
 from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
 
@@ -40,7 +41,9 @@ _v3, _v4 = _d * 3, _d * 4
 FLIGHT_STATUSES = (*STATUSES, AllocationStatus.SATURATED)
 _STATUS_VALUES = np.array([s.value for s in FLIGHT_STATUSES])
 _FALLBACK_CODES = np.array([s in FALLBACK_STATUSES for s in FLIGHT_STATUSES])
-CLOSED_FORM, SATURATED, SQP = 0, 1, 2
+CLOSED_FORM, SATURATED, SQP, TILT_LIMITED = 0, 1, 2, 3
+#: ``enum rtalloc_flight_anti_windup``, by :class:`~rtalloc.sim.control.AntiWindup`.
+ANTI_WINDUP = {AntiWindup.CONDITIONAL: 0, AntiWindup.BACK_CALCULATION: 1}
 DONE, CRASHED, BAD_INPUT = 0, 1, 2
 MAX_DELAY = 100
 
@@ -62,6 +65,8 @@ class Flight(ctypes.Structure):
         ("n_att", _i),
         ("n_phys", _i),
         ("saturation_tolerance", _d),
+        ("anti_windup", _i),
+        ("tracking_gain", _v3),
         ("allocator", _i),
         ("alloc_mass", _d),
         ("alloc_g", _d),
@@ -69,6 +74,7 @@ class Flight(ctypes.Structure):
         ("lower", _v4),
         ("upper", _v4),
         ("rate", _v4),
+        ("tilt_max", _d),
         ("problem", ctypes.c_void_p),
         ("settings", ctypes.c_void_p),
         ("state", ctypes.c_void_p),
@@ -109,6 +115,7 @@ class FlightState(ctypes.Structure):
         ("pos_int", _v3),
         ("att_int", _v3),
         ("saturated", _i),
+        ("excess", _v3),
         ("line", (_d * 6) * (MAX_DELAY + 1)),
         ("line_len", _i),
         ("line_head", _i),
@@ -118,7 +125,9 @@ class FlightState(ctypes.Structure):
 
 def unsupported(allocator: AllocatorBase) -> str | None:
     """Why the compiled loop cannot fly ``allocator`` (None: it can)."""
-    if isinstance(allocator, ClosedFormAllocator | SaturatedClosedFormAllocator):
+    if isinstance(
+        allocator, ClosedFormAllocator | SaturatedClosedFormAllocator | TiltLimitedAllocator
+    ):
         return None
     if isinstance(allocator, SQPAllocator):
         if isinstance(allocator.implementation, NativeSQPEngine):
@@ -230,6 +239,8 @@ class NativeFlight:
         f.n_att = round(control / attitude)
         f.n_phys = round(attitude / f.physics_dt)
         f.saturation_tolerance = ctrl.saturation_tolerance
+        f.anti_windup = ANTI_WINDUP[ctrl.anti_windup]
+        f.tracking_gain[:] = ctrl.tracking_gains()
 
     def _allocator(self, f: Flight, allocator: AllocatorBase) -> None:
         f.zeta0[:] = allocator.hover_zeta().tolist()
@@ -244,9 +255,12 @@ class NativeFlight:
             return
         assert allocator.yaw is not None
         f.yaw = allocator.yaw
-        if isinstance(allocator, SaturatedClosedFormAllocator):
+        if isinstance(allocator, SaturatedClosedFormAllocator | TiltLimitedAllocator):
             assert allocator.bounds is not None
             f.allocator = SATURATED
+            if isinstance(allocator, TiltLimitedAllocator):
+                f.allocator = TILT_LIMITED
+                f.tilt_max = allocator.tilt_max
             f.lower[:] = allocator.bounds.lower.tolist()
             f.upper[:] = allocator.bounds.upper.tolist()
             f.rate[:] = allocator.bounds.rate.tolist()

@@ -19,12 +19,18 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from rtalloc.core.allocation_model import residual_terms
 from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.inputs import MAX_ACCELERATION, is_acceleration
 from rtalloc.core.params import QuadParams
 from rtalloc.core.result import AllocationResult
 from rtalloc.core.sqp_settings import Engine
-from rtalloc.sim.control import AttitudeController, ControllerConfig, PositionController
+from rtalloc.sim.control import (
+    AntiWindup,
+    AttitudeController,
+    ControllerConfig,
+    PositionController,
+)
 from rtalloc.sim.disturbances import Disturbances
 from rtalloc.sim.native_loop import DONE, NativeFlight, is_finite_state, loop_for
 from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
@@ -194,15 +200,19 @@ class ClosedLoop:
         self.plant.reset(x0)
         self._wind = None if dist is None else dist.wind_field(cfg.control_period)
         self._sensors = None if dist is None else dist.sensor_stream()
-        self.position_controller = PositionController(cfg.controller.position, cfg.control_period)
+        self.position_controller = PositionController.from_config(
+            cfg.controller, cfg.control_period
+        )
         self.attitude_controller = AttitudeController(
             cfg.controller.attitude, params, cfg.attitude_period
         )
         self._n_att = _ratio("attitude", cfg.control_period, cfg.attitude_period)
         self._n_phys = _ratio("physics", cfg.attitude_period, cfg.plant.physics_dt)
         self._sat_tol = cfg.controller.saturation_tolerance
+        self._back_calculation = cfg.controller.anti_windup is AntiWindup.BACK_CALCULATION
         self.zeta = allocator.hover_zeta()
         self._saturated = False
+        self._excess = (0.0, 0.0, 0.0)
         self.k = 0
         self.last_result: AllocationResult | None = None
         self.last_tau: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -223,12 +233,14 @@ class ClosedLoop:
             pos, vel = x[0:3], x[3:6]
         else:
             pos, vel = self._sensors.position_velocity(x)
-        tau = self.position_controller.update(ref, pos, vel, self._saturated)
+        tau = self.position_controller.update(ref, pos, vel, self._saturated, self._excess)
         if not is_acceleration(tau):
             raise FlightLost(f"a command beyond {MAX_ACCELERATION:g} m/s^2 at t = {t:.3f} s")
         result = self.allocator.allocate(tau, self.zeta, deadline=deadline)
         self._saturated = result.residual > self._sat_tol
         self.zeta = result.zeta
+        if self._back_calculation:
+            self._excess = unmet_acceleration(tau, self.zeta, self.allocator.params)
         self.hold(1)
         self.last_result = result
         self.last_tau = tau
@@ -255,6 +267,16 @@ class ClosedLoop:
             for _ in range(self._n_phys):
                 plant.step()
         self.k += samples
+
+
+def unmet_acceleration(
+    tau: tuple[float, float, float], zeta: NDArray[np.float64], params: QuadParams
+) -> tuple[float, float, float]:
+    """``tau - B(zeta)`` (eq 10 on the controllers' vehicle): the part of the command the
+    allocation did not realise, which back-calculation feeds to the position integral."""
+    z = zeta.tolist()
+    s = residual_terms(tau[0], tau[1], tau[2], z[0], z[1], z[2], z[3], params.mass, params.g)
+    return s[0], s[1], s[2]
 
 
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)

@@ -205,10 +205,22 @@ static double py_mod(double a, double b) {
 /* control.wrap_angle: a in [-pi, pi). */
 static double wrap_angle(double a) { return py_mod(a + M_PI, 2.0 * M_PI) - M_PI; }
 
+/* _Integrator.update_tracking: back-calculation, clamped. */
+static void integrate_tracking(double v[3], const double e[3], const double excess[3],
+                               const double gain[3], const double limit[3], double dt) {
+  int i;
+  for (i = 0; i < 3; ++i) {
+    double nv = v[i] + (e[i] - gain[i] * excess[i]) * dt, lim = limit[i];
+    v[i] = nv > lim ? lim : (nv < -lim ? -lim : nv);
+  }
+}
+
 /* ---- the allocators -------------------------------------------------------------------- */
-/* allocation_model.attitude_for_direction, then the closed form's zeta (_ClosedForm). */
-static void closed_form(const rtalloc_flight *f, const double tau[3], double z[4]) {
-  double psi = f->yaw, ax = tau[0], ay = tau[1], az = tau[2] + f->alloc_g;
+/* FixedYawAllocator.zeta_for_force (allocation_model.attitude_for_direction): the zeta whose
+ * thrust per unit mass is the specific force (ax, ay, az). */
+static void zeta_for_force(const rtalloc_flight *f, double ax, double ay, double az,
+                           double z[4]) {
+  double psi = f->yaw;
   double norm = sqrt(ax * ax + ay * ay + az * az), sp, cp, nx, ny, nz, sin_phi;
   if (norm == 0.0) {
     z[0] = 0.0;
@@ -230,14 +242,69 @@ static void closed_form(const rtalloc_flight *f, const double tau[3], double z[4
   z[3] = f->alloc_mass * norm;
 }
 
-/* AllocatorBase.residual_of: ||tau - B(zeta)|| (B as allocation_model.evaluate). */
-static double residual_of(const rtalloc_flight *f, const double tau[3], const double z[4]) {
+/* The closed form's zeta (FixedYawAllocator.exact_zeta). */
+static void closed_form(const rtalloc_flight *f, const double tau[3], double z[4]) {
+  zeta_for_force(f, tau[0], tau[1], tau[2] + f->alloc_g, z);
+}
+
+/* tilt_limited.horizontal_scale: the factor of the horizontal demand. */
+static double horizontal_scale(const rtalloc_flight *f, double ax, double ay, double az,
+                               double force_max) {
+  double h2 = ax * ax + ay * ay, h, limit, rest, thrust_limit, s, sp, cp, c, d;
+  if (h2 == 0.0) return 1.0;
+  h = sqrt(h2);
+  limit = az * tan(f->tilt_max);
+  rest = force_max * force_max - az * az;
+  thrust_limit = rest > 0.0 ? sqrt(rest) : 0.0;
+  if (thrust_limit < limit) limit = thrust_limit;
+  s = h <= limit ? 1.0 : limit / h;
+  sp = sin(f->yaw);
+  cp = cos(f->yaw);
+  c = cp * ax + sp * ay;
+  d = sp * ax - cp * ay;
+  if (c != 0.0) {
+    double theta_max = c > 0.0 ? f->upper[1] : -f->lower[1];
+    double reach = az * tan(theta_max), demand = fabs(c);
+    if (reach < s * demand) s = reach / demand;
+  }
+  if (d != 0.0) {
+    double phi_max = d > 0.0 ? f->upper[0] : -f->lower[0], k = sin(phi_max);
+    double excess = d * d - k * k * h2;
+    if (excess > 0.0) {
+      double reach = az * k, demand = sqrt(excess);
+      if (reach < s * demand) s = reach / demand;
+    }
+  }
+  return s > 0.0 ? s : 0.0;
+}
+
+/* TiltLimitedAllocator.unclipped_zeta: vertical priority, then the horizontal demand scaled
+ * in its own direction. Returns 1 when a limit acted. */
+static int tilt_limited(const rtalloc_flight *f, const double tau[3], double z[4]) {
+  double ax = tau[0], ay = tau[1], az = tau[2] + f->alloc_g;
+  double lo = f->lower[3] / f->alloc_mass, hi = f->upper[3] / f->alloc_mass;
+  double vz = az < lo ? lo : (az > hi ? hi : az);
+  double s = horizontal_scale(f, ax, ay, vz, hi);
+  zeta_for_force(f, s * ax, s * ay, vz, z);
+  return vz != az || s < 1.0;
+}
+
+/* simulation.unmet_acceleration: tau - B(zeta) (B as allocation_model.residual_terms). */
+static void unmet(const rtalloc_flight *f, const double tau[3], const double z[4], double d[3]) {
   double sf = sin(z[0]), cf = cos(z[0]), st = sin(z[1]), ct = cos(z[1]);
   double sp = sin(z[2]), cp = cos(z[2]), a = z[3] / f->alloc_mass;
   double nx = sp * sf + cp * st * cf, ny = -cp * sf + sp * st * cf, nz = ct * cf;
-  /* evaluate() negates 0 - n a, which is n a exactly. */
-  double d0 = tau[0] - nx * a, d1 = tau[1] - ny * a, d2 = tau[2] - (nz * a - f->alloc_g);
-  return sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+  d[0] = tau[0] - nx * a;
+  d[1] = tau[1] - ny * a;
+  d[2] = tau[2] - (nz * a - f->alloc_g);
+}
+
+/* AllocatorBase.residual_of: ||tau - B(zeta)|| (evaluate() negates 0 - n a, which is n a
+ * exactly, so this is the same number). */
+static double residual_of(const rtalloc_flight *f, const double tau[3], const double z[4]) {
+  double d[3];
+  unmet(f, tau, z, d);
+  return sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
 }
 
 /* bounds.per_sample_box_values with the closed form's fixed yaw, then np.clip. Returns 1 when
@@ -328,10 +395,13 @@ static void allocate(const rtalloc_flight *f, rtalloc_flight_state *s, const dou
     log->iterations[k] = info.iterations;
     log->qp_iterations[k] = info.qp_iterations;
   } else {
-    closed_form(f, tau, z);
-    status = RTALLOC_STATUS_CONVERGED;
-    if (f->allocator == RTALLOC_FLIGHT_SATURATED && saturate(f, s->zeta, z))
-      status = RTALLOC_FLIGHT_SATURATED_STATUS;
+    int limited = 0;
+    if (f->allocator == RTALLOC_FLIGHT_TILT_LIMITED)
+      limited = tilt_limited(f, tau, z);
+    else
+      closed_form(f, tau, z);
+    if (f->allocator != RTALLOC_FLIGHT_CLOSED_FORM && saturate(f, s->zeta, z)) limited = 1;
+    status = limited ? RTALLOC_FLIGHT_SATURATED_STATUS : RTALLOC_STATUS_CONVERGED;
     log->residual[k] = residual_of(f, tau, z);
     log->iterations[k] = 0;
     log->qp_iterations[k] = 0;
@@ -420,7 +490,11 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
     measure_position(f, s, noise, pos, vel);
     /* PositionController.update (eq 21). */
     for (i = 0; i < 3; ++i) e[i] = ref[i] - pos[i];
-    integrate(s->pos_int, e, f->pos_limit, f->control_period, s->saturated);
+    if (f->anti_windup == RTALLOC_FLIGHT_BACK_CALCULATION)
+      integrate_tracking(s->pos_int, e, s->excess, f->tracking_gain, f->pos_limit,
+                         f->control_period);
+    else
+      integrate(s->pos_int, e, f->pos_limit, f->control_period, s->saturated);
     for (i = 0; i < 3; ++i)
       tau[i] = ref[6 + i] + f->pos_kp[i] * e[i] + f->pos_kd[i] * (ref[3 + i] - vel[i]) +
                f->pos_ki[i] * s->pos_int[i];
@@ -431,6 +505,7 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
     }
     allocate(f, s, tau, z, log, k, budget);
     s->saturated = log->residual[k] > f->saturation_tolerance;
+    if (f->anti_windup == RTALLOC_FLIGHT_BACK_CALCULATION) unmet(f, tau, z, s->excess);
     memcpy(s->zeta, z, sizeof z);
     for (i = 0; i < 3; ++i) log->tau[3 * k + i] = tau[i];
     for (i = 0; i < 4; ++i) log->zeta[4 * k + i] = z[i];

@@ -3,8 +3,8 @@
  *
  * Per control sample: the trajectory reference (sampled beforehand, n x 9: p_r, v_r, a_r), the
  * measured position and velocity (plus noise and bias, optionally delayed), the position PID
- * with conditional-integration anti-windup (eq 21), the allocator (closed form, saturated
- * closed form or the C SQP), then n_att attitude samples of the attitude PID (eq 28), each
+ * with its anti-windup (eq 21; conditional or back-calculation), the allocator (closed form,
+ * saturated closed form, tilt limit or the C SQP), then n_att attitude samples of the attitude PID (eq 28), each
  * holding the wrench over n_phys RK4 steps of the plant (eqs 1-3: rotor saturation, motor lag,
  * ground contact, drag on the air-relative velocity). The random streams (wind, sensor noise)
  * are generated in numpy and passed in, so this and the Python loop fly the same air; every
@@ -26,7 +26,14 @@ extern "C" {
 enum rtalloc_flight_allocator {
   RTALLOC_FLIGHT_CLOSED_FORM = 0, /* eqs 22-24 for a fixed yaw, unbounded */
   RTALLOC_FLIGHT_SATURATED = 1,   /* the same, clipped to the per-sample box */
-  RTALLOC_FLIGHT_SQP = 2          /* rtalloc_solve with the given problem/settings/state */
+  RTALLOC_FLIGHT_SQP = 2,         /* rtalloc_solve with the given problem/settings/state */
+  RTALLOC_FLIGHT_TILT_LIMITED = 3 /* tilt_limited.TiltLimitedAllocator, then the box */
+};
+
+/* The position loop's anti-windup (control.AntiWindup). */
+enum rtalloc_flight_anti_windup {
+  RTALLOC_FLIGHT_CONDITIONAL = 0,     /* the paper's: no growth while the residual is large */
+  RTALLOC_FLIGHT_BACK_CALCULATION = 1 /* I += (e - k_b (tau - B(zeta))) dt */
 };
 
 /* Status codes written to the log: 0..8 as rtalloc_status, then the closed form's own. */
@@ -52,10 +59,13 @@ typedef struct {
   double att_kp[3], att_ki[3], att_kd[3], att_limit[3], attitude_period;
   int n_att, n_phys;
   double saturation_tolerance;
+  int anti_windup;          /* enum rtalloc_flight_anti_windup */
+  double tracking_gain[3];  /* back-calculation's k_b per axis [s^2] */
   /* The allocator. */
   int allocator; /* enum rtalloc_flight_allocator */
   double alloc_mass, alloc_g, yaw; /* closed forms: the nominal vehicle and the fixed yaw */
-  double lower[4], upper[4], rate[4]; /* saturated closed form: the bounds */
+  double lower[4], upper[4], rate[4]; /* saturated closed form and tilt limit: the bounds */
+  double tilt_max;                    /* tilt limit [rad] */
   const rtalloc_problem *problem;     /* SQP */
   const rtalloc_settings *settings;
   rtalloc_state *state;
@@ -90,6 +100,7 @@ typedef struct {
   double zeta[4];    /* the last reference */
   double pos_int[3], att_int[3]; /* the PID integrals */
   int saturated;     /* the last allocation missed tau: the position integrals hold */
+  double excess[3];  /* tau - B(zeta) of the last allocation (back-calculation) */
   double line[RTALLOC_FLIGHT_MAX_DELAY + 1][6]; /* the position/velocity delay line */
   int line_len, line_head;
   int k;             /* the next control sample */

@@ -10,6 +10,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from firmware_bridge.config import BRIDGE_ALLOCATORS
 from rtalloc.cli_args import DURATION, TIME_CONSTANT, number, parse_args, run_command
 from rtalloc.core.sqp_settings import Engine
 
@@ -78,6 +79,7 @@ def _run(args: argparse.Namespace) -> int:
         "rate": args.rate,
         "hover_fraction": args.hover_fraction,
         "engine": args.engine,
+        "allocator": args.allocator,
     }
     cfg = (
         BridgeConfig.from_toml(args.config, **overrides)
@@ -210,6 +212,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=[e.value for e in Engine],
         default=None,
         help="SQP engine (default auto: native when available)",
+    )
+    r.add_argument(
+        "--allocator",
+        choices=BRIDGE_ALLOCATORS,
+        default=None,
+        help="the SQP (default) or a baseline with yaw held: tilt-limited (PX4-style), "
+        "analytic-saturated",
     )
     r.add_argument("--config", default=None, help="TOML file with [bridge] options")
     r.add_argument(

@@ -16,12 +16,16 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from rtalloc.core.options import check_dataclass, check_keys, option
+from rtalloc.core.options import OptionError, check_dataclass, check_keys, option
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp_settings import Engine
 
 #: Table II's U1 maximum (20 N) as a multiple of the paper vehicle's hover thrust.
 PAPER_THRUST_RATIO = 20.0 / (QuadParams().mass * QuadParams().g)
+
+
+#: The allocators the daemon can fly: the SQP and the two baselines of rtalloc.sim.methods.
+BRIDGE_ALLOCATORS = ("sqp", "tilt-limited", "analytic-saturated")
 
 
 @dataclass
@@ -57,6 +61,12 @@ class BridgeConfig:
         choices=("hold", "free"),
         doc="'hold': yaw fixed at the heading at take-off; 'free': yaw allocated within "
         "Table II's +-7 deg around that heading",
+    )
+    allocator: str = option(
+        "sqp",
+        choices=BRIDGE_ALLOCATORS,
+        doc="'sqp' (the paper's allocator), or a baseline with yaw held: 'tilt-limited' "
+        "(PX4-style tilt limit) or 'analytic-saturated' (closed form clipped per axis)",
     )
     engine: str = option(
         "auto",
@@ -97,6 +107,11 @@ class BridgeConfig:
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.allocator != "sqp" and self.yaw_mode != "hold":
+            raise OptionError(
+                f"bridge option allocator: {self.allocator!r} holds the yaw; "
+                "it needs yaw_mode 'hold'"
+            )
 
     @classmethod
     def from_toml(cls, path: str | Path, **overrides: Any) -> BridgeConfig:

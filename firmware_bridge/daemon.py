@@ -65,12 +65,16 @@ from firmware_bridge.flightlog import FlightLog
 from firmware_bridge.link import MavLink, mavlink2
 from firmware_bridge.securing import SECURED, Securer
 from firmware_bridge.vehicle import Commander, StateFilter
+from rtalloc.core.allocator_base import AllocatorBase
+from rtalloc.core.analytic import SaturatedClosedFormAllocator
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.native import NativeUnavailableError
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
+from rtalloc.core.tilt_limited import TiltLimitedAllocator
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
 from rtalloc.sim.control import ControllerConfig, PositionController, default_position_gains
+from rtalloc.sim.methods import engine_of
 from rtalloc.sim.metrics import compute_metrics
 from rtalloc.sim.outputs import metrics_document, write_json
 from rtalloc.sim.trajectory import Trajectory
@@ -173,7 +177,7 @@ class BridgeDaemon:
         self.failsafe_reason: str | None = None
         self.loop_stats: LoopStats | None = None
         self.flightlog = FlightLog(self.log_dir, cfg.log_chunk_period)
-        self.allocator: SQPAllocator | None = None
+        self.allocator: AllocatorBase | None = None
         self._allocator_heading = math.nan
         self.bounds: AllocationBounds | None = None
         self._stop_reason: str | None = None
@@ -374,26 +378,34 @@ class BridgeDaemon:
         gc.freeze()
         return not self._aborting()
 
-    def _prepare_allocator(self, heading: float) -> SQPAllocator:
+    def _prepare_allocator(self, heading: float) -> AllocatorBase:
         """Construct the allocator for ``heading`` and warm it with one allocation at hover
         (then forget that warm start)."""
         cfg = self.config
         self.bounds = bounds = self._flight_bounds(heading)
-        allocator = SQPAllocator(
-            self.params,
-            bounds,
-            yaw=heading if cfg.yaw_mode == "hold" else None,
-            settings=SQPSettings.realtime(),
-            on_invalid="hold",
-            engine=cfg.engine,
-            yaw_preference=cfg.yaw_preference,
-            yaw_target=heading,
-            rate_smoothing=cfg.rate_smoothing,
-        )
+        allocator: AllocatorBase
+        if cfg.allocator == "tilt-limited":
+            allocator = TiltLimitedAllocator(self.params, bounds, heading, on_invalid="hold")
+        elif cfg.allocator == "analytic-saturated":
+            allocator = SaturatedClosedFormAllocator(
+                self.params, bounds, heading, on_invalid="hold"
+            )
+        else:
+            allocator = SQPAllocator(
+                self.params,
+                bounds,
+                yaw=heading if cfg.yaw_mode == "hold" else None,
+                settings=SQPSettings.realtime(),
+                on_invalid="hold",
+                engine=cfg.engine,
+                yaw_preference=cfg.yaw_preference,
+                yaw_target=heading,
+                rate_smoothing=cfg.rate_smoothing,
+            )
         allocator.allocate((0.0, 0.0, 0.0), allocator.hover_zeta())
         allocator.reset()
         if self.allocator is None:
-            self.event(f"allocator ready: {allocator.name}, {allocator.engine} engine")
+            self.event(f"allocator ready: {allocator.name}, {engine_of(allocator)} engine")
         self.allocator, self._allocator_heading = allocator, heading
         return allocator
 
@@ -519,6 +531,8 @@ class BridgeDaemon:
             allocator = self._prepare_allocator(heading)
         bounds = self.bounds
         assert bounds is not None
+        # The SQP's own clock (its deadline is on it); the closed forms ignore the deadline.
+        clock = getattr(allocator, "clock", time.perf_counter)
         traj = self.trajectory
         T = duration if duration is not None else (traj.duration if traj else math.inf)
         n_rows = int(min(T, 3600.0) * cfg.rate) + 10
@@ -574,7 +588,7 @@ class BridgeDaemon:
                 fresh = now - self.setpoint_time < 0.5 and accel is not None
                 tau = accel if fresh and accel is not None else (0.0, 0.0, 0.0)
                 ref = (*pos, math.nan, math.nan, math.nan, *tau)
-            result = allocator.allocate(tau, zeta_prev[0], deadline=allocator.clock() + budget)
+            result = allocator.allocate(tau, zeta_prev[0], deadline=clock() + budget)
             z = result.zeta.tolist()
             self.send_attitude(z[0], z[1], z[2], z[3])
             zeta_prev[0] = result.zeta
@@ -743,8 +757,12 @@ class BridgeDaemon:
                 rec.log("bridge"), bounds, fixed_yaw=self.config.yaw_mode == "hold"
             )
             setup = {"control_period_s": self.period, "flavor": self.flavor.name}
-            engine = getattr(self, "allocator", None)
-            entry = {**metrics.to_json(), "engine": getattr(engine, "engine", "unknown")}
+            alloc = getattr(self, "allocator", None)
+            entry = {
+                **metrics.to_json(),
+                "allocator": self.config.allocator,
+                "engine": "unknown" if alloc is None else engine_of(alloc),
+            }
             doc = metrics_document("bridge", {"bridge": entry}, setup, bounds)
             write_json(self.log_dir / "metrics.json", doc)
         except (OSError, ValueError, ArithmeticError) as exc:

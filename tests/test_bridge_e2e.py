@@ -73,6 +73,30 @@ def test_px4_flies_the_time_scaled_paper_trajectory(rig) -> None:
     assert any(m.get_type() == "COMMAND_LONG" and m.command == 21 for m in msgs)  # LAND
 
 
+def test_px4_flies_the_tilt_limited_baseline(rig) -> None:
+    """The PX4-style baseline through the same daemon: every setpoint inside Table II, the tilt
+    of every reference within 14 deg, the flight summary naming the allocator."""
+    peer, daemon, _, tmp = rig
+    _, port, _ = peer("px4")
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", "--time-scale", "5", "--allocator",
+               "tilt-limited")  # fmt: skip
+    code, out = finish(d)
+    assert code == 0, out
+    summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+    assert summary["outcome"] == "trajectory done"
+    assert any(e.startswith("allocator ready: tilt-limited") for _, e in summary["events"])
+    metrics = json.loads((tmp / "logs" / "metrics.json").read_text())
+    entry = next(iter(metrics["methods"].values())) if "methods" in metrics else metrics
+    assert "tilt-limited" in json.dumps(entry)
+    log = np.load(tmp / "logs" / "bridge.npz")
+    z = log["zeta"]
+    tilt = np.arccos(np.cos(z[:, 0]) * np.cos(z[:, 1]))
+    assert tilt.max() <= 14 * DEG + 1e-9 and tilt.max() > 13 * DEG  # the limit was reached
+    err = log["position_ref"] - log["position"]
+    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.1
+    assert check_setpoints(read_tlog(tmp / "logs" / "bridge.tlog")) > 900
+
+
 def test_ardupilot_sets_raw_thrust_and_flies(rig) -> None:
     peer, daemon, _, tmp = rig
     _, port, _ = peer("ardupilot")

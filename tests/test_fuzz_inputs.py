@@ -191,3 +191,13 @@ def test_huge_flights_are_refused_in_one_line_before_anything_runs(argv, tmp_pat
     assert rtalloc_cli.main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and "GiB" in err[0], err
+
+
+def test_a_baseline_allocator_needs_the_yaw_held() -> None:
+    assert BridgeConfig(allocator="tilt-limited").allocator == "tilt-limited"
+    with pytest.raises(ValueError, match=r"allocator.*yaw_mode"):
+        BridgeConfig(allocator="tilt-limited", yaw_mode="free")
+    with pytest.raises(ValueError, match="allocator"):
+        BridgeConfig(allocator="pid")
+    code = bridge_cli.main(["run", "--connect", "udpout:127.0.0.1:9", "--allocator", "nope"])
+    assert code == 2

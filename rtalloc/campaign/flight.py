@@ -17,6 +17,7 @@ import numpy as np
 from rtalloc.campaign.spec import CampaignSpec, disturbances_of, trajectory_of
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
+from rtalloc.sim.control import AntiWindup, ControllerConfig
 from rtalloc.sim.methods import SQPOptions, engine_of
 from rtalloc.sim.metrics import compute_metrics
 from rtalloc.sim.scenarios import is_fixed_yaw, make_allocator
@@ -62,7 +63,9 @@ def fly(spec: CampaignSpec, case: dict[str, Any], method: str, log: bool = False
     t0 = time.perf_counter()
     try:
         params = QuadParams()
-        config = SimulationConfig()
+        config = SimulationConfig(
+            controller=ControllerConfig(anti_windup=AntiWindup(spec.anti_windup))
+        )
         bounds = AllocationBounds.paper().rescaled(config.control_period)
         trajectory = trajectory_of(spec, case)
         duration = spec.duration if spec.duration is not None else trajectory.duration

@@ -97,8 +97,9 @@ def win_fraction(wins: int, n: int) -> dict[str, Any]:
 def paired(rows: list[dict[str, Any]], a: str, b: str, seed: int = 0) -> dict[str, Any]:
     """A vs B on the cases both flew: for the RMS and the largest position error, the fraction
     of cases where A's is lower (Wilson interval) and the median of the paired differences
-    A - B (distribution-free interval, over the cases where both flights have one). A flight
-    that failed counts as infinitely bad (a crash is the worst outcome, not a missing one).
+    A - B (distribution-free interval, over the cases where both flights have one), and the
+    number of ties (equal to the last bit: neither counts as better). A flight that failed
+    counts as infinitely bad (a crash is the worst outcome, not a missing one).
     ``seed`` is kept for the signature (the intervals are exact, not resampled)."""
 
     def value(r: dict[str, Any], key: str) -> float:
@@ -118,11 +119,41 @@ def paired(rows: list[dict[str, Any]], a: str, b: str, seed: int = 0) -> dict[st
         win = win_fraction(int(np.count_nonzero(da < db)), len(cases))
         out["cases"] = len(cases)
         out[f"{label}_a_better"] = win
+        # Equal to the last bit (both exact, or both crashed): neither is better.
+        out[f"{label}_ties"] = int(np.count_nonzero(da == db))
         out[f"median_{label}_difference_m"] = float(np.median(diff)) if diff.size else math.nan
         out[f"median_{label}_difference_ci95_m"] = median_interval(diff)
     # The names of schema 1, kept: the RMS comparison.
     out["fraction_a_better"] = out["rms_a_better"]["fraction"]
     out["ci95"] = out["rms_a_better"]["ci95"]
+    return out
+
+
+#: Bins of the demand (envelope campaigns) in the summary and the figure.
+DEMAND_BINS = 5
+
+
+def demand_edges(rows: list[dict[str, Any]]) -> list[float]:
+    """Edges of :data:`DEMAND_BINS` equal-width bins over the rows' demands."""
+    d = [float(r["demand"]) for r in rows]
+    return np.linspace(min(d), max(d), DEMAND_BINS + 1).tolist()
+
+
+def by_demand(rows: list[dict[str, Any]], a: str, b: str) -> list[dict[str, Any]]:
+    """:func:`paired` of A vs B per demand bin (an envelope campaign's rows)."""
+    edges = demand_edges(rows)
+    out = []
+    for i in range(DEMAND_BINS):
+        lo, hi = edges[i], edges[i + 1]
+        last = i == DEMAND_BINS - 1
+        inside = [r for r in rows if lo <= r["demand"] < hi or (last and r["demand"] == hi)]
+        p = paired(inside, a, b)
+        if p.get("cases", 0) == 0:
+            continue
+        crashed = {
+            m: int(sum(bool(r.get("crashed")) for r in inside if r["method"] == m)) for m in (a, b)
+        }
+        out.append({"demand": [lo, hi], "crashed": crashed, **p})
     return out
 
 
@@ -147,12 +178,20 @@ def summarise(
         for b in spec.methods[i + 1 :]
     }
     flight_time = float(sum(r.get("flight_time_s", 0.0) for r in rows))
+    envelope = {}
+    if rows and all("demand" in r for r in rows):
+        envelope = {
+            f"{a} vs {b}": by_demand(rows, a, b)
+            for i, a in enumerate(spec.methods)
+            for b in spec.methods[i + 1 :]
+        }
     return {
         "schema": "rtalloc.campaign/1",
         "flights": len(rows),
         "planned": spec.cases * len(spec.methods),
         "methods": methods,
         "paired": comparisons,
+        "by_demand": envelope,
         "timing": {
             "wall_time_s": wall_time,
             "workers": workers,
@@ -237,8 +276,44 @@ def write_figures(spec: CampaignSpec, rows: list[dict[str, Any]], out: Path) -> 
     a1.legend(fontsize=8)
     written.append(out / "fig_campaign_sensitivity.png")
     fig.savefig(written[-1], dpi=100)
+    if all("demand" in r for r in rows):
+        written.append(_demand_figure(spec, rows, out / "fig_campaign_demand.png"))
     written.append(_worst_cases(spec, rows, out / "fig_campaign_worst.png"))
     return written
+
+
+def _demand_figure(spec: CampaignSpec, rows: list[dict[str, Any]], path: Path) -> Path:
+    """Against the demand: the last method's win rate over each other one (with its Wilson
+    interval) and the paired median RMS improvement, per demand bin."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    FigureCanvasAgg(fig)
+    a1, a2 = fig.subplots(1, 2)
+    last = spec.methods[-1]
+    for k, other in enumerate(spec.methods[:-1]):
+        bins = by_demand(rows, last, other)
+        mid = [0.5 * (b["demand"][0] + b["demand"][1]) for b in bins]
+        win = [b["rms_a_better"]["fraction"] for b in bins]
+        lo = [b["rms_a_better"]["fraction"] - b["rms_a_better"]["ci95"][0] for b in bins]
+        hi = [b["rms_a_better"]["ci95"][1] - b["rms_a_better"]["fraction"] for b in bins]
+        a1.errorbar(mid, win, yerr=[lo, hi], marker="o", capsize=3, color=f"C{k}", label=other)
+        gain = [-1e3 * b["median_rms_difference_m"] for b in bins]
+        a2.plot(mid, gain, marker="o", color=f"C{k}", label=other)
+    shape = spec.trajectory.get("shape", "")
+    unit = "demanded thrust / 20 N" if shape == "climb" else "demanded tilt [deg]"
+    a1.axhline(0.5, color="k", lw=0.5)
+    a1.set_ylim(0.0, 1.0)
+    a1.set_ylabel(f"fraction of cases where {last} has the lower RMS")
+    a2.axhline(0.0, color="k", lw=0.5)
+    a2.set_ylabel(f"median RMS improvement of {last} [mm]")
+    for a in (a1, a2):
+        a.set_xlabel(unit)
+        a.legend(fontsize=8, title=f"{last} vs")
+    fig.suptitle(f"envelope '{shape}': {spec.cases} paired cases per method")
+    fig.savefig(path, dpi=100)
+    return path
 
 
 def _worst_cases(spec: CampaignSpec, rows: list[dict[str, Any]], path: Path) -> Path:

@@ -15,10 +15,14 @@ there are, and every method flies the same cases (paired).
     duration = 30.0             # s per flight (default: the trajectory's)
     engine = "auto"             # SQP engine
     batch = 0                   # flights per Dask task (0: automatic)
+    anti_windup = "conditional" # position loop: conditional (the paper's) | back-calculation
 
     [trajectory]
-    kind = "paper"              # paper | scaled | random
+    kind = "paper"              # paper | scaled | random | envelope
     time_scale = [0.8, 1.2]     # scaled: the paper path k times faster at 1/k^2 the size
+    shape = "straight"          # envelope: straight | diagonal | climb | turn
+    demand = [8.0, 30.0]        # envelope: demanded tilt [deg] or thrust (climb: x 20 N)
+    direction = [0.0, 0.0]      # envelope: rotation of the manoeuvre about z [deg]
     waypoints = 5               # random: waypoints inside a box, timed for the envelope
     extent = 6.0                # random: half-width of the box [m] (height 1..extent)
     speed = 1.5                 # random: mean speed between waypoints [m/s]
@@ -66,6 +70,7 @@ import numpy as np
 from rtalloc.core.options import OptionError, check_choice, check_keys, check_number
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp_settings import Engine
+from rtalloc.sim.control import AntiWindup
 from rtalloc.sim.disturbances import (
     INTENSITY_W20,
     Disturbances,
@@ -73,6 +78,7 @@ from rtalloc.sim.disturbances import (
     Gust,
     SensorModel,
 )
+from rtalloc.sim.envelope import SHAPES, envelope_trajectory
 from rtalloc.sim.methods import METHODS
 from rtalloc.sim.trajectory import (
     ScaledTrajectory,
@@ -94,8 +100,17 @@ _MODEL_RELATIVE = (
 _MODEL_ABSOLUTE = ("motor_time_constant", "drag_linear", "drag_quadratic")
 _SENSOR_KEYS = ("position_noise", "velocity_noise", "attitude_noise", "rate_noise")
 _TABLES: dict[str, tuple[str, ...]] = {
-    "campaign": ("cases", "seed", "methods", "duration", "engine", "batch"),
-    "trajectory": ("kind", "time_scale", "waypoints", "extent", "speed"),
+    "campaign": ("cases", "seed", "methods", "duration", "engine", "batch", "anti_windup"),
+    "trajectory": (
+        "kind",
+        "time_scale",
+        "waypoints",
+        "extent",
+        "speed",
+        "shape",
+        "demand",
+        "direction",
+    ),
     "wind": ("mean", "turbulence", "w20", "gust"),
     "model_error": _MODEL_RELATIVE + _MODEL_ABSOLUTE,
     "sensors": (*_SENSOR_KEYS, "delay_samples"),
@@ -117,6 +132,7 @@ class CampaignSpec:
     duration: float | None = None
     engine: str = Engine.AUTO.value
     batch: int = 0
+    anti_windup: str = AntiWindup.CONDITIONAL.value
     trajectory: dict[str, Any] = field(default_factory=lambda: {"kind": "paper"})
     wind: dict[str, Any] = field(default_factory=dict)
     model_error: dict[str, Dist] = field(default_factory=dict)
@@ -190,7 +206,7 @@ def _parse(doc: dict[str, Any]) -> CampaignSpec:
     duration = c.get("duration")
     t = dict(doc.get("trajectory", {}))
     kind = check_choice(
-        "[trajectory]", "kind", t.get("kind", "paper"), ("paper", "scaled", "random")
+        "[trajectory]", "kind", t.get("kind", "paper"), ("paper", "scaled", "random", "envelope")
     )
     traj: dict[str, Any] = {"kind": kind}
     if kind == "scaled":
@@ -199,6 +215,27 @@ def _parse(doc: dict[str, Any]) -> CampaignSpec:
         traj["waypoints"] = _int("trajectory", "waypoints", t.get("waypoints", 5), 2, 50)
         traj["extent"] = _number("trajectory", "extent", t.get("extent", 5.0), 0.5, 1000.0)
         traj["speed"] = _number("trajectory", "speed", t.get("speed", 1.5), 0.05, 50.0)
+    if kind == "envelope":
+        traj["shape"] = check_choice("[trajectory]", "shape", t.get("shape", "straight"), SHAPES)
+        if "demand" not in t:
+            raise SpecError("[trajectory] demand: required for kind 'envelope' ([lo, hi])")
+        demand = _dist("trajectory", "demand", t["demand"])
+        if not (isinstance(demand, tuple) and demand[0] > 0.0):
+            raise SpecError("[trajectory] demand: expected [lo, hi] with 0 < lo <= hi")
+        limit = 5.0 if traj["shape"] == "climb" else 75.0
+        if demand[1] > limit:
+            raise SpecError(f"[trajectory] demand: at most {limit:g} for {traj['shape']!r}")
+        traj["demand"] = demand
+        direction = _dist("trajectory", "direction", t.get("direction", [0.0, 0.0]))
+        if not isinstance(direction, tuple) or max(map(abs, direction)) > 360.0:
+            raise SpecError("[trajectory] direction: expected [lo, hi] in degrees")
+        traj["direction"] = direction
+    anti_windup = check_choice(
+        "[campaign]",
+        "anti_windup",
+        c.get("anti_windup", AntiWindup.CONDITIONAL.value),
+        [a.value for a in AntiWindup],
+    )
     w = doc.get("wind", {})
     wind: dict[str, Any] = {}
     for key in ("mean", "w20", "gust"):
@@ -221,6 +258,7 @@ def _parse(doc: dict[str, Any]) -> CampaignSpec:
         duration=None if duration is None else _number("campaign", "duration", duration, 0.1, 1e5),
         engine=engine,
         batch=_int("campaign", "batch", c.get("batch", 0), 0, 10_000),
+        anti_windup=anti_windup,
         trajectory=traj,
         wind=wind,
         model_error={k: _dist("model_error", k, v) for k, v in doc.get("model_error", {}).items()},
@@ -278,6 +316,11 @@ def sample_case(spec: CampaignSpec, index: int) -> dict[str, Any]:
     for key in ("position", "velocity", "attitude"):
         for i, axis in enumerate("xyz"):
             case[f"initial_{key}_{axis}"] = _draw(rng, init.get(key)) if i < 3 else 0.0
+    # Drawn last, so that adding them left every other kind's cases as they were.
+    if t["kind"] == "envelope":
+        case["shape"] = t["shape"]
+        case["demand"] = _draw(rng, t["demand"])
+        case["direction_deg"] = _draw(rng, t["direction"])
     return case
 
 
@@ -287,6 +330,10 @@ def trajectory_of(spec: CampaignSpec, case: dict[str, Any]) -> Trajectory:
     kind = case["trajectory"]
     if kind == "paper":
         return paper_trajectory()
+    if kind == "envelope":
+        return envelope_trajectory(
+            case["shape"], case["demand"], math.radians(case["direction_deg"])
+        )
     if kind == "scaled":
         k = max(float(case["time_scale"]), 0.05)
         return ScaledTrajectory(paper_trajectory(), k, 1.0 / k**2)

@@ -107,6 +107,9 @@ class AllocatorBase(ABC):
         per-sample box.
         """
 
+    def reset(self) -> None:  # noqa: B027 - a hook with a do-nothing default, not abstract
+        """Forget any warm-start state (an SQP's); the closed forms keep none."""
+
     # -- boundary -------------------------------------------------------------------------------
     def _check_inputs(
         self, tau: ArrayLike, zeta_prev: ArrayLike | None

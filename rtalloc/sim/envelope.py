@@ -11,9 +11,10 @@ what is measured). The demand is the quantity the bounds limit:
 * ``climb``: a rest-to-rest climb whose peak vertical acceleration makes the demanded thrust
   ``demand`` times Table II's 20 N while accelerating, and less than zero (the lower bound)
   while braking once ``demand`` exceeds ``2 m g / 20 N`` (0.64);
-* ``turn``: one horizontal loop of radius :data:`TURN_RADIUS` at the speed whose centripetal
-  acceleration demands a tilt of ``demand`` [deg] (the direction sweeps through every
-  heading, so free yaw can turn the box toward it).
+* ``turn``: one horizontal loop of radius :data:`TURN_RADIUS` at the speed whose largest
+  horizontal acceleration (centripetal, and tangential while speeding up) demands a tilt of
+  ``demand`` [deg] (the direction sweeps through every heading, so free yaw can turn the box
+  toward it).
 
 ``direction`` (rad) rotates the manoeuvre about the vertical (0 for the shapes above).
 """
@@ -21,6 +22,8 @@ what is measured). The demand is the quantity the bounds limit:
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 from rtalloc.core.params import QuadParams
 from rtalloc.sim.trajectory import Circle, Hold, Line, PiecewiseTrajectory
@@ -42,6 +45,23 @@ SHAPES = ("straight", "diagonal", "climb", "turn")
 def _leg_length(peak_acceleration: float) -> float:
     # SmoothProfile: peak = 1.5 v_c / Tb with v_c = L / (T - Tb).
     return peak_acceleration * (LEG_TIME - LEG_BLEND) * LEG_BLEND / 1.5
+
+
+def _turn_speed(peak: float, blend: float) -> float:
+    """The cruise speed of the turn whose largest horizontal acceleration (centripetal plus
+    the blend's tangential one, :class:`~rtalloc.sim.trajectory.SmoothProfile`) is ``peak``."""
+    u = np.linspace(0.0, 1.0, 401)
+
+    def largest(v: float) -> float:
+        tangential = 6.0 * v * u * (1.0 - u) / blend
+        speed = v * (3.0 - 2.0 * u) * u * u
+        return float(np.max(np.hypot(tangential, speed * speed / TURN_RADIUS)))
+
+    lo, hi = 0.0, math.sqrt(peak * TURN_RADIUS)  # the cruise alone reaches peak at hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if largest(mid) < peak else (lo, mid)
+    return lo
 
 
 def envelope_trajectory(
@@ -71,8 +91,8 @@ def envelope_trajectory(
         end = (0.0, 0.0, ALTITUDE + _leg_length(accel))
         segments += [Line(top, end, LEG_TIME, LEG_BLEND), Hold(end, RECOVERY)]
     else:
-        speed = math.sqrt(TURN_RADIUS * p.g * math.tan(math.radians(demand)))
         blend = 2.0
+        speed = _turn_speed(p.g * math.tan(math.radians(demand)), blend)
         loop = 2.0 * math.pi * TURN_RADIUS
         centre = (TURN_RADIUS * math.cos(direction), TURN_RADIUS * math.sin(direction), ALTITUDE)
         start = direction + math.pi  # the loop starts and ends at ``top``

@@ -73,10 +73,11 @@ from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
 from rtalloc.core.tilt_limited import TiltLimitedAllocator
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
-from rtalloc.sim.control import ControllerConfig, PositionController, default_position_gains
+from rtalloc.sim.control import ControllerConfig, PositionController
 from rtalloc.sim.methods import engine_of
 from rtalloc.sim.metrics import compute_metrics
 from rtalloc.sim.outputs import metrics_document, write_json
+from rtalloc.sim.simulation import unmet_acceleration
 from rtalloc.sim.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -165,7 +166,9 @@ class BridgeDaemon:
             self.event,
             lambda: self._signals,
         )
-        self.position_controller = PositionController(default_position_gains(), self.period)
+        # The position loop of rtalloc's simulations: back-calculation from what the allocator
+        # achieved (ControllerConfig's default), whichever allocator flies.
+        self.position_controller = PositionController.from_config(ControllerConfig(), self.period)
         self.hover_fraction: float | None = None
         self._thrust_model: frames.ThrustModel | None = None
         self.angle_boost = False
@@ -541,6 +544,7 @@ class BridgeDaemon:
         zeta = np.clip([0.0, 0.0, heading, self.params.hover_thrust], bounds.lower, bounds.upper)
         zeta_prev = [zeta]
         saturated = [False]  # the last allocation could not realise tau: anti-windup (eq 21)
+        unmet = [(0.0, 0.0, 0.0)]  # tau - B(zeta) of the last allocation (back-calculation)
         sat_tol = ControllerConfig().saturation_tolerance
         failsafe: dict[str, float] = {}
         track = {"max_height": 0.0, "error_since": math.inf}
@@ -580,7 +584,7 @@ class BridgeDaemon:
                 r = traj.sample(t)
                 ref = (start[0] + r[0] - ref0[0], start[1] + r[1] - ref0[1],
                        start[2] + r[2] - ref0[2], *r[3:])  # fmt: skip
-                tau = self.position_controller.update(ref, pos, st.velocity, saturated[0])
+                tau = self.position_controller.update(ref, pos, st.velocity, saturated[0], unmet[0])
                 if not self._tracking_ok(t, now, ref, pos, track):
                     return None
             else:
@@ -593,6 +597,7 @@ class BridgeDaemon:
             self.send_attitude(z[0], z[1], z[2], z[3])
             zeta_prev[0] = result.zeta
             saturated[0] = result.residual > sat_tol
+            unmet[0] = unmet_acceleration(tau, result.zeta, self.params)
             state = (*pos, *st.velocity, *st.attitude, *st.body_rates)
             rec.record_values(t, state, ref, tau, result, (z[3], math.nan, math.nan, math.nan))
             flog.maybe_write_chunk(t)

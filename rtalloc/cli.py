@@ -178,6 +178,7 @@ def summary_table(runs: dict) -> str:
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    from rtalloc.sim.control import AntiWindup, ControllerConfig
     from rtalloc.sim.plant import PlantConfig
     from rtalloc.sim.scenarios import run_scenarios
     from rtalloc.sim.simulation import SimulationConfig
@@ -191,6 +192,7 @@ def _simulate(args: argparse.Namespace) -> int:
             plant=PlantConfig(
                 physics_dt=1.0 / args.physics_rate, motor_time_constant=args.motor_lag
             ),
+            controller=ControllerConfig(anti_windup=AntiWindup(args.anti_windup)),
         )
         settings = SQPSettings(hessian=args.hessian)
     except (OSError, ValueError) as exc:
@@ -521,6 +523,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--motor-lag", type=TIME_CONSTANT, default=0.0, help="motor time constant [s] (0: none)"
     )
     s.add_argument("--hessian", choices=["exact", "bfgs", "gauss-newton"], default="exact")
+    s.add_argument(
+        "--anti-windup",
+        choices=["back-calculation", "conditional"],
+        default="back-calculation",
+        help="position loop: back-calculation from what the allocator achieved (default), or "
+        "conditional integration (the paper's controller)",
+    )
     s.add_argument("--qp", default="osqp", help="QP back end: osqp or qpsolvers:<name>")
     add_sqp_options(s)
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

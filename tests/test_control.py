@@ -83,3 +83,33 @@ def test_bad_gains_raise() -> None:
         PIDGains(kp=(-1, 0, 0), ki=(0, 0, 0), kd=(0, 0, 0))
     with pytest.raises(ValueError, match="period"):
         PositionController(default_position_gains(), 0.0)
+
+
+def test_back_calculation_unwinds_by_the_unmet_command() -> None:
+    """I += (e - k_b (tau - B(zeta))) dt: zero unmet command integrates plainly; an unmet one
+    pulls the integral back in proportion, without the conditional mode's freeze."""
+    from rtalloc.sim.control import AntiWindup, ControllerConfig
+
+    cfg = ControllerConfig()
+    assert cfg.anti_windup is AntiWindup.BACK_CALCULATION  # the default, for every allocator
+    assert ControllerConfig.paper().anti_windup is AntiWindup.CONDITIONAL
+    kb = cfg.tracking_gains()
+    assert kb == pytest.approx(tuple(1.0 / k for k in cfg.position.kp))
+    c = PositionController.from_config(cfg, 0.01)
+    plain = PositionController(cfg.position, 0.01)  # conditional, never saturated
+    ref = (0.3, -0.2, 0.1) + (0.0,) * 6
+    for _ in range(50):
+        a = c.update(ref, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), excess=(0.0, 0.0, 0.0))
+        b = plain.update(ref, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        assert a == b
+    before = c.integral
+    unmet = (2.0, 0.0, -1.0)
+    c.update(ref, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), saturated=True, excess=unmet)
+    after = c.integral
+    for i, (e, x) in enumerate(zip((0.3, -0.2, 0.1), unmet, strict=True)):
+        assert after[i] == pytest.approx(before[i] + (e - kb[i] * x) * 0.01)
+    assert after[0] < before[0] and after[1] < before[1]  # x unwinds, y still integrates
+    with pytest.raises(ValueError, match="tracking_gain"):
+        ControllerConfig(tracking_gain=(1.0, -1.0, 1.0))
+    with pytest.raises(ValueError):
+        ControllerConfig(anti_windup="bang-bang")  # type: ignore[arg-type]

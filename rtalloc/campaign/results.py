@@ -94,11 +94,16 @@ def win_fraction(wins: int, n: int) -> dict[str, Any]:
     return {"fraction": wins / n, "wins": wins, "ci95": [float(ci.low), float(ci.high)]}
 
 
+#: Paired errors closer than this [m] are a tie: two flights that differ by rounding, or by a
+#: tenth of a millimetre where the position sensor's noise is centimetres, are the same flight.
+TIE_TOLERANCE_M = 1e-4
+
+
 def paired(rows: list[dict[str, Any]], a: str, b: str, seed: int = 0) -> dict[str, Any]:
     """A vs B on the cases both flew: for the RMS and the largest position error, the fraction
     of cases where A's is lower (Wilson interval) and the median of the paired differences
     A - B (distribution-free interval, over the cases where both flights have one), and the
-    number of ties (equal to the last bit: neither counts as better). A flight that failed
+    number of ties (within :data:`TIE_TOLERANCE_M`: neither counts as better). A flight that failed
     counts as infinitely bad (a crash is the worst outcome, not a missing one).
     ``seed`` is kept for the signature (the intervals are exact, not resampled)."""
 
@@ -116,11 +121,12 @@ def paired(rows: list[dict[str, Any]], a: str, b: str, seed: int = 0) -> dict[st
         db = np.array([rb[c] for c in cases])
         finite = np.isfinite(da) & np.isfinite(db)
         diff = da[finite] - db[finite]
-        win = win_fraction(int(np.count_nonzero(da < db)), len(cases))
+        # Within TIE_TOLERANCE_M (or both crashed): neither is better.
+        tie = (da == db) | (np.abs(da - db) <= TIE_TOLERANCE_M)
+        win = win_fraction(int(np.count_nonzero((da < db) & ~tie)), len(cases))
         out["cases"] = len(cases)
         out[f"{label}_a_better"] = win
-        # Equal to the last bit (both exact, or both crashed): neither is better.
-        out[f"{label}_ties"] = int(np.count_nonzero(da == db))
+        out[f"{label}_ties"] = int(np.count_nonzero(tie))
         out[f"median_{label}_difference_m"] = float(np.median(diff)) if diff.size else math.nan
         out[f"median_{label}_difference_ci95_m"] = median_interval(diff)
     # The names of schema 1, kept: the RMS comparison.

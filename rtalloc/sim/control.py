@@ -80,7 +80,8 @@ class AntiWindup(StrEnum):
     #: ``saturation_tolerance`` (conditional integration).
     CONDITIONAL = "conditional"
     #: Back-calculation: ``I += (e - k_b (tau - B(zeta))) dt``, per axis, with the tracking
-    #: gain ``k_b`` (default ``2 / kp``, the tracking anti-windup gain PX4's velocity loop uses).
+    #: gain ``k_b`` (default ``1 / kp``: the unmet acceleration counted as the position error
+    #: that would ask for it; chosen by measurement, README "The paper's claims, measured").
     BACK_CALCULATION = "back-calculation"
 
 
@@ -96,15 +97,17 @@ class ControllerConfig:
         Allocation residual ``||tau - B(zeta)||`` [m/s^2] above which the position loop treats
         its command as saturated (conditional anti-windup only).
     anti_windup : AntiWindup
-        The position loop's anti-windup; :meth:`paper` is the paper's configuration.
+        The position loop's anti-windup: back-calculation from what the allocator achieved
+        (default, the same for every allocator); :meth:`paper` is the paper's configuration
+        (conditional integration).
     tracking_gain : tuple of 3 floats, optional
-        ``k_b`` of back-calculation per axis [s^2]; default ``2 / kp`` (0 where ``kp = 0``).
+        ``k_b`` of back-calculation per axis [s^2]; default ``1 / kp`` (0 where ``kp = 0``).
     """
 
     position: PIDGains = field(default_factory=default_position_gains)
     attitude: PIDGains = field(default_factory=default_attitude_gains)
     saturation_tolerance: float = 1e-3
-    anti_windup: AntiWindup = AntiWindup.CONDITIONAL
+    anti_windup: AntiWindup = AntiWindup.BACK_CALCULATION
     tracking_gain: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
@@ -122,11 +125,11 @@ class ControllerConfig:
         return cls(anti_windup=AntiWindup.CONDITIONAL)
 
     def tracking_gains(self) -> tuple[float, float, float]:
-        """``k_b`` per axis: :attr:`tracking_gain`, or ``2 / kp`` (0 where ``kp = 0``)."""
+        """``k_b`` per axis: :attr:`tracking_gain`, or ``1 / kp`` (0 where ``kp = 0``)."""
         if self.tracking_gain is not None:
             return self.tracking_gain
         kp = self.position.kp
-        k = [2.0 / v if v > 0.0 else 0.0 for v in kp]
+        k = [1.0 / v if v > 0.0 else 0.0 for v in kp]
         return k[0], k[1], k[2]
 
 

@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from rtalloc.core.options import OptionError, check_dataclass, check_keys, option
 from rtalloc.core.params import QuadParams
-from rtalloc.core.sqp_settings import Engine
+from rtalloc.core.sqp_settings import YAW_RETURN_WEIGHT, Engine
 
 #: Table II's U1 maximum (20 N) as a multiple of the paper vehicle's hover thrust.
 PAPER_THRUST_RATIO = 20.0 / (QuadParams().mass * QuadParams().g)
@@ -74,7 +74,10 @@ class BridgeConfig:
         doc="SQP engine: 'auto' (native when available), 'native' or 'python'",
     )
     yaw_preference: float = option(
-        0.0, 0.0, 1e3, doc="with yaw_mode 'free': pull toward the take-off heading (0: none)"
+        YAW_RETURN_WEIGHT,
+        0.0,
+        1e3,
+        doc="with yaw_mode 'free': pull toward the take-off heading (0: the paper's problem)",
     )
     rate_smoothing: float = option(0.0, 0.0, 1e3, doc="weight on reference changes (0: none)")
     state_timeout: float = option(0.5, 0.05, 10.0, doc="position/attitude age that fails safe [s]")

@@ -166,8 +166,8 @@ class BridgeDaemon:
             self.event,
             lambda: self._signals,
         )
-        # The position loop of rtalloc's simulations: back-calculation from what the allocator
-        # achieved (ControllerConfig's default), whichever allocator flies.
+        # The position loop of rtalloc's simulations (ControllerConfig's anti-windup), whichever
+        # allocator flies.
         self.position_controller = PositionController.from_config(ControllerConfig(), self.period)
         self.hover_fraction: float | None = None
         self._thrust_model: frames.ThrustModel | None = None

@@ -195,6 +195,11 @@ def _simulate(args: argparse.Namespace) -> int:
             controller=ControllerConfig(anti_windup=AntiWindup(args.anti_windup)),
         )
         settings = SQPSettings(hessian=args.hessian)
+        bounds = AllocationBounds.paper().rescaled(config.control_period)
+        if args.tilt_rate is not None:
+            rate = bounds.rate.copy()
+            rate[:2] = math.radians(args.tilt_rate) * config.control_period
+            bounds = AllocationBounds(bounds.lower, bounds.upper, rate, bounds.sample_time)
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -204,6 +209,7 @@ def _simulate(args: argparse.Namespace) -> int:
         runs = run_scenarios(
             args.scenario,
             out,
+            bounds=bounds,
             trajectory=trajectory,
             config=config,
             settings=settings,
@@ -524,11 +530,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--hessian", choices=["exact", "bfgs", "gauss-newton"], default="exact")
     s.add_argument(
+        "--tilt-rate",
+        type=number(1.0, 1e4),
+        default=None,
+        help="roll and pitch rate bound [deg/s] instead of Table II's 8.5 deg per sample "
+        "(850 deg/s at 100 Hz)",
+    )
+    s.add_argument(
         "--anti-windup",
         choices=["back-calculation", "conditional"],
-        default="back-calculation",
-        help="position loop: back-calculation from what the allocator achieved (default), or "
-        "conditional integration (the paper's controller)",
+        default="conditional",
+        help="position loop: conditional integration (the paper's controller, default) or "
+        "back-calculation from what the allocator achieved",
     )
     s.add_argument("--qp", default="osqp", help="QP back end: osqp or qpsolvers:<name>")
     add_sqp_options(s)

@@ -26,6 +26,11 @@ def _rows(folder: Path) -> list[dict]:
     return pq.read_table(folder / "flights.parquet").to_pylist()
 
 
+def _mm(v: float) -> str:
+    """A length given in mm, in m from a metre on."""
+    return f"{v / 1e3:.1f} m" if abs(v) >= 1e3 else f"{v:.1f}"
+
+
 def _cell(p: dict, key: str) -> str:
     """The SQP's win fraction with its Wilson interval, ties, and the median gain."""
     a, n = p[f"{key}_a_better"], p["cases"]
@@ -33,7 +38,7 @@ def _cell(p: dict, key: str) -> str:
     lo, hi = sorted(-1e3 * v for v in p[f"median_{key}_difference_ci95_m"])
     return (
         f"{100 * a['fraction']:.1f} % ({100 * a['ci95'][0]:.1f}-{100 * a['ci95'][1]:.1f}), "
-        f"ties {100 * p[f'{key}_ties'] / n:.0f} % | {m:.1f} ({lo:.1f} to {hi:.1f})"
+        f"ties {100 * p[f'{key}_ties'] / n:.0f} % | {_mm(m)} ({_mm(lo)} to {_mm(hi)})"
     )
 
 

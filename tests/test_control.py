@@ -90,8 +90,8 @@ def test_back_calculation_unwinds_by_the_unmet_command() -> None:
     pulls the integral back in proportion, without the conditional mode's freeze."""
     from rtalloc.sim.control import AntiWindup, ControllerConfig
 
-    cfg = ControllerConfig()
-    assert cfg.anti_windup is AntiWindup.BACK_CALCULATION  # the default, for every allocator
+    cfg = ControllerConfig(anti_windup=AntiWindup.BACK_CALCULATION)
+    assert ControllerConfig().anti_windup is AntiWindup.CONDITIONAL  # the default: the paper's
     assert ControllerConfig.paper().anti_windup is AntiWindup.CONDITIONAL
     kb = cfg.tracking_gains()
     assert kb == pytest.approx(tuple(1.0 / k for k in cfg.position.kp))

@@ -304,16 +304,21 @@ def _demand_figure(spec: CampaignSpec, rows: list[dict[str, Any]], path: Path) -
         win = [b["rms_a_better"]["fraction"] for b in bins]
         lo = [b["rms_a_better"]["fraction"] - b["rms_a_better"]["ci95"][0] for b in bins]
         hi = [b["rms_a_better"]["ci95"][1] - b["rms_a_better"]["fraction"] for b in bins]
-        a1.errorbar(mid, win, yerr=[lo, hi], marker="o", capsize=3, color=f"C{k}", label=other)
+        shift = (k - 1) * 0.01 * (mid[-1] - mid[0] if len(mid) > 1 else 1.0)  # no overlap
+        a1.errorbar([x + shift for x in mid], win, yerr=[lo, hi], marker="o", capsize=3,
+                    color=f"C{k}", label=other)  # fmt: skip
         gain = [-1e3 * b["median_rms_difference_m"] for b in bins]
         a2.plot(mid, gain, marker="o", color=f"C{k}", label=other)
     shape = spec.trajectory.get("shape", "")
     unit = "demanded thrust / 20 N" if shape == "climb" else "demanded tilt [deg]"
     a1.axhline(0.5, color="k", lw=0.5)
-    a1.set_ylim(0.0, 1.0)
-    a1.set_ylabel(f"fraction of cases where {last} has the lower RMS")
+    a1.set_ylim(0.0, 1.02)
+    a1.set_ylabel("fraction with the lower RMS error")
+    a1.set_title(f"{last} better than ... (95 % Wilson)", fontsize=9)
     a2.axhline(0.0, color="k", lw=0.5)
-    a2.set_ylabel(f"median RMS improvement of {last} [mm]")
+    a2.set_yscale("symlog", linthresh=1.0)
+    a2.set_ylabel("median paired RMS improvement [mm]")
+    a2.set_title(f"... minus {last}", fontsize=9)
     for a in (a1, a2):
         a.set_xlabel(unit)
         a.legend(fontsize=8, title=f"{last} vs")

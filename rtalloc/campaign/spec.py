@@ -15,7 +15,7 @@ there are, and every method flies the same cases (paired).
     duration = 30.0             # s per flight (default: the trajectory's)
     engine = "auto"             # SQP engine
     batch = 0                   # flights per Dask task (0: automatic)
-    anti_windup = "back-calculation"  # position loop; "conditional": the paper's controller
+    anti_windup = "conditional" # position loop: conditional (the paper's) | back-calculation
 
     [trajectory]
     kind = "paper"              # paper | scaled | random | envelope
@@ -132,7 +132,7 @@ class CampaignSpec:
     duration: float | None = None
     engine: str = Engine.AUTO.value
     batch: int = 0
-    anti_windup: str = AntiWindup.BACK_CALCULATION.value
+    anti_windup: str = AntiWindup.CONDITIONAL.value
     trajectory: dict[str, Any] = field(default_factory=lambda: {"kind": "paper"})
     wind: dict[str, Any] = field(default_factory=dict)
     model_error: dict[str, Dist] = field(default_factory=dict)
@@ -233,7 +233,7 @@ def _parse(doc: dict[str, Any]) -> CampaignSpec:
     anti_windup = check_choice(
         "[campaign]",
         "anti_windup",
-        c.get("anti_windup", AntiWindup.BACK_CALCULATION.value),
+        c.get("anti_windup", AntiWindup.CONDITIONAL.value),
         [a.value for a in AntiWindup],
     )
     w = doc.get("wind", {})

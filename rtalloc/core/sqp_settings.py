@@ -143,3 +143,10 @@ class SQPSettings:
             max_function_evaluations=REALTIME_MAX_FUNCTION_EVALUATIONS,
         )
         return replace(base, **overrides)  # type: ignore[arg-type]
+
+
+#: The ``yaw_preference`` of the practical free-yaw profile (method ``sqp-yaw-return``, the
+#: bridge's ``yaw_mode = "free"``): of 0.001, 0.01, 0.1, 1 and 10, the one with the least yaw
+#: excursion whose median paired RMS error stays within 0.5 mm of the paper's free yaw, over 200
+#: disturbed paper flights (+0.29 mm; mean yaw excursion 0.63 deg against 5.38 deg).
+YAW_RETURN_WEIGHT = 0.01

@@ -81,7 +81,9 @@ class AntiWindup(StrEnum):
     CONDITIONAL = "conditional"
     #: Back-calculation: ``I += (e - k_b (tau - B(zeta))) dt``, per axis, with the tracking
     #: gain ``k_b`` (default ``1 / kp``: the unmet acceleration counted as the position error
-    #: that would ask for it; chosen by measurement, README "The paper's claims, measured").
+    #: that would ask for it; the best of 0.5, 1, 2 and 4 over kp on the nominal flights).
+    #: Not the default: under wind and model error it loses (README "The paper's claims,
+    #: measured"), because the integral it unwinds holds the wind and model-error estimate.
     BACK_CALCULATION = "back-calculation"
 
 
@@ -97,9 +99,9 @@ class ControllerConfig:
         Allocation residual ``||tau - B(zeta)||`` [m/s^2] above which the position loop treats
         its command as saturated (conditional anti-windup only).
     anti_windup : AntiWindup
-        The position loop's anti-windup: back-calculation from what the allocator achieved
-        (default, the same for every allocator); :meth:`paper` is the paper's configuration
-        (conditional integration).
+        The position loop's anti-windup, the same for every allocator: conditional
+        integration (default, the paper's, :meth:`paper`) or back-calculation from what the
+        allocator achieved.
     tracking_gain : tuple of 3 floats, optional
         ``k_b`` of back-calculation per axis [s^2]; default ``1 / kp`` (0 where ``kp = 0``).
     """
@@ -107,7 +109,7 @@ class ControllerConfig:
     position: PIDGains = field(default_factory=default_position_gains)
     attitude: PIDGains = field(default_factory=default_attitude_gains)
     saturation_tolerance: float = 1e-3
-    anti_windup: AntiWindup = AntiWindup.BACK_CALCULATION
+    anti_windup: AntiWindup = AntiWindup.CONDITIONAL
     tracking_gain: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:

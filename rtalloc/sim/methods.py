@@ -10,7 +10,10 @@ real-time run and the command line all read :data:`METHODS`; a new method is one
   tilt limit (:mod:`rtalloc.core.tilt_limited`: the baseline an autopilot user flies), and SQP
   with Table II on roll, pitch and thrust.
 * ``bounded-yaw`` (scenario 2): SQP with every reference bounded by Table II, yaw free inside
-  its bounds.
+  its bounds: the paper's problem (``sqp-bounded-yaw``), and its practical variant
+  ``sqp-yaw-return``, whose yaw is pulled back to the desired heading with the weight
+  :data:`YAW_RETURN_WEIGHT` (README, "The paper's claims, measured": the same tracking within
+  0.3 mm, a tenth of the yaw excursion).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from rtalloc.core.analytic import ClosedFormAllocator, SaturatedClosedFormAlloca
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import Engine, SQPAllocator, SQPSettings
+from rtalloc.core.sqp_settings import YAW_RETURN_WEIGHT
 from rtalloc.core.tilt_limited import TiltLimitedAllocator
 
 #: The paper's fixed yaw of scenario 1 [rad].
@@ -70,7 +74,9 @@ class MethodSpec:
         return self.factory(params, bounds, settings, qp, yaw, options or SQPOptions())
 
 
-def _sqp(fixed: bool) -> AllocatorFactory:
+def _sqp(fixed: bool, yaw_preference: float = 0.0) -> AllocatorFactory:
+    """An SQP method: fixed or free yaw; ``yaw_preference`` unless the options set one."""
+
     def make(
         p: QuadParams,
         b: AllocationBounds,
@@ -87,7 +93,7 @@ def _sqp(fixed: bool) -> AllocatorFactory:
             qp=qp,
             on_invalid="hold",
             engine=options.engine,
-            yaw_preference=options.yaw_preference,
+            yaw_preference=options.yaw_preference or yaw_preference,
             yaw_target=yaw,
             rate_smoothing=options.rate_smoothing,
         )
@@ -132,6 +138,13 @@ METHODS: dict[str, MethodSpec] = {
             False,
             _sqp(fixed=False),
             {"color": "tab:purple", "linestyle": "-", "label": "numerical (bounded)"},
+        ),
+        MethodSpec(
+            "sqp-yaw-return",
+            "bounded-yaw",
+            False,
+            _sqp(fixed=False, yaw_preference=YAW_RETURN_WEIGHT),
+            {"color": "tab:orange", "linestyle": "-", "label": "numerical (bounded, yaw returns)"},
         ),
     )
 }

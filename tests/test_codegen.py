@@ -143,7 +143,7 @@ def test_footprint_and_single_precision_build(free_build, tmp_path: Path) -> Non
     r = generate(tmp_path / "f32", single_precision=True, yaw=YAW)
     assert r.footprint["static_ram_bytes"] < 8192 and r.footprint["text_bytes"] > 0
     header = (tmp_path / "f32" / "rtalloc_params.h").read_text()
-    assert "#define RTALLOC_OPTIMALITY_TOLERANCE 0.0001" in header
+    assert "#define RTALLOC_OPTIMALITY_TOLERANCE ((rt_real)0.0001)" in header
     # The float build tracks the double Python allocator to float accuracy on a flown path
     # (fixed yaw: with free yaw the looser tolerance leaves yaw anywhere along its flat valley).
     csv = tmp_path / "replay.csv"

@@ -130,7 +130,11 @@ def test_single_scenario_and_waypoints(tmp_path: Path, capsys) -> None:
          "--quiet", "--no-figures"]
     )  # fmt: skip
     assert code == 0
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "sqp-bounded-yaw.npz"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "metrics.json",
+        "sqp-bounded-yaw.npz",
+        "sqp-yaw-return.npz",
+    ]
     log = np.load(out / "sqp-bounded-yaw.npz")
     assert log["t"][-1] == pytest.approx(12.0)
     assert np.linalg.norm(log["position"][-1] - [2.0, 0.0, 0.0]) < 0.05

@@ -55,6 +55,7 @@ SQP_SOURCES = (
     "rtalloc_default.c",
     "rtalloc_timing.c",
     "rtalloc_replay.c",
+    "rtalloc_test.c",
 )
 STATIC_LIBRARY = "librtalloc_embedded.a"
 
@@ -69,9 +70,11 @@ def reference_settings(**overrides: object) -> SQPSettings:
 
 
 def _c(v: float) -> str:
+    """A real literal as ``rt_real`` (an explicit cast: the float build converts it without
+    an implicit double-to-float conversion, so ``-Wconversion -Werror`` holds)."""
     if math.isinf(v):
-        return "INFINITY" if v > 0 else "-INFINITY"
-    return repr(float(v))
+        return "((rt_real)INFINITY)" if v > 0 else "((rt_real)-INFINITY)"
+    return f"((rt_real){float(v)!r})"
 
 
 def _c_array(values: ArrayLike) -> str:

@@ -28,7 +28,7 @@ void rtalloc_reset(void) {
 
 int rtalloc_allocate(const rt_real tau[3], const rt_real zeta_prev[4], rt_real zeta_out[4],
                      rtalloc_info *info) {
-  return rtalloc_solve(&g_problem, &g_settings, &g_state, tau, zeta_prev, INFINITY, zeta_out,
+  return rtalloc_solve(&g_problem, &g_settings, &g_state, tau, zeta_prev, (double)INFINITY, zeta_out,
                        info);
 }
 

@@ -28,6 +28,12 @@
 #ifndef RTALLOC_EMBEDDED_H
 #define RTALLOC_EMBEDDED_H
 
+/* The library's version: the Python package's (rtalloc.__version__), checked by the tests. */
+#define RTALLOC_VERSION "0.1.0"
+#define RTALLOC_VERSION_MAJOR 0
+#define RTALLOC_VERSION_MINOR 1
+#define RTALLOC_VERSION_PATCH 0
+
 #ifdef __cplusplus
 extern "C" {
 #endif

@@ -23,6 +23,9 @@
 #define RASIN asin
 #define RATAN2 atan2
 #endif
+/* Infinity in the build's precision (INFINITY is a float: comparing it to a double would
+ * promote it implicitly). */
+#define RT_INF ((rt_real)INFINITY)
 
 /* Passes of the active-set iteration before OSQP (python_sqp._ACTIVE_SET_PASSES).
  * tests/test_native_build.py holds every constant here equal to its Python twin. */
@@ -195,7 +198,7 @@ static rt_real valley_cost(const rtalloc_problem *p, rt_real psi, const rt_real 
   const rt_real *w = p->weight;
   rt_real phi, theta, d0, d1, d2, e;
   valley_angles(psi, n, &phi, &theta);
-  if (!(lo[0] <= phi && phi <= hi[0] && lo[1] <= theta && theta <= hi[1])) return INFINITY;
+  if (!(lo[0] <= phi && phi <= hi[0] && lo[1] <= theta && theta <= hi[1])) return RT_INF;
   d0 = phi - z0[0];
   d1 = theta - z0[1];
   d2 = psi - z0[2];
@@ -209,7 +212,7 @@ static int valley_point(const rtalloc_problem *p, const rt_real tau[3], const rt
                         const rt_real lo[4], const rt_real hi[4], rt_real z[4]) {
   const rt_real inv_phi = (rt_real)0.6180339887498949;
   rt_real ax = tau[0], ay = tau[1], az = tau[2] + p->g, n[3], norm, thrust, width;
-  rt_real best_cost = INFINITY, psi, psi_cost, a, b, x1, x2, c1, c2;
+  rt_real best_cost = RT_INF, psi, psi_cost, a, b, x1, x2, c1, c2;
   int k, best = 0;
   norm = RSQRT(ax * ax + ay * ay + az * az);
   if (!(az > 0 && lo[2] < hi[2])) return 0;
@@ -220,17 +223,17 @@ static int valley_point(const rtalloc_problem *p, const rt_real tau[3], const rt
   n[2] = az / norm;
   width = (hi[2] - lo[2]) / RTALLOC_VALLEY_GRID;
   for (k = 0; k <= RTALLOC_VALLEY_GRID; ++k) {
-    rt_real c = valley_cost(p, lo[2] + k * width, n, z0, lo, hi);
+    rt_real c = valley_cost(p, lo[2] + (rt_real)k * width, n, z0, lo, hi);
     if (c < best_cost) {
       best = k;
       best_cost = c;
     }
   }
-  if (best_cost == INFINITY) return 0;
+  if (best_cost == RT_INF) return 0;
   /* Golden section on the grid intervals either side of the best grid point. */
-  a = lo[2] + (best > 0 ? best - 1 : 0) * width;
-  b = lo[2] + (best < RTALLOC_VALLEY_GRID ? best + 1 : RTALLOC_VALLEY_GRID) * width;
-  psi = lo[2] + best * width;
+  a = lo[2] + (rt_real)(best > 0 ? best - 1 : 0) * width;
+  b = lo[2] + (rt_real)(best < RTALLOC_VALLEY_GRID ? best + 1 : RTALLOC_VALLEY_GRID) * width;
+  psi = lo[2] + (rt_real)best * width;
   psi_cost = best_cost;
   x1 = b - inv_phi * (b - a);
   x2 = a + inv_phi * (b - a);
@@ -475,7 +478,7 @@ static int hessian_matrix(const rtalloc_problem *p, const rtalloc_settings *cfg,
 static int saddle_escape(const rtalloc_problem *p, const rt_real z[4], const point *pt,
                          const rt_real lo[4], const rt_real hi[4], rt_real d[4]) {
   rt_real H[16], block[16], zero[4] = {0, 0, 0, 0}, x[4], e[4] = {0, 0, 0, 0}, vec[4], value;
-  rt_real shift, dot = 0, sign, reach = INFINITY;
+  rt_real shift, dot = 0, sign, reach = RT_INF;
   int freeidx[4], nf = 0, i, j, big = 0;
   for (j = 0; j < 4; ++j)
     if (lo[j] < z[j] && z[j] < hi[j]) freeidx[nf++] = j;
@@ -566,7 +569,8 @@ static int solve_on_active_set(const rt_real H[16], const rt_real q[4], const rt
   int i;
   if (!on_active_set(H, q, l, u, side, tol, x)) return 0;
   for (i = 0; i < 4; ++i)
-    if (side[i] != 0 && l[i] != u[i] && side[i] * qp_gradient(H, q, x, i) > tol * (1 + RFABS(q[i])))
+    if (side[i] != 0 && l[i] != u[i] &&
+        (rt_real)side[i] * qp_gradient(H, q, x, i) > tol * (1 + RFABS(q[i])))
       return 0;
   return 1;
 }
@@ -588,7 +592,7 @@ static int active_set_iteration(const rt_real H[16], const rt_real q[4], const r
       if (side[i] == 0) {
         if (!(x[i] >= l[i] - tol)) next[i] = -1;
         else if (x[i] > u[i] + tol) next[i] = 1;
-      } else if (side[i] * qp_gradient(H, q, x, i) > tol * (1 + RFABS(q[i]))) {
+      } else if ((rt_real)side[i] * qp_gradient(H, q, x, i) > tol * (1 + RFABS(q[i]))) {
         next[i] = 0;
       }
       same = same && next[i] == side[i];
@@ -738,7 +742,8 @@ static int stop_reason(const rtalloc_settings *cfg, const rtalloc_state *st, rt_
   if (stalls >= cfg->stall_iterations) return RTALLOC_STATUS_FUNCTION_TOLERANCE;
   if (c->iterations >= cfg->max_iterations) return RTALLOC_STATUS_MAX_ITERATIONS;
   if (c->nfev >= cfg->max_function_evaluations) return RTALLOC_STATUS_MAX_FUNCTION_EVALUATIONS;
-  if (st->clock && deadline < INFINITY && deadline - st->clock() <= 0) return RTALLOC_STATUS_DEADLINE;
+  if (st->clock && deadline < (double)INFINITY && deadline - st->clock() <= 0)
+    return RTALLOC_STATUS_DEADLINE;
   return -1;
 }
 
@@ -749,7 +754,7 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
                    const rt_real hi[4], double deadline, const rt_real *start, rt_real z[4],
                    point *cur, counters *c, rt_real *optimality) {
   point trial;
-  rt_real H[16], L[10], d[4], dl[4], du[4], zt[4], f_start, last_step = INFINITY;
+  rt_real H[16], L[10], d[4], dl[4], du[4], zt[4], f_start, last_step = RT_INF;
   int j, stalls = 0, exact_pd = 0, valley_tried = 0;
   for (j = 0; j < 4; ++j) z[j] = z0[j];
   objective(p, tau, z, z0, cur);
@@ -862,12 +867,12 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
 int rtalloc_solve(const rtalloc_problem *p, const rtalloc_settings *cfg, rtalloc_state *st,
                   const rt_real tau[3], const rt_real zeta_prev[4], double budget,
                   rt_real zeta_out[4], rtalloc_info *info) {
-  rt_real lo[4], hi[4], z0[4], optimality = INFINITY;
+  rt_real lo[4], hi[4], z0[4], optimality = RT_INF;
   point cur;
   counters c = {0, 0, 0, 0, 0};
-  double deadline = INFINITY;
+  double deadline = (double)INFINITY;
   int j, relaxed = 0, valid_tau = 1, valid_prev = 1, status;
-  if (st->clock && budget < INFINITY) deadline = st->clock() + (budget > 0 ? budget : 0);
+  if (st->clock && budget < (double)INFINITY) deadline = st->clock() + (budget > 0 ? budget : 0);
   for (j = 0; j < 3; ++j)
     valid_tau = valid_tau && -p->max_acceleration <= tau[j] && tau[j] <= p->max_acceleration;
   for (j = 0; j < 4; ++j) valid_prev = valid_prev && is_finite(zeta_prev[j]);
@@ -895,7 +900,7 @@ int rtalloc_solve(const rtalloc_problem *p, const rtalloc_settings *cfg, rtalloc
   if (!(valid_tau && valid_prev)) {
     for (j = 0; j < 4; ++j) zeta_out[j] = z0[j];
     status = RTALLOC_STATUS_INVALID_INPUT;
-    cur.s[0] = cur.s[1] = cur.s[2] = INFINITY;
+    cur.s[0] = cur.s[1] = cur.s[2] = RT_INF;
   } else {
     /* Closed loop (zeta_prev is the last answer): the reference extrapolated one sample,
      * clipped to the box (PythonSQPEngine._predicted_start). */

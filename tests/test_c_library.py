@@ -1,0 +1,122 @@
+"""The C library as firmware engineers build it: CMake, CTest, strict warnings, sanitizers, the
+float and double builds, the installed package (``find_package(rtalloc)``), the version.
+
+Each build is an ``rtalloc codegen`` folder (``generate(build=False)``) configured and built by
+CMake here, and its C unit tests (``rtalloc_test.c``) run by CTest.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import rtalloc
+from rtalloc.embedded.codegen import generate
+from rtalloc.embedded.tools import run_tool
+
+pytestmark = pytest.mark.skipif(
+    shutil.which("cmake") is None or shutil.which("gcc") is None, reason="needs cmake and gcc"
+)
+
+
+def build(folder: Path, single: bool, *options: str) -> Path:
+    """Generate, configure with the tests on and ``options``, build; returns the build dir."""
+    generate(folder, single_precision=single, build=False)
+    out = folder / "build"
+    precision = f"-DRTALLOC_SINGLE_PRECISION={'ON' if single else 'OFF'}"
+    run_tool(["cmake", "-S", str(folder), "-B", str(out), "-DRTALLOC_BUILD_TESTS=ON",
+              precision, *options], timeout=120)  # fmt: skip
+    run_tool(["cmake", "--build", str(out), "-j", "2"], timeout=600)
+    return out
+
+
+def ctest(build_dir: Path) -> str:
+    proc = subprocess.run(["ctest", "--output-on-failure"], cwd=build_dir, capture_output=True,
+                          text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    log = (build_dir / "Testing" / "Temporary" / "LastTest.log").read_text()
+    m = re.search(r"checks (\d+) failures (\d+)", log)
+    assert m is not None, log
+    assert int(m[1]) > 50_000 and int(m[2]) == 0, log
+    return log
+
+
+@pytest.fixture(scope="module")
+def builds(tmp_path_factory) -> dict[str, Path]:
+    """The float build with strict warnings as errors, and the double build."""
+    root = tmp_path_factory.mktemp("clib")
+    return {
+        "float": build(root / "float", True, "-DRTALLOC_STRICT_WARNINGS=ON"),
+        "double": build(root / "double", False, "-DRTALLOC_STRICT_WARNINGS=ON"),
+    }
+
+
+@pytest.mark.parametrize("precision", ["float", "double"])
+def test_c_unit_tests_pass_under_ctest(builds: dict[str, Path], precision: str) -> None:
+    log = ctest(builds[precision])
+    assert f"({precision})" in log
+    # Every status of the 2 x 10,000 random commands is a known one, and most converged.
+    for line in re.findall(r"random commands \((?:fixed|free) yaw\): converged (\d+)", log):
+        assert int(line) > 9000
+
+
+def test_float_build_tracks_the_double_build(builds: dict[str, Path]) -> None:
+    """The fixed sequence (a flown circle, then saturating steps) in both precisions: the
+    same answers to float accuracy (1e-3 rad and 1e-3 N)."""
+    out = {}
+    for precision, b in builds.items():
+        text = subprocess.run([str(b / "rtalloc_test"), "--dump"], capture_output=True,
+                              text=True, timeout=60, check=True).stdout  # fmt: skip
+        out[precision] = np.array([[float(v) for v in line.split()] for line in text.splitlines()])
+    f, d = out["float"], out["double"]
+    assert f.shape == d.shape == (400, 5)
+    assert np.all(np.isfinite(f))
+    assert np.max(np.abs(f[:, 1:] - d[:, 1:])) < 1e-3
+
+
+def test_sanitized_build_is_clean(tmp_path: Path) -> None:
+    """AddressSanitizer and UBSan on every source (OSQP's generated code included), the tests
+    as above: any out-of-bounds access, overflow or undefined behaviour aborts the run."""
+    ctest(build(tmp_path / "asan", False, "-DRTALLOC_SANITIZE=ON", "-DCMAKE_BUILD_TYPE=Debug"))
+
+
+def test_installed_package_is_found_by_cmake(tmp_path: Path) -> None:
+    """``cmake --install`` then a separate firmware-style project: find_package(rtalloc),
+    link rtalloc::rtalloc, call the entry point."""
+    b = build(tmp_path / "lib", True)
+    prefix = tmp_path / "prefix"
+    run_tool(["cmake", "--install", str(b), "--prefix", str(prefix)], timeout=120)
+    app = tmp_path / "app"
+    app.mkdir()
+    (app / "CMakeLists.txt").write_text(
+        "cmake_minimum_required(VERSION 3.15)\nproject(app C)\n"
+        f"find_package(rtalloc {rtalloc.__version__} REQUIRED)\n"
+        "add_executable(app main.c)\ntarget_link_libraries(app rtalloc::rtalloc)\n"
+    )
+    (app / "main.c").write_text(
+        '#include <stdio.h>\n#include "rtalloc_embedded.h"\n'
+        "int main(void) {\n  rt_real tau[3] = {1, 0, 0}, prev[4] = {0, 0, 0, 6.38f}, z[4];\n"
+        "  rtalloc_info info;\n  int s = rtalloc_allocate(tau, prev, z, &info);\n"
+        '  printf("%s %d %.4f\\n", RTALLOC_VERSION, s, (double)z[1]);\n  return s;\n}\n'
+    )
+    run_tool(["cmake", "-S", str(app), "-B", str(app / "build"),
+              f"-DCMAKE_PREFIX_PATH={prefix}"], timeout=120)  # fmt: skip
+    run_tool(["cmake", "--build", str(app / "build")], timeout=120)
+    out = subprocess.run([str(app / "build" / "app")], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stdout + out.stderr
+    version, status, theta = out.stdout.split()
+    assert version == rtalloc.__version__ and status == "0" and abs(float(theta)) > 0.05
+
+
+def test_header_version_is_the_package_version() -> None:
+    header = (Path(rtalloc.__file__).parent / "core" / "csrc" / "rtalloc_embedded.h").read_text()
+    m = re.search(r'#define RTALLOC_VERSION "([^"]+)"', header)
+    parts = [re.search(rf"#define RTALLOC_VERSION_{k} (\d+)", header) for k in
+             ("MAJOR", "MINOR", "PATCH")]  # fmt: skip
+    assert m is not None and m[1] == rtalloc.__version__
+    assert ".".join(p[1] for p in parts if p) == rtalloc.__version__

@@ -88,6 +88,12 @@ class TargetRun:
     instructions_mean: int
     instructions_max: int
     stack_bytes: int
+    #: Non-finite answer components (must be 0).
+    nonfinite: int = 0
+    #: The sample that took the most instructions.
+    worst_sample: int = 0
+    #: Count per rtalloc_status code (0..8), then unknown codes.
+    statuses: tuple[int, ...] = ()
 
     def microseconds(self, clock_mhz: float) -> tuple[float, float]:
         """Mean and worst time per allocation at ``clock_mhz``, one cycle per instruction."""
@@ -191,12 +197,13 @@ def run(built: TargetBuild, timeout: float = 300.0) -> TargetRun:
     out = proc.stdout + proc.stderr  # semihosting output lands on QEMU's stderr
     m = re.search(
         r"rows (\d+) max_abs_diff_e12 (\d+) mismatches (\d+) instr_mean (\d+) instr_max (\d+) "
-        r"stack_bytes (\d+)",
+        r"stack_bytes (\d+) nonfinite (\d+) worst_sample (\d+) statuses((?: \d+){10})",
         out,
     )
     if m is None:
         raise RuntimeError(f"the harness printed no result:\n{out}")
-    r = TargetRun(int(m[1]), int(m[2]) * 1e-12, int(m[3]), int(m[4]), int(m[5]), int(m[6]))
+    r = TargetRun(int(m[1]), int(m[2]) * 1e-12, int(m[3]), int(m[4]), int(m[5]), int(m[6]),
+                  int(m[7]), int(m[8]), tuple(int(v) for v in m[9].split()))  # fmt: skip
     if proc.returncode != 0 and r.mismatches == 0:
         raise RuntimeError(f"QEMU exited with {proc.returncode}:\n{proc.stderr}")
     return r

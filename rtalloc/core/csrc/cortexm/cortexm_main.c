@@ -9,6 +9,7 @@
  * (calibrated on a loop of known length); stack high-water mark of the allocations by painting.
  * Exits with a run-time error report (QEMU exit status 1) on a mismatch beyond the tolerance.
  */
+#include <math.h>
 #include <stdint.h>
 
 #include "rtalloc_embedded.h"
@@ -64,7 +65,7 @@ int main(void) {
   rtalloc_info info;
   double worst = 0, ipt;
   unsigned long long total = 0, worst_ticks = 0;
-  uint32_t k, j, mismatches = 0, cal;
+  uint32_t k, j, mismatches = 0, cal, nonfinite = 0, worst_sample = 0, statuses[10] = {0};
   volatile uint32_t *sp, *lowest;
   SYST_RVR = 0xFFFFFFu;
   SYST_CVR = 0;
@@ -83,8 +84,13 @@ int main(void) {
     rtalloc_allocate(tau, prev, out, &info);
     dt = ticks_since(t0);
     total += dt;
-    if (dt > worst_ticks) worst_ticks = dt;
+    if (dt > worst_ticks) {
+      worst_ticks = dt;
+      worst_sample = k;
+    }
+    ++statuses[info.status >= 0 && info.status < 9 ? info.status : 9];
     for (j = 0; j < 4; ++j) {
+      if (!isfinite((double)out[j])) ++nonfinite;
       double d = (double)out[j] - rtalloc_samples[k][7 + j];
       if (d < 0) d = -d;
       if (d > worst) worst = d;
@@ -105,6 +111,15 @@ int main(void) {
   put_uint((unsigned long long)((double)worst_ticks * ipt));
   put(" stack_bytes ");
   put_uint((unsigned long long)((uintptr_t)sp - (uintptr_t)lowest));
+  put(" nonfinite ");
+  put_uint(nonfinite);
+  put(" worst_sample ");
+  put_uint(worst_sample);
+  put(" statuses");
+  for (j = 0; j < 10; ++j) {
+    put(" ");
+    put_uint(statuses[j]);
+  }
   put("\n");
   stop(mismatches == 0);
   return 0;

@@ -1,0 +1,157 @@
+"""Worst case of the embedded allocator on Cortex-M4F and M7 under QEMU: instructions per
+allocation over 10,000 random commands and the saturating sequences, and the stack.
+
+For each target and precision, the baked allocator (fixed yaw 0, Table I's limits: at most 100
+iterations and 500 evaluations of B) is cross-compiled with the replay harness of
+``rtalloc.embedded.cortexm`` and fed, per sample, the command and the previous reference the
+double-precision reference engine saw; the harness counts instructions with QEMU's ``-icount``
+(one cycle per instruction is assumed for the microseconds, at 168 MHz for the M4F and 480 MHz
+for the M7), checks each answer against the reference (a mismatch beyond the tolerance, or a
+non-finite answer, counts) and paints the stack. ``-fstack-usage`` gives each function's frame.
+
+Sequences: ``random`` 10,000 commands (normal, 5 m/s^2 per axis, a tenth of them 30 m/s^2),
+each from the previous answer; ``steps`` +-9 m/s^2 steps every 0.1 s (the rate limits bind);
+``saturated-circle`` the 500-sample circle of ``rtalloc codegen --target`` (the tilt bound
+binds). Writes ``bench/results/wcet.json``.
+
+    python bench/bench_wcet.py [--samples N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from machine_info import machine
+
+from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings
+from rtalloc.core.native.engine import STATUSES
+from rtalloc.embedded import cortexm
+from rtalloc.embedded.tools import run_tool
+
+RESULTS = Path(__file__).resolve().parent / "results"
+YAW = 0.0
+#: (target, float?, limits): Table I's (100 iterations, 500 evaluations) or the real-time
+#: profile's (SQPSettings.realtime: 10 iterations, 30 evaluations), the float tolerances 1e-4.
+STATUS_NAMES = [s.value for s in STATUSES]
+CONFIGS = (
+    ("cortex-m4f", True, "table-i"),
+    ("cortex-m4f", True, "realtime"),
+    ("cortex-m7", True, "table-i"),
+    ("cortex-m7", True, "realtime"),
+    ("cortex-m7", False, "table-i"),
+)
+
+
+def sequences(n: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(7)
+    scale = np.where(rng.uniform(size=n) < 0.1, 30.0, 5.0)[:, None]
+    random = rng.normal(size=(n, 3)) * scale
+    k = np.arange(600)
+    steps = np.column_stack([np.where(k % 20 < 10, 9.0, -9.0), np.where(k % 40 < 20, 6.0, -6.0),
+                             np.where(k % 30 < 15, 4.0, -4.0)])  # fmt: skip
+    t = np.arange(500) * 0.01
+    circle = np.column_stack([-4.3 * np.cos(1.2 * t), -4.3 * np.sin(1.2 * t), np.sin(0.5 * t)])
+    return {"random": random, "steps": steps, "saturated-circle": circle}
+
+
+def reference(taus: np.ndarray, settings: SQPSettings) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The double engine's answers, each from the previous one; the statuses it reported."""
+    alloc = SQPAllocator(QuadParams(), AllocationBounds.paper(), yaw=YAW, settings=settings,
+                         engine="native")  # fmt: skip
+    prev, prevs, zetas, statuses = alloc.hover_zeta(), [], [], {}
+    for tau in taus:
+        prevs.append(prev)
+        r = alloc.allocate(tau, prev)
+        statuses[r.status.value] = statuses.get(r.status.value, 0) + 1
+        prev = r.zeta
+        zetas.append(prev)
+    return np.array(prevs), np.array(zetas), statuses
+
+
+def stack_frames(folder: Path, target: str, single: bool) -> list[tuple[str, int]]:
+    """Each function's frame of the allocator's sources (-fstack-usage), largest first."""
+    t = cortexm.TARGETS[target]
+    osqp = folder / "osqp"
+    inc = ["-I", str(folder), "-I", str(osqp), "-I", str(osqp / "inc" / "public"), "-I",
+           str(osqp / "inc" / "private")]  # fmt: skip
+    frames = []
+    out = folder / "su"
+    out.mkdir(exist_ok=True)
+    sources = [folder / n for n in cortexm.ALLOCATOR_SOURCES]
+    sources += [*sorted((osqp / "src").glob("*.c")), osqp / "workspace.c"]
+    for src in sources:
+        obj = out / (src.stem + ".o")
+        run_tool([cortexm.GCC, *t.cflags, "-O2", "-fstack-usage",
+                  *(["-DRTALLOC_SINGLE_PRECISION"] if single else []), *inc, "-c", str(src),
+                  "-o", str(obj)])  # fmt: skip
+        for line in obj.with_suffix(".su").read_text().splitlines():
+            m = re.match(r".*:\d+:\d+:(\S+)\s+(\d+)\s+(\S+)", line)
+            if m:
+                frames.append((m[1], int(m[2])))
+    return sorted(frames, key=lambda f: -f[1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=10_000)
+    args = ap.parse_args(argv)
+    seqs = sequences(args.samples)
+    rows = []
+    for target, single, profile in CONFIGS:
+        loose = {"optimality_tolerance": 1e-4, "constraint_tolerance": 1e-4,
+                 "function_tolerance": 1e-5} if single else {}  # fmt: skip
+        settings = SQPSettings.realtime(**loose) if profile == "realtime" else SQPSettings(**loose)
+        tol = 1e-3 if single else 1e-6
+        clock = cortexm.TARGETS[target].clock_mhz
+        for name, taus in seqs.items():
+            prevs, zetas, statuses = reference(taus, settings)
+            with tempfile.TemporaryDirectory() as tmp:
+                built = cortexm.build(tmp, target, taus, prevs, zetas, tol, yaw=YAW,
+                                      settings=settings, single_precision=single)  # fmt: skip
+                run = cortexm.run(built, timeout=1800)
+                frames = stack_frames(Path(tmp), target, single) if name == "random" else []
+            mean_us, max_us = run.microseconds(clock)
+            row = {
+                "target": target,
+                "precision": "float" if single else "double",
+                "limits": profile,
+                "max_iterations": settings.max_iterations,
+                "max_function_evaluations": settings.max_function_evaluations,
+                "sequence": name,
+                "samples": run.rows,
+                "mismatches": run.mismatches,
+                "max_abs_diff": run.max_abs_diff,
+                "instructions_mean": run.instructions_mean,
+                "instructions_max": run.instructions_max,
+                "clock_mhz": clock,
+                "us_mean": mean_us,
+                "us_max": max_us,
+                "stack_bytes": run.stack_bytes,
+                "nonfinite": run.nonfinite,
+                "worst_sample": run.worst_sample,
+                "statuses": dict(zip([*STATUS_NAMES, "unknown"], run.statuses, strict=True)),
+                "reference_statuses": statuses,
+                "largest_frames": frames[:8],
+                "flash_bytes": built.footprint["flash_bytes"],
+                "static_ram_bytes": built.footprint["static_ram_bytes"],
+            }
+            rows.append(row)
+            converged = run.statuses[0] if run.statuses else -1
+            print(f"{target:10s} {row['precision']:6s} {profile:8s} {name:16s} n {run.rows:5d} "
+                  f"converged {converged:5d} nonfinite {run.nonfinite} mismatches "
+                  f"{run.mismatches:3d} instr mean {run.instructions_mean:6d} max "
+                  f"{run.instructions_max:7d} = {max_us:6.1f} us at {clock:g} MHz; stack "
+                  f"{run.stack_bytes} B", flush=True)  # fmt: skip
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "wcet.json").write_text(json.dumps({"machine": machine(), "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

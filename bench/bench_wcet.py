@@ -36,16 +36,23 @@ from rtalloc.embedded.tools import run_tool
 
 RESULTS = Path(__file__).resolve().parent / "results"
 YAW = 0.0
-#: (target, float?, limits): Table I's (100 iterations, 500 evaluations) or the real-time
-#: profile's (SQPSettings.realtime: 10 iterations, 30 evaluations), the float tolerances 1e-4.
+#: (target, float?, limits): Table I's (100 iterations, 500 evaluations), the real-time
+#: profile's (SQPSettings.realtime: 10 iterations, 30 evaluations) or caps of 3 and 9; float
+#: builds with the tolerances 1e-4.
 STATUS_NAMES = [s.value for s in STATUSES]
 CONFIGS = (
     ("cortex-m4f", True, "table-i"),
     ("cortex-m4f", True, "realtime"),
+    ("cortex-m4f", True, "caps-3-9"),
     ("cortex-m7", True, "table-i"),
     ("cortex-m7", True, "realtime"),
     ("cortex-m7", False, "table-i"),
+    ("cortex-m7", False, "realtime"),
 )
+#: The limits of each profile: (max_iterations, max_function_evaluations). "caps-3-9" is the
+#: largest that keeps the M4F float build within 100 us at 168 MHz (measured: 4 iterations
+#: and 9-12 evaluations take up to 110 us).
+LIMITS = {"table-i": (100, 500), "realtime": (10, 30), "caps-3-9": (3, 9)}
 
 
 def sequences(n: int) -> dict[str, np.ndarray]:
@@ -106,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     for target, single, profile in CONFIGS:
         loose = {"optimality_tolerance": 1e-4, "constraint_tolerance": 1e-4,
                  "function_tolerance": 1e-5} if single else {}  # fmt: skip
-        settings = SQPSettings.realtime(**loose) if profile == "realtime" else SQPSettings(**loose)
+        its, fev = LIMITS[profile]
+        settings = SQPSettings(max_iterations=its, max_function_evaluations=fev, **loose)
         tol = 1e-3 if single else 1e-6
         clock = cortexm.TARGETS[target].clock_mhz
         for name, taus in seqs.items():

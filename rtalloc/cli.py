@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import subprocess
 import sys
@@ -460,6 +461,35 @@ def _codegen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pil(args: argparse.Namespace) -> int:
+    """The paper flight and a disturbed one with every allocation on the target under QEMU."""
+    from rtalloc.embedded.pil import compare_flights
+
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        result = compare_flights(out, args.target, args.duration)
+    except (OSError, RuntimeError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    (out / "pil.json").write_text(json.dumps(result, indent=2))
+    print(f"processor in the loop: {args.target} (float build under QEMU) vs the host's double "
+          "C engine, fixed-yaw SQP")  # fmt: skip
+    for name in ("paper", "disturbed"):
+        r = result[name]
+        print(
+            f"  {name:9s} {r['samples']} allocations: RMS error {r['rms_error_target_m']:.4f} m "
+            f"(host {r['rms_error_host_m']:.4f}), max {r['max_error_target_m']:.3f} m (host "
+            f"{r['max_error_host_m']:.3f}); largest position difference "
+            f"{r['max_position_difference_m']:.2e} m, reference difference "
+            f"{r['max_reference_difference']:.2e}; instructions mean "
+            f"{r['instructions_mean']:.0f}, p99 {r['instructions_p99']:.0f}, max "
+            f"{r['instructions_max']:.0f}; statuses {r['statuses']}"
+        )
+    print(f"  {out}/pil.json")
+    return 0 if all(result[n]["nonfinite_references"] == 0 for n in ("paper", "disturbed")) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="rtalloc",
@@ -635,6 +665,19 @@ def build_parser() -> argparse.ArgumentParser:
         "with a replay harness (arm-none-eabi-gcc) and run it on QEMU's MPS2 board",
     )
     g.set_defaults(func=_codegen)
+
+    p = sub.add_parser(
+        "pil",
+        help="processor in the loop: every allocation on a Cortex-M under QEMU",
+        description="Fly the paper flight and a disturbed one twice with the fixed-yaw SQP: "
+        "every allocation executed by the float build on the target (QEMU's MPS2 board, one "
+        "UART exchange per allocation) and by the host's double C engine; report the tracking "
+        "difference and the instructions per allocation (pil.json in --out).",
+    )
+    p.add_argument("--target", choices=["cortex-m4f", "cortex-m7"], default="cortex-m4f")
+    p.add_argument("--out", required=True, help="output folder (builds and pil.json)")
+    p.add_argument("--duration", type=DURATION, default=None, help="flight time [s] (100)")
+    p.set_defaults(func=_pil)
     return ap
 
 

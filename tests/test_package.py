@@ -108,7 +108,7 @@ ALLOWED = {
     "rtalloc.core": set(),
     "rtalloc.sim": {"rtalloc.core"},
     "rtalloc.rt": {"rtalloc.core", "rtalloc.sim"},
-    "rtalloc.embedded": {"rtalloc.core"},
+    "rtalloc.embedded": {"rtalloc.core", "rtalloc.sim"},  # processor in the loop flies sim
     "rtalloc.campaign": {"rtalloc.core", "rtalloc.sim"},
     "firmware_bridge.sitl": {"firmware_bridge", "rtalloc.core", "rtalloc.sim", "rtalloc.rt"},
     # The daemon's modules; only its CLI starts the SITL peer (firmware-bridge sitl).

@@ -141,10 +141,16 @@ def build(
         single_precision=single_precision,
         build=False,
     )
-    src = resources.files("rtalloc.core").joinpath("csrc").joinpath("cortexm")
-    for name in ("cortexm_main.c", "cortexm.ld"):
-        (folder / name).write_text(src.joinpath(name).read_text())
     (folder / "rtalloc_samples.h").write_text(samples_header(taus, prevs, zetas, tolerance))
+    return link(folder, t, single_precision, "cortexm_main.c")
+
+
+def link(folder: Path, t: Target, single_precision: bool, harness: str) -> TargetBuild:
+    """Compile the generated allocator in ``folder`` for ``t`` and link it with ``harness``
+    (a file of ``csrc/cortexm``) into ``rtalloc_<target>.elf``."""
+    src = resources.files("rtalloc.core").joinpath("csrc").joinpath("cortexm")
+    for name in (harness, "cortexm.ld"):
+        (folder / name).write_text(src.joinpath(name).read_text())
     osqp = folder / "osqp"
     includes = ["-I", str(folder), "-I", str(osqp)]
     includes += ["-I", str(osqp / "inc" / "public"), "-I", str(osqp / "inc" / "private")]
@@ -160,11 +166,11 @@ def build(
         obj = obj_dir / (source.stem + ".o")
         run_tool([GCC, *cflags, "-c", str(source), "-o", str(obj)])
         objects.append(obj)
-    elf = folder / f"rtalloc_{target}.elf"
+    elf = folder / f"rtalloc_{t.name}.elf"
     run_tool(
         [
             GCC, *cflags, "-nostartfiles", "--specs=nosys.specs", "-Wl,--gc-sections",
-            "-T", str(folder / "cortexm.ld"), str(folder / "cortexm_main.c"),
+            "-T", str(folder / "cortexm.ld"), str(folder / harness),
             *map(str, objects), "-lm", "-o", str(elf),
         ]
     )  # fmt: skip

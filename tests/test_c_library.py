@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import rtalloc
+from rtalloc.embedded import cortexm
 from rtalloc.embedded.codegen import generate
 from rtalloc.embedded.tools import run_tool
 
@@ -120,3 +121,14 @@ def test_header_version_is_the_package_version() -> None:
              ("MAJOR", "MINOR", "PATCH")]  # fmt: skip
     assert m is not None and m[1] == rtalloc.__version__
     assert ".".join(p[1] for p in parts if p) == rtalloc.__version__
+
+
+@pytest.mark.skipif(not cortexm.tools_available(), reason="needs the cross tools")
+def test_float_unit_tests_pass_on_the_cortex_m4f(tmp_path: Path) -> None:
+    """The same C unit tests, float build, cross-compiled and run on QEMU's Cortex-M4F (the
+    target's own float library: newlib's sinf, atan2f...)."""
+    elf = cortexm.build_tests(tmp_path, "cortex-m4f", single_precision=True)
+    code, out = cortexm.run_tests(elf, "cortex-m4f")
+    m = re.search(r"rtalloc \S+ \(float\): checks (\d+) failures (\d+)", out)
+    assert m is not None, out
+    assert int(m[1]) > 100_000 and int(m[2]) == 0 and code == 0, out

@@ -177,6 +177,45 @@ def link(folder: Path, t: Target, single_precision: bool, harness: str) -> Targe
     return TargetBuild(folder, elf, t, single_precision, _footprint(objects))
 
 
+def build_tests(folder: str | Path, target: str, single_precision: bool = True) -> Path:
+    """The C unit tests (``rtalloc_test.c``) of a generated allocator, cross-compiled for
+    ``target`` with newlib's semihosting runtime; returns the ELF (run it with
+    :func:`run_tests`)."""
+    t = TARGETS[target]
+    folder = Path(folder).resolve()
+    generate(folder, single_precision=single_precision, build=False)
+    src = resources.files("rtalloc.core").joinpath("csrc").joinpath("cortexm")
+    for name in ("cortexm_crt.c", "cortexm.ld"):
+        (folder / name).write_text(src.joinpath(name).read_text())
+    osqp = folder / "osqp"
+    flags = [*t.cflags, "-O2", *STRICT_FP_FLAGS, "-I", str(folder), "-I", str(osqp)]
+    flags += ["-I", str(osqp / "inc" / "public"), "-I", str(osqp / "inc" / "private")]
+    flags += ["-DRTALLOC_SINGLE_PRECISION"] if single_precision else []
+    sources = [folder / "cortexm_crt.c", folder / "rtalloc_test.c"]
+    sources += [folder / n for n in ALLOCATOR_SOURCES]
+    sources += [*sorted((osqp / "src").glob("*.c")), osqp / "workspace.c"]
+    elf = folder / f"rtalloc_test_{target}.elf"
+    run_tool(
+        [
+            GCC, *flags, "--specs=rdimon.specs", "-T", str(folder / "cortexm.ld"),
+            "-Wl,--defsym=__bss_start__=_sbss", "-Wl,--defsym=__bss_end__=_ebss",
+            "-Wl,--defsym=__end__=end", *map(str, sources), "-lm", "-o", str(elf),
+        ]
+    )  # fmt: skip
+    return elf
+
+
+def run_tests(elf: Path, target: str, timeout: float = 600.0) -> tuple[int, str]:
+    """Run a test program of :func:`build_tests` on QEMU: (exit status, its output)."""
+    cmd = [
+        QEMU, "-machine", TARGETS[target].machine, "-display", "none", "-monitor", "none",
+        "-serial", "none", "-semihosting-config", "enable=on,target=native",
+        "-kernel", str(elf),
+    ]  # fmt: skip
+    proc = run_tool(cmd, timeout=timeout, check=False)
+    return proc.returncode, proc.stdout + proc.stderr
+
+
 def _footprint(objects: list[Path]) -> dict[str, int]:
     out = run_tool(["arm-none-eabi-size", "-t", *map(str, objects)]).stdout
     total = next(line for line in out.splitlines() if "TOTALS" in line)

@@ -24,6 +24,24 @@
  *
  * Firmware that bakes its problem at generation time uses rtalloc_default.c: rtalloc_allocate()
  * with the problem and settings of rtalloc_params.h.
+ *
+ * The contract, for firmware:
+ *   Frames and units. World frame of the paper: x, y horizontal, z up (a NED autopilot negates
+ *     its down axis and swaps north/east into this frame); tau in m/s^2, the acceleration the
+ *     position loop wants (gravity not included: hover is tau = 0). zeta = [phi, theta, psi, U1]:
+ *     roll, pitch, yaw in rad with R = Rz(psi) Ry(theta) Rx(phi), collective thrust in N.
+ *   Ownership. The caller owns every array and struct passed in; nothing is kept after a call
+ *     except in rtalloc_state (and the static OSQP workspace). No dynamic memory, no libc
+ *     beyond <math.h>.
+ *   Threads. Not reentrant: the OSQP workspace is one static object. Call from one task, or
+ *     serialise the calls; separate states do not make concurrent calls safe.
+ *   Output. zeta_out is finite and inside the per-sample box (eqs 7-8) whatever the input and
+ *     the status: every status is usable, the status says how good it is (enum rtalloc_status).
+ *   Worst case. Each call does at most max_iterations QP steps and max_function_evaluations
+ *     evaluations of B (rtalloc_params.h for the baked entry point); README, "Worst case", for
+ *     what that costs on Cortex-M4F and M7.
+ *   Precision. rt_real is double, or float with RTALLOC_SINGLE_PRECISION (the OSQP workspace
+ *     must have been generated to match: rtalloc codegen --float).
  */
 #ifndef RTALLOC_EMBEDDED_H
 #define RTALLOC_EMBEDDED_H
@@ -44,14 +62,17 @@ typedef float rt_real;
 typedef double rt_real;
 #endif
 
-/* Status codes (the same meanings as rtalloc.AllocationStatus). */
+/* Status codes (the same meanings as rtalloc.AllocationStatus). Every zeta_out is safe to
+ * command; 0 is the constrained optimum, 1-5 and 7 the best iterate found (use it, count it),
+ * 6 and 8 a safety fallback (the held reference or level hover: count it, and fail safe if it
+ * persists). */
 enum rtalloc_status {
-  RTALLOC_STATUS_CONVERGED = 0,
-  RTALLOC_STATUS_FUNCTION_TOLERANCE = 1,
-  RTALLOC_STATUS_STEP_TOLERANCE = 2,
-  RTALLOC_STATUS_MAX_ITERATIONS = 3,
-  RTALLOC_STATUS_MAX_FUNCTION_EVALUATIONS = 4,
-  RTALLOC_STATUS_QP_FAILED = 5,
+  RTALLOC_STATUS_CONVERGED = 0,         /* first-order optimal to optimality_tolerance */
+  RTALLOC_STATUS_FUNCTION_TOLERANCE = 1, /* the objective stopped improving */
+  RTALLOC_STATUS_STEP_TOLERANCE = 2,    /* the step became negligible */
+  RTALLOC_STATUS_MAX_ITERATIONS = 3,    /* the iteration cap: best iterate */
+  RTALLOC_STATUS_MAX_FUNCTION_EVALUATIONS = 4, /* the evaluation cap: best iterate */
+  RTALLOC_STATUS_QP_FAILED = 5,         /* a QP step failed: best iterate */
   RTALLOC_STATUS_INVALID_INPUT = 6, /* zeta_out = prev projected onto its box, or level hover */
   RTALLOC_STATUS_DEADLINE = 7,      /* the budget ran out: best iterate so far */
   RTALLOC_STATUS_FALLBACK = 8       /* the budget ran out before any improvement: start point */

@@ -149,7 +149,7 @@ def link(folder: Path, t: Target, single_precision: bool, harness: str) -> Targe
     """Compile the generated allocator in ``folder`` for ``t`` and link it with ``harness``
     (a file of ``csrc/cortexm``) into ``rtalloc_<target>.elf``."""
     src = resources.files("rtalloc.core").joinpath("csrc").joinpath("cortexm")
-    for name in (harness, "cortexm.ld"):
+    for name in (harness, "cortexm_common.h", "cortexm.ld"):
         (folder / name).write_text(src.joinpath(name).read_text())
     osqp = folder / "osqp"
     includes = ["-I", str(folder), "-I", str(osqp)]

@@ -12,24 +12,12 @@
 #include <math.h>
 #include <stdint.h>
 
+#include "cortexm_common.h"
 #include "rtalloc_embedded.h"
 #include "rtalloc_samples.h"
 
-#define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
-#define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
-#define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
-#define CPACR (*(volatile uint32_t *)0xE000ED88u)
 #define STACK_PAINT 0xA5A5A5A5u
 #define PAINT_WORDS 4096 /* 16 KiB below the current stack pointer */
-
-extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss, _estack;
-
-static int semihost(int op, void *arg) {
-  register int r0 __asm__("r0") = op;
-  register void *r1 __asm__("r1") = arg;
-  __asm__ volatile("bkpt 0xAB" : "+r"(r0) : "r"(r1) : "memory");
-  return r0;
-}
 
 static void put(const char *s) { semihost(0x04, (void *)s); }
 
@@ -44,34 +32,14 @@ static void put_uint(unsigned long long v) {
   put(&buf[i + 1]);
 }
 
-static void stop(int ok) {
-  /* SYS_EXIT with ADP_Stopped_ApplicationExit (QEMU exits 0) or RunTimeErrorUnknown (1). */
-  semihost(0x18, (void *)(uintptr_t)(ok ? 0x20026 : 0x20023));
-  for (;;) {
-  }
-}
-
-static uint32_t ticks_now(void) { return SYST_CVR; }
-static uint32_t ticks_since(uint32_t start) { return (start - SYST_CVR) & 0xFFFFFFu; }
-
-static uint32_t calibration_ticks(uint32_t n) { /* 2 instructions per iteration */
-  uint32_t t0 = ticks_now();
-  __asm__ volatile("1: subs %0, %0, #1\n bne 1b\n" : "+r"(n) : : "cc");
-  return ticks_since(t0);
-}
-
 int main(void) {
   static rt_real out[4];
   rtalloc_info info;
   double worst = 0, ipt;
   unsigned long long total = 0, worst_ticks = 0;
-  uint32_t k, j, mismatches = 0, cal, nonfinite = 0, worst_sample = 0, statuses[10] = {0};
+  uint32_t k, j, mismatches = 0, nonfinite = 0, worst_sample = 0, statuses[10] = {0};
   volatile uint32_t *sp, *lowest;
-  SYST_RVR = 0xFFFFFFu;
-  SYST_CVR = 0;
-  SYST_CSR = 5; /* enable, processor clock */
-  cal = calibration_ticks(2000000u);
-  ipt = cal ? 4000000.0 / (double)cal : 0.0; /* instructions per SysTick tick */
+  ipt = start_systick(); /* instructions per SysTick tick */
   __asm__ volatile("mov %0, sp" : "=r"(sp));
   for (k = 1; k <= PAINT_WORDS; ++k) sp[-(int32_t)k - 16] = STACK_PAINT;
   rtalloc_reset();
@@ -126,11 +94,7 @@ int main(void) {
 }
 
 void Reset_Handler(void) {
-  uint32_t *src = &_sidata, *dst = &_sdata;
-  while (dst < &_edata) *dst++ = *src++;
-  for (dst = &_sbss; dst < &_ebss;) *dst++ = 0;
-  CPACR |= 0xFu << 20; /* full access to CP10/CP11: the FPU */
-  __asm__ volatile("dsb\n isb");
+  start_memory_and_fpu();
   main();
   stop(1);
 }

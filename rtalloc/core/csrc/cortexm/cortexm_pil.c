@@ -12,33 +12,14 @@
  * cortexm_main.c.
  */
 #include <stdint.h>
-#include <string.h>
 
+#include "cortexm_common.h"
 #include "rtalloc_embedded.h"
 
-#define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
-#define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
-#define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
-#define CPACR (*(volatile uint32_t *)0xE000ED88u)
 #define UART_DATA (*(volatile uint32_t *)0x40004000u)
 #define UART_STATE (*(volatile uint32_t *)0x40004004u)
 #define UART_CTRL (*(volatile uint32_t *)0x40004008u)
 #define UART_BAUDDIV (*(volatile uint32_t *)0x40004010u)
-
-extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss, _estack;
-
-static int semihost(int op, void *arg) {
-  register int r0 __asm__("r0") = op;
-  register void *r1 __asm__("r1") = arg;
-  __asm__ volatile("bkpt 0xAB" : "+r"(r0) : "r"(r1) : "memory");
-  return r0;
-}
-
-static void stop(int ok) {
-  semihost(0x18, (void *)(uintptr_t)(ok ? 0x20026 : 0x20023));
-  for (;;) {
-  }
-}
 
 static uint8_t get_byte(void) {
   while (!(UART_STATE & 2u)) {
@@ -62,23 +43,8 @@ static void put_bytes(const void *src, uint32_t n) {
   while (n--) put_byte(*p++);
 }
 
-static uint32_t ticks_now(void) { return SYST_CVR; }
-static uint32_t ticks_since(uint32_t start) { return (start - SYST_CVR) & 0xFFFFFFu; }
-
-static uint32_t calibration_ticks(uint32_t n) { /* 2 instructions per iteration */
-  uint32_t t0 = ticks_now();
-  __asm__ volatile("1: subs %0, %0, #1\n bne 1b\n" : "+r"(n) : : "cc");
-  return ticks_since(t0);
-}
-
 int main(void) {
-  double ipt;
-  uint32_t cal;
-  SYST_RVR = 0xFFFFFFu;
-  SYST_CVR = 0;
-  SYST_CSR = 5;
-  cal = calibration_ticks(2000000u);
-  ipt = cal ? 4000000.0 / (double)cal : 0.0;
+  double ipt = start_systick();
   UART_BAUDDIV = 16;
   UART_CTRL = 3; /* TX and RX enabled */
   rtalloc_reset();
@@ -109,11 +75,7 @@ int main(void) {
 }
 
 void Reset_Handler(void) {
-  uint32_t *src = &_sidata, *dst = &_sdata;
-  while (dst < &_edata) *dst++ = *src++;
-  for (dst = &_sbss; dst < &_ebss;) *dst++ = 0;
-  CPACR |= 0xFu << 20;
-  __asm__ volatile("dsb\n isb");
+  start_memory_and_fpu();
   main();
   stop(1);
 }

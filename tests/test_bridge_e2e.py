@@ -335,6 +335,14 @@ def test_cold_first_flight_with_a_slow_compiler_has_no_setpoint_gap(rig, tmp_pat
     assert first < period + 0.01
     # Scheduling jitter on a loaded 2-core machine is a few ms; a missed setpoint is a period.
     worst = int(np.argmax(gaps))
-    assert gaps[worst] < 1.5 * period, (gaps[worst], worst, len(gaps), summary["events"])
+    # On failure: where the gap was, the events, and the loop's own (monotonic) statistics, so
+    # a stall of the whole machine (both clocks jump) can be told from a late loop.
+    assert gaps[worst] < 1.5 * period, (
+        gaps[worst],
+        worst,
+        len(gaps),
+        summary["events"],
+        summary.get("loop"),
+    )
     assert float(np.percentile(gaps, 99)) < 1.2 * period
     assert not marker.exists()

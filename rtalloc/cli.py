@@ -360,7 +360,11 @@ def _codegen_settings(args: argparse.Namespace) -> SQPSettings | None:
     limits: dict[str, float] = {}
     if args.realtime:
         limits |= {"max_iterations": 10, "max_function_evaluations": 30}
-    if args.float and (args.realtime or args.target != "host"):
+    if args.max_iterations is not None:
+        limits["max_iterations"] = args.max_iterations
+    if args.max_evaluations is not None:
+        limits["max_function_evaluations"] = args.max_evaluations
+    if args.float and (limits or args.target != "host"):
         limits |= {"optimality_tolerance": 1e-4, "constraint_tolerance": 1e-4}
         limits |= {"function_tolerance": 1e-5}
     return reference_settings(**limits) if limits else None
@@ -656,6 +660,19 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="bake the real-time limits (10 iterations, 30 evaluations of B) "
         "instead of Table I's (400, 100)",
+    )
+    g.add_argument(
+        "--max-iterations",
+        type=number(1, 1000, integer=True),
+        default=None,
+        help="bake this iteration cap (the worst case: README 'Worst case on the target'; "
+        "3 with --max-evaluations 9 keeps a Cortex-M4F at 168 MHz under 100 us)",
+    )
+    g.add_argument(
+        "--max-evaluations",
+        type=number(1, 5000, integer=True),
+        default=None,
+        help="bake this cap on evaluations of B per allocation",
     )
     g.add_argument(
         "--target",

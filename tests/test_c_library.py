@@ -87,31 +87,23 @@ def test_sanitized_build_is_clean(tmp_path: Path) -> None:
 
 
 def test_installed_package_is_found_by_cmake(tmp_path: Path) -> None:
-    """``cmake --install`` then a separate firmware-style project: find_package(rtalloc),
-    link rtalloc::rtalloc, call the entry point."""
+    """``cmake --install`` then the firmware example (examples/firmware), a separate project:
+    find_package(rtalloc), link rtalloc::rtalloc, run its allocation task."""
     b = build(tmp_path / "lib", True)
     prefix = tmp_path / "prefix"
     run_tool(["cmake", "--install", str(b), "--prefix", str(prefix)], timeout=120)
-    app = tmp_path / "app"
-    app.mkdir()
-    (app / "CMakeLists.txt").write_text(
-        "cmake_minimum_required(VERSION 3.15)\nproject(app C)\n"
-        f"find_package(rtalloc {rtalloc.__version__} REQUIRED)\n"
-        "add_executable(app main.c)\ntarget_link_libraries(app rtalloc::rtalloc)\n"
-    )
-    (app / "main.c").write_text(
-        '#include <stdio.h>\n#include "rtalloc_embedded.h"\n'
-        "int main(void) {\n  rt_real tau[3] = {1, 0, 0}, prev[4] = {0, 0, 0, 6.38f}, z[4];\n"
-        "  rtalloc_info info;\n  int s = rtalloc_allocate(tau, prev, z, &info);\n"
-        '  printf("%s %d %.4f\\n", RTALLOC_VERSION, s, (double)z[1]);\n  return s;\n}\n'
-    )
-    run_tool(["cmake", "-S", str(app), "-B", str(app / "build"),
-              f"-DCMAKE_PREFIX_PATH={prefix}"], timeout=120)  # fmt: skip
-    run_tool(["cmake", "--build", str(app / "build")], timeout=120)
-    out = subprocess.run([str(app / "build" / "app")], capture_output=True, text=True, timeout=30)
+    app = Path(__file__).resolve().parent.parent / "examples" / "firmware"
+    out_dir = tmp_path / "app"
+    run_tool(["cmake", "-S", str(app), "-B", str(out_dir), f"-DCMAKE_PREFIX_PATH={prefix}"],
+             timeout=120)  # fmt: skip
+    run_tool(["cmake", "--build", str(out_dir)], timeout=120)
+    out = subprocess.run([str(out_dir / "allocation_task")], capture_output=True, text=True,
+                         timeout=60)  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
-    version, status, theta = out.stdout.split()
-    assert version == rtalloc.__version__ and status == "0" and abs(float(theta)) > 0.05
+    m = re.search(r"rtalloc (\S+): 1000 samples, converged (\d+), capped (\d+), fallbacks "
+                  r"(\d+), non-finite (\d+)", out.stdout)  # fmt: skip
+    assert m is not None, out.stdout
+    assert m[1] == rtalloc.__version__ and int(m[2]) > 900 and m[4] == "0" and m[5] == "0"
 
 
 def test_header_version_is_the_package_version() -> None:

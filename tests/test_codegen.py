@@ -165,3 +165,20 @@ def test_codegen_command_with_realtime_limits(tmp_path: Path, capsys) -> None:
     header = (tmp_path / "rt" / "rtalloc_params.h").read_text()
     assert "#define RTALLOC_MAX_ITERATIONS 10" in header
     assert main(["codegen", "--out", str(tmp_path / "bad"), "--yaw", "30"]) == 2  # outside +-7
+
+
+def test_codegen_bakes_the_caps_it_is_given(capsys) -> None:
+    """--max-iterations / --max-evaluations reach the baked settings (with the float
+    tolerances for --float); out-of-range caps are one-line errors."""
+    import argparse
+
+    from rtalloc.cli import _codegen_settings, main
+
+    args = argparse.Namespace(realtime=False, max_iterations=3, max_evaluations=9, float=True,
+                              target="cortex-m4f")  # fmt: skip
+    s = _codegen_settings(args)
+    assert s is not None and (s.max_iterations, s.max_function_evaluations) == (3, 9)
+    assert s.optimality_tolerance == 1e-4
+    assert main(["codegen", "--out", "x", "--max-iterations", "0"]) == 2
+    assert main(["codegen", "--out", "x", "--max-evaluations", "1e9"]) == 2
+    assert "error" in capsys.readouterr().err

@@ -83,7 +83,7 @@ class AntiWindup(StrEnum):
     #: gain ``k_b`` (default ``1 / kp``: the unmet acceleration counted as the position error
     #: that would ask for it; the best of 0.5, 1, 2 and 4 over kp on the nominal flights).
     #: Not the default: under wind and model error it loses (README "The paper's claims,
-    #: measured"), because the integral it unwinds holds the wind and model-error estimate.
+    #: measured"), most likely because the integral it unwinds holds the wind estimate.
     BACK_CALCULATION = "back-calculation"
 
 

@@ -39,6 +39,7 @@ from rtalloc import (
     virtual_control,
 )
 from rtalloc.core.bounds import per_sample_box
+from rtalloc.core.tilt_limited import TiltLimitedAllocator
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -121,6 +122,7 @@ def methods(params: QuadParams, bounds: AllocationBounds, quick: bool):
 
     yield "closed form (eqs 22-24, yaw 0)", wrap(AnalyticAllocator(params, 0.0))
     yield "closed form, saturated", wrap(AnalyticAllocator(params, 0.0, bounds))
+    yield "tilt-limited (PX4-style, yaw 0)", wrap(TiltLimitedAllocator(params, bounds, 0.0))
     # The Python engine throughout, so that Hessians and QP back ends are compared on the same
     # code; the native engine (the same SQP in C) in its own rows.
     for h in ("exact", "bfgs", "gauss-newton"):
@@ -159,7 +161,7 @@ def run_workload(name, taus, prevs, params, bounds, quick) -> list[dict]:
         its = np.empty(n)
         qps = np.empty(n)
         outside = 0
-        fixed_yaw = label.startswith("closed form")
+        fixed_yaw = label.startswith(("closed form", "tilt-limited"))
         lo, hi = np.empty(4), np.empty(4)
         for k in range(min(20, n)):  # warm-up: imports, caches
             run(taus[k], prevs[k])

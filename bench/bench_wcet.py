@@ -1,13 +1,14 @@
 """Worst case of the embedded allocator on Cortex-M4F and M7 under QEMU: instructions per
 allocation over 10,000 random commands and the saturating sequences, and the stack.
 
-For each target and precision, the baked allocator (fixed yaw 0, Table I's limits: at most 100
-iterations and 500 evaluations of B) is cross-compiled with the replay harness of
+For each target, precision and limits (:data:`LIMITS`), the baked allocator (fixed yaw 0) is
+cross-compiled with the replay harness of
 ``rtalloc.embedded.cortexm`` and fed, per sample, the command and the previous reference the
 double-precision reference engine saw; the harness counts instructions with QEMU's ``-icount``
 (one cycle per instruction is assumed for the microseconds, at 168 MHz for the M4F and 480 MHz
 for the M7), checks each answer against the reference (a mismatch beyond the tolerance, or a
-non-finite answer, counts) and paints the stack. ``-fstack-usage`` gives each function's frame.
+non-finite answer, counts) and paints the stack; ``-fstack-usage`` gives each function's frame
+(:attr:`rtalloc.embedded.cortexm.TargetBuild.stack_frames`).
 
 Sequences: ``random`` 10,000 commands (normal, 5 m/s^2 per axis, a tenth of them 30 m/s^2),
 each from the previous answer; ``steps`` +-9 m/s^2 steps every 0.1 s (the rate limits bind);
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import tempfile
 from pathlib import Path
@@ -31,14 +31,14 @@ from machine_info import machine
 
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings
 from rtalloc.core.native.engine import STATUSES
+from rtalloc.core.sqp_settings import REALTIME_MAX_FUNCTION_EVALUATIONS, REALTIME_MAX_ITERATIONS
 from rtalloc.embedded import cortexm
-from rtalloc.embedded.tools import run_tool
+from rtalloc.embedded.codegen import float_settings, reference_settings
 
 RESULTS = Path(__file__).resolve().parent / "results"
 YAW = 0.0
-#: (target, float?, limits): Table I's (100 iterations, 500 evaluations), the real-time
-#: profile's (SQPSettings.realtime: 10 iterations, 30 evaluations) or caps of 3 and 9; float
-#: builds with the tolerances 1e-4.
+#: (target, float?, limits of LIMITS); float builds with the float tolerances
+#: (rtalloc.embedded.codegen.FLOAT_TOLERANCES).
 STATUS_NAMES = [s.value for s in STATUSES]
 CONFIGS = (
     ("cortex-m4f", True, "table-i"),
@@ -49,10 +49,16 @@ CONFIGS = (
     ("cortex-m7", False, "table-i"),
     ("cortex-m7", False, "realtime"),
 )
-#: The limits of each profile: (max_iterations, max_function_evaluations). "caps-3-9" is the
-#: largest that keeps the M4F float build within 100 us at 168 MHz (measured: 4 iterations
-#: and 9-12 evaluations take up to 110 us).
-LIMITS = {"table-i": (100, 500), "realtime": (10, 30), "caps-3-9": (3, 9)}
+_TABLE_I = SQPSettings()
+#: The limits of each profile: (max_iterations, max_function_evaluations): Table I's (400,
+#: 100), the real-time profile's (SQPSettings.realtime: 10, 30), and 3 and 9, the largest that
+#: keep the M4F float build within 100 us at 168 MHz (measured: 4 iterations and 9-12
+#: evaluations take up to 110 us).
+LIMITS = {
+    "table-i": (_TABLE_I.max_iterations, _TABLE_I.max_function_evaluations),
+    "realtime": (REALTIME_MAX_ITERATIONS, REALTIME_MAX_FUNCTION_EVALUATIONS),
+    "caps-3-9": (3, 9),
+}
 
 
 def sequences(n: int) -> dict[str, np.ndarray]:
@@ -81,29 +87,6 @@ def reference(taus: np.ndarray, settings: SQPSettings) -> tuple[np.ndarray, np.n
     return np.array(prevs), np.array(zetas), statuses
 
 
-def stack_frames(folder: Path, target: str, single: bool) -> list[tuple[str, int]]:
-    """Each function's frame of the allocator's sources (-fstack-usage), largest first."""
-    t = cortexm.TARGETS[target]
-    osqp = folder / "osqp"
-    inc = ["-I", str(folder), "-I", str(osqp), "-I", str(osqp / "inc" / "public"), "-I",
-           str(osqp / "inc" / "private")]  # fmt: skip
-    frames = []
-    out = folder / "su"
-    out.mkdir(exist_ok=True)
-    sources = [folder / n for n in cortexm.ALLOCATOR_SOURCES]
-    sources += [*sorted((osqp / "src").glob("*.c")), osqp / "workspace.c"]
-    for src in sources:
-        obj = out / (src.stem + ".o")
-        run_tool([cortexm.GCC, *t.cflags, "-O2", "-fstack-usage",
-                  *(["-DRTALLOC_SINGLE_PRECISION"] if single else []), *inc, "-c", str(src),
-                  "-o", str(obj)])  # fmt: skip
-        for line in obj.with_suffix(".su").read_text().splitlines():
-            m = re.match(r".*:\d+:\d+:(\S+)\s+(\d+)\s+(\S+)", line)
-            if m:
-                frames.append((m[1], int(m[2])))
-    return sorted(frames, key=lambda f: -f[1])
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=10_000)
@@ -111,10 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     seqs = sequences(args.samples)
     rows = []
     for target, single, profile in CONFIGS:
-        loose = {"optimality_tolerance": 1e-4, "constraint_tolerance": 1e-4,
-                 "function_tolerance": 1e-5} if single else {}  # fmt: skip
         its, fev = LIMITS[profile]
-        settings = SQPSettings(max_iterations=its, max_function_evaluations=fev, **loose)
+        make = float_settings if single else reference_settings
+        settings = make(max_iterations=its, max_function_evaluations=fev)
         tol = 1e-3 if single else 1e-6
         clock = cortexm.TARGETS[target].clock_mhz
         for name, taus in seqs.items():
@@ -123,7 +105,6 @@ def main(argv: list[str] | None = None) -> int:
                 built = cortexm.build(tmp, target, taus, prevs, zetas, tol, yaw=YAW,
                                       settings=settings, single_precision=single)  # fmt: skip
                 run = cortexm.run(built, timeout=1800)
-                frames = stack_frames(Path(tmp), target, single) if name == "random" else []
             mean_us, max_us = run.microseconds(clock)
             row = {
                 "target": target,
@@ -145,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                 "worst_sample": run.worst_sample,
                 "statuses": dict(zip([*STATUS_NAMES, "unknown"], run.statuses, strict=True)),
                 "reference_statuses": statuses,
-                "largest_frames": frames[:8],
+                "largest_frames": built.stack_frames[:8],
                 "flash_bytes": built.footprint["flash_bytes"],
                 "static_ram_bytes": built.footprint["static_ram_bytes"],
             }

@@ -73,11 +73,15 @@ from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
 from rtalloc.core.tilt_limited import TiltLimitedAllocator
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
-from rtalloc.sim.control import ControllerConfig, PositionController
+from rtalloc.sim.control import (
+    AntiWindup,
+    ControllerConfig,
+    PositionController,
+    unmet_acceleration,
+)
 from rtalloc.sim.methods import engine_of
 from rtalloc.sim.metrics import compute_metrics
 from rtalloc.sim.outputs import metrics_document, write_json
-from rtalloc.sim.simulation import unmet_acceleration
 from rtalloc.sim.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -545,6 +549,7 @@ class BridgeDaemon:
         zeta_prev = [zeta]
         saturated = [False]  # the last allocation could not realise tau: anti-windup (eq 21)
         unmet = [(0.0, 0.0, 0.0)]  # tau - B(zeta) of the last allocation (back-calculation)
+        back_calculation = self.position_controller.anti_windup is AntiWindup.BACK_CALCULATION
         sat_tol = ControllerConfig().saturation_tolerance
         failsafe: dict[str, float] = {}
         track = {"max_height": 0.0, "error_since": math.inf}
@@ -597,7 +602,8 @@ class BridgeDaemon:
             self.send_attitude(z[0], z[1], z[2], z[3])
             zeta_prev[0] = result.zeta
             saturated[0] = result.residual > sat_tol
-            unmet[0] = unmet_acceleration(tau, result.zeta, self.params)
+            if back_calculation:
+                unmet[0] = unmet_acceleration(tau, z, self.params)
             state = (*pos, *st.velocity, *st.attitude, *st.body_rates)
             rec.record_values(t, state, ref, tau, result, (z[3], math.nan, math.nan, math.nan))
             flog.maybe_write_chunk(t)

@@ -34,7 +34,12 @@ from rtalloc.cli_args import (
     parse_args,
     run_command,
 )
-from rtalloc.core.sqp_settings import Engine
+from rtalloc.core.sqp_settings import (
+    REALTIME_MAX_FUNCTION_EVALUATIONS,
+    REALTIME_MAX_ITERATIONS,
+    Engine,
+)
+from rtalloc.sim.control import AntiWindup
 from rtalloc.sim.methods import METHODS, SCENARIOS, SQPOptions
 
 if TYPE_CHECKING:
@@ -179,7 +184,7 @@ def summary_table(runs: dict) -> str:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from rtalloc.sim.control import AntiWindup, ControllerConfig
+    from rtalloc.sim.control import ControllerConfig
     from rtalloc.sim.plant import PlantConfig
     from rtalloc.sim.scenarios import run_scenarios
     from rtalloc.sim.simulation import SimulationConfig
@@ -355,18 +360,20 @@ def _campaign(args: argparse.Namespace) -> int:
 def _codegen_settings(args: argparse.Namespace) -> SQPSettings | None:
     """The baked settings: Table I (None: codegen's default for the precision) or the real-time
     limits, with the float tolerances for --float."""
-    from rtalloc.embedded.codegen import reference_settings
+    from rtalloc.embedded.codegen import float_settings, reference_settings
 
     limits: dict[str, float] = {}
     if args.realtime:
-        limits |= {"max_iterations": 10, "max_function_evaluations": 30}
+        limits |= {
+            "max_iterations": REALTIME_MAX_ITERATIONS,
+            "max_function_evaluations": REALTIME_MAX_FUNCTION_EVALUATIONS,
+        }
     if args.max_iterations is not None:
         limits["max_iterations"] = args.max_iterations
     if args.max_evaluations is not None:
         limits["max_function_evaluations"] = args.max_evaluations
     if args.float and (limits or args.target != "host"):
-        limits |= {"optimality_tolerance": 1e-4, "constraint_tolerance": 1e-4}
-        limits |= {"function_tolerance": 1e-5}
+        return float_settings(**limits)
     return reference_settings(**limits) if limits else None
 
 
@@ -572,8 +579,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--anti-windup",
-        choices=["back-calculation", "conditional"],
-        default="conditional",
+        choices=[a.value for a in AntiWindup],
+        default=AntiWindup.CONDITIONAL.value,
         help="position loop: conditional integration (the paper's controller, default) or "
         "back-calculation from what the allocator achieved",
     )

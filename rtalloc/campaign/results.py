@@ -122,9 +122,8 @@ def paired(rows: list[dict[str, Any]], a: str, b: str, seed: int = 0) -> dict[st
         finite = np.isfinite(da) & np.isfinite(db)
         diff = da[finite] - db[finite]
         # Within TIE_TOLERANCE_M (or both crashed): neither is better.
-        both = np.isfinite(da) & np.isfinite(db)
-        gap = np.abs(np.subtract(da, db, out=np.zeros_like(da), where=both))
-        tie = (da == db) | (both & (gap <= TIE_TOLERANCE_M))
+        gap = np.abs(np.subtract(da, db, out=np.zeros_like(da), where=finite))
+        tie = (da == db) | (finite & (gap <= TIE_TOLERANCE_M))
         win = win_fraction(int(np.count_nonzero((da < db) & ~tie)), len(cases))
         out["cases"] = len(cases)
         out[f"{label}_a_better"] = win

@@ -69,6 +69,16 @@ def reference_settings(**overrides: object) -> SQPSettings:
     return SQPSettings(**overrides)  # type: ignore[arg-type]
 
 
+#: The tolerances of a float build: Table I's 1e-6 is out of single precision's reach.
+FLOAT_TOLERANCES = {"optimality_tolerance": 1e-4, "constraint_tolerance": 1e-4,
+                    "function_tolerance": 1e-5}  # fmt: skip
+
+
+def float_settings(**overrides: object) -> SQPSettings:
+    """:func:`reference_settings` with :data:`FLOAT_TOLERANCES` (for single precision)."""
+    return reference_settings(**{**FLOAT_TOLERANCES, **overrides})
+
+
 def _c(v: float) -> str:
     """A real literal as ``rt_real`` (an explicit cast: the float build converts it without
     an implicit double-to-float conversion, so ``-Wconversion -Werror`` holds)."""
@@ -202,13 +212,7 @@ def generate(
     params = params or QuadParams()
     bounds = bounds or AllocationBounds.paper()
     if settings is None:
-        settings = (
-            reference_settings(
-                optimality_tolerance=1e-4, constraint_tolerance=1e-4, function_tolerance=1e-5
-            )
-            if single_precision
-            else reference_settings()
-        )
+        settings = float_settings() if single_precision else reference_settings()
     osqp_settings = osqp_settings or OSQPSettings()
     if yaw is not None and not (bounds.lower[2] <= yaw <= bounds.upper[2]):
         raise ValueError(f"fixed yaw {yaw} rad lies outside the yaw bounds")

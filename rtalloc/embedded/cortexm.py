@@ -78,6 +78,8 @@ class TargetBuild:
     single_precision: bool
     #: ``flash_bytes`` (text + data) and ``static_ram_bytes`` (data + bss) of the allocator.
     footprint: dict[str, int]
+    #: Each function's stack frame [bytes] (``-fstack-usage``), largest first.
+    stack_frames: list[tuple[str, int]]
 
 
 @dataclass
@@ -151,20 +153,13 @@ def link(folder: Path, t: Target, single_precision: bool, harness: str) -> Targe
     src = resources.files("rtalloc.core").joinpath("csrc").joinpath("cortexm")
     for name in (harness, "cortexm_common.h", "cortexm.ld"):
         (folder / name).write_text(src.joinpath(name).read_text())
-    osqp = folder / "osqp"
-    includes = ["-I", str(folder), "-I", str(osqp)]
-    includes += ["-I", str(osqp / "inc" / "public"), "-I", str(osqp / "inc" / "private")]
-    defines = ["-DRTALLOC_SINGLE_PRECISION"] if single_precision else []
-    cflags = [*t.cflags, "-O2", *STRICT_FP_FLAGS, "-ffunction-sections", "-fdata-sections"]
-    cflags += [*defines, *includes]
-    lib_sources = [*sorted((osqp / "src").glob("*.c")), osqp / "workspace.c"]
-    lib_sources += [folder / n for n in ALLOCATOR_SOURCES]
+    cflags = [*compile_flags(folder, t, single_precision), "-ffunction-sections", "-fdata-sections"]
     objects = []
     obj_dir = folder / "obj"
     obj_dir.mkdir(exist_ok=True)
-    for source in lib_sources:
+    for source in allocator_sources(folder):
         obj = obj_dir / (source.stem + ".o")
-        run_tool([GCC, *cflags, "-c", str(source), "-o", str(obj)])
+        run_tool([GCC, *cflags, "-fstack-usage", "-c", str(source), "-o", str(obj)])
         objects.append(obj)
     elf = folder / f"rtalloc_{t.name}.elf"
     run_tool(
@@ -174,7 +169,41 @@ def link(folder: Path, t: Target, single_precision: bool, harness: str) -> Targe
             *map(str, objects), "-lm", "-o", str(elf),
         ]
     )  # fmt: skip
-    return TargetBuild(folder, elf, t, single_precision, _footprint(objects))
+    return TargetBuild(
+        folder, elf, t, single_precision, _footprint(objects), _stack_frames(objects)
+    )
+
+
+def compile_flags(folder: Path, t: Target, single_precision: bool) -> list[str]:
+    """The cross compiler's flags for a generated allocator in ``folder``."""
+    osqp = folder / "osqp"
+    flags = [*t.cflags, "-O2", *STRICT_FP_FLAGS, "-I", str(folder), "-I", str(osqp)]
+    flags += ["-I", str(osqp / "inc" / "public"), "-I", str(osqp / "inc" / "private")]
+    return flags + (["-DRTALLOC_SINGLE_PRECISION"] if single_precision else [])
+
+
+def allocator_sources(folder: Path) -> list[Path]:
+    """What firmware links: OSQP's generated workspace and the allocator's own sources."""
+    osqp = folder / "osqp"
+    return [*sorted((osqp / "src").glob("*.c")), osqp / "workspace.c",
+            *(folder / n for n in ALLOCATOR_SOURCES)]  # fmt: skip
+
+
+def _stack_frames(objects: list[Path]) -> list[tuple[str, int]]:
+    """Each function's frame from the ``.su`` files ``-fstack-usage`` wrote, largest first."""
+    frames = []
+    for obj in objects:
+        for line in obj.with_suffix(".su").read_text().splitlines():
+            m = re.match(r".*:\d+:\d+:(\S+)\s+(\d+)\s+\S+", line)
+            if m:
+                frames.append((m[1], int(m[2])))
+    return sorted(frames, key=lambda f: -f[1])
+
+
+def qemu_command(t: Target, elf: Path, *extra: str) -> list[str]:
+    """QEMU booting ``elf`` on ``t``'s MPS2 board, no display or monitor, semihosting on."""
+    base = [QEMU, "-machine", t.machine, "-display", "none", "-monitor", "none"]
+    return [*base, "-semihosting-config", "enable=on,target=native", *extra, "-kernel", str(elf)]
 
 
 def build_tests(folder: str | Path, target: str, single_precision: bool = True) -> Path:
@@ -187,13 +216,8 @@ def build_tests(folder: str | Path, target: str, single_precision: bool = True) 
     src = resources.files("rtalloc.core").joinpath("csrc").joinpath("cortexm")
     for name in ("cortexm_crt.c", "cortexm.ld"):
         (folder / name).write_text(src.joinpath(name).read_text())
-    osqp = folder / "osqp"
-    flags = [*t.cflags, "-O2", *STRICT_FP_FLAGS, "-I", str(folder), "-I", str(osqp)]
-    flags += ["-I", str(osqp / "inc" / "public"), "-I", str(osqp / "inc" / "private")]
-    flags += ["-DRTALLOC_SINGLE_PRECISION"] if single_precision else []
-    sources = [folder / "cortexm_crt.c", folder / "rtalloc_test.c"]
-    sources += [folder / n for n in ALLOCATOR_SOURCES]
-    sources += [*sorted((osqp / "src").glob("*.c")), osqp / "workspace.c"]
+    flags = compile_flags(folder, t, single_precision)
+    sources = [folder / "cortexm_crt.c", folder / "rtalloc_test.c", *allocator_sources(folder)]
     elf = folder / f"rtalloc_test_{target}.elf"
     run_tool(
         [
@@ -207,11 +231,7 @@ def build_tests(folder: str | Path, target: str, single_precision: bool = True) 
 
 def run_tests(elf: Path, target: str, timeout: float = 600.0) -> tuple[int, str]:
     """Run a test program of :func:`build_tests` on QEMU: (exit status, its output)."""
-    cmd = [
-        QEMU, "-machine", TARGETS[target].machine, "-display", "none", "-monitor", "none",
-        "-serial", "none", "-semihosting-config", "enable=on,target=native",
-        "-kernel", str(elf),
-    ]  # fmt: skip
+    cmd = qemu_command(TARGETS[target], elf, "-serial", "none")
     proc = run_tool(cmd, timeout=timeout, check=False)
     return proc.returncode, proc.stdout + proc.stderr
 
@@ -233,11 +253,7 @@ def run(built: TargetBuild, timeout: float = 300.0) -> TargetRun:
     """Boot the harness on QEMU and parse its line; RuntimeError if it fails or mismatches."""
     if shutil.which(QEMU) is None:
         raise RuntimeError(f"{QEMU} not found (Debian: qemu-system-arm)")
-    cmd = [
-        QEMU, "-machine", built.target.machine, "-nographic", "-monitor", "none",
-        "-serial", "none", "-semihosting-config", "enable=on,target=native",
-        "-icount", "shift=0", "-kernel", str(built.elf),
-    ]  # fmt: skip
+    cmd = qemu_command(built.target, built.elf, "-serial", "none", "-icount", "shift=0")
     proc = run_tool(cmd, timeout=timeout, check=False)
     out = proc.stdout + proc.stderr  # semihosting output lands on QEMU's stderr
     m = re.search(

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import select
-import shutil
 import struct
 import subprocess
 import time
@@ -32,7 +31,7 @@ from rtalloc.core.params import QuadParams
 from rtalloc.core.result import AllocationResult
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
 from rtalloc.embedded import cortexm
-from rtalloc.embedded.codegen import generate
+from rtalloc.embedded.codegen import float_settings, generate
 from rtalloc.sim.disturbances import (
     INTENSITY_W20,
     Disturbances,
@@ -98,9 +97,8 @@ class PILAllocator(AllocatorBase):
         self.timeout = float(timeout)
         self.instructions: list[int] = []
         self._proc = subprocess.Popen(
-            [cortexm.QEMU, "-machine", self.build.target.machine, "-display", "none",
-             "-monitor", "none", "-serial", "stdio", "-semihosting-config",
-             "enable=on,target=native", "-icount", "shift=0", "-kernel", str(self.build.elf)],
+            cortexm.qemu_command(self.build.target, self.build.elf, "-serial", "stdio",
+                                 "-icount", "shift=0"),
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         )  # fmt: skip
 
@@ -177,11 +175,6 @@ class PILAllocator(AllocatorBase):
         self.close()
 
 
-def pil_available() -> bool:
-    """Whether the cross tools and QEMU are installed."""
-    return cortexm.tools_available() and shutil.which(cortexm.QEMU) is not None
-
-
 def disturbed_case(params: QuadParams, seed: int = 3) -> Disturbances:
     """The disturbed flight of the PIL comparison: 3 m/s of mean wind with light turbulence
     and a 2 m/s gust, 5 % heavier plant, 20 ms motor lag, drag, noisy sensors."""
@@ -210,8 +203,7 @@ def compare_flights(
     params = QuadParams()
     config = SimulationConfig()
     bounds = AllocationBounds.paper().rescaled(config.control_period)
-    settings = SQPSettings(optimality_tolerance=1e-4, constraint_tolerance=1e-4,
-                           function_tolerance=1e-5)  # fmt: skip
+    settings = float_settings()
     yaw = PAPER_FIXED_YAW
     out: dict[str, Any] = {"target": target, "precision": "float"}
     for name, dist in (("paper", None), ("disturbed", disturbed_case(params))):

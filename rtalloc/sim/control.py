@@ -13,9 +13,11 @@ zero), so the integral unwinds in proportion to the unmet command rather than fr
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+from rtalloc.core.allocation_model import residual_terms
 from rtalloc.core.params import QuadParams
 
 
@@ -172,6 +174,17 @@ class _Integrator:
 
 
 _ZERO3 = (0.0, 0.0, 0.0)
+
+
+def unmet_acceleration(
+    tau: tuple[float, float, float], zeta: Sequence[float], params: QuadParams
+) -> tuple[float, float, float]:
+    """``tau - B(zeta)`` (eq 10 on the controllers' vehicle; ``zeta`` as plain floats): the
+    part of the command the allocation did not realise, which back-calculation feeds to the
+    position integral."""
+    z = zeta
+    s = residual_terms(tau[0], tau[1], tau[2], z[0], z[1], z[2], z[3], params.mass, params.g)
+    return s[0], s[1], s[2]
 
 
 class PositionController:

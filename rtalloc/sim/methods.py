@@ -13,7 +13,7 @@ real-time run and the command line all read :data:`METHODS`; a new method is one
   its bounds: the paper's problem (``sqp-bounded-yaw``), and its practical variant
   ``sqp-yaw-return``, whose yaw is pulled back to the desired heading with the weight
   :data:`YAW_RETURN_WEIGHT` (README, "The paper's claims, measured": the same tracking within
-  0.3 mm, a tenth of the yaw excursion).
+  0.3 mm, an eighth of the yaw excursion).
 """
 
 from __future__ import annotations

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from rtalloc.core.allocation_model import residual_terms
 from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.inputs import MAX_ACCELERATION, is_acceleration
 from rtalloc.core.params import QuadParams
@@ -30,6 +29,7 @@ from rtalloc.sim.control import (
     AttitudeController,
     ControllerConfig,
     PositionController,
+    unmet_acceleration,
 )
 from rtalloc.sim.disturbances import Disturbances
 from rtalloc.sim.native_loop import DONE, NativeFlight, is_finite_state, loop_for
@@ -240,7 +240,7 @@ class ClosedLoop:
         self._saturated = result.residual > self._sat_tol
         self.zeta = result.zeta
         if self._back_calculation:
-            self._excess = unmet_acceleration(tau, self.zeta, self.allocator.params)
+            self._excess = unmet_acceleration(tau, self.zeta.tolist(), self.allocator.params)
         self.hold(1)
         self.last_result = result
         self.last_tau = tau
@@ -267,16 +267,6 @@ class ClosedLoop:
             for _ in range(self._n_phys):
                 plant.step()
         self.k += samples
-
-
-def unmet_acceleration(
-    tau: tuple[float, float, float], zeta: NDArray[np.float64], params: QuadParams
-) -> tuple[float, float, float]:
-    """``tau - B(zeta)`` (eq 10 on the controllers' vehicle): the part of the command the
-    allocation did not realise, which back-calculation feeds to the position integral."""
-    z = zeta.tolist()
-    s = residual_terms(tau[0], tau[1], tau[2], z[0], z[1], z[2], z[3], params.mass, params.g)
-    return s[0], s[1], s[2]
 
 
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)

@@ -351,11 +351,11 @@ class BridgeDaemon:
                 f"interval of message {msg_id}",
                 M.MAV_CMD_SET_MESSAGE_INTERVAL,
                 (msg_id, interval),
-                effect=lambda: True,
+                effect=None,
                 attempts=2,
             )
-            if out.result is None:
-                self.event(f"SET_MESSAGE_INTERVAL {msg_id} not acknowledged; continuing")
+            if not out.ok:  # the streams' default rates may do; a valid position is awaited below
+                self.event(f"SET_MESSAGE_INTERVAL {msg_id}: {out.describe()}; continuing")
         if not self._read_hover():
             return False
         if f.angle_boost_param is not None:

@@ -385,7 +385,7 @@ class Commander:
         name: str,
         cmd: int,
         params: tuple[float, ...],
-        effect: Callable[[], bool],
+        effect: Callable[[], bool] | None,
         attempts: int | None = None,
     ) -> CommandOutcome:
         """Send ``cmd`` until it is acknowledged and ``effect()`` holds; a final refusal (DENIED,
@@ -393,7 +393,9 @@ class Commander:
 
         The effect is judged only on a heartbeat received after the command was processed
         (after its ACK, or :data:`_PROCESSING_TIME` after sending when no ACK came): a
-        heartbeat already on its way would show the state from before."""
+        heartbeat already on its way would show the state from before. ``effect=None`` is for
+        commands whose effect no heartbeat shows (SET_MESSAGE_INTERVAL): an ACCEPTED ACK is
+        the confirmation, without waiting up to a heartbeat period for nothing."""
         n = attempts or self.attempts
         result: int | None = None
         tries = 0
@@ -415,13 +417,17 @@ class Commander:
                     break
                 if ack == M.MAV_RESULT_TEMPORARILY_REJECTED:
                     continue
+                if effect is None and ack == M.MAV_RESULT_ACCEPTED:
+                    return self._done(CommandOutcome(name, result, True, tries))
+            if effect is None:
+                continue
 
             def seen(after: float = since) -> bool:
                 return self.vehicle.state.heartbeat_time > after and effect()
 
             if self.wait(seen, self.confirm_timeout if acked else 0.0):
                 return self._done(CommandOutcome(name, result, True, tries))
-        confirmed = self.vehicle.state.heartbeat_time > since and effect()
+        confirmed = effect is not None and self.vehicle.state.heartbeat_time > since and effect()
         return self._done(CommandOutcome(name, result, confirmed, tries))
 
     def _ack_since(self, cmd: int, t: float) -> int | None:

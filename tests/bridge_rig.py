@@ -80,6 +80,49 @@ class Monitor:
         self.link.close()
 
 
+def expect(
+    mon: Monitor,
+    d: subprocess.Popen,
+    predicate: Callable[[Monitor], bool],
+    tmp: Path | None = None,
+    timeout: float = 60.0,
+) -> None:
+    """Wait until ``predicate(mon)`` holds while the daemon ``d`` gets the vehicle there.
+
+    The timeout is generous because it bounds only how long a loaded CI machine may take to
+    start two Python processes and walk the daemon's stages (about 12 s unloaded, 14 s beside
+    three CPU burners on 2 cores); it is not the property under test. A daemon that exits
+    first fails at once; either failure says how far the daemon got and what it printed."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and d.poll() is None:
+        mon.pump(0.1)
+        if predicate(mon):
+            return
+    if predicate(mon):
+        return
+    exited = d.poll()
+    if exited is None:
+        d.send_signal(signal.SIGINT)
+    try:
+        out, err = d.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        d.kill()
+        out, err = d.communicate()
+    summary = {}
+    if tmp is not None:
+        try:
+            summary = json.loads((tmp / "logs" / "bridge.json").read_text())
+        except (OSError, ValueError):
+            pass
+    state = "still running" if exited is None else f"exited {exited}"
+    raise AssertionError(
+        f"not reached in {timeout} s (daemon {state}; "
+        f"stage {summary.get('stage')}; outcome {summary.get('outcome')}; "
+        f"monitor saw {sorted(mon.last)}, modes {mon.modes[-3:]}, altitude {mon.altitude():.2f})\n"
+        f"events: {summary.get('events')}\nstdout: {out[-3000:]}\nstderr: {err[-3000:]}"
+    )
+
+
 def start_hop(rig, flavor: str, env: dict[str, str] | None = None):
     """Peer, monitor and daemon flying the short HOP path; returns (daemon, monitor, tmp)."""
     peer, daemon, monitor, tmp = rig

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bridge_rig import HOP, M, finish, read_tlog, stage_of, start_hop, start_udpin_hop
+from bridge_rig import HOP, M, expect, finish, read_tlog, stage_of, start_hop, start_udpin_hop
 
 from firmware_bridge.flavors import PX4
 from firmware_bridge.flightlog import read_flight_log
@@ -28,7 +28,7 @@ def _summary(tmp):
 
 def test_a_burst_of_signals_cannot_cut_the_landing_or_the_logs(rig) -> None:
     d, mon, tmp = start_hop(rig, "px4")
-    assert mon.wait_until(lambda m: stage_of(tmp) == "flying" and m.altitude() > 0.5)
+    expect(mon, d, lambda m: stage_of(tmp) == "flying" and m.altitude() > 0.5, tmp)
     for _ in range(25):  # the operator leans on Ctrl-C, a supervisor sends SIGTERMs
         d.send_signal(signal.SIGTERM if _ % 2 else signal.SIGINT)
         time.sleep(0.004)
@@ -43,7 +43,7 @@ def test_a_burst_of_signals_cannot_cut_the_landing_or_the_logs(rig) -> None:
 
 def test_sigkill_leaves_readable_logs_up_to_the_kill(rig) -> None:
     d, mon, tmp = start_hop(rig, "px4")
-    assert mon.wait_until(lambda m: stage_of(tmp) == "flying", 30)
+    expect(mon, d, lambda m: stage_of(tmp) == "flying", tmp)
     time.sleep(3.2)
     killed_at = time.time()
     d.kill()

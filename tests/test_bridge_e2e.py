@@ -21,6 +21,7 @@ from bridge_rig import (
     HOP,
     M,
     MavLink,
+    expect,
     finish,
     free_port,
     read_tlog,
@@ -115,8 +116,8 @@ def test_ardupilot_sets_raw_thrust_and_flies(rig) -> None:
 
 
 def test_daemon_killed_px4_peer_lands(rig) -> None:
-    d, mon, _ = start_hop(rig, "px4")
-    assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode) and m.altitude() > 0.5)
+    d, mon, tmp = start_hop(rig, "px4")
+    expect(mon, d, lambda m: m.in_mode(PX4.offboard_mode) and m.altitude() > 0.5, tmp)
     d.kill()
     mon.modes.clear()
     mon.pump(2.5)  # COM_OF_LOSS_T is 1 s
@@ -128,8 +129,8 @@ def test_daemon_killed_px4_peer_lands(rig) -> None:
 
 
 def test_daemon_killed_ardupilot_peer_levels_and_holds(rig) -> None:
-    d, mon, _ = start_hop(rig, "ardupilot")
-    assert mon.wait_until(lambda m: m.altitude() > 0.8)
+    d, mon, tmp = start_hop(rig, "ardupilot")
+    expect(mon, d, lambda m: m.altitude() > 0.8, tmp)
     d.kill()
     mon.pump(4.5)  # GUID_TIMEOUT is 3 s
     att = mon.last["ATTITUDE"]
@@ -140,7 +141,7 @@ def test_daemon_killed_ardupilot_peer_levels_and_holds(rig) -> None:
 
 def test_position_stream_stopped_triggers_the_daemon_failsafe(rig) -> None:
     d, mon, tmp = start_hop(rig, "px4")
-    assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
+    expect(mon, d, lambda m: m.in_mode(PX4.offboard_mode), tmp)
     mon.pump(1.0)
     # The peer's fault injection (like the real SITLs' SIM_* parameters): no more positions.
     mon.link.mav.param_set_send(1, 1, b"SIM_POS_BLOCK", 1, M.MAV_PARAM_TYPE_INT32)
@@ -158,7 +159,7 @@ def test_sigterm_stops_streaming_lands_and_exits_cleanly(rig) -> None:
     _, port, mport = peer("px4")
     mon = monitor(mport)
     d = daemon("px4", f"udpout:127.0.0.1:{port}", "--time-scale", "5")
-    assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
+    expect(mon, d, lambda m: m.in_mode(PX4.offboard_mode), tmp)
     # 2.5 s in OFFBOARD: about 1 s of spool-up, then the logged flight (50 Hz). With 2 s the
     # log held 50 +- 1 samples, so a loaded machine could miss the bar below.
     mon.pump(2.5)
@@ -252,9 +253,9 @@ def test_service_mode_allocates_upstream_accelerations(rig) -> None:
     d = daemon("px4", f"udpout:127.0.0.1:{port}", "--setpoints", f"udpin:127.0.0.1:{sport}",
                "--duration", "6")  # fmt: skip
     planner = MavLink(f"udpout:127.0.0.1:{sport}", 1, 195)
-    assert mon.wait_until(lambda m: m.in_mode(PX4.offboard_mode))
+    expect(mon, d, lambda m: m.in_mode(PX4.offboard_mode), tmp)
     # bridge.json is rewritten at every stage: start once the spool-up is over.
-    assert mon.wait_until(lambda m: stage_of(tmp) in ("flying", "securing", "done"))
+    expect(mon, d, lambda m: stage_of(tmp) in ("flying", "securing", "done"), tmp)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 3.0:
         up = -1.0 if time.monotonic() - t0 < 1.5 else 1.0  # NED: up, then brake

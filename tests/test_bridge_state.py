@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from firmware_bridge.link import mavlink2
-from firmware_bridge.vehicle import CONFIRM_SAMPLES, StampFilter, StateFilter
+from firmware_bridge.vehicle import CONFIRM_SAMPLES, Commander, StampFilter, StateFilter
 
 M = mavlink2
 
@@ -121,3 +121,62 @@ def test_stamp_filter_orders_without_trusting_one_sample() -> None:
     assert f.accept(1010, 0.03) == "stale"
     assert f.accept(10**9, 0.04) == "implausible_time"
     assert f.accept(1060, 0.06) is None
+
+
+class ScriptedVehicle:
+    """A link whose vehicle answers every COMMAND_LONG with ``result`` after 10 ms and sends a
+    heartbeat (armed) 0.8 s later; ``waits`` records every wait's timeout."""
+
+    def __init__(self, v: StateFilter, clock: Clock, result: int | None) -> None:
+        self.v, self.clock, self.result = v, clock, result
+        self.sent: list[int] = []
+        self.waits: list[float] = []
+        self.mav = SimpleNamespace(command_long_send=self._command)
+        self.pending: list[tuple[float, object]] = []
+
+    def _command(self, ts, tc, cmd, conf, *p) -> None:
+        self.sent.append(cmd)
+        if self.result is not None:
+            ack = msg("COMMAND_ACK", command=cmd, result=self.result)
+            self.pending.append((self.clock.t + 0.01, ack))
+        self.pending.append((self.clock.t + 0.8, heartbeat(armed=True)))
+
+    def wait(self, predicate, timeout: float) -> bool:
+        self.waits.append(timeout)
+        end = self.clock.t + timeout
+        while True:
+            due = [m for t, m in self.pending if t <= self.clock.t]
+            self.pending = [(t, m) for t, m in self.pending if t > self.clock.t]
+            for m in due:
+                self.v.digest(m)
+            if predicate():
+                return True
+            if self.clock.t >= end:
+                return False
+            self.clock.t += 0.005
+
+
+@pytest.mark.parametrize("result", [M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED, None])
+def test_a_command_with_no_visible_effect_is_confirmed_by_its_ack_alone(vehicle, result) -> None:
+    v, clock = vehicle
+    link = ScriptedVehicle(v, clock, result)
+    cmd = Commander(link, v, link.wait, ack_timeout=1.0, confirm_timeout=2.5)  # type: ignore[arg-type]
+    out = cmd.command("interval", M.MAV_CMD_SET_MESSAGE_INTERVAL, (32, 2e4), effect=None)
+    if result == M.MAV_RESULT_ACCEPTED:
+        # Done on the ACK, 10 ms after sending: no wait for the next heartbeat (up to 1 s).
+        assert out.confirmed and out.attempts == 1 and link.waits == [1.0]
+        assert clock.t < 0.05
+    elif result == M.MAV_RESULT_DENIED:
+        assert not out.confirmed and out.attempts == 1 and "DENIED" in out.describe()
+    else:  # never acknowledged: every attempt sent, none confirmed (a heartbeat is no ACK)
+        assert not out.confirmed and link.sent == [M.MAV_CMD_SET_MESSAGE_INTERVAL] * 3
+        assert "no COMMAND_ACK" in out.describe()
+
+
+def test_a_command_with_an_effect_waits_for_a_heartbeat_after_its_ack(vehicle) -> None:
+    v, clock = vehicle
+    link = ScriptedVehicle(v, clock, M.MAV_RESULT_ACCEPTED)
+    cmd = Commander(link, v, link.wait)  # type: ignore[arg-type]
+    out = cmd.command("arm", M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), effect=lambda: v.state.armed)
+    assert out.confirmed and out.attempts == 1
+    assert clock.t >= 0.8  # judged on the heartbeat sent after the ACK, not on the ACK

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from rtalloc import AllocationBounds, QuadParams, virtual_control
@@ -97,6 +97,11 @@ def test_a_wide_tilt_limit_is_cut_by_the_roll_pitch_box(params: QuadParams) -> N
     st.floats(-math.pi, math.pi),
     st.floats(0.05, 1.5),
 )
+# Found by hypothesis in CI: a demand whose square underflows (below 1e-154 m/s^2) read as no
+# demand, so s = 1 kept it at a 90 deg tilt with no vertical force.
+@example(0.0, 3.4541943390902566e-294, -10.0, 0.0, 1.0)
+@example(1e-300, -1e-300, 25.0, 0.3, 0.2)  # at the thrust bound: no room for any tilt
+@example(5e-324, 0.0, 0.0, 1.0, 0.5)
 @settings(max_examples=300, deadline=None)
 def test_the_scale_is_the_largest_that_holds_every_limit(
     ax: float, ay: float, tz: float, yaw: float, tilt_max: float

@@ -59,10 +59,14 @@ def horizontal_scale(
 ) -> float:
     """The factor ``s`` in ``[0, 1]`` of step 2 (module docstring) for the specific force
     ``(ax, ay, az)`` with ``az`` already within the thrust range (``az >= 0``)."""
-    h2 = ax * ax + ay * ay
-    if h2 == 0.0:
+    big = max(abs(ax), abs(ay))
+    if big == 0.0:
         return 1.0
-    h = math.sqrt(h2)
+    # |h| and the unit direction (ux, uy) without squaring the demand itself: the square of a
+    # demand below 1e-154 m/s^2 underflows to zero, which would read as "no demand".
+    ux, uy = ax / big, ay / big
+    n = math.sqrt(ux * ux + uy * uy)  # in [1, sqrt 2]
+    h, ux, uy = big * n, ux / n, uy / n
     limit = az * math.tan(tilt_max)
     rest = force_max * force_max - az * az
     thrust_limit = math.sqrt(rest) if rest > 0.0 else 0.0
@@ -70,21 +74,21 @@ def horizontal_scale(
         limit = thrust_limit
     s = 1.0 if h <= limit else limit / h
     sp, cp = math.sin(yaw), math.cos(yaw)
-    c = cp * ax + sp * ay  # drives pitch
-    d = sp * ax - cp * ay  # drives roll
+    c = cp * ux + sp * uy  # drives pitch (c |h| in the module docstring's terms)
+    d = sp * ux - cp * uy  # drives roll
     # Each bound as "reach < s * demand", so that the division only runs when its quotient is
     # below s (no overflow for a vanishing demand).
     if c != 0.0:
         theta_max = angle_upper[1] if c > 0.0 else -angle_lower[1]
-        reach, demand = az * math.tan(theta_max), abs(c)
+        reach, demand = az * math.tan(theta_max), abs(c) * h
         if reach < s * demand:
             s = reach / demand
     if d != 0.0:
         phi_max = angle_upper[0] if d > 0.0 else -angle_lower[0]
         k = math.sin(phi_max)
-        excess = d * d - k * k * h2
+        excess = d * d - k * k
         if excess > 0.0:
-            reach, demand = az * k, math.sqrt(excess)
+            reach, demand = az * k, h * math.sqrt(excess)
             if reach < s * demand:
                 s = reach / demand
     return s if s > 0.0 else 0.0

@@ -250,9 +250,16 @@ static void closed_form(const rtalloc_flight *f, const double tau[3], double z[4
 /* tilt_limited.horizontal_scale: the factor of the horizontal demand. */
 static double horizontal_scale(const rtalloc_flight *f, double ax, double ay, double az,
                                double force_max) {
-  double h2 = ax * ax + ay * ay, h, limit, rest, thrust_limit, s, sp, cp, c, d;
-  if (h2 == 0.0) return 1.0;
-  h = sqrt(h2);
+  double big = fabs(ax) > fabs(ay) ? fabs(ax) : fabs(ay), ux, uy, n, h, limit, rest,
+         thrust_limit, s, sp, cp, c, d;
+  if (big == 0.0) return 1.0;
+  /* |h| and the unit direction without squaring the demand (underflow below 1e-154). */
+  ux = ax / big;
+  uy = ay / big;
+  n = sqrt(ux * ux + uy * uy);
+  h = big * n;
+  ux = ux / n;
+  uy = uy / n;
   limit = az * tan(f->tilt_max);
   rest = force_max * force_max - az * az;
   thrust_limit = rest > 0.0 ? sqrt(rest) : 0.0;
@@ -260,18 +267,18 @@ static double horizontal_scale(const rtalloc_flight *f, double ax, double ay, do
   s = h <= limit ? 1.0 : limit / h;
   sp = sin(f->yaw);
   cp = cos(f->yaw);
-  c = cp * ax + sp * ay;
-  d = sp * ax - cp * ay;
+  c = cp * ux + sp * uy;
+  d = sp * ux - cp * uy;
   if (c != 0.0) {
     double theta_max = c > 0.0 ? f->upper[1] : -f->lower[1];
-    double reach = az * tan(theta_max), demand = fabs(c);
+    double reach = az * tan(theta_max), demand = fabs(c) * h;
     if (reach < s * demand) s = reach / demand;
   }
   if (d != 0.0) {
     double phi_max = d > 0.0 ? f->upper[0] : -f->lower[0], k = sin(phi_max);
-    double excess = d * d - k * k * h2;
+    double excess = d * d - k * k;
     if (excess > 0.0) {
-      double reach = az * k, demand = sqrt(excess);
+      double reach = az * k, demand = h * sqrt(excess);
       if (reach < s * demand) s = reach / demand;
     }
   }

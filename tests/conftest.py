@@ -5,8 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from bridge_rig import rig  # noqa: F401  (the process-level bridge fixture)
+from hypothesis import settings
 
 from rtalloc import AllocationBounds, QuadParams
+
+# Every run replays the same examples, so a red build is the commit's, not the draw's.
+# ``pytest --hypothesis-profile=explore`` searches new ones (random draws; 1,000 where a test
+# sets no count of its own); a case found that way is pinned with ``@example`` beside its test.
+settings.register_profile("replay", derandomize=True, print_blob=True)
+settings.register_profile("explore", derandomize=False, max_examples=1000, print_blob=True)
+settings.load_profile("replay")
 
 
 @pytest.fixture(scope="session")

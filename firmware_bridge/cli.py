@@ -108,6 +108,9 @@ def _run(args: argparse.Namespace) -> int:
         f"{daemon.counts['setpoints_sent']}, unsafe {daemon.counts['unsafe_setpoints']}; "
         f"link {dict(daemon.link.counters)}"
     )
+    gap, stage = daemon.max_setpoint_gap
+    if stage:
+        print(f"longest setpoint gap while armed: {1e3 * gap:.0f} ms (in {stage})")
     if stats:
         lat, comp = stats["lateness_us"], stats["compute_us"]
         print(

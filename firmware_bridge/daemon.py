@@ -195,6 +195,11 @@ class BridgeDaemon:
         self._restore: dict[str, tuple[float, int]] = {}
         self._last_hb_sent = -math.inf
         self._start_height = 0.0
+        # The longest the armed vehicle went without a setpoint (monotonic clock; from the ARM
+        # command until the hand-over to LAND), and the stage it happened in. PX4 leaves
+        # offboard after 1 s without one.
+        self.max_setpoint_gap: tuple[float, str] = (0.0, "")
+        self._last_setpoint_at: float | None = None
 
     # -- plumbing -------------------------------------------------------------------------------
     def now(self) -> float:
@@ -318,7 +323,16 @@ class BridgeDaemon:
             0.0, 0.0, 0.0, thrust,
         )  # fmt: skip
         self.counts["setpoints_sent"] += 1
+        self._note_setpoint_gap()
         return ok
+
+    def _note_setpoint_gap(self) -> None:
+        """Gaps count from the last setpoint before the ARM command; while securing the stream
+        ends on purpose (LAND takes over), so none count."""
+        now, last = self.now(), self._last_setpoint_at
+        if self._arm_sent and last is not None and now - last > self.max_setpoint_gap[0]:
+            self.max_setpoint_gap = (now - last, self.stage)
+        self._last_setpoint_at = None if self._securing else now
 
     def send_level(self, idle: bool = False) -> None:
         """Level attitude at the current yaw: hover thrust, or zero thrust when ``idle``."""
@@ -748,6 +762,8 @@ class BridgeDaemon:
             "link": link,
             "commands": [c.__dict__ for c in self.commander.history],
             "loop": self.loop_stats.summary() if self.loop_stats else None,
+            "max_setpoint_gap_s": round(self.max_setpoint_gap[0], 6),
+            "max_setpoint_gap_stage": self.max_setpoint_gap[1] or None,
             "notifications": [n.__dict__ for n in self.vehicle.notifications],
             "events": self.events,
         }

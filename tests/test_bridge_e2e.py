@@ -334,16 +334,13 @@ def test_cold_first_flight_with_a_slow_compiler_has_no_setpoint_gap(rig, tmp_pat
     first, gaps = setpoint_gaps_after_arming(read_tlog(tmp / "logs" / "bridge.tlog"))
     period = 1.0 / 50.0  # the default rate
     assert first < period + 0.01
-    # Scheduling jitter on a loaded 2-core machine is a few ms; a missed setpoint is a period.
-    worst = int(np.argmax(gaps))
-    # On failure: where the gap was, the events, and the loop's own (monotonic) statistics, so
-    # a stall of the whole machine (both clocks jump) can be told from a late loop.
-    assert gaps[worst] < 1.5 * period, (
-        gaps[worst],
-        worst,
-        len(gaps),
-        summary["events"],
-        summary.get("loop"),
-    )
+    # The daemon's own longest gap, on the monotonic clock, from the last setpoint before the
+    # ARM command to the hand-over to LAND. The tlog's time stamps are wall-clock (pymavlink's
+    # format): a clock step there (NTP just after a VM boots) is no gap the vehicle saw, so
+    # from the tlog only the 99th percentile is held. Scheduling jitter on a loaded 2-core
+    # machine is a few ms; a missed setpoint is a period.
+    gap, stage = summary["max_setpoint_gap_s"], summary["max_setpoint_gap_stage"]
+    assert 0.5 * period < gap < 1.5 * period, (gap, stage, summary["events"], summary["loop"])
+    assert f"longest setpoint gap while armed: {1e3 * gap:.0f} ms" in out
     assert float(np.percentile(gaps, 99)) < 1.2 * period
     assert not marker.exists()

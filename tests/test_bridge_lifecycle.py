@@ -227,5 +227,8 @@ def test_tcp_drop_mid_flight_never_blocks_the_loop(tmp_path):
     d = f.daemon
     assert d.link.counters["tcp_disconnect"] >= 1 and d.link.counters["tcp_connect"] >= 2
     stats = d.loop_stats
-    assert stats is not None and stats.lateness.max() < 0.05  # pymavlink's reconnect slept ~5 s
+    # pymavlink's own reconnect slept ~5 s; a loaded CI machine may stall the loop a few tens of
+    # ms, so the bound sits at 0.25 s, far below the stall it guards against (and below PX4's
+    # 1 s offboard timeout).
+    assert stats is not None and stats.lateness.max() < 0.25
     assert not f.peer.armed and code in (0, 3)

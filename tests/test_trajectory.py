@@ -124,3 +124,47 @@ def test_circle_velocity_is_tangent() -> None:
         assert np.linalg.norm(radial) == pytest.approx(6.0, abs=1e-9)
         assert abs(radial @ [vx, vy]) < 1e-9
     assert math.isfinite(traj.sample(-1.0)[0])
+
+
+def _every_kind_of_trajectory():
+    from rtalloc.sim.envelope import SHAPES, envelope_trajectory
+    from rtalloc.sim.trajectory import ScaledTrajectory
+
+    waypoints = WaypointTrajectory(
+        [0.0, 2.0, 5.0, 7.5], [[0, 0, 0], [1, 2, 3], [4, -1, 2], [4, 0, 0]]
+    )
+    yield "paper", paper_trajectory()
+    yield "waypoints", waypoints
+    yield "scaled paper", ScaledTrajectory(paper_trajectory(), 5.0, 1 / 25)
+    yield "scaled waypoints", ScaledTrajectory(waypoints, 0.5, 2.0)
+    for shape in SHAPES:
+        yield f"envelope {shape}", envelope_trajectory(shape, 30.0, direction=0.7)
+
+
+@pytest.mark.parametrize("name, traj", list(_every_kind_of_trajectory()))
+def test_vectorised_sampling_is_bit_identical_to_sample(name, traj) -> None:
+    """The compiled loop reads the reference from ``sample_many`` (one vectorised call); the
+    Python loop calls ``sample(t)`` at every step. Both must see the same bits: on the control
+    grid, at every segment junction, before the start and after the end."""
+    dt = 0.01
+    grid = np.arange(int(traj.duration / dt) + 50) * dt
+    junctions = np.asarray(getattr(traj, "_t0", []), dtype=float)
+    rng = np.random.default_rng(7)
+    edges = np.concatenate([junctions, np.nextafter(junctions, -1), np.nextafter(junctions, 1)])
+    odd = np.array([-1.0, -1e-300, 0.0, 5e-324, traj.duration, traj.duration + 3.0])
+    times = np.concatenate([grid, edges, odd, rng.uniform(-1.0, traj.duration + 1.0, 2000)])
+    fast = sample_many(traj, times)
+    slow = np.array([traj.sample(float(t)) for t in times])
+    assert fast.shape == (times.size, 9)
+    assert np.array_equal(fast, slow), name  # every bit, not approximately
+
+
+def test_a_trajectory_without_sample_array_is_sampled_one_time_at_a_time() -> None:
+    class Ramp:
+        duration = 1.0
+
+        def sample(self, t: float):
+            return (t, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    s = sample_many(Ramp(), [0.0, 0.5, 2.0])
+    assert s.shape == (3, 9) and s[:, 0].tolist() == [0.0, 0.5, 2.0]

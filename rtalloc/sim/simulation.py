@@ -34,7 +34,7 @@ from rtalloc.sim.control import (
 from rtalloc.sim.disturbances import Disturbances
 from rtalloc.sim.native_loop import DONE, NativeFlight, is_finite_state, loop_for
 from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
-from rtalloc.sim.trajectory import Trajectory
+from rtalloc.sim.trajectory import Trajectory, sample_many
 
 
 def _ratio(name: str, outer: float, inner: float) -> int:
@@ -444,7 +444,7 @@ def _fly_native(
     n = rec.capacity
     dt = cfg.control_period
     plant_params, plant_cfg, x0 = plant_setup(trajectory, params, cfg, disturbances)
-    ref = np.array([trajectory.sample(k * dt) for k in range(n)], dtype=np.float64)
+    ref = sample_many(trajectory, np.arange(n) * dt)  # bit-identical to sample(k * dt)
     wind = noise = None
     sensors = None
     if disturbances is not None:

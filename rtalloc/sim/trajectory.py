@@ -11,6 +11,10 @@ three must be continuous.
   acceleration are continuous everywhere, including at the junctions.
 * :class:`WaypointTrajectory`: a user path through timed waypoints, a C2 cubic spline with zero
   velocity at both ends; :func:`load_waypoints` reads it from TOML or CSV.
+
+:func:`sample_many` samples a whole grid at once (the compiled flight loop reads its reference
+that way): each trajectory here has a ``sample_array`` doing per element the same IEEE
+operations as ``sample`` (transcendentals through :mod:`math`), so both give the same bits.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import bisect
 import csv
 import math
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -40,8 +44,31 @@ class Trajectory(Protocol):
 
 
 def sample_many(trajectory: Trajectory, times: ArrayLike) -> NDArray[np.float64]:
-    """``trajectory.sample`` at each time: an (n, 9) array of position, velocity, acceleration."""
-    return np.array([trajectory.sample(float(t)) for t in np.asarray(times).reshape(-1)])
+    """``trajectory.sample`` at each time: an (n, 9) array of position, velocity, acceleration.
+
+    Trajectories with a ``sample_array(times)`` method (every one in this module) are sampled
+    in one vectorised call whose every element is the same IEEE operations as ``sample``, so
+    the arrays are bit-identical to the per-sample calls (tested); any other trajectory is
+    sampled one time at a time."""
+    t = np.asarray(times, dtype=np.float64).reshape(-1)
+    vectorised = getattr(trajectory, "sample_array", None)
+    if vectorised is not None:
+        return np.asarray(vectorised(t), dtype=np.float64).reshape(t.size, 9)
+    return np.array([trajectory.sample(float(v)) for v in t], dtype=np.float64).reshape(-1, 9)
+
+
+def _columns(*cols: NDArray[np.float64] | float, n: int) -> NDArray[np.float64]:
+    """An (n, len(cols)) array from columns, each an (n,) array or a scalar."""
+    out = np.empty((n, len(cols)))
+    for j, c in enumerate(cols):
+        out[:, j] = c
+    return out
+
+
+def _math_map(fn: Callable[[float], float], x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``fn`` (a :mod:`math` function) at each element: numpy's own transcendental functions
+    may use other (SIMD) implementations and differ from ``math`` in the last bit."""
+    return np.fromiter(map(fn, x.tolist()), dtype=np.float64, count=x.size)
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,19 +113,43 @@ class SmoothProfile:
             return self.length, 0.0, 0.0
         if t < Tb:
             u = t / Tb
+            u3 = u * u * u
             return (
-                v * Tb * (u**3 - 0.5 * u**4),
+                v * Tb * (u3 - 0.5 * (u3 * u)),
                 v * (3.0 - 2.0 * u) * u * u,
                 6.0 * v * u * (1 - u) / Tb,
             )
         if t > T - Tb:
             u = (T - t) / Tb
+            u3 = u * u * u
             return (
-                self.length - v * Tb * (u**3 - 0.5 * u**4),
+                self.length - v * Tb * (u3 - 0.5 * (u3 * u)),
                 v * (3.0 - 2.0 * u) * u * u,
                 -6.0 * v * u * (1 - u) / Tb,
             )
         return v * (0.5 * Tb + (t - Tb)), v, 0.0
+
+    def evaluate_array(
+        self, t: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`evaluate` at each element of ``t``, element for element the same operations
+        (so the same bits)."""
+        T, Tb, v = self.duration, self.blend_time, self.cruise_speed
+        s = v * (0.5 * Tb + (t - Tb))
+        ds = np.full(t.shape, v)
+        dds = np.zeros(t.shape)
+        rise, fall = t < Tb, t > T - Tb
+        for mask, u, sign in ((fall, (T - t) / Tb, -1.0), (rise, t / Tb, 1.0)):  # rise wins
+            u = u[mask]
+            u3 = u * u * u
+            ramp = v * Tb * (u3 - 0.5 * (u3 * u))
+            s[mask] = ramp if sign > 0 else self.length - ramp
+            ds[mask] = v * (3.0 - 2.0 * u) * u * u
+            dds[mask] = sign * (6.0 * v * u * (1 - u) / Tb)
+        before, after = t <= 0.0, t >= T
+        s[after], ds[after], dds[after] = self.length, 0.0, 0.0
+        s[before], ds[before], dds[before] = 0.0, 0.0, 0.0
+        return s, ds, dds
 
 
 class Segment(Protocol):
@@ -131,6 +182,9 @@ class Hold:
         x, y, z = self.point
         return (x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
+    def sample_array(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _columns(*self.point, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n=t.size)
+
 
 class Line:
     """Straight rest-to-rest move from ``start`` to ``end`` with a :class:`SmoothProfile`."""
@@ -160,6 +214,16 @@ class Line:
             a * uy,
             a * uz,
         )
+
+    def sample_array(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        s, v, a = self.profile.evaluate_array(t)
+        (x0, y0, z0), (ux, uy, uz) = self.start, self._unit
+        return _columns(
+            x0 + s * ux, y0 + s * uy, z0 + s * uz,
+            v * ux, v * uy, v * uz,
+            a * ux, a * uy, a * uz,
+            n=t.size,
+        )  # fmt: skip
 
 
 class Circle:
@@ -220,6 +284,21 @@ class Circle:
             0.0,
         )
 
+    def sample_array(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        s, v, a = self.profile.evaluate_array(t)
+        R, k = self.radius, self._dir
+        ang = self.start_angle + k * s / R
+        c, sn = _math_map(math.cos, ang), _math_map(math.sin, ang)
+        w = k * v / R
+        al = k * a / R
+        cx, cy, cz = self.center
+        return _columns(
+            cx + R * c, cy + R * sn, cz,
+            -R * sn * w, R * c * w, 0.0,
+            -R * (c * w * w + sn * al), R * (-sn * w * w + c * al), 0.0,
+            n=t.size,
+        )  # fmt: skip
+
 
 class PiecewiseTrajectory:
     """Segments flown one after another; each must start where the previous one ended."""
@@ -248,6 +327,15 @@ class PiecewiseTrajectory:
     def sample(self, t: float) -> Sample:
         i = max(0, bisect.bisect_right(self._t0, t) - 1)
         return self.segments[i].sample(t - self._t0[i])
+
+    def sample_array(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        index = np.maximum(np.searchsorted(self._t0, t, side="right") - 1, 0)
+        out = np.empty((t.size, 9))
+        for i, seg in enumerate(self.segments):
+            mask = index == i
+            if mask.any():
+                out[mask] = seg.sample_array(t[mask] - self._t0[i])
+        return out
 
 
 def paper_trajectory(
@@ -336,6 +424,15 @@ class WaypointTrajectory:
             return (*pos, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         return (*pos, *self._d1(tc).tolist(), *self._d2(tc).tolist())
 
+    def sample_array(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        tc = np.clip(t, 0.0, self._duration)
+        out = np.empty((t.size, 9))
+        out[:, 0:3] = self._spline(tc)
+        out[:, 3:6] = self._d1(tc)
+        out[:, 6:9] = self._d2(tc)
+        out[(t < 0.0) | (t > self._duration), 3:] = 0.0
+        return out
+
 
 def load_waypoints(path: str | Path) -> WaypointTrajectory:
     """Read timed waypoints from a TOML or CSV file.
@@ -400,3 +497,11 @@ class ScaledTrajectory:
             sv * r[3], sv * r[4], sv * r[5],
             sa * r[6], sa * r[7], sa * r[8],
         )  # fmt: skip
+
+    def sample_array(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        r = sample_many(self.trajectory, t * self.k)
+        s, sv, sa = self.s, self.s * self.k, self.s * self.k * self.k
+        r[:, 0:3] *= s
+        r[:, 3:6] *= sv
+        r[:, 6:9] *= sa
+        return r

@@ -256,3 +256,20 @@ def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stdout + again.stderr
     assert len(pq.read_table(out / "flights.parquet")) == 20
+
+
+def test_embedded_workers_keep_flight_logs_in_the_heap() -> None:
+    """Dask's default MALLOC_TRIM_THRESHOLD_=65536 cost 18 ms of system time per flight (page
+    faults on every log array); the embedded cluster's workers get larger thresholds and still
+    Dask's one-thread limits for BLAS. Fails if Dask renames the setting (silently ignored)."""
+    import dask
+    from distributed import Client
+
+    from rtalloc.campaign.runner import embedded_cluster
+
+    assert "MALLOC_TRIM_THRESHOLD_" in dask.config.get("distributed.nanny.pre-spawn-environ")
+    with embedded_cluster(1) as cluster, Client(cluster) as client:
+        env = next(iter(client.run(lambda: dict(os.environ)).values()))
+    assert int(env["MALLOC_TRIM_THRESHOLD_"]) == 64 << 20
+    assert int(env["MALLOC_MMAP_THRESHOLD_"]) == 32 << 20
+    assert env["OPENBLAS_NUM_THREADS"] == "1"

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rtalloc.campaign.flight import flight_key, fly
 from rtalloc.campaign.results import read_parts, write_results, write_rows
@@ -29,7 +29,38 @@ from rtalloc.campaign.spec import CampaignSpec
 from rtalloc.core.native import available as native_available
 from rtalloc.core.sqp_settings import Engine
 
+if TYPE_CHECKING:  # distributed is imported only when a campaign runs (it takes a second)
+    from distributed import LocalCluster
+
 __all__ = ["fly", "fly_batch", "plan", "run_campaign"]
+
+
+#: The embedded cluster's workers keep freed flight logs in the heap. Dask sets
+#: ``MALLOC_TRIM_THRESHOLD_=65536`` for its workers, which also pins glibc's mmap threshold at
+#: 128 KiB: every log array of every flight (a few MB) was then mapped, faulted in page by page
+#: and unmapped, about 3,800 page faults and 18 ms of system time per 100 s flight (measured in
+#: a worker: 101-108 ms per flight, 88-90 ms with these values). A worker holds at most the
+#: trim threshold of free heap. Workers of a user's own scheduler keep their own settings.
+WORKER_MALLOC = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 64 << 20,
+    "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 32 << 20,
+}
+
+
+def embedded_cluster(n_workers: int) -> LocalCluster:
+    """The embedded ``LocalCluster``: one single-threaded worker process per flight slot,
+    with :data:`WORKER_MALLOC`."""
+    import dask
+    from distributed import LocalCluster
+
+    dask.config.set(WORKER_MALLOC)
+    return LocalCluster(
+        n_workers=n_workers,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=":0",  # a free port: campaigns side by side never clash
+        silence_logs=40,
+    )
 
 
 def fly_batch(
@@ -119,7 +150,7 @@ def run_campaign(
     (:func:`rtalloc.campaign.results.write_results`). Returns the summary, with
     ``"interrupted": True`` after Ctrl-C (the finished rows are kept)."""
     import dask
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, as_completed
 
     out = Path(out_dir)
     parts = out / "parts"
@@ -145,13 +176,7 @@ def run_campaign(
             # with the flights for the GIL; the campaign does not need it.
             dask.config.set({"distributed.worker.profile.enabled": False})
             if scheduler is None:
-                cluster = LocalCluster(
-                    n_workers=n_workers,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=":0",  # a free port: campaigns side by side never clash
-                    silence_logs=40,
-                )
+                cluster = embedded_cluster(n_workers)
                 client = Client(cluster)
             else:
                 client = Client(scheduler, timeout=30)

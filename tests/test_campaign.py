@@ -40,8 +40,8 @@ motor_time_constant = [0.0, 0.03]
 position_noise = 0.02
 attitude_noise = 0.003
 """
-#: Columns that are timings (differ between runs) rather than results.
-TIMING = {"flight_time_s", "alloc_p50_us", "alloc_p99_us"}
+#: Columns that are measurements of the machine (differ between runs) rather than results.
+TIMING = {"flight_time_s", "alloc_p50_us", "alloc_p99_us", "worker_rss_mib"}
 
 
 def _rows(folder: Path) -> list[dict]:
@@ -128,6 +128,11 @@ def test_real_dask_cluster_gives_the_rows_of_the_embedded_one(tmp_path: Path, sp
     assert len(a) == 8 and a == b  # same seeds, same metrics, whichever cluster flew them
     summary = json.loads((local / "summary.json").read_text())
     assert summary["flights"] == 8 and summary["timing"]["workers"] == 2
+    # Each worker's resident memory after each flight (Linux /proc): a Python process with
+    # numpy, scipy and the extension loaded holds tens of MiB, never nothing or terabytes.
+    rss = pq.read_table(local / "flights.parquet").column("worker_rss_mib").to_pylist()
+    assert all(30.0 < r < 4096.0 for r in rss)
+    assert summary["timing"]["worker_rss_mib"]["max"] == max(rss)
     assert set(summary["paired"]) == {"analytic-saturated vs sqp-bounded-yaw"}
     for name in ("fig_campaign_box.png", "fig_campaign_sensitivity.png", "fig_campaign_worst.png"):
         assert (local / name).stat().st_size > 5_000

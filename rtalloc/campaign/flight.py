@@ -8,6 +8,7 @@ with its error (counted as crashed) instead of an exception.
 from __future__ import annotations
 
 import math
+import os
 import time
 import traceback
 from typing import Any
@@ -50,6 +51,7 @@ RESULT_COLUMNS: dict[str, Any] = {
     "crashed": True,
     "ground_strike": False,
     "flight_time_s": math.nan,
+    "worker_rss_mib": math.nan,
     "crash_reason": "",
     "error": "",
     "traceback": "",
@@ -114,4 +116,16 @@ def fly(spec: CampaignSpec, case: dict[str, Any], method: str, log: bool = False
             traceback=traceback.format_exc(limit=3),
             flight_time_s=time.perf_counter() - t0,
         )
+    row["worker_rss_mib"] = resident_mib()
     return row
+
+
+def resident_mib() -> float:
+    """This process's resident set size [MiB] after the flight (so a campaign shows whether its
+    workers' memory stays flat); NaN where ``/proc`` is missing."""
+    try:
+        with open("/proc/self/statm", "rb") as fh:
+            pages = int(fh.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return math.nan
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20

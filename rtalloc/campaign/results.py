@@ -204,6 +204,15 @@ def summarise(
             "workers": workers,
             "flight_cpu_time_s": flight_time,
             "flights_per_second": len(rows) / wall_time if wall_time > 0 else math.nan,
+            # Each worker's resident memory after each of its flights: flat when the median and
+            # the max do not grow with the number of flights.
+            "worker_rss_mib": _stats(
+                [
+                    r["worker_rss_mib"]
+                    for r in rows
+                    if math.isfinite(r.get("worker_rss_mib", math.nan))
+                ]
+            ),
         },
         "failures": [
             {"case": r["case"], "method": r["method"], "error": r["error"]}

@@ -278,3 +278,27 @@ def test_embedded_workers_keep_flight_logs_in_the_heap() -> None:
     assert int(env["MALLOC_TRIM_THRESHOLD_"]) == 64 << 20
     assert int(env["MALLOC_MMAP_THRESHOLD_"]) == 32 << 20
     assert env["OPENBLAS_NUM_THREADS"] == "1"
+
+
+def test_finished_batches_do_not_stay_in_the_workers_memory(tmp_path: Path) -> None:
+    """A future the client keeps holds its result in the worker: 5 KB per flight, 25 MiB per
+    worker over the 10,000-flight campaign before the runner dropped each batch once written.
+    Counted in the workers (their ``data``) at every batch, on the embedded cluster."""
+    from distributed import default_client
+
+    spec = load_spec_text(
+        SPEC.replace("cases = 4", "cases = 8").replace("batch = 2", "batch = 1")
+        .replace("duration = 6.0", "duration = 2.0")
+    )  # fmt: skip
+    held: list[int] = []
+
+    def count(done: int, total: int) -> None:
+        per_worker = default_client().run(lambda dask_worker: len(dask_worker.data))
+        held.append(sum(per_worker.values()))
+
+    summary = run_campaign(spec, tmp_path / "run", workers=1, progress=False, on_batch=count)
+    assert summary["flights"] == 16 and len(held) == 16
+    # At the last batch every result has been collected; those released may still be on their
+    # way to the worker (one message each). Keeping them all held 16 here (measured: 16, 16),
+    # releasing them 1 (1, 1, 1), while the worker ran up to 7 batches ahead of the client.
+    assert held[-1] <= 4, held

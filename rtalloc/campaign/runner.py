@@ -189,7 +189,10 @@ def run_campaign(
             try:
                 for fut in as_completed(futures):
                     rows = fut.result()
-                    write_rows(parts / _part_name(futures[fut]), rows)
+                    # Dropped once written: a future held by the client keeps its result in
+                    # the worker's memory (5 KB per flight, 25 MiB per worker per 5,000).
+                    write_rows(parts / _part_name(futures.pop(fut)), rows)
+                    fut.release()
                     bar.add(len(rows))
                     if on_batch is not None:
                         on_batch(bar.done, total)

@@ -43,7 +43,7 @@ def quick_disturbances(params: QuadParams, duration: float) -> Disturbances:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3, help="runs per method (best is reported)")
+    ap.add_argument("--repeat", type=int, default=5, help="runs per method (best and p50)")
     ap.add_argument("--duration", type=float, default=None, help="simulated time [s]")
     args = ap.parse_args(argv)
     params, config = QuadParams(), SimulationConfig()
@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
                         "method": method,
                         "loop": loop,
                         "wall_s": walls[loop][best],
+                        "wall_p50_s": float(np.median(walls[loop])),
                         "wall_all_s": walls[loop],
                         "allocation_s": alloc[loop][best],
                         "other_s": walls[loop][best] - alloc[loop][best],
@@ -101,15 +102,18 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"machine: {out['machine']}")
     print(f"paper trajectory, {sim_time:g} s simulated; control 100 Hz, attitude 500 Hz, RK4 1 kHz")
-    print(f"best of {args.repeat} runs, the loops alternated\n")
-    print("| air | method | loop | wall [s] | allocation [s] | rest [s] | x real time | speed-up |")
+    print(f"best and p50 of {args.repeat} runs, the loops alternated\n")
+    print(
+        "| air | method | loop | wall best / p50 [s] | allocation [s] | rest [s] "
+        "| x real time (p50) | speed-up (p50) |"
+    )
     print("|---|---|---|---:|---:|---:|---:|---:|")
     for r in rows:
         py = next(q for q in rows if sel(q, [r["method"]], r["air"], "python"))
         print(
-            f"| {r['air']} | {r['method']} | {r['loop']} | {r['wall_s']:.3f} | "
-            f"{r['allocation_s']:.3f} | {r['other_s']:.3f} | {r['real_time_factor']:.0f} | "
-            f"{py['wall_s'] / r['wall_s']:.1f}x |"
+            f"| {r['air']} | {r['method']} | {r['loop']} | {r['wall_s']:.3f} / "
+            f"{r['wall_p50_s']:.3f} | {r['allocation_s']:.3f} | {r['other_s']:.3f} | "
+            f"{sim_time / r['wall_p50_s']:.0f} | {py['wall_p50_s'] / r['wall_p50_s']:.1f}x |"
         )
     print("\n| scenario (air, loop) | wall [s] | x real time per flight |")
     print("|---|---:|---:|")
@@ -117,11 +121,31 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {sc['wall_s']:.3f} | {sc['real_time_factor']:.0f} |")
     ok = scen["bounded-yaw (nominal, native)"]["real_time_factor"] >= TARGET
     print(f"\nbounded-yaw target >= {TARGET:g}x real time: {'met' if ok else 'NOT met'}")
+    out["issue19_targets"] = issue19_targets(rows, sim_time)
+    for line, met in out["issue19_targets"].items():
+        print(f"{line}: {'met' if met else 'NOT met'}")
     RESULTS.mkdir(exist_ok=True)
     path = RESULTS / "sim.json"
     path.write_text(json.dumps(out, indent=2))
     print(f"wrote {path}")
     return 0
+
+
+def issue19_targets(rows: list[dict], sim_time: float) -> dict[str, bool]:
+    """Issue 19's targets on the nominal flight, judged on the p50 of the compiled loop."""
+    targets = {}
+    for r in rows:
+        if r["air"] != "nominal" or r["loop"] != "native":
+            continue
+        factor = sim_time / r["wall_p50_s"]
+        py = next(q for q in rows if sel(q, [r["method"]], "nominal", "python"))
+        if r["method"].startswith("sqp"):
+            targets[f"{r['method']} >= 2000x real time ({factor:.0f}x)"] = factor >= 2000.0
+            ratio = py["wall_p50_s"] / r["wall_p50_s"]
+            targets[f"{r['method']} >= 40x the Python loop ({ratio:.0f}x)"] = ratio >= 40.0
+        elif r["method"] == "analytic-saturated":
+            targets[f"{r['method']} >= 5000x real time ({factor:.0f}x)"] = factor >= 5000.0
+    return targets
 
 
 def sel(r: dict, methods: list[str] | tuple[str, ...], air: str, loop: str) -> bool:

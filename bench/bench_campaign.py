@@ -30,7 +30,7 @@ import numpy as np
 from machine_info import machine
 
 from rtalloc.campaign import parse_spec
-from rtalloc.campaign.runner import fly, plan, run_campaign
+from rtalloc.campaign.runner import embedded_cluster, fly, plan, run_campaign
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SPEC = {
@@ -43,11 +43,10 @@ SPEC = {
 
 
 def cluster_startup() -> float:
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     t0 = time.perf_counter()
-    cluster = LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=":0",
-                           silence_logs=40)  # fmt: skip
+    cluster = embedded_cluster(1)  # the campaign's own cluster, with its worker settings
     client = Client(cluster)
     client.close()
     cluster.close()
@@ -60,10 +59,9 @@ def _noop(x: int) -> int:
 
 def task_overhead(n: int = 300) -> float:
     """Seconds per Dask task round trip for a no-op on one warm worker (submit to result)."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
-    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=":0",
-                      silence_logs=40) as cluster, Client(cluster) as client:  # fmt: skip
+    with embedded_cluster(1) as cluster, Client(cluster) as client:
         client.gather(client.map(_noop, range(20), pure=False))  # warm
         t0 = time.perf_counter()
         for fut in client.map(_noop, range(n), pure=False):

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from firmware_bridge.config import BRIDGE_ALLOCATORS
+from firmware_bridge.transports.serial import MAX_BAUD, MIN_BAUD
 from rtalloc.cli_args import DURATION, TIME_CONSTANT, number, parse_args, run_command
 from rtalloc.core.sqp_settings import Engine
 
@@ -19,7 +20,8 @@ CONNECTIONS = """connection strings (pymavlink/MAVProxy syntax):
   udpout:HOST:PORT   send UDP to HOST:PORT and receive the replies
   tcp:HOST:PORT      connect to a TCP server (e.g. ArduPilot SITL: tcp:127.0.0.1:5760)
   tcpin:HOST:PORT    accept one TCP client
-  /dev/ttyUSB0       a serial device (with --baud)
+  /dev/ttyUSB0       a serial device at --baud (default 115200); ArduPilot's telemetry ports
+                     default to 57600, PX4's TELEM2 is usually 921600
 
 flavors:
   px4        PX4 conventions: OFFBOARD mode (custom_mode 0x60000), normalised thrust,
@@ -27,6 +29,10 @@ flavors:
   ardupilot  ArduPilot Copter: GUIDED_NOGPS (20) / GUIDED (4), raw thrust via GUID_OPTIONS bit 3
              (climb-rate thrust otherwise), GUID_TIMEOUT 3 s
 """
+
+
+#: A serial speed [bit/s]: a whole number that a UART can run at.
+BAUD = number(MIN_BAUD, MAX_BAUD, integer=True)
 
 
 def _key(path: str | None) -> bytes | None:
@@ -51,6 +57,7 @@ def _sitl(args: argparse.Namespace) -> int:
     )  # fmt: skip
     cfg = SitlConfig(
         rate=args.rate,
+        baud=None if args.baud is None else int(args.baud),
         signing_key=_key(args.signing_key),
         motor_time_constant=args.motor_lag,
         spool_up=not args.no_spool_up,
@@ -77,6 +84,8 @@ def _run(args: argparse.Namespace) -> int:
     # Everything is checked before anything connects: a bad option never fails after arming.
     overrides = {
         "rate": args.rate,
+        "baud": None if args.baud is None else int(args.baud),
+        "link_capacity": args.link_capacity,
         "hover_fraction": args.hover_fraction,
         "engine": args.engine,
         "allocator": args.allocator,
@@ -148,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a link (repeat for several, like an autopilot's GCS and companion ports)",
     )
     s.add_argument("--flavor", choices=["px4", "ardupilot"], default="px4")
+    s.add_argument("--baud", type=BAUD, default=None, help="speed of serial --connect devices")
     s.add_argument("--rate", type=number(10.0, 2000.0), default=250.0, help="inner loop rate [Hz]")
     s.add_argument("--motor-lag", type=TIME_CONSTANT, default=0.0, help="motor time constant [s]")
     s.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
@@ -191,6 +201,17 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     r.add_argument("--connect", required=True, metavar="URL", help="the vehicle link")
+    r.add_argument(
+        "--baud", type=BAUD, default=None, help="serial speed of a device link (default 115200)"
+    )
+    r.add_argument(
+        "--link-capacity",
+        type=number(1.0, 1e9),
+        default=None,
+        metavar="BYTES_PER_S",
+        help="what the link carries each way when it is slower than its port (a telemetry "
+        "radio's air rate); a serial line carries baud/10",
+    )
     r.add_argument("--flavor", choices=["px4", "ardupilot"], default="px4")
     r.add_argument("--trajectory", default="paper", help="'paper' or a TOML/CSV waypoint file")
     r.add_argument(

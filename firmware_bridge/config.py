@@ -16,6 +16,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from firmware_bridge.transports.serial import MAX_BAUD, MIN_BAUD
 from rtalloc.core.options import OptionError, check_dataclass, check_keys, option
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp_settings import YAW_RETURN_WEIGHT, Engine
@@ -39,6 +40,28 @@ class BridgeConfig:
     """
 
     rate: float = option(50.0, 1.0, 1000.0, doc="setpoint (outer loop) rate [Hz]")
+    baud: int | None = option(
+        None, MIN_BAUD, MAX_BAUD, doc="serial speed of a device link [bit/s]; unset: 115200"
+    )
+    link_capacity: float | None = option(
+        None,
+        1.0,
+        1e9,
+        doc="bytes/s the link carries each way, where it is slower than its port (a radio's "
+        "air rate); a serial line carries baud / 10; unset on UDP/TCP: no budget",
+    )
+    link_margin: float = option(
+        0.8, 0.1, 1.0, doc="share of the link's capacity the budget may plan to use"
+    )
+    min_state_rate: float = option(
+        10.0, 1.0, 1000.0, doc="slowest position/attitude stream the loop flies on [Hz]"
+    )
+    max_state_age: float = option(
+        0.25,
+        0.01,
+        10.0,
+        doc="oldest position/attitude (since the vehicle measured it) the loop flies on [s]",
+    )
     system_id: int = option(1, 1, 255, doc="this end's MAVLink system id")
     component_id: int = option(
         mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER, 1, 255, doc="this end's MAVLink component id"

@@ -143,7 +143,13 @@ class BridgeDaemon:
         self.log_dir = Path(log_dir) if log_dir is not None else None
         tlog = self._prepare_log_dir()
         self.link = MavLink(
-            url, cfg.system_id, cfg.component_id, signing_key=signing_key, tlog=tlog
+            url,
+            cfg.system_id,
+            cfg.component_id,
+            cfg.baud,
+            signing_key=signing_key,
+            tlog=tlog,
+            capacity=cfg.link_capacity,
         )
         self.setpoint_link = (
             MavLink(setpoints_url, cfg.system_id, cfg.component_id, signing_key=signing_key)

@@ -229,6 +229,15 @@ class ScanResult:
     capped: bool = False
 
 
+def message_id(frame: bytes | bytearray) -> int:
+    """The message id in the header of one packed frame (v1 or v2); -1 when it is not one."""
+    if len(frame) >= 10 and frame[0] == 0xFD:
+        return frame[7] | frame[8] << 8 | frame[9] << 16
+    if len(frame) >= 6 and frame[0] == 0xFE:
+        return frame[5]
+    return -1
+
+
 def _candidate(buf: bytes | bytearray, i: int, n: int) -> tuple[int, int, int, int] | None:
     """``(frame length, msg id, incompat flags, payload length)`` of the header at ``i``, or
     None if the header is incomplete. A length of 0 means "not a frame" (rejected by header)."""

@@ -4,8 +4,10 @@ drop counters, signing, a tlog.
 Connection strings follow pymavlink/MAVProxy: ``udpin:HOST:PORT`` (listen; replies go to the
 senders of valid MAVLink, at most :data:`MAX_UDP_CLIENTS`), ``udpout:HOST:PORT`` (send there,
 receive the replies), ``tcp:HOST:PORT`` (connect, reconnecting in the background),
-``tcpin:HOST:PORT`` (accept one client at a time) and a serial device (with ``baud``; needs
-pyserial).
+``tcpin:HOST:PORT`` (accept one client at a time) and a serial device path (with ``baud``;
+reopened in the background when it is unplugged). Each transport is its own module in
+:mod:`firmware_bridge.transports`; this module is what they share: framing, signing, counters,
+the byte accounting of the link budget, and the tlog.
 
 Receiving. Every UDP datagram is scanned on its own (:func:`firmware_bridge.framing.scan`): frames
 are located by start marker, header and CRC, so garbage costs only its own bytes and a valid
@@ -22,7 +24,10 @@ CRC, truncated frames), ``oversize`` (datagram dropped unread), ``scan_capped`` 
 says drop), ``unknown_id`` (an id nobody here can check; skipped whole), ``bad_signature``
 (signing on: unsigned, wrong key, forged or replayed), ``duplicate`` (same sender, sequence number
 and bytes as that sender's previous frame), ``other_target`` (addressed to another system or
-component), ``other_source`` (a locked link heard another address), and ``received``. Frames whose
+component), ``other_source`` (a locked link heard another address), and ``received``; the
+bytes each way are ``rx_bytes`` (everything read, garbage included: what used the line) and
+``tx_bytes``, and per message id in :attr:`MavLink.rx_bytes_by_id` and
+:attr:`MavLink.tx_bytes_by_id`. Frames whose
 sequence number is behind the sender's newest are counted as ``reordered`` but delivered: sequence
 numbers are not authenticated, so dropping on them would let one spoofed frame silence a genuine
 stream; stale *state* is rejected by the consumer from the message's own timestamps.
@@ -38,38 +43,46 @@ write error (disk full, file size limit) disables it, counts ``log_error`` and w
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import logging
-import socket
 import struct
 import time
-from collections import Counter, OrderedDict
+from collections import Counter
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_bridge import framing
+from firmware_bridge.transports import (
+    SerialTransport,
+    TcpTransport,
+    UdpTransport,
+    open_transport,
+    parse_host_port,
+)
+from firmware_bridge.transports.udp import MAX_DATAGRAM, MAX_UDP_CLIENTS, RECEIVE_BUFFER
 
 log = logging.getLogger(__name__)
 
+__all__ = [
+    "MAX_DATAGRAM",
+    "MAX_UDP_CLIENTS",
+    "POLL_BUDGET",
+    "RECEIVE_BUFFER",
+    "MavLink",
+    "load_signing_key",
+    "mavlink2",
+    "parse_host_port",
+    "signing_ticks",
+]
+
 MAVLink = mavlink2.MAVLink
 MAVError = mavlink2.MAVError
-#: Largest datagram parsed; a sender packing frames stays well below it (an Ethernet MTU is 1500).
-MAX_DATAGRAM = 4096
-#: Kernel receive buffer requested for UDP sockets [bytes] (holds a burst between polls).
-RECEIVE_BUFFER = 4 << 20
-#: Most UDP clients a ``udpin`` link replies to; the least recently heard goes first.
-MAX_UDP_CLIENTS = 8
 #: Default time budget of one :meth:`MavLink.poll` [s].
 POLL_BUDGET = 0.004
 #: How often the tlog is flushed [s].
 TLOG_FLUSH_PERIOD = 0.1
-#: Unsent TCP bytes kept while the socket is busy; beyond that frames are dropped and counted.
-_MAX_TCP_BACKLOG = 64 * 1024
-#: First reconnection attempt after a TCP drop [s]; doubles per failure up to the maximum.
-_TCP_RECONNECT_FIRST, _TCP_RECONNECT_MAX = 0.1, 2.0
 _MAX_STREAM_BUFFER = 4 * framing.MAX_FRAME
 #: Epoch of MAVLink 2 signing timestamps (1 Jan 2015), in UNIX seconds.
 _SIGNING_EPOCH = 1420070400
@@ -101,19 +114,6 @@ def signing_ticks(now: float | None = None) -> int:
     return int((max(t, _SIGNING_EPOCH) - _SIGNING_EPOCH) * 1e5)
 
 
-def parse_host_port(url: str, listen: bool = False) -> tuple[str, int]:
-    """``HOST`` and ``PORT`` of ``kind:HOST:PORT``; ``ValueError`` naming the URL otherwise.
-    A listening end may ask for port 0 (any free port)."""
-    _, _, rest = url.partition(":")
-    host, _, port = rest.rpartition(":")
-    low = 0 if listen else 1
-    if not host or not port.isdigit() or not low <= int(port) < 65536:
-        raise ValueError(
-            f"bad connection string {url!r}: use KIND:HOST:PORT with a port {low}-65535"
-        )
-    return host, int(port)
-
-
 class _Sink:
     """What pymavlink's ``MAVLink.send`` writes to: the link's send path."""
 
@@ -122,148 +122,6 @@ class _Sink:
 
     def write(self, buf: bytes) -> None:
         self.link.write(buf)
-
-
-class _TcpTransport:
-    """A non-blocking TCP byte stream: a client that reconnects in the background, or a server
-    that accepts one client at a time. Nothing here sleeps or waits."""
-
-    def __init__(self, host: str, port: int, listen: bool, counters: Counter[str]) -> None:
-        self.addr = (host, port)
-        self.listen = listen
-        self.counters = counters
-        self.sock: socket.socket | None = None
-        self.server: socket.socket | None = None
-        self.connecting = False
-        self.next_attempt = 0.0
-        self.retry_delay = _TCP_RECONNECT_FIRST
-        self.backlog = bytearray()
-        #: Server side only: hold received bytes this long before parsing (see :meth:`read`).
-        self.parse_delay: float | None = None
-        self.staged: list[tuple[float, bytes]] = []
-        if listen:
-            srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            srv.bind(self.addr)
-            srv.listen(1)
-            srv.setblocking(False)
-            self.server = srv
-        else:
-            self._connect()
-
-    def _connect(self) -> None:
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        s.setblocking(False)
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        err = s.connect_ex(self.addr)
-        if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK):
-            s.close()
-            self._schedule_retry()
-            return
-        self.sock, self.connecting = s, err != 0
-
-    def _drop(self, why: str) -> None:
-        if self.sock is not None:
-            self.sock.close()
-            self.counters["tcp_disconnect"] += 1
-            log.warning("TCP link %s:%d %s", *self.addr, why)
-        self.sock, self.connecting = None, False
-        self.backlog.clear()
-        lost = sum(len(c) for _, c in self.staged)
-        if lost:
-            self.counters["lost_on_disconnect"] += lost
-        self.staged.clear()
-        self._schedule_retry()
-
-    def _schedule_retry(self) -> None:
-        self.next_attempt = time.monotonic() + self.retry_delay
-        self.retry_delay = min(2.0 * self.retry_delay, _TCP_RECONNECT_MAX)
-
-    def service(self) -> None:
-        """Accept, finish or retry a connection, flush the backlog: all without blocking."""
-        if self.server is not None and self.sock is None:
-            try:
-                conn, _ = self.server.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            conn.setblocking(False)
-            self.sock = conn
-        if self.sock is None:
-            if not self.listen and time.monotonic() >= self.next_attempt:
-                self._connect()
-            return
-        if self.connecting:
-            err = self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
-            if err not in (0, errno.EINPROGRESS):
-                self._drop(f"connect failed ({errno.errorcode.get(err, err)})")
-                return
-            try:
-                self.sock.getpeername()
-            except OSError:
-                return  # still connecting
-            self.connecting = False
-            self.retry_delay = _TCP_RECONNECT_FIRST
-            self.counters["tcp_connect"] += 1
-        if self.backlog:
-            self._send_now()
-
-    def _send_now(self) -> None:
-        assert self.sock is not None
-        try:
-            sent = self.sock.send(self.backlog)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self._drop(f"write failed: {exc}")
-            return
-        del self.backlog[:sent]
-
-    def write(self, buf: bytes) -> bool:
-        if self.sock is None or self.connecting:
-            return False
-        if len(self.backlog) + len(buf) > _MAX_TCP_BACKLOG:
-            return False
-        self.backlog += buf
-        self._send_now()
-        return True
-
-    def read(self) -> bytes:
-        """What arrived; empty when nothing did. A closed connection is dropped and retried.
-
-        With :attr:`parse_delay` set (the SITL peer as ArduPilot), bytes are released only after
-        they have waited that long, and bytes still waiting when the peer disconnects are lost
-        (counted ``lost_on_disconnect``): what ArduPilot SITL does to a command sent just before
-        the client closes."""
-        self.service()
-        if self.sock is None or self.connecting:
-            return b""
-        try:
-            data = self.sock.recv(65536)
-        except (BlockingIOError, InterruptedError):
-            data = None
-        except OSError as exc:
-            self._drop(f"read failed: {exc}")
-            return b""
-        if data == b"":
-            self._drop("closed by the peer")
-            return b""
-        if self.parse_delay is None:
-            return data or b""
-        now = time.monotonic()
-        if data:
-            self.staged.append((now, data))
-        out = bytearray()
-        while self.staged and now - self.staged[0][0] >= self.parse_delay:
-            out += self.staged.pop(0)[1]
-        return bytes(out)
-
-    def close(self) -> None:
-        if self.sock is not None:
-            self.sock.close()
-            self.sock = None
-        if self.server is not None:
-            self.server.close()
-            self.server = None
 
 
 class MavLink:
@@ -275,8 +133,8 @@ class MavLink:
         Connection string.
     source_system, source_component : int
         This end's ids in every frame sent.
-    baud : int
-        Serial speed, for a serial device.
+    baud : int, optional
+        Serial speed, for a serial device (default 115,200).
     signing_key : bytes, optional
         Enables MAVLink 2 signing: outgoing frames are signed, incoming frames without a valid
         signature are dropped (``bad_signature``).
@@ -284,6 +142,9 @@ class MavLink:
         File to write the telemetry log to.
     link_id : int
         MAVLink 2 signing link id of this end.
+    capacity : float, optional
+        Bytes per second the link carries each way, where the transport cannot know it (a
+        radio whose air rate is below its UART's); a serial line's is its baud rate / 10.
 
     Messages that carry ``target_system``/``target_component`` are accepted when addressed to
     this end's ids or broadcast (0).
@@ -294,10 +155,11 @@ class MavLink:
         url: str,
         source_system: int,
         source_component: int,
-        baud: int = 115200,
+        baud: int | None = None,
         signing_key: bytes | None = None,
         tlog: str | Path | None = None,
         link_id: int = 0,
+        capacity: float | None = None,
     ) -> None:
         for name, v in (("source_system", source_system), ("source_component", source_component)):
             if not 0 < v < 256:
@@ -306,6 +168,10 @@ class MavLink:
         self.source_system = source_system
         self.source_component = source_component
         self.counters: Counter[str] = Counter()
+        #: Bytes of CRC-valid frames received / sent, per message id (the link budget's input).
+        self.rx_bytes_by_id: Counter[int] = Counter()
+        self.tx_bytes_by_id: Counter[int] = Counter()
+        self.transport = open_transport(url, self.counters, baud, capacity)
         self.mav = MAVLink(_Sink(self), source_system, source_component)
         # Receiving decodes with a separate object that has no key: signatures are checked here
         # (framing.SignatureChecker) before pymavlink sees the frame.
@@ -325,87 +191,44 @@ class MavLink:
             self._tlog = open(tlog, "wb")
         self._last_seq: dict[tuple[int, int], tuple[int, bytes]] = {}
         self._stream = bytearray()
-        self._udp: socket.socket | None = None
-        self._tcp: _TcpTransport | None = None
-        self._serial: Any = None
-        self._udp_clients: OrderedDict[tuple[str, int], None] = OrderedDict()
-        self._udp_dest: tuple[str, int] | None = None
-        self._locked: tuple[str, int] | None = None
-        self._rx = bytearray(65536)
         #: Source address of the last datagram parsed (UDP), for :meth:`lock_peer`.
         self.last_source: tuple[str, int] | None = None
-        self._open(url, baud)
 
     # -- transport ------------------------------------------------------------------------------
-    def _open(self, url: str, baud: int) -> None:
-        kind, _, _ = url.partition(":")
-        if kind in ("udpin", "udpout", "udp"):
-            host, port = parse_host_port(url, listen=kind != "udpout")
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            _grow_receive_buffer(sock)
-            if kind in ("udpin", "udp"):
-                # No SO_REUSEADDR: a second listener on the same port is an error, not a thief.
-                sock.bind((host, port))
-            else:
-                self._udp_dest = (socket.gethostbyname(host), port)
-                sock.bind(("0.0.0.0", 0))
-            sock.setblocking(False)
-            self._udp = sock
-        elif kind in ("tcp", "tcpin"):
-            host, port = parse_host_port(url, listen=kind == "tcpin")
-            self._tcp = _TcpTransport(host, port, kind == "tcpin", self.counters)
-        elif url.startswith("/dev/") or url.upper().startswith("COM"):
-            try:
-                import serial  # noqa: F401  (pyserial, used by pymavlink)
-            except ImportError:
-                raise ValueError(
-                    f"serial link {url!r} needs pyserial: pip install pyserial"
-                ) from None
-            from pymavlink import mavutil
-
-            self._serial = mavutil.mavlink_connection(url, baud=baud)
-        else:
-            raise ValueError(
-                f"unknown connection string {url!r}: use udpin:, udpout:, tcp:, tcpin: or a "
-                "serial device"
-            )
+    @property
+    def capacity(self) -> float | None:
+        """Bytes per second the link carries each way, when known (serial: baud / 10)."""
+        return self.transport.capacity
 
     @property
     def local_address(self) -> tuple[str, int] | None:
         """The bound UDP address (for tests and logs)."""
-        return self._udp.getsockname() if self._udp is not None else None
+        t = self.transport
+        return t.local_address if isinstance(t, UdpTransport) else None
 
     @property
-    def tcp(self) -> _TcpTransport | None:
-        return self._tcp
+    def tcp(self) -> TcpTransport | None:
+        t = self.transport
+        return t if isinstance(t, TcpTransport) else None
+
+    @property
+    def serial(self) -> SerialTransport | None:
+        t = self.transport
+        return t if isinstance(t, SerialTransport) else None
 
     def lock_peer(self, addr: tuple[str, int] | None) -> None:
         """Accept datagrams from ``addr`` only (``udpin``); replies go there only. None unlocks."""
-        if self._udp is None or self._udp_dest is not None:
-            return
-        self._locked = addr
-        if addr is not None:
-            self._udp_clients = OrderedDict([(addr, None)])
+        if isinstance(self.transport, UdpTransport):
+            self.transport.lock(addr)
 
     def write(self, buf: bytes) -> None:
         """Send raw bytes to every destination (counted, never raising, never blocking)."""
-        ok = True
-        try:
-            if self._udp is not None:
-                dests = [self._udp_dest] if self._udp_dest else list(self._udp_clients)
-                for d in dests:
-                    if d is not None:
-                        self._udp.sendto(buf, d)
-            elif self._tcp is not None:
-                ok = self._tcp.write(buf)
-            elif self._serial is not None:
-                self._serial.write(buf)
-        except OSError:
-            ok = False
-        if not ok:
+        if not self.transport.write(buf):
             self.counters["send_error"] += 1
             return
         self.counters["sent"] += 1
+        self.counters["tx_bytes"] += len(buf)
+        self.tx_bytes_by_id[framing.message_id(buf)] += len(buf)
         self._log_frame(buf)
 
     def send(self, msg: Any) -> None:
@@ -413,12 +236,7 @@ class MavLink:
         self.mav.send(msg)
 
     def close(self) -> None:
-        if self._udp is not None:
-            self._udp.close()
-        if self._tcp is not None:
-            self._tcp.close()
-        if self._serial is not None:
-            self._serial.close()
+        self.transport.close()
         self._close_tlog()
 
     def flush(self) -> None:
@@ -459,71 +277,35 @@ class MavLink:
         """The messages that arrived, within about ``budget`` seconds, never blocking."""
         out: list[Any] = []
         end = time.perf_counter() + budget
-        if self._udp is not None:
-            self._poll_udp(out, end)
-        elif self._tcp is not None:
-            self._poll_stream(out, end, self._tcp.read)
-        elif self._serial is not None:
-            self._poll_stream(out, end, lambda: self._serial.recv(4096))
+        t = self.transport
+        while True:
+            got = t.receive()
+            if got is None:
+                break
+            data, addr = got
+            self.counters["rx_bytes"] += len(data)
+            if t.is_stream:
+                self._stream.extend(data)
+                used = self._digest_stream(out)
+                del self._stream[:used]
+                if len(self._stream) > _MAX_STREAM_BUFFER:
+                    self.counters["bad_frame"] += 1
+                    self._stream.clear()
+            else:
+                msgs = self._digest(data, final=True)
+                if msgs and addr is not None:
+                    self.last_source = addr
+                    if isinstance(t, UdpTransport):
+                        t.heard(addr)  # only a sender of valid MAVLink gets replies
+                    out.extend(msgs)
+            if time.perf_counter() >= end:
+                self.counters["poll_budget"] += 1
+                break
         now = time.monotonic()
         if self._tlog is not None and now - self._tlog_flushed >= TLOG_FLUSH_PERIOD:
             self._tlog_flushed = now
             self.flush()
         return out
-
-    def _poll_udp(self, out: list[Any], end: float) -> None:
-        assert self._udp is not None
-        view = memoryview(self._rx)
-        while True:
-            try:
-                n, addr = self._udp.recvfrom_into(self._rx)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:  # ICMP port unreachable and the like
-                self.counters["recv_error"] += 1
-                return
-            if self._locked is not None and addr != self._locked:
-                self.counters["other_source"] += 1
-            elif n > MAX_DATAGRAM:
-                self.counters["oversize"] += 1  # dropped unread: no frame sequence is this long
-            else:
-                got = self._digest(view[:n].tobytes(), final=True)
-                if got:
-                    self.last_source = addr
-                    if self._udp_dest is None:
-                        self._remember_client(addr)  # only a sender of valid MAVLink gets replies
-                    out.extend(got)
-            if time.perf_counter() >= end:
-                self.counters["poll_budget"] += 1
-                return
-
-    def _remember_client(self, addr: tuple[str, int]) -> None:
-        if self._locked is not None:
-            return
-        clients = self._udp_clients
-        clients[addr] = None
-        clients.move_to_end(addr)
-        while len(clients) > MAX_UDP_CLIENTS:
-            clients.popitem(last=False)
-
-    def _poll_stream(self, out: list[Any], end: float, read: Any) -> None:
-        while True:
-            try:
-                data = read()
-            except OSError:
-                self.counters["recv_error"] += 1
-                return
-            if not data:
-                return
-            self._stream.extend(data if isinstance(data, bytes | bytearray) else data.encode())
-            used = self._digest_stream(out)
-            del self._stream[:used]
-            if len(self._stream) > _MAX_STREAM_BUFFER:
-                self.counters["bad_frame"] += 1
-                self._stream.clear()
-            if time.perf_counter() >= end:
-                self.counters["poll_budget"] += 1
-                return
 
     def _digest_stream(self, out: list[Any]) -> int:
         res = framing.scan(self._stream, final=False)
@@ -594,22 +376,8 @@ class MavLink:
             self.counters["other_target"] += 1
             return False
         self.counters["received"] += 1
+        self.rx_bytes_by_id[frame.msg_id] += len(frame.data)
         if isinstance(msg, framing.ExtraMessage):
             self.counters["extra_id"] += 1
         self._log_frame(frame.data)
         return True
-
-
-def _grow_receive_buffer(sock: socket.socket) -> None:
-    """Ask for :data:`RECEIVE_BUFFER` (forced when privileged, else up to the system limit)."""
-    force = getattr(socket, "SO_RCVBUFFORCE", None)
-    if force is not None:
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, force, RECEIVE_BUFFER)
-            return
-        except OSError:
-            pass
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
-    except OSError:
-        pass

@@ -192,7 +192,7 @@ def test_reply_list_is_bounded() -> None:
     for s in senders:
         s.mav.heartbeat_send(2, 12, 0, 0, 3)
     _drain(rx)
-    assert len(rx._udp_clients) == MAX_UDP_CLIENTS
+    assert len(rx.transport.clients) == MAX_UDP_CLIENTS
     for s in senders:
         s.close()
     rx.close()

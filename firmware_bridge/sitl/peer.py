@@ -47,6 +47,8 @@ class SitlConfig:
     ----------
     rate : float
         Inner loop rate [Hz] (attitude PID and telemetry scheduling); the plant runs at 1 kHz.
+    baud : int, optional
+        Speed of serial links (default 115200).
     params : QuadParams
         The simulated vehicle.
     system_id, component_id : int
@@ -74,6 +76,7 @@ class SitlConfig:
     """
 
     rate: float = 250.0
+    baud: int | None = None
     params: QuadParams = field(default_factory=QuadParams)
     system_id: int = 1
     component_id: int = 1
@@ -117,7 +120,7 @@ class SitlPeer:
         self.flavor = flavor
         self.params = cfg.params
         self.links = [
-            MavLink(u, cfg.system_id, cfg.component_id, signing_key=cfg.signing_key, link_id=i)
+            MavLink(u, cfg.system_id, cfg.component_id, cfg.baud, cfg.signing_key, link_id=i)
             for i, u in enumerate(urls)
         ]
         for link in self.links:

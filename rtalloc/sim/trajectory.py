@@ -419,10 +419,12 @@ class WaypointTrajectory:
 
     def sample(self, t: float) -> Sample:
         tc = min(max(t, 0.0), self._duration)
-        pos = self._spline(tc).tolist()
+        x, y, z = self._spline(tc).tolist()
         if t < 0.0 or t > self._duration:
-            return (*pos, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        return (*pos, *self._d1(tc).tolist(), *self._d2(tc).tolist())
+            return (x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        vx, vy, vz = self._d1(tc).tolist()
+        ax, ay, az = self._d2(tc).tolist()
+        return (x, y, z, vx, vy, vz, ax, ay, az)
 
     def sample_array(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
         tc = np.clip(t, 0.0, self._duration)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import time
 from collections import Counter
 from typing import Any
 
@@ -34,6 +35,8 @@ REOPEN_FIRST, REOPEN_MAX = 0.2, 1.0
 #: Unsent bytes kept while the driver's buffer is full: 0.2 s of the line, at least 1 KiB.
 BACKLOG_SECONDS = 0.2
 _READ_SIZE = 4096
+#: How often an idle port checks that its device node still exists [s].
+PATH_CHECK_PERIOD = 0.25
 
 
 class SerialOpenError(ValueError):
@@ -99,6 +102,8 @@ class SerialTransport:
         self.port: Any = None
         self.retry = Reconnector(REOPEN_FIRST, REOPEN_MAX)
         self.backlog = Backlog(max(1024, int(BACKLOG_SECONDS * line)))
+        self._check_path = path.startswith("/")
+        self._next_path_check = 0.0
         try:
             self._open()
         except (OSError, serial.SerialException) as exc:
@@ -155,8 +160,14 @@ class SerialTransport:
         except OSError as exc:  # EIO / ENODEV / ENXIO: unplugged
             self._lost(f"read failed: {exc}")
             return None
-        if not data:  # end of file: the other end of a pseudo-terminal closed
-            self._lost("end of file")
+        if not data:
+            # A tty in raw mode (VMIN 0) reads 0 bytes when none wait; some USB drivers do so
+            # after a hang-up too, so a device node that vanished is noticed here.
+            now = time.monotonic()
+            if self._check_path and now >= self._next_path_check:
+                self._next_path_check = now + PATH_CHECK_PERIOD
+                if not os.path.exists(self.path):
+                    self._lost("the device node vanished")
             return None
         return data, None
 

@@ -1,0 +1,200 @@
+"""A serial line for tests: two pseudo-terminal pairs joined by a relay thread that carries the
+bytes each way at a baud rate (10 bits a byte, 8N1), the way a UART or a telemetry radio does.
+
+``a_path`` and ``b_path`` are stable paths (symlinks to the pseudo-terminals' slave ends) that
+the daemon and the SITL peer open as serial devices. Options: byte loss and bit errors (each
+byte independently), a bounded buffer per direction (a radio's: bytes beyond it are lost),
+bytes injected into one direction (a router sharing the port), and :meth:`unplug` /
+:meth:`replug` (the master ends close, the paths vanish, then come back on new pseudo-terminals).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import pty
+import random
+import select
+import threading
+import time
+import tty
+from collections import deque
+from pathlib import Path
+
+
+class _Pty:
+    def __init__(self, path: Path) -> None:
+        self.master, slave = pty.openpty()
+        tty.setraw(slave)  # no echo, no line discipline before the opener configures it
+        self.slave_name = os.ttyname(slave)
+        os.close(slave)
+        os.set_blocking(self.master, False)
+        self.path = path
+        if path.is_symlink() or path.exists():
+            path.unlink()
+        path.symlink_to(self.slave_name)
+
+    def close(self) -> None:
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+        os.close(self.master)
+
+
+class _Direction:
+    """Bytes waiting to cross one way, and what happened to them."""
+
+    def __init__(self, limit: int) -> None:
+        self.queue: deque[bytes] = deque()
+        self.queued = 0
+        self.limit = limit
+        self.carried = 0
+        self.lost = 0
+        self.corrupted = 0
+        self.overflowed = 0
+        self.credit = 0.0
+        self.max_queued = 0
+
+    def put(self, data: bytes) -> None:
+        room = self.limit - self.queued
+        if len(data) > room:
+            self.overflowed += len(data) - max(room, 0)
+            data = data[: max(room, 0)]
+        if data:
+            self.queue.append(data)
+            self.queued += len(data)
+            self.max_queued = max(self.max_queued, self.queued)
+
+    def take(self, n: int) -> bytes:
+        out = bytearray()
+        while self.queue and len(out) < n:
+            chunk = self.queue.popleft()
+            need = n - len(out)
+            if len(chunk) > need:
+                self.queue.appendleft(chunk[need:])
+                chunk = chunk[:need]
+            out += chunk
+        self.queued -= len(out)
+        return bytes(out)
+
+
+class PacedRelay:
+    """See the module docstring. Use as a context manager; :meth:`stats` tells what crossed."""
+
+    def __init__(
+        self,
+        folder: Path,
+        baud: int,
+        loss: float = 0.0,
+        bit_error: float = 0.0,
+        buffer_bytes: int = 1 << 20,
+        seed: int = 0,
+    ) -> None:
+        self.folder = folder
+        self.rate = baud / 10.0
+        self.loss, self.bit_error = loss, bit_error
+        self.rng = random.Random(seed)
+        self.a_path, self.b_path = folder / "ttyA", folder / "ttyB"
+        self.dirs = {"a->b": _Direction(buffer_bytes), "b->a": _Direction(buffer_bytes)}
+        self._lock = threading.Lock()
+        self._ptys: tuple[_Pty, _Pty] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self.plug()
+
+    def __enter__(self) -> PacedRelay:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.unplug()
+
+    def plug(self) -> None:
+        with self._lock:
+            if self._ptys is None:
+                self._ptys = (_Pty(self.a_path), _Pty(self.b_path))
+
+    def unplug(self) -> None:
+        """Both ends vanish (the device node too); bytes in flight are lost."""
+        with self._lock:
+            if self._ptys is not None:
+                for p in self._ptys:
+                    p.close()
+                self._ptys = None
+                for d in self.dirs.values():
+                    d.lost += d.queued
+                    d.queue.clear()
+                    d.queued = 0
+
+    def inject(self, direction: str, data: bytes) -> None:
+        """Bytes that join one direction's queue as if a third party had sent them."""
+        with self._lock:
+            self.dirs[direction].put(data)
+
+    def stats(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {
+                k: {
+                    "carried": d.carried, "lost": d.lost, "corrupted": d.corrupted,
+                    "overflowed": d.overflowed, "max_queued": d.max_queued,
+                }  # fmt: skip
+                for k, d in self.dirs.items()
+            }
+
+    def _garble(self, data: bytes, d: _Direction) -> bytes:
+        if not (self.loss or self.bit_error):
+            return data
+        out = bytearray()
+        for byte in data:
+            r = self.rng.random()
+            if r < self.loss:
+                d.lost += 1
+                continue
+            if r < self.loss + self.bit_error:
+                byte ^= 1 << self.rng.randrange(8)
+                d.corrupted += 1
+            out.append(byte)
+        return bytes(out)
+
+    def _run(self) -> None:
+        last = time.monotonic()
+        while not self._stop.is_set():
+            with self._lock:
+                ptys = self._ptys
+            if ptys is None:
+                time.sleep(0.005)
+                last = time.monotonic()
+                continue
+            try:
+                select.select([ptys[0].master, ptys[1].master], [], [], 0.001)
+            except (OSError, ValueError):
+                continue  # unplugged meanwhile
+            now = time.monotonic()
+            dt, last = now - last, now
+            with self._lock:
+                if self._ptys is not ptys:
+                    continue
+                for src, dst, key in ((ptys[0], ptys[1], "a->b"), (ptys[1], ptys[0], "b->a")):
+                    d = self.dirs[key]
+                    try:
+                        d.put(os.read(src.master, 65536))
+                    except OSError as exc:  # EAGAIN: nothing; EIO: no opener on the slave yet
+                        if exc.errno not in (errno.EAGAIN, errno.EIO):
+                            raise
+                    # The line carries rate bytes/s, never a burst of more than 2 ms of them.
+                    d.credit = min(d.credit + dt * self.rate, 0.002 * self.rate + 1.0)
+                    n = int(d.credit)
+                    if n <= 0 or not d.queue:
+                        continue
+                    chunk = d.take(n)
+                    d.credit -= len(chunk)
+                    out = self._garble(chunk, d)
+                    try:
+                        written = os.write(dst.master, out) if out else 0
+                    except OSError:
+                        written = 0  # the other end's input is full or not open: lost
+                    d.carried += written
+                    d.lost += len(out) - written

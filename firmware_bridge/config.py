@@ -62,6 +62,9 @@ class BridgeConfig:
         10.0,
         doc="oldest position/attitude (since the vehicle measured it) the loop flies on [s]",
     )
+    state_wait: float = option(
+        5.0, 0.0, 600.0, doc="before arming, wait this long for state young and frequent enough [s]"
+    )
     system_id: int = option(1, 1, 255, doc="this end's MAVLink system id")
     component_id: int = option(
         mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER, 1, 255, doc="this end's MAVLink component id"

@@ -58,12 +58,13 @@ from typing import Any
 
 import numpy as np
 
-from firmware_bridge import frames
+from firmware_bridge import budget, frames
 from firmware_bridge.config import BridgeConfig, validate
 from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, Flavor
 from firmware_bridge.flightlog import FlightLog
 from firmware_bridge.link import MavLink, mavlink2
 from firmware_bridge.securing import SECURED, Securer
+from firmware_bridge.state_age import Histogram
 from firmware_bridge.vehicle import Commander, StateFilter
 from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.analytic import SaturatedClosedFormAllocator
@@ -96,6 +97,15 @@ _ACCEL_FIELDS = 0x1C0 | 0x200
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
 _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
+#: TIMESYNC requests (the state's age, :mod:`firmware_bridge.state_age`) [s].
+TIMESYNC_PERIOD = 1.0
+#: How long the vehicle's own traffic is measured for the link budget [s].
+VEHICLE_SENDS_WINDOW = 2.0
+#: Streams below this share of the planned rate are requested again, at most this often [s].
+RE_REQUEST_SHARE, RE_REQUEST_PERIOD = 0.7, 2.0
+#: A stream counts as slower than ``min_state_rate`` below this share of it (a 10 Hz stream
+#: counted over one second gives 9 to 11 samples).
+RATE_TOLERANCE = 0.8
 
 
 class BridgeDaemon:
@@ -206,6 +216,15 @@ class BridgeDaemon:
         # offboard after 1 s without one.
         self.max_setpoint_gap: tuple[float, str] = (0.0, "")
         self._last_setpoint_at: float | None = None
+        self._signed = signing_key is not None
+        self.budget: budget.LinkBudget | None = None
+        #: In flight: the setpoint gaps, and the age of the state each tick flew on.
+        self.setpoint_gaps = Histogram()
+        self.state_ages = Histogram()
+        self.link_in_flight: dict[str, Any] | None = None
+        self._last_timesync = -math.inf
+        self._streams_requested_at: float | None = None
+        self._last_rerequest = -math.inf
 
     # -- plumbing -------------------------------------------------------------------------------
     def now(self) -> float:
@@ -238,6 +257,31 @@ class BridgeDaemon:
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE
             )
             self._last_hb_sent = now
+        if now - self._last_timesync >= TIMESYNC_PERIOD:
+            self.link.mav.timesync_send(0, self.vehicle.clock.request(now))
+            self._last_timesync = now
+        self._maintain_streams(now)
+
+    def _maintain_streams(self, now: float) -> None:
+        """Request the state streams again when they come slower than planned (another client
+        on the vehicle's port, a router, lowered them): at most every RE_REQUEST_PERIOD,
+        fire-and-forget (the rate measured afterwards is the confirmation)."""
+        b, since = self.budget, self._streams_requested_at
+        if b is None or since is None or now - since < RE_REQUEST_PERIOD:
+            return
+        if now - self._last_rerequest < RE_REQUEST_PERIOD:
+            return
+        if self.vehicle.state_rate() >= RE_REQUEST_SHARE * b.state_rate_hz:
+            return
+        self._last_rerequest = now
+        n = self.counts["stream_rerequests"] = self.counts.get("stream_rerequests", 0) + 1
+        if n <= 3 or n % 100 == 0:
+            self.event(
+                f"state at {self.vehicle.state_rate():.1f} Hz, {b.state_rate_hz:.3g} Hz "
+                f"planned: requesting the streams again ({n} times so far)"
+            )
+        for msg_id, interval in self._stream_intervals():
+            self.commander.send_command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
 
     def poll(self) -> None:
         """Receive and digest everything waiting on the links."""
@@ -336,8 +380,11 @@ class BridgeDaemon:
         """Gaps count from the last setpoint before the ARM command; while securing the stream
         ends on purpose (LAND takes over), so none count."""
         now, last = self.now(), self._last_setpoint_at
-        if self._arm_sent and last is not None and now - last > self.max_setpoint_gap[0]:
-            self.max_setpoint_gap = (now - last, self.stage)
+        if self._arm_sent and last is not None:
+            if now - last > self.max_setpoint_gap[0]:
+                self.max_setpoint_gap = (now - last, self.stage)
+            if self.stage == "flying":
+                self.setpoint_gaps.add(now - last)
         self._last_setpoint_at = None if self._securing else now
 
     def send_level(self, idle: bool = False) -> None:
@@ -360,13 +407,9 @@ class BridgeDaemon:
     def setup(self) -> bool:
         cfg, f, cmd = self.config, self.flavor, self.commander
         self.set_stage("setup")
-        interval_us = 1e6 / cfg.rate
-        for msg_id in (
-            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-        ):
-            interval = interval_us if msg_id != M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE else 2e5
+        if not self._plan_link():
+            return False
+        for msg_id, interval in self._stream_intervals():
             out = cmd.command(
                 f"interval of message {msg_id}",
                 M.MAV_CMD_SET_MESSAGE_INTERVAL,
@@ -376,6 +419,7 @@ class BridgeDaemon:
             )
             if not out.ok:  # the streams' default rates may do; a valid position is awaited below
                 self.event(f"SET_MESSAGE_INTERVAL {msg_id}: {out.describe()}; continuing")
+        self._streams_requested_at = self.now()
         if not self._read_hover():
             return False
         if f.angle_boost_param is not None:
@@ -392,6 +436,11 @@ class BridgeDaemon:
         ):
             self.outcome = "no position"
             return False
+        if not self.wait_for(
+            lambda: self._state_problem() is None, cfg.state_wait, "state young and frequent"
+        ):
+            self.outcome = f"refusing to arm: {self._state_problem()}"
+            return False
         # Ready before armed: whatever loading the allocator takes happens now, never between
         # the arming command and the first setpoint (PX4 leaves offboard after 1 s without one).
         try:
@@ -404,6 +453,61 @@ class BridgeDaemon:
         gc.collect()
         gc.freeze()
         return not self._aborting()
+
+    def _plan_link(self) -> bool:
+        """The link budget (:mod:`budget`): what the vehicle sends on its own is measured for
+        :data:`VEHICLE_SENDS_WINDOW` where the capacity is known. False: refused (the outcome
+        says why)."""
+        cfg, link = self.config, self.link
+        sends = 0.0
+        if link.capacity is not None:
+            before = dict(link.rx_bytes_by_id)
+            start = self.now()
+            self.wait_for(
+                lambda: self.now() - start >= VEHICLE_SENDS_WINDOW,
+                VEHICLE_SENDS_WINDOW + 1.0,
+                "the vehicle's own traffic to be measured",
+            )
+            sent = sum(
+                n - before.get(i, 0)
+                for i, n in link.rx_bytes_by_id.items()
+                if i not in budget.ANSWERS
+            )
+            sends = sent / max(self.now() - start, 1e-3)
+        self.budget = b = budget.plan(
+            link.capacity, cfg.link_margin, cfg.rate, cfg.min_state_rate, sends, self._signed
+        )
+        self.event(b.describe())
+        if b.refusal is not None:
+            self.outcome = f"link budget: {b.refusal}; refusing to fly"
+            return False
+        return not self._aborting()
+
+    def _stream_intervals(self) -> list[tuple[int, float]]:
+        """(message id, interval [us]) of the streams the daemon asks for."""
+        assert self.budget is not None
+        state_us = 1e6 / self.budget.state_rate_hz
+        return [
+            *((m, state_us) for m in budget.STATE_STREAMS),
+            (budget.LANDED_STREAM, budget.LANDED_INTERVAL * 1e6),
+        ]
+
+    def _state_problem(self) -> str | None:
+        """Why the state is too old or too rare to fly on (with the measured values), or None."""
+        v, cfg = self.vehicle, self.config
+        age, rate = v.state_age(), v.state_rate()
+        problems = []
+        if not age <= cfg.max_state_age:
+            shown = f"{age:.3f} s" if math.isfinite(age) else "of unknown age"
+            problems.append(
+                f"state {shown} old (bound {cfg.max_state_age:g} s; age by {v.clock.source})"
+            )
+        if rate < RATE_TOLERANCE * cfg.min_state_rate:
+            problems.append(
+                f"state at {rate:.1f} Hz over the last second (the loop needs "
+                f"{cfg.min_state_rate:g} Hz)"
+            )
+        return "; ".join(problems) or None
 
     def _prepare_allocator(self, heading: float) -> AllocatorBase:
         """Construct the allocator for ``heading`` and warm it with one allocation at hover
@@ -487,6 +591,10 @@ class BridgeDaemon:
             end = self.now() + cfg.prestream_time
             self._wait(lambda: self.now() >= end, cfg.prestream_time + 1)
         if self._aborting():
+            return False
+        problem = self._state_problem()
+        if problem is not None:  # the pre-stream loads the uplink: checked again, at once
+            self.outcome = f"refusing to arm: {problem}"
             return False
         self.set_stage("arming")
         self._arm_sent = True
@@ -624,6 +732,7 @@ class BridgeDaemon:
             saturated[0] = result.residual > sat_tol
             if back_calculation:
                 unmet[0] = unmet_acceleration(tau, z, self.params)
+            self.state_ages.add(self.vehicle.state_age())
             state = (*pos, *st.velocity, *st.attitude, *st.body_rates)
             rec.record_values(t, state, ref, tau, result, (z[3], math.nan, math.nan, math.nan))
             flog.maybe_write_chunk(t)
@@ -631,9 +740,40 @@ class BridgeDaemon:
 
         # The first tick at once: the idle stream of the spool-up was sent one period ago.
         loop = FixedRateLoop(cfg.rate, step, spin_threshold=100e-6, start_delay=0.0)
+        before = self._link_snapshot()
         stats = loop.run(duration=T)
         self.loop_stats = stats
+        self.link_in_flight = self._link_usage(before)
         return stats
+
+    def _link_snapshot(self) -> tuple[float, int, int, dict[int, int], dict[int, int]]:
+        c, link = self.link.counters, self.link
+        return (self.now(), c["rx_bytes"], c["tx_bytes"], dict(link.rx_bytes_by_id),
+                dict(link.tx_bytes_by_id))  # fmt: skip
+
+    def _link_usage(
+        self, before: tuple[float, int, int, dict[int, int], dict[int, int]]
+    ) -> dict[str, Any]:
+        """Bytes per second each way since ``before``, per message, and the share of the
+        link's capacity they used (where it is known)."""
+        t0, rx0, tx0, rx_ids, tx_ids = before
+        dt = max(self.now() - t0, 1e-3)
+        c, link, cap = self.link.counters, self.link, self.link.capacity
+
+        def per_message(now: dict[int, int], then: dict[int, int]) -> dict[str, float]:
+            rates = {i: (n - then.get(i, 0)) / dt for i, n in now.items()}
+            return {_message_name(i): round(r, 1) for i, r in sorted(rates.items()) if r > 0}
+
+        rx, tx = (c["rx_bytes"] - rx0) / dt, (c["tx_bytes"] - tx0) / dt
+        return {
+            "seconds": round(dt, 3),
+            "rx_bytes_per_s": round(rx, 1),
+            "tx_bytes_per_s": round(tx, 1),
+            "rx_utilisation": None if cap is None else round(rx / cap, 4),
+            "tx_utilisation": None if cap is None else round(tx / cap, 4),
+            "rx_by_message": per_message(dict(link.rx_bytes_by_id), rx_ids),
+            "tx_by_message": per_message(dict(link.tx_bytes_by_id), tx_ids),
+        }
 
     def _failsafe_reason(self, now: float) -> str | None:
         """Why the flight must fail safe now, ``"stop"`` to stop commanding, or None."""
@@ -647,6 +787,9 @@ class BridgeDaemon:
             return "stop"
         if not v.fresh(cfg.state_timeout):
             return "state stale or missing"
+        problem = self._state_problem()
+        if problem is not None:
+            return f"state unusable: {problem}"
         return None
 
     def _tracking_ok(
@@ -770,8 +913,23 @@ class BridgeDaemon:
             "loop": self.loop_stats.summary() if self.loop_stats else None,
             "max_setpoint_gap_s": round(self.max_setpoint_gap[0], 6),
             "max_setpoint_gap_stage": self.max_setpoint_gap[1] or None,
+            "setpoint_gaps_in_flight": self.setpoint_gaps.summary_ms(),
+            "link_budget": None if self.budget is None else self.budget.to_json(),
+            "link_in_flight": self.link_in_flight,
+            "state": self._state_summary(),
             "notifications": [n.__dict__ for n in self.vehicle.notifications],
             "events": self.events,
+        }
+
+    def _state_summary(self) -> dict[str, Any]:
+        v = self.vehicle
+        rtt = v.clock.round_trip()
+        return {
+            "age_source": v.clock.source,
+            "ages_in_flight": self.state_ages.summary_ms(),
+            "rate_hz_last_second": round(v.state_rate(), 1),
+            "timesync_round_trip_ms": round(rtt * 1e3, 2) if math.isfinite(rtt) else None,
+            **v.clock.counts,
         }
 
     def write_logs(self) -> None:
@@ -801,3 +959,8 @@ class BridgeDaemon:
         except (OSError, ValueError, ArithmeticError) as exc:
             self.counts["log_errors"] = self.counts.get("log_errors", 0) + 1
             log.warning("metrics.json not written: %s", exc)
+
+
+def _message_name(msg_id: int) -> str:
+    cls = M.mavlink_map.get(msg_id)
+    return cls.msgname if cls is not None else str(msg_id)

@@ -33,6 +33,7 @@ from typing import Any
 
 from firmware_bridge import frames
 from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.state_age import RateMeter, VehicleClock
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -91,8 +92,12 @@ class VehicleState:
     velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     attitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
     body_rates: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: When the samples arrived (our clock) and when the vehicle measured them (its clock,
+    #: :meth:`VehicleClock.vehicle_seconds`) [s].
     position_time: float = -math.inf
     attitude_time: float = -math.inf
+    position_measured: float = -math.inf
+    attitude_measured: float = -math.inf
     heartbeat_time: float = -math.inf
     custom_mode: int | None = None
     armed: bool = False
@@ -142,6 +147,9 @@ class StateFilter:
         self.notifications: deque[Notification] = deque(maxlen=200)
         self._position_stamps = StampFilter()
         self._attitude_stamps = StampFilter()
+        self.clock = VehicleClock()
+        self.position_rate = RateMeter()
+        self.attitude_rate = RateMeter()
         self._jump: tuple[tuple[float, float, float], int] | None = None
 
     def from_vehicle(self, msg: Any) -> bool:
@@ -205,14 +213,30 @@ class StateFilter:
         if math.hypot(*p) > self.max_distance or math.hypot(*v) > self.max_speed:
             self.counts["implausible_state"] += 1
             return
-        why = self._position_stamps.accept(msg.time_boot_ms, now)
-        if why is not None:
-            self.counts["stale_state" if why == "stale" else why] += 1
+        if not self._accept_stamp(self._position_stamps, msg.time_boot_ms, now):
             return
         if not self._plausible_step(p, now):
             return
         st = self.state
         st.position, st.velocity, st.position_time = p, v, now
+        st.position_measured = self._measured(msg.time_boot_ms, now)
+        self.position_rate.arrived(now)
+
+    def _accept_stamp(self, stamps: StampFilter, ms: int, now: float) -> bool:
+        resets = stamps.resets
+        why = stamps.accept(ms, now)
+        if why is not None:
+            self.counts["stale_state" if why == "stale" else why] += 1
+            return False
+        if stamps.resets != resets:  # the vehicle's clock restarted (a reboot): new offset
+            self.clock.reset()
+            self.clock.counts["clock_resets"] += 1
+        return True
+
+    def _measured(self, ms: int, now: float) -> float:
+        vehicle_s = self.clock.vehicle_seconds(ms)
+        self.clock.arrival(vehicle_s, now)
+        return vehicle_s
 
     def _plausible_step(self, p: tuple[float, float, float], now: float) -> bool:
         """A position may not jump further than ``max_speed`` allows, unless the jump persists
@@ -247,12 +271,17 @@ class StateFilter:
         if not all(math.isfinite(w) and abs(w) < 100.0 for w in rates):
             self.counts["implausible_state"] += 1
             return
-        why = self._attitude_stamps.accept(msg.time_boot_ms, self.now())
-        if why is not None:
-            self.counts["stale_state" if why == "stale" else why] += 1
+        now = self.now()
+        if not self._accept_stamp(self._attitude_stamps, msg.time_boot_ms, now):
             return
         st = self.state
-        st.attitude, st.body_rates, st.attitude_time = attitude, rates, self.now()
+        st.attitude, st.body_rates, st.attitude_time = attitude, rates, now
+        st.attitude_measured = self._measured(msg.time_boot_ms, now)
+        self.attitude_rate.arrived(now)
+
+    def _on_timesync(self, msg: Any) -> None:
+        if int(msg.tc1) != 0:  # an answer (tc1 = 0 is the vehicle's own request)
+            self.clock.reply(int(msg.ts1), int(msg.tc1), self.now())
 
     def _on_extended_sys_state(self, msg: Any) -> None:
         self.state.landed_state = int(msg.landed_state)
@@ -296,6 +325,19 @@ class StateFilter:
             and now - st.position_time <= timeout
             and now - st.attitude_time <= timeout
         )
+
+    def state_age(self) -> float:
+        """Age of the older of position and attitude, since the vehicle measured it [s]
+        (an upper bound once TIMESYNC is answered, see :mod:`firmware_bridge.state_age`)."""
+        st, now = self.state, self.now()
+        return max(
+            self.clock.age(st.position_measured, now), self.clock.age(st.attitude_measured, now)
+        )
+
+    def state_rate(self) -> float:
+        """Samples per second over the last second of the rarer of position and attitude."""
+        now = self.now()
+        return min(self.position_rate.rate(now), self.attitude_rate.rate(now))
 
     def heard_within(self, seconds: float) -> bool:
         return self.now() - self.state.heartbeat_time <= seconds

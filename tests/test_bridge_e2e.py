@@ -150,7 +150,11 @@ def test_position_stream_stopped_triggers_the_daemon_failsafe(rig) -> None:
     assert code == 3, out  # flight aborted, vehicle secured
     summary = json.loads((tmp / "logs" / "bridge.json").read_text())
     assert summary["outcome"] == "failsafe"
-    assert summary["failsafe_reason"] == "state stale or missing"
+    # The age bound (max_state_age 0.25 s) fires before the arrival timeout (0.5 s), within
+    # one tick of the last position growing older than it.
+    reason = summary["failsafe_reason"]
+    assert reason.startswith("state unusable: state 0.2"), reason
+    assert "bound 0.25 s; age by timesync" in reason, reason
     assert summary["vehicle_state"] == "landed and disarmed"
 
 

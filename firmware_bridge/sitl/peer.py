@@ -300,6 +300,12 @@ class SitlPeer:
     def _on_param_set(self, link: MavLink, msg: Any) -> None:
         self.parameters.on_set(link, msg)
 
+    def _on_timesync(self, link: MavLink, msg: Any) -> None:
+        # Answer requests (tc1 = 0) with the boot clock in ns, the clock of time_boot_ms, as
+        # ArduPilot and PX4 do: the daemon aligns the state's time stamps with it.
+        if int(msg.tc1) == 0:
+            link.mav.timesync_send(int(self.now() * 1e9), int(msg.ts1))
+
     def _on_command_long(self, link: MavLink, msg: Any) -> None:
         result = self._command(link, int(msg.command), msg)
         link.mav.command_ack_send(
@@ -338,6 +344,7 @@ class SitlPeer:
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
+        "TIMESYNC": _on_timesync,
     }
 
     # -- the inner loop -------------------------------------------------------------------------

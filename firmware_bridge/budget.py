@@ -11,6 +11,12 @@ A link of known capacity ``C`` (bytes per second each way: a serial line's baud 
   ATTITUDE_QUATERNION at the same rate), EXTENDED_SYS_STATE and the TIMESYNC replies. The state
   rate is the fastest of ``rate / k`` (k = 1, 2, ...) that fits and is at least
   ``min_state_rate``: the position loop then uses each sample for ``k`` ticks. None fits: refused.
+* **loss**: with a share ``p`` of the vehicle's frames lost (measured from sequence numbers),
+  a state sample (position *and* attitude) is missing with ``q = 1 - (1 - p)^2``; the state grows
+  older than ``max_state_age`` when ``n = floor(max_state_age * r) - 1`` samples in a row are
+  missing (one period is left for the link's latency). A rate is kept only if ``q^n`` is at most
+  :data:`LOSS_RISK` per sample; otherwise the flight would fail safe on old state within
+  minutes, and is refused with that expectation.
 
 Sizes are the largest MAVLink 2 frames of each message (pymavlink's payload length with its
 extensions, header and CRC, and the signature when signing): MAVLink 2 drops trailing zero
@@ -32,6 +38,9 @@ _FRAME_OVERHEAD, _SIGNATURE = 12, 13
 #: The streams the daemon requests, and the interval of EXTENDED_SYS_STATE [s].
 STATE_STREAMS = (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
 LANDED_STREAM, LANDED_INTERVAL = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 0.2
+#: Accepted chance per state sample that the state grows older than its bound through loss
+#: (at 25 Hz: once in about 7 minutes).
+LOSS_RISK = 1e-4
 #: Messages that answer the daemon (not part of what the vehicle sends on its own).
 ANSWERS = (
     M.MAVLINK_MSG_ID_PARAM_VALUE,
@@ -58,6 +67,7 @@ class LinkBudget:
     uplink_need: float
     downlink_need: float
     vehicle_sends: float
+    frame_loss: float = 0.0
     refusal: str | None = None
 
     @property
@@ -106,6 +116,29 @@ def state_need(state_rate: float, signed: bool) -> float:
     )
 
 
+#: Most sends of a command on a lossy link (:func:`command_attempts`).
+MAX_COMMAND_ATTEMPTS = 10
+#: Accepted chance that a command and its acknowledgement never get through.
+COMMAND_RISK = 1e-3
+
+
+def command_attempts(frame_loss: float, configured: int) -> int:
+    """Sends of a command so that all its round trips (command and ACK, each lost with
+    ``frame_loss``) fail with at most :data:`COMMAND_RISK`; never fewer than configured."""
+    fail = 1.0 - (1.0 - min(frame_loss, 0.99)) ** 2
+    need = 1 if fail <= 0.0 else math.ceil(math.log(COMMAND_RISK) / math.log(fail))
+    return max(configured, min(need, MAX_COMMAND_ATTEMPTS))
+
+
+def old_state_risk(state_rate: float, frame_loss: float, max_state_age: float) -> float:
+    """Chance per sample that loss makes the state older than ``max_state_age``."""
+    if not math.isfinite(max_state_age):
+        return 0.0
+    q = 1.0 - (1.0 - frame_loss) ** 2
+    n = math.floor(max_state_age * state_rate) - 1
+    return 1.0 if n < 1 else q**n
+
+
 def plan(
     capacity: float | None,
     margin: float,
@@ -113,29 +146,48 @@ def plan(
     min_state_rate: float,
     vehicle_sends: float = 0.0,
     signed: bool = False,
+    frame_loss: float = 0.0,
+    max_state_age: float = math.inf,
 ) -> LinkBudget:
     """The stream rates for a loop at ``rate`` [Hz] on a link of ``capacity`` [B/s] (None:
-    unknown, no budget: state at the loop rate), or the refusal with its numbers."""
+    unknown: state at the loop rate), losing ``frame_loss`` of the vehicle's frames, or the
+    refusal with its numbers (see the module docstring)."""
     up = uplink_need(rate, signed)
-    if capacity is None:
-        return LinkBudget(None, margin, rate, rate, up, state_need(rate, signed), vehicle_sends)
-    usable = margin * capacity
+    sends, loss = vehicle_sends, frame_loss
+    if rate < min_state_rate:
+        refusal = f"the loop rate {rate:g} Hz is below min_state_rate {min_state_rate:g} Hz"
+        return LinkBudget(capacity, margin, rate, 0.0, up, 0.0, sends, loss, refusal)
+    usable = math.inf if capacity is None else margin * capacity
     if up > usable:
         refusal = (
-            f"{rate:g} Hz setpoints need {_kb(up)}, the link carries {_kb(capacity)} "
+            f"{rate:g} Hz setpoints need {_kb(up)}, the link carries {_kb(usable / margin)} "
             f"({_kb(usable)} usable at a {margin:.0%} margin): lower the rate or raise the baud"
         )
-        return LinkBudget(capacity, margin, rate, 0.0, up, 0.0, vehicle_sends, refusal)
+        return LinkBudget(capacity, margin, rate, 0.0, up, 0.0, sends, loss, refusal)
     k = 1
+    fitting = None
     while rate / k >= min_state_rate:
-        down = vehicle_sends + state_need(rate / k, signed)
+        r = rate / k
+        down = sends + state_need(r, signed)
         if down <= usable:
-            return LinkBudget(capacity, margin, rate, rate / k, up, down, vehicle_sends)
+            fitting = fitting or r
+            if old_state_risk(r, loss, max_state_age) <= LOSS_RISK:
+                return LinkBudget(capacity, margin, rate, r, up, down, sends, loss)
+        if capacity is None:
+            break  # no budget: only the loop rate is asked for
         k += 1
+    if fitting is not None:
+        risk = old_state_risk(fitting, loss, max_state_age)
+        refusal = (
+            f"the link loses {loss:.1%} of the vehicle's frames: at {fitting:.3g} Hz, the "
+            f"fastest state rate that fits, the state would be older than {max_state_age:g} s "
+            f"about every {1.0 / (fitting * risk):.3g} s (a {risk:.1%} chance per sample)"
+        )
+        return LinkBudget(capacity, margin, rate, 0.0, up, 0.0, sends, loss, refusal)
     need = state_need(min_state_rate, signed)
     refusal = (
         f"position and attitude at {min_state_rate:g} Hz (the slowest the loop flies on) need "
-        f"{_kb(need)}, the link carries {_kb(capacity)} ({_kb(usable)} usable at a "
+        f"{_kb(need)}, the link carries {_kb(usable / margin)} ({_kb(usable)} usable at a "
         f"{margin:.0%} margin) and the vehicle already sends {_kb(vehicle_sends)}"
     )
-    return LinkBudget(capacity, margin, rate, 0.0, up, vehicle_sends + need, vehicle_sends, refusal)
+    return LinkBudget(capacity, margin, rate, 0.0, up, sends + need, sends, loss, refusal)

@@ -455,13 +455,15 @@ class BridgeDaemon:
         return not self._aborting()
 
     def _plan_link(self) -> bool:
-        """The link budget (:mod:`budget`): what the vehicle sends on its own is measured for
-        :data:`VEHICLE_SENDS_WINDOW` where the capacity is known. False: refused (the outcome
-        says why)."""
+        """The link budget (:mod:`budget`). Where the capacity is known, what the vehicle sends
+        on its own and the share of its frames lost are measured for
+        :data:`VEHICLE_SENDS_WINDOW` (elsewhere the loss since connecting is used); commands
+        are then retried enough for the loss. False: refused (the outcome says why)."""
         cfg, link = self.config, self.link
+        key = self.vehicle.vehicle or (0, 0)
+        before = dict(link.rx_bytes_by_id), link.frames_from[key], link.lost_from[key]
         sends = 0.0
         if link.capacity is not None:
-            before = dict(link.rx_bytes_by_id)
             start = self.now()
             self.wait_for(
                 lambda: self.now() - start >= VEHICLE_SENDS_WINDOW,
@@ -469,15 +471,24 @@ class BridgeDaemon:
                 "the vehicle's own traffic to be measured",
             )
             sent = sum(
-                n - before.get(i, 0)
+                n - before[0].get(i, 0)
                 for i, n in link.rx_bytes_by_id.items()
                 if i not in budget.ANSWERS
             )
             sends = sent / max(self.now() - start, 1e-3)
+            got, lost = link.frames_from[key] - before[1], link.lost_from[key] - before[2]
+        else:
+            got, lost = link.frames_from[key], link.lost_from[key]
+        loss = lost / (got + lost) if got + lost else 0.0
         self.budget = b = budget.plan(
-            link.capacity, cfg.link_margin, cfg.rate, cfg.min_state_rate, sends, self._signed
-        )
+            link.capacity, cfg.link_margin, cfg.rate, cfg.min_state_rate, sends, self._signed,
+            loss, cfg.max_state_age,
+        )  # fmt: skip
         self.event(b.describe())
+        attempts = budget.command_attempts(loss, cfg.command_attempts)
+        if attempts > self.commander.attempts:
+            self.event(f"{loss:.1%} of the vehicle's frames lost: commands sent up to {attempts}x")
+            self.commander.attempts = attempts
         if b.refusal is not None:
             self.outcome = f"link budget: {b.refusal}; refusing to fly"
             return False

@@ -27,7 +27,8 @@ and bytes as that sender's previous frame), ``other_target`` (addressed to anoth
 component), ``other_source`` (a locked link heard another address), and ``received``; the
 bytes each way are ``rx_bytes`` (everything read, garbage included: what used the line) and
 ``tx_bytes``, and per message id in :attr:`MavLink.rx_bytes_by_id` and
-:attr:`MavLink.tx_bytes_by_id`. Frames whose
+:attr:`MavLink.tx_bytes_by_id`; per sender, the frames received and those missing from its
+sequence numbers (:attr:`MavLink.frames_from`, :attr:`MavLink.lost_from`). Frames whose
 sequence number is behind the sender's newest are counted as ``reordered`` but delivered: sequence
 numbers are not authenticated, so dropping on them would let one spoofed frame silence a genuine
 stream; stale *state* is rejected by the consumer from the message's own timestamps.
@@ -81,6 +82,8 @@ MAVLink = mavlink2.MAVLink
 MAVError = mavlink2.MAVError
 #: Default time budget of one :meth:`MavLink.poll` [s].
 POLL_BUDGET = 0.004
+#: The longest run of missing sequence numbers one frame can count as lost.
+MAX_COUNTED_GAP = 10
 #: How often the tlog is flushed [s].
 TLOG_FLUSH_PERIOD = 0.1
 _MAX_STREAM_BUFFER = 4 * framing.MAX_FRAME
@@ -190,6 +193,10 @@ class MavLink:
         if tlog is not None:
             self._tlog = open(tlog, "wb")
         self._last_seq: dict[tuple[int, int], tuple[int, bytes]] = {}
+        #: Per sender (system, component): frames received, and frames missing from its
+        #: sequence numbers (the link's loss, :meth:`frame_loss`).
+        self.frames_from: Counter[tuple[int, int]] = Counter()
+        self.lost_from: Counter[tuple[int, int]] = Counter()
         self._stream = bytearray()
         #: Source address of the last datagram parsed (UDP), for :meth:`lock_peer`.
         self.last_source: tuple[str, int] | None = None
@@ -365,8 +372,17 @@ class MavLink:
                 self.counters["reordered"] += 1  # counted, delivered (see the module docstring)
         if last is None or not 0 < (last[0] - frame.seq) % 256 <= 63:
             self._last_seq[key] = (frame.seq, frame.data)
+            if last is not None:
+                # Frames skipped since that sender's previous one: lost on the way (or garbled).
+                # One gap counts at most MAX_COUNTED_GAP, so one spoofed sequence number cannot
+                # fake a lossy link.
+                self.lost_from[key] += min((frame.seq - last[0] - 1) % 256, MAX_COUNTED_GAP)
+        self.frames_from[key] += 1
         if len(self._last_seq) > 1024:
-            self._last_seq.clear()  # spoofed sender ids cannot grow this without bound
+            # Spoofed sender ids cannot grow these without bound.
+            self._last_seq.clear()
+            self.frames_from.clear()
+            self.lost_from.clear()
         ts = getattr(msg, "target_system", None)
         if ts is not None and ts not in (0, self.source_system):
             self.counters["other_target"] += 1

@@ -16,6 +16,10 @@ M = mavlink2
 
 #: On the ground when no landed state is known: this close to the start height, this slow.
 _GROUND_HEIGHT, _GROUND_SPEED = 0.15, 0.3
+#: Sends of LAND and DISARM before giving up: more than any other command's, because a radio
+#: that corrupts 1 % of its bytes loses about half of the command/ACK round trips (a 45-byte
+#: COMMAND_LONG and its 22-byte ACK), and an unconfirmed LAND leaves the vehicle armed.
+SECURE_ATTEMPTS = 10
 #: Vehicle states that count as secured (the daemon's exit status 0, 1 or 3).
 SECURED = (
     "landed and disarmed",
@@ -114,7 +118,11 @@ class Securer:
     def _disarm_on_ground(self) -> None:
         st = self.vehicle.state
         out = self.commander.command(
-            "disarm", M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), effect=lambda: not st.armed
+            "disarm",
+            M.MAV_CMD_COMPONENT_ARM_DISARM,
+            (0.0,),
+            effect=lambda: not st.armed,
+            attempts=max(self.config.command_attempts, SECURE_ATTEMPTS),
         )
         if out.ok:
             self._say("disarmed on the ground")
@@ -130,6 +138,7 @@ class Securer:
             M.MAV_CMD_NAV_LAND,
             (),
             effect=lambda: st.custom_mode == f.land_mode or not st.armed,
+            attempts=max(self.config.command_attempts, SECURE_ATTEMPTS),
         )
         if not out.ok:
             self._say(f"ARMED, LAND not confirmed ({out.describe()})")

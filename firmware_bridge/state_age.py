@@ -50,9 +50,10 @@ class Histogram:
         self.max = 0.0
 
     def add(self, value: float) -> None:
+        last = len(self.counts) - 1
         if not math.isfinite(value):
-            value = math.inf
-        i = min(max(int(value / self.resolution), 0), len(self.counts) - 1)
+            value = math.inf  # NaN: of unknown age, counted as the oldest
+        i = last if value >= last * self.resolution else max(int(value / self.resolution), 0)
         self.counts[i] += 1
         self.n += 1
         self.max = max(self.max, value)

@@ -136,13 +136,8 @@ class PacedRelay:
 
     def stats(self) -> dict[str, dict[str, int]]:
         with self._lock:
-            return {
-                k: {
-                    "carried": d.carried, "lost": d.lost, "corrupted": d.corrupted,
-                    "overflowed": d.overflowed, "max_queued": d.max_queued,
-                }  # fmt: skip
-                for k, d in self.dirs.items()
-            }
+            keys = ("carried", "lost", "corrupted", "overflowed", "max_queued")
+            return {k: {key: getattr(d, key) for key in keys} for k, d in self.dirs.items()}
 
     def _garble(self, data: bytes, d: _Direction) -> bytes:
         if not (self.loss or self.bit_error):

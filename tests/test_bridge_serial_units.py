@@ -1,0 +1,377 @@
+"""firmware_bridge below the e2e level, for serial links: the link budget, the state's age
+(TIMESYNC and arrival history), frames split at every byte over a pseudo-terminal, a device that
+vanishes, and the serial options' bad input. Python only (no native code involved)."""
+
+from __future__ import annotations
+
+import math
+import os
+import pty
+import random
+import time
+import tty
+from pathlib import Path
+
+import pytest
+
+from firmware_bridge import budget
+from firmware_bridge.cli import main
+from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.state_age import Histogram, RateMeter, VehicleClock
+from firmware_bridge.transports import serial as serial_transport
+from firmware_bridge.vehicle import StateFilter
+
+M = mavlink2
+KEY = bytes(range(32))
+
+
+# -- the budget --------------------------------------------------------------------------------
+def _packed_length(msg) -> int:
+    mav = M.MAVLink(None, 1, 1)
+    return len(msg.pack(mav))
+
+
+def test_wire_sizes_are_the_largest_packed_frames() -> None:
+    """The budget's sizes match frames packed with every field non-zero (extensions included),
+    and MAVLink 2's zero truncation only ever makes a frame shorter."""
+    full = {
+        M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: M.MAVLink_set_attitude_target_message(
+            1, 1, 1, 7, [1.0, 0.1, 0.1, 0.1], 0.1, 0.1, 0.1, 0.5
+        ),
+        M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: M.MAVLink_local_position_ned_message(
+            1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0
+        ),
+        M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: M.MAVLink_attitude_quaternion_message(
+            1, 1.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, [1.0, 1.0, 1.0, 1.0]
+        ),
+        M.MAVLINK_MSG_ID_TIMESYNC: M.MAVLink_timesync_message(2**62 + 1, 2**62 + 1),
+    }
+    for msg_id, msg in full.items():
+        assert budget.wire_size(msg_id) == _packed_length(msg), msg.get_type()
+    zero = M.MAVLink_attitude_quaternion_message(1, 1.0, 0, 0, 0, 0, 0, 0, [0.0] * 4)
+    assert _packed_length(zero) < budget.wire_size(M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
+    # The figures of ../shared/mavlink-notes.md: 51 bytes per setpoint, 2.55 kB/s at 50 Hz.
+    assert budget.wire_size(M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET) == 51
+    assert budget.wire_size(M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, signed=True) == 64
+
+
+def test_budget_at_57600_slows_the_state_streams_and_says_what_the_loop_sees() -> None:
+    b = budget.plan(5760.0, 0.8, 50.0, 10.0, vehicle_sends=2450.0)
+    assert b.refusal is None
+    assert b.state_rate_hz == pytest.approx(50.0 / 3)  # 25 Hz does not fit beside 2.45 kB/s
+    assert b.ticks_per_sample == 3
+    assert b.downlink_need <= 0.8 * 5760.0 < 2450.0 + budget.state_need(25.0, False)
+    assert "each sample used for 3 loop tick(s), 60 ms apart" in b.describe()
+    fast = budget.plan(92160.0, 0.8, 50.0, 10.0, vehicle_sends=2450.0)
+    assert fast.state_rate_hz == 50.0 and fast.refusal is None
+
+
+def test_budget_refusals_carry_their_numbers() -> None:
+    up = budget.plan(960.0, 0.8, 50.0, 10.0)  # 9,600 baud
+    assert up.refusal == (
+        "50 Hz setpoints need 2.60 kB/s, the link carries 0.96 kB/s (0.77 kB/s usable at a "
+        "80% margin): lower the rate or raise the baud"
+    )
+    down = budget.plan(5760.0, 0.8, 50.0, 10.0, vehicle_sends=4100.0)
+    assert down.refusal is not None and down.state_rate_hz == 0.0
+    assert "position and attitude at 10 Hz" in down.refusal
+    assert "the link carries 5.76 kB/s" in down.refusal
+    assert "the vehicle already sends 4.10 kB/s" in down.refusal
+    slow_loop = budget.plan(None, 0.8, 5.0, 10.0)
+    assert slow_loop.refusal is not None and "below min_state_rate" in slow_loop.refusal
+
+
+def test_budget_weighs_frame_loss_against_the_age_bound() -> None:
+    """At 30 % frame loss the state would often be older than 0.25 s: refused with the
+    expectation; a few percent leave the fast rate; no capacity: the loop rate, loss still
+    weighed."""
+    lossy = budget.plan(5760.0, 0.8, 50.0, 10.0, 1700.0, frame_loss=0.3, max_state_age=0.25)
+    assert lossy.refusal is not None and "loses 30.0% of the vehicle's frames" in lossy.refusal
+    risk = budget.old_state_risk(25.0, 0.3, 0.25)
+    assert risk == pytest.approx((1 - 0.7**2) ** 5)
+    assert f"about every {1.0 / (25.0 * risk):.3g} s" in lossy.refusal
+    ok = budget.plan(11520.0, 0.8, 50.0, 10.0, 2450.0, frame_loss=0.05, max_state_age=0.25)
+    assert ok.refusal is None and ok.state_rate_hz == 50.0
+    udp = budget.plan(None, 0.8, 50.0, 10.0, frame_loss=0.0, max_state_age=0.25)
+    assert udp.state_rate_hz == 50.0 and udp.capacity is None
+    assert budget.plan(None, 0.8, 50.0, 10.0, frame_loss=0.6, max_state_age=0.25).refusal
+
+
+def test_command_attempts_grow_with_loss_within_bounds() -> None:
+    assert budget.command_attempts(0.0, 3) == 3
+    assert budget.command_attempts(0.1, 3) == 5  # 19 % of round trips fail: 0.19^5 < 1e-3
+    assert 0.19**5 < budget.COMMAND_RISK < 0.19**4
+    assert budget.command_attempts(0.3, 3) == budget.MAX_COMMAND_ATTEMPTS
+    assert budget.command_attempts(0.99, 3) == budget.MAX_COMMAND_ATTEMPTS
+
+
+# -- the state's age ---------------------------------------------------------------------------
+class _Vehicle:
+    """A vehicle clock at ``offset`` from ours, a downlink ``delay`` and an uplink ``up``."""
+
+    def __init__(self, offset: float, up: float, delay: float) -> None:
+        self.offset, self.up, self.delay = offset, up, delay
+
+    def ms(self, t: float) -> int:  # its time_boot_ms at our time t
+        return int((t - self.offset) * 1000)
+
+    def timesync(self, clock: VehicleClock, t: float) -> tuple[int, int, float]:
+        ts1 = clock.request(t)
+        tc1 = int((t + self.up - self.offset) * 1e9)
+        return ts1, tc1, t + self.up + self.delay
+
+
+def test_timesync_makes_ages_upper_bounds_even_for_a_queue_from_the_start() -> None:
+    """A downlink that was 2.5 s late from the first sample (a saturated radio): arrivals alone
+    cannot see it, TIMESYNC does; the age is never below the truth and above it by at most the
+    uplink delay."""
+    veh = _Vehicle(offset=-1234.5, up=0.01, delay=2.5)
+    clock = VehicleClock()
+    for k in range(40):
+        t = 100.0 + 0.02 * k
+        clock.arrival(clock.vehicle_seconds(veh.ms(t)), t + veh.delay)
+    arrival_age = clock.age(clock.vehicle_seconds(veh.ms(100.78)), 100.78 + veh.delay)
+    assert clock.source.startswith("arrival history") and arrival_age < 0.01  # blind to it
+    for k in range(3):
+        ts1, tc1, r = veh.timesync(clock, 101.0 + k)
+        assert clock.reply(ts1, tc1, r)
+    assert clock.synced and clock.source == "timesync"
+    measured = 105.0
+    age = clock.age(clock.vehicle_seconds(veh.ms(measured)), measured + veh.delay)
+    assert veh.delay - 0.001 <= age <= veh.delay + veh.up + 0.002
+    assert clock.round_trip() == pytest.approx(veh.up + veh.delay)
+
+
+def test_timesync_refuses_what_one_bad_packet_could_do() -> None:
+    veh = _Vehicle(offset=-50.0, up=0.005, delay=0.005)
+    clock = VehicleClock()
+    clock.arrival(clock.vehicle_seconds(veh.ms(10.0)), 10.0 + veh.delay)
+    assert not clock.reply(123456789, 1, 10.1)  # not an outstanding request of ours
+    ts1, tc1, r = veh.timesync(clock, 10.2)
+    assert clock.reply(ts1, tc1, r)
+    assert not clock.reply(ts1, tc1, r)  # replayed
+    ts1, tc1, r = veh.timesync(clock, 10.3)
+    assert clock.reply(ts1, tc1, r)
+    genuine = clock.offset_low()
+    # A reply with our ts1 but claiming the vehicle's clock 5 s behind (state would look 5 s
+    # younger) contradicts the arrivals: refused.
+    ts1, tc1, r = veh.timesync(clock, 10.4)
+    assert not clock.reply(ts1, tc1 - int(5e9), r)
+    assert clock.counts["timesync_refused"] == 1
+    # One that stays within the arrival bound still cannot decide: the second largest counts.
+    ts1, tc1, r = veh.timesync(clock, 10.5)
+    assert clock.reply(ts1, tc1 - int(4e6), r)
+    assert clock.offset_low() == pytest.approx(genuine, abs=2e-3)
+
+
+def test_vehicle_clock_unrolls_the_32_bit_wrap_and_resets() -> None:
+    clock = VehicleClock()
+    assert clock.vehicle_seconds((1 << 32) - 10) == pytest.approx(((1 << 32) - 10) / 1e3)
+    assert clock.vehicle_seconds(5) == pytest.approx(((1 << 32) + 5) / 1e3)
+    clock.reset()
+    assert clock.vehicle_seconds(5) == pytest.approx(0.005)
+    assert math.isinf(clock.age(1.0, 2.0))  # no evidence yet
+
+
+def _local_position(ms: int) -> object:
+    return M.MAVLink_local_position_ned_message(ms, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0)
+
+
+def test_state_filter_age_and_rate_from_the_vehicle_stamps() -> None:
+    """The filter ages position and attitude from their own stamps; the rarer stream sets the
+    rate; a reboot of the vehicle (stamps jump back and persist) resets the clock."""
+    t = [0.0]
+    f = StateFilter(lambda: t[0])
+    f.vehicle = (1, 1)
+    mav = M.MAVLink(None, 1, 1)
+
+    def deliver(msg: object) -> None:
+        msg.pack(mav)  # sets the header (source ids)
+        f.digest(msg)
+
+    for k in range(30):
+        t[0] = 1.0 + 0.02 * k
+        ms = 5000 + 20 * k - 300  # measured 0.3 s before it arrives
+        deliver(_local_position(ms))
+        if k % 2 == 0:
+            q = M.MAVLink_attitude_quaternion_message(ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            deliver(q)
+    assert f.state_rate() == pytest.approx(15.0, abs=1.0)  # attitude came every other sample
+    assert f.state_age() == pytest.approx(0.02, abs=0.002)  # arrival history: lower bound
+    for k in range(3):
+        t[0] = 2.0 + 0.02 * k
+        deliver(_local_position(20 + 20 * k))
+    assert f.clock.counts["clock_resets"] == 1
+
+
+def test_histogram_and_rate_meter() -> None:
+    h = Histogram(limit=1.0)
+    for v in [0.0105] * 98 + [0.2, math.nan]:
+        h.add(v)
+    s = h.summary_ms()
+    assert s["n"] == 100 and s["p50_ms"] == 11.0 and s["p99_ms"] == 201.0
+    assert s["max_ms"] is None or math.isinf(h.max)  # NaN counts as infinitely old
+    r = RateMeter(window=1.0)
+    for k in range(25):
+        r.arrived(0.04 * k)
+    assert r.rate(0.96) == 25.0 and r.rate(5.0) == 0.0
+
+
+# -- frames over a pseudo-terminal ---------------------------------------------------------------
+@pytest.fixture
+def pty_link(tmp_path: Path):
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    path = tmp_path / "ttyTEST"
+    path.symlink_to(os.ttyname(slave))
+    os.close(slave)
+    links: list[MavLink] = []
+
+    def open_link(key: bytes | None = None) -> MavLink:
+        link = MavLink(str(path), 1, 191, baud=57600, signing_key=key)
+        links.append(link)
+        return link
+
+    yield master, open_link, path
+    for link in links:
+        link.close()
+    os.close(master)
+
+
+def _signer() -> object:
+    mav = M.MAVLink(None, 1, 1)
+    mav.signing.secret_key = KEY
+    mav.signing.sign_outgoing = True
+    mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+    return mav
+
+
+def _signed_frame(mav: object, msg_id: str) -> bytes:
+    if msg_id == "setpoint":
+        msg = M.MAVLink_set_attitude_target_message(1, 1, 191, 7, [1, 0, 0, 0], 0, 0, 0, 0.5)
+    else:
+        msg = M.MAVLink_local_position_ned_message(7, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3)
+    return bytes(msg.pack(mav))
+
+
+def _poll_until(link: MavLink, timeout: float = 1.0) -> list:
+    end = time.monotonic() + timeout
+    got: list = []
+    while time.monotonic() < end and not got:
+        got = link.poll()
+        time.sleep(0.001)
+    return got
+
+
+@pytest.mark.parametrize("kind", ["setpoint", "position"])
+def test_a_signed_frame_split_at_every_byte_arrives_once(pty_link, kind: str) -> None:
+    """Header, payload, CRC and the 13-byte signature: wherever the line splits the frame (and
+    however long the pause), it is decoded exactly once with its signature accepted."""
+    master, open_link, _ = pty_link
+    link = open_link(KEY)
+    mav = _signer()
+    n = len(_signed_frame(mav, kind))
+    assert n > 13 + 12
+    for cut in range(1, n):
+        frame = _signed_frame(mav, kind)  # a new sequence number and signature each time
+        os.write(master, frame[:cut])
+        assert link.poll() == []  # nothing yet, nothing lost
+        time.sleep(0.001)
+        os.write(master, frame[cut:])
+        got = _poll_until(link)
+        assert len(got) == 1, cut
+        if kind == "position":
+            assert got[0].get_type() == "LOCAL_POSITION_NED" and got[0].z == -3.0
+    assert link.counters["bad_signature"] == 0 and link.counters["bad_frame"] == 0
+    assert link.counters["received"] == n - 1
+
+
+def test_garbage_between_frames_on_a_byte_stream_costs_no_valid_frame(pty_link) -> None:
+    master, open_link, _ = pty_link
+    link = open_link()
+    rng = random.Random(3)
+    mav = M.MAVLink(None, 1, 1)
+    sent = 0
+    for k in range(40):
+        os.write(master, bytes(rng.randrange(256) for _ in range(rng.randrange(30))))
+        os.write(master, _local_position(k + 1).pack(mav))
+        sent += 1
+    got: list = []
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end and len(got) < sent:
+        got.extend(m for m in link.poll() if m.get_type() == "LOCAL_POSITION_NED")
+        time.sleep(0.002)
+    assert len(got) == sent  # a garbage run may start with 0xFD: resynchronised, nothing lost
+    assert link.counters["bad_frame"] > 0
+
+
+def test_a_vanished_device_is_a_lost_link_that_comes_back(pty_link) -> None:
+    """The node disappears (USB unplugged): writes fail quietly and are counted, nothing
+    raises, and the port reopens on its own once a device is at the path again."""
+    _master, open_link, path = pty_link
+    link = open_link()
+    assert link.serial is not None and link.capacity == 5760.0
+    path.unlink()
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end and link.counters["serial_disconnect"] == 0:
+        link.poll()
+        time.sleep(0.01)
+    assert link.counters["serial_disconnect"] == 1
+    link.mav.heartbeat_send(6, 8, 0, 0, 4)
+    assert link.counters["send_error"] >= 1
+    master2, slave2 = pty.openpty()
+    tty.setraw(slave2)
+    path.symlink_to(os.ttyname(slave2))
+    os.close(slave2)
+    try:
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end and link.counters["serial_connect"] == 0:
+            link.poll()
+            time.sleep(0.01)
+        assert link.counters["serial_connect"] == 1
+        os.write(master2, _local_position(9).pack(M.MAVLink(None, 1, 1)))
+        assert [m.time_boot_ms for m in _poll_until(link)] == [9]
+    finally:
+        os.close(master2)
+
+
+# -- bad input: one line, exit 2, nothing sent -------------------------------------------------
+@pytest.mark.parametrize(
+    ("args", "expect"),
+    [
+        (["--baud", "fast"], "--baud"),
+        (["--baud", "10"], "--baud"),
+        (["--baud", "57600.5"], "--baud"),
+        (["--link-capacity", "0"], "--link-capacity"),
+    ],
+)
+def test_bad_serial_options_are_one_line_and_exit_2(capsys, tmp_path, args, expect) -> None:
+    assert main(["run", "--connect", str(tmp_path / "tty"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert expect in err[-1] and "Traceback" not in "\n".join(err)
+
+
+def test_a_missing_device_is_one_line_and_exit_2(capsys, tmp_path) -> None:
+    code = main(["run", "--connect", str(tmp_path / "ttyUSB9"), "--log-dir", str(tmp_path / "l")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ttyUSB9" in err[0] and "no such device" in err[0], err
+
+
+def test_a_device_without_permission_names_the_dialout_group(capsys, monkeypatch, tmp_path):
+    """Tests run as root here, so the EACCES of a real device is injected where pyserial
+    would raise it."""
+    import serial
+
+    def refuse(*_a, **_k):
+        raise serial.SerialException(13, "could not open port: [Errno 13] Permission denied")
+
+    monkeypatch.setattr(serial, "Serial", refuse)
+    dev = tmp_path / "ttyACM0"
+    dev.touch()
+    code = main(["run", "--connect", str(dev), "--log-dir", str(tmp_path / "l")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "dialout" in err[0] and "ttyACM0" in err[0], err
+    with pytest.raises(serial_transport.SerialOpenError, match="dialout"):
+        serial_transport.SerialTransport(str(dev), 57600, __import__("collections").Counter())

@@ -97,6 +97,8 @@ _ACCEL_FIELDS = 0x1C0 | 0x200
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
 _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
+#: Time, bytes received and sent, bad frames, and bytes per message id each way.
+_LinkSnapshot = tuple[float, int, int, int, dict[int, int], dict[int, int]]
 #: TIMESYNC requests (the state's age, :mod:`firmware_bridge.state_age`) [s].
 TIMESYNC_PERIOD = 1.0
 #: How long the vehicle's own traffic is measured for the link budget [s].
@@ -106,6 +108,9 @@ RE_REQUEST_SHARE, RE_REQUEST_PERIOD = 0.7, 2.0
 #: A stream counts as slower than ``min_state_rate`` below this share of it (a 10 Hz stream
 #: counted over one second gives 9 to 11 samples).
 RATE_TOLERANCE = 0.8
+#: Before arming, the state must have been young and frequent this long without a break: an
+#: instant's check passes between two samples of a stream someone else keeps slowing down [s].
+STATE_STEADY_TIME = 2.0
 
 
 class BridgeDaemon:
@@ -225,6 +230,10 @@ class BridgeDaemon:
         self._last_timesync = -math.inf
         self._streams_requested_at: float | None = None
         self._last_rerequest = -math.inf
+        #: Since when the state has been usable without a break (None: it is not), and the last
+        #: reason it was not.
+        self._state_ok_since: float | None = None
+        self._state_trouble = "no state yet"
 
     # -- plumbing -------------------------------------------------------------------------------
     def now(self) -> float:
@@ -436,10 +445,13 @@ class BridgeDaemon:
         ):
             self.outcome = "no position"
             return False
+        self._state_ok_since = None
         if not self.wait_for(
-            lambda: self._state_problem() is None, cfg.state_wait, "state young and frequent"
+            lambda: self._state_steady(STATE_STEADY_TIME),
+            cfg.state_wait + STATE_STEADY_TIME,
+            f"state young and frequent for {STATE_STEADY_TIME:g} s",
         ):
-            self.outcome = f"refusing to arm: {self._state_problem()}"
+            self.outcome = f"refusing to arm: {self._state_trouble}"
             return False
         # Ready before armed: whatever loading the allocator takes happens now, never between
         # the arming command and the first setpoint (PX4 leaves offboard after 1 s without one).
@@ -502,6 +514,17 @@ class BridgeDaemon:
             *((m, state_us) for m in budget.STATE_STREAMS),
             (budget.LANDED_STREAM, budget.LANDED_INTERVAL * 1e6),
         ]
+
+    def _state_steady(self, hold: float) -> bool:
+        """True once the state has been usable (:meth:`_state_problem`) for ``hold`` seconds
+        without a break; a problem restarts the count and is kept for the refusal."""
+        problem, now = self._state_problem(), self.now()
+        if problem is not None:
+            self._state_trouble, self._state_ok_since = problem, None
+            return False
+        if self._state_ok_since is None:
+            self._state_ok_since = now
+        return now - self._state_ok_since >= hold
 
     def _state_problem(self) -> str | None:
         """Why the state is too old or too rare to fly on (with the measured values), or None."""
@@ -598,14 +621,20 @@ class BridgeDaemon:
         st = self.vehicle.state
         self.set_stage("pre-stream")
         self._stream = "idle"
+        prestream_start = self.now()
         if f.needs_prestream or cfg.prestream_time > 0:
             end = self.now() + cfg.prestream_time
-            self._wait(lambda: self.now() >= end, cfg.prestream_time + 1)
+            self._wait(
+                lambda: not self._state_steady(0.0) or self.now() >= end,
+                cfg.prestream_time + 1,
+            )
         if self._aborting():
             return False
-        problem = self._state_problem()
-        if problem is not None:  # the pre-stream loads the uplink: checked again, at once
-            self.outcome = f"refusing to arm: {problem}"
+        steady = self._state_steady(0.0)
+        since = self._state_ok_since
+        if not steady or since is None or since > prestream_start:
+            # The pre-stream loads the uplink: the state must have stayed usable throughout.
+            self.outcome = f"refusing to arm: {self._state_trouble}"
             return False
         self.set_stage("arming")
         self._arm_sent = True
@@ -757,17 +786,15 @@ class BridgeDaemon:
         self.link_in_flight = self._link_usage(before)
         return stats
 
-    def _link_snapshot(self) -> tuple[float, int, int, dict[int, int], dict[int, int]]:
+    def _link_snapshot(self) -> _LinkSnapshot:
         c, link = self.link.counters, self.link
-        return (self.now(), c["rx_bytes"], c["tx_bytes"], dict(link.rx_bytes_by_id),
-                dict(link.tx_bytes_by_id))  # fmt: skip
+        return (self.now(), c["rx_bytes"], c["tx_bytes"], c["bad_frame"],
+                dict(link.rx_bytes_by_id), dict(link.tx_bytes_by_id))  # fmt: skip
 
-    def _link_usage(
-        self, before: tuple[float, int, int, dict[int, int], dict[int, int]]
-    ) -> dict[str, Any]:
+    def _link_usage(self, before: _LinkSnapshot) -> dict[str, Any]:
         """Bytes per second each way since ``before``, per message, and the share of the
         link's capacity they used (where it is known)."""
-        t0, rx0, tx0, rx_ids, tx_ids = before
+        t0, rx0, tx0, bad0, rx_ids, tx_ids = before
         dt = max(self.now() - t0, 1e-3)
         c, link, cap = self.link.counters, self.link, self.link.capacity
 
@@ -778,6 +805,7 @@ class BridgeDaemon:
         rx, tx = (c["rx_bytes"] - rx0) / dt, (c["tx_bytes"] - tx0) / dt
         return {
             "seconds": round(dt, 3),
+            "bad_frames": c["bad_frame"] - bad0,
             "rx_bytes_per_s": round(rx, 1),
             "tx_bytes_per_s": round(tx, 1),
             "rx_utilisation": None if cap is None else round(rx / cap, 4),

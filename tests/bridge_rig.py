@@ -4,6 +4,7 @@ daemon as separate processes, a ground-station-like monitor link, and log reader
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -16,9 +17,11 @@ from pathlib import Path
 import pytest
 from pymavlink import mavutil
 
+from firmware_bridge import frames
 from firmware_bridge.link import MavLink, mavlink2
 
 M = mavlink2
+DEG = math.pi / 180
 HOP = "t,x,y,z\n0,0,0,0\n2,0,0,1\n5,1,0,1\n8,1,0,0\n"
 
 
@@ -204,3 +207,19 @@ def read_tlog(path: Path) -> list:
         if m.get_type() != "BAD_DATA":
             msgs.append(m)
     return msgs
+
+
+def check_setpoints(msgs: list, bounds_deg=(14.0, 14.0, 7.0)) -> int:
+    """Every SET_ATTITUDE_TARGET: unit quaternion, thrust in [0, 1], angles inside Table II."""
+    n = 0
+    for m in msgs:
+        if m.get_type() != "SET_ATTITUDE_TARGET":
+            continue
+        n += 1
+        q = list(m.q)
+        assert abs(math.sqrt(sum(v * v for v in q)) - 1.0) < 1e-6
+        assert 0.0 <= m.thrust <= 1.0 and math.isfinite(m.thrust)
+        angles = frames.world_euler_from_ned_quaternion(q)
+        for a, b in zip(angles, bounds_deg, strict=True):
+            assert abs(a) <= b * DEG + 1e-6
+    return n

@@ -7,7 +7,6 @@ through a third, monitoring link to the peer, as a ground station would.
 from __future__ import annotations
 
 import json
-import math
 import random
 import signal
 import socket
@@ -18,9 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from bridge_rig import (
+    DEG,
     HOP,
     M,
     MavLink,
+    check_setpoints,
     expect,
     finish,
     free_port,
@@ -31,27 +32,9 @@ from bridge_rig import (
     start_udpin_hop,
 )
 
-from firmware_bridge import frames
 from firmware_bridge.flavors import ARDUPILOT, PX4
 
-DEG = math.pi / 180
 pytestmark = pytest.mark.e2e
-
-
-def check_setpoints(msgs: list, bounds_deg=(14.0, 14.0, 7.0)) -> int:
-    """Every SET_ATTITUDE_TARGET: unit quaternion, thrust in [0, 1], angles inside Table II."""
-    n = 0
-    for m in msgs:
-        if m.get_type() != "SET_ATTITUDE_TARGET":
-            continue
-        n += 1
-        q = list(m.q)
-        assert abs(math.sqrt(sum(v * v for v in q)) - 1.0) < 1e-6
-        assert 0.0 <= m.thrust <= 1.0 and math.isfinite(m.thrust)
-        angles = frames.world_euler_from_ned_quaternion(q)
-        for a, b in zip(angles, bounds_deg, strict=True):
-            assert abs(a) <= b * DEG + 1e-6
-    return n
 
 
 def test_px4_flies_the_time_scaled_paper_trajectory(rig) -> None:

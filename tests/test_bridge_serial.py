@@ -1,0 +1,279 @@
+"""End to end over a serial line: the SITL peer and the daemon as separate processes joined by
+two pseudo-terminal pairs and a relay that carries bytes at a baud rate (tests/serial_rig.py),
+with the corruption, unplugging and a router that shares the port. A ground-station-like
+monitor watches the peer over UDP. Python processes; the engines are whatever ``auto`` picks,
+which does not change what is asserted (link and safety behaviour, not numerics)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from bridge_rig import HOP, M, Monitor, check_setpoints, finish, free_port, read_tlog, spawn
+from serial_rig import PacedRelay
+
+pytestmark = pytest.mark.e2e
+
+
+@dataclass
+class Flight:
+    code: int
+    output: str
+    summary: dict[str, Any]
+    relay: dict[str, dict[str, int]]
+    max_altitude: float
+    logs: Path
+    events: list[str] = field(default_factory=list)
+
+
+def _fly(
+    tmp: Path,
+    baud: int,
+    flavor: str,
+    *daemon_args: str,
+    bit_error: float = 0.0,
+    during: Callable[[PacedRelay, Monitor, Path], None] | None = None,
+    timeout: float = 150.0,
+) -> Flight:
+    """Peer on ``ttyB``, daemon on ``ttyA`` at ``baud``; ``during`` runs while the daemon does
+    (it may unplug the line or inject bytes); the monitor keeps watching the altitude."""
+    logs = tmp / "logs"
+    with PacedRelay(tmp, baud, bit_error=bit_error, seed=7) as relay:
+        mport = free_port()
+        peer = spawn("sitl", "--connect", str(relay.b_path), "--baud", str(baud),
+                     "--connect", f"udpin:127.0.0.1:{mport}", "--flavor", flavor)  # fmt: skip
+        assert "SITL peer" in peer.stdout.readline()
+        mon = Monitor(mport)
+        daemon = spawn("run", "--connect", str(relay.a_path), "--baud", str(baud), "--flavor",
+                       flavor, "--log-dir", str(logs), *daemon_args)  # fmt: skip
+        top = [0.0]
+        stop = threading.Event()
+
+        def watch() -> None:
+            while not stop.is_set():
+                mon.pump(0.1)
+                top[0] = max(top[0], mon.altitude())
+
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        try:
+            if during is not None:
+                during(relay, mon, logs)
+            code, out = finish(daemon, timeout)
+        finally:
+            stop.set()
+            watcher.join(5)
+            mon.close()
+            peer.terminate()
+            peer.wait(10)
+        stats = relay.stats()
+    summary = json.loads((logs / "bridge.json").read_text())
+    return Flight(code, out, summary, stats, top[0], logs, [e[1] for e in summary["events"]])
+
+
+def _stage(logs: Path) -> str | None:
+    try:
+        return json.loads((logs / "bridge.json").read_text())["stage"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _wait_for_stage(logs: Path, stage: str, timeout: float = 90.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and _stage(logs) != stage:
+        time.sleep(0.05)
+    assert _stage(logs) == stage, _stage(logs)
+
+
+def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
+    """Landed and disarmed; setpoint gaps and state ages within 2 of their periods; the
+    budget, the bytes and the utilisation in bridge.json; nothing lost inside the daemon."""
+    s = f.summary
+    assert f.code == 0, f.output[-3000:]
+    assert s["outcome"] == "trajectory done" and s["vehicle_state"] == "landed and disarmed"
+    budget = s["link_budget"]
+    assert budget["refusal"] is None and budget["state_rate_hz"] == pytest.approx(state_rate)
+    assert s["setpoint_gaps_in_flight"]["p99_ms"] < 2 * 20.0
+    assert s["state"]["age_source"] == "timesync"
+    assert s["state"]["ages_in_flight"]["p99_ms"] < 2 * 1e3 / state_rate
+    used = s["link_in_flight"]
+    assert 0.0 < used["rx_utilisation"] <= budget["margin"] * 1.05
+    assert 0.0 < used["tx_utilisation"] <= budget["margin"]
+    assert used["tx_by_message"]["SET_ATTITUDE_TARGET"] == pytest.approx(50 * 51, rel=0.05)
+    # (A port opened while the vehicle talks starts mid-frame: only bad frames before the flight.)
+    assert used["bad_frames"] == 0 and s["link"].get("send_error", 0) == 0
+    assert all(d["overflowed"] == 0 and d["lost"] == 0 for d in f.relay.values())
+    assert "Traceback" not in f.output
+
+
+def _tracking_rms(logs: Path) -> float:
+    log = np.load(logs / "bridge.npz")
+    err = log["position_ref"] - log["position"]
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+
+def test_paper_path_at_57600_baud_flies_on_slower_state_within_the_budget(tmp_path) -> None:
+    """5,760 B/s each way: 50 Hz setpoints (2.6 kB/s) fit the uplink; beside what the peer
+    sends on its own (about 2.4 kB/s), the state streams fit at 50/3 Hz."""
+    f = _fly(tmp_path, 57600, "px4", "--time-scale", "5")
+    _assert_budgeted_flight(f, 50.0 / 3)
+    assert "each sample used for 3 loop tick(s)" in " ".join(f.events)
+    # Measured here: RMS 0.02-0.03 m (0.017 m over UDP at 50 Hz state) on the 1/25-size path.
+    assert _tracking_rms(f.logs) < 0.06
+    assert check_setpoints(read_tlog(f.logs / "bridge.tlog")) > 900
+
+
+def test_paper_path_at_921600_baud_is_a_udp_flight(tmp_path) -> None:
+    """921,600 baud: state at the loop rate and the figures of the UDP flight of
+    test_bridge_e2e (RMS < 0.06 m, gaps and ages within 2 periods)."""
+    f = _fly(tmp_path, 921600, "ardupilot", "--time-scale", "5")
+    _assert_budgeted_flight(f, 50.0)
+    assert f.summary["link_in_flight"]["rx_utilisation"] < 0.15
+    assert _tracking_rms(f.logs) < 0.06
+
+
+def test_one_percent_corrupted_bytes_is_refused_before_arming_with_the_numbers(tmp_path):
+    """1 % of bytes corrupted: about 30 % of the frames fail their CRC (every one rejected);
+    at the state rate the link can carry, the state would outgrow its bound every second or
+    so, so the daemon refuses before arming and says so."""
+    f = _fly(tmp_path, 57600, "px4", "--time-scale", "5", bit_error=0.01, timeout=60)
+    s = f.summary
+    assert f.code == 1, f.output[-2000:]
+    assert s["outcome"].startswith("link budget: the link loses ")
+    assert "of the vehicle's frames" in s["outcome"] and "older than 0.25 s" in s["outcome"]
+    assert 0.15 < s["link_budget"]["frame_loss"] < 0.5
+    assert s["vehicle_state"] == "never armed" and s["counts"]["setpoints_sent"] == 0
+    assert s["link"]["bad_frame"] > 20
+    assert f.relay["b->a"]["corrupted"] > 0 and "Traceback" not in f.output
+
+
+def test_corrupted_bytes_on_a_faster_line_fly_and_every_setpoint_is_in_bounds(tmp_path):
+    """0.3 % of bytes corrupted at 115,200 baud (about 12 % of frames): the budget flies at the
+    loop rate, commands are retried more, each corrupted frame is rejected by its CRC (none
+    decoded as a command or a state), and every setpoint sent is finite and inside Table II."""
+    (tmp_path / "hop.csv").write_text(HOP)
+    f = _fly(tmp_path, 115200, "ardupilot", "--trajectory", str(tmp_path / "hop.csv"),
+             bit_error=0.003)  # fmt: skip
+    s = f.summary
+    assert f.code in (0, 3), f.output[-3000:]  # flown, or secured after a failsafe
+    assert s["vehicle_state"] == "landed and disarmed"
+    assert s["link"]["bad_frame"] > 10 and s["counts"]["unsafe_setpoints"] == 0
+    assert s["counts"].get("bad_state", 0) == 0 and s["counts"].get("bad_content", 0) == 0
+    assert check_setpoints(read_tlog(f.logs / "bridge.tlog")) > 100
+    assert f.max_altitude < 1.5  # the HOP path climbs 1 m
+
+
+def test_unplugged_for_a_second_in_flight_is_a_lost_link_then_secured(tmp_path) -> None:
+    """The line goes (both pseudo-terminals close, the device nodes vanish) 2 s into the
+    flight and comes back 1 s later: no traceback, the loop keeps its rate, the state-age
+    failsafe levels the vehicle, the LAND is confirmed once the line is back."""
+    (tmp_path / "hop.csv").write_text(HOP)
+
+    def unplug(relay: PacedRelay, _mon: Monitor, logs: Path) -> None:
+        _wait_for_stage(logs, "flying")
+        time.sleep(2.0)
+        relay.unplug()
+        time.sleep(1.0)
+        relay.plug()
+
+    f = _fly(tmp_path, 57600, "ardupilot", "--trajectory", str(tmp_path / "hop.csv"),
+             during=unplug)  # fmt: skip
+    s = f.summary
+    assert f.code == 3, f.output[-3000:]
+    assert s["failsafe_reason"].startswith("state unusable: state 0.2"), s["failsafe_reason"]
+    assert s["vehicle_state"] == "landed and disarmed"
+    assert s["link"]["serial_disconnect"] >= 1 and s["link"]["serial_connect"] >= 1
+    assert s["loop"]["lateness_us"]["max"] < 50e3
+    assert "Traceback" not in f.output and f.max_altitude < 1.5
+
+
+class Router:
+    """A third party on the vehicle's port (a MAVProxy-style router) that keeps asking for the
+    state streams at 4 Hz, as the one in the issue did, from its own system id."""
+
+    def __init__(self, relay: PacedRelay, period: float = 0.5) -> None:
+        self.relay, self.period = relay, period
+        self.mav = M.MAVLink(None, 255, 190)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def frames(self) -> bytes:
+        out = b""
+        for msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
+            cmd = self.mav.command_long_encode(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               msg_id, 250000, 0, 0, 0, 0, 0)  # fmt: skip
+            out += bytes(cmd.pack(self.mav))
+        return out
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self.relay.inject("a->b", self.frames())
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(5)
+
+
+def test_a_router_that_lowers_the_streams_is_refused_before_arming(tmp_path) -> None:
+    """The router's 4 Hz requests win over the daemon's re-requests: the daemon never arms,
+    and says how old and how rare the state was."""
+    routers: list[Router] = []
+
+    def route(relay: PacedRelay, _mon: Monitor, _logs: Path) -> None:
+        routers.append(Router(relay))
+        routers[0].start()
+
+    try:
+        f = _fly(tmp_path, 57600, "px4", "--time-scale", "5", during=route, timeout=90)
+    finally:
+        for r in routers:
+            r.stop()
+    s = f.summary
+    assert f.code == 1, f.output[-3000:]
+    assert s["outcome"].startswith("refusing to arm: ")
+    assert "Hz over the last second (the loop needs 10 Hz)" in s["outcome"]
+    assert s["vehicle_state"] == "never armed" and s["counts"]["stream_rerequests"] >= 1
+    assert not any(e == "armed" for e in f.events)
+
+
+def test_a_router_that_lowers_the_streams_in_flight_fails_safe_at_once(tmp_path) -> None:
+    """In flight, 4 Hz state on a 57,600 line: the failsafe fires the moment the state is
+    older than its bound (within one loop tick of it), long before the tracking error would;
+    the vehicle levels and lands, never climbs away."""
+    (tmp_path / "hop.csv").write_text(HOP)
+    routers: list[Router] = []
+
+    def route(relay: PacedRelay, _mon: Monitor, logs: Path) -> None:
+        _wait_for_stage(logs, "flying")
+        time.sleep(1.5)
+        routers.append(Router(relay, period=0.2))
+        routers[0].start()
+
+    try:
+        f = _fly(tmp_path, 57600, "px4", "--trajectory", str(tmp_path / "hop.csv"),
+                 during=route)  # fmt: skip
+    finally:
+        for r in routers:
+            r.stop()
+    s = f.summary
+    assert f.code == 3, f.output[-3000:]
+    reason = s["failsafe_reason"]
+    assert reason.startswith("state unusable: "), reason
+    if "old" in reason:  # caught by age: it is reported within a tick of passing the bound
+        age = float(reason.split("state ")[2].split(" s old")[0])
+        assert 0.25 < age < 0.25 + 2 * 0.02, reason
+    assert s["vehicle_state"] == "landed and disarmed"
+    # Caught while climbing at about 0.5 m/s: the level hover that precedes LAND holds the
+    # hover thrust without position feedback (the state is too old to use), so it coasts up
+    # some tenths of a metre; measured 1.51 m against the path's 1 m. A climb-away would not stop.
+    assert f.max_altitude < 2.0

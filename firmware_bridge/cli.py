@@ -63,6 +63,7 @@ def _sitl(args: argparse.Namespace) -> int:
         spool_up=not args.no_spool_up,
         disturbances=dist if dist.has_wind or args.drag != [0.0, 0.0] else None,
         engine=args.engine,
+        missing_params=tuple(args.without_param),
     )
     peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
     print(f"SITL peer ({args.flavor}) on {', '.join(args.connect)}; Ctrl-C stops", flush=True)
@@ -131,10 +132,61 @@ def _run(args: argparse.Namespace) -> int:
     return code
 
 
+def _check(args: argparse.Namespace) -> int:
+    from firmware_bridge.config import BridgeConfig
+    from firmware_bridge.flavors import get_flavor
+    from firmware_bridge.preflight import Preflight, format_report
+
+    overrides = {
+        "rate": args.rate,
+        "baud": None if args.baud is None else int(args.baud),
+        "link_capacity": args.link_capacity,
+        "hover_fraction": args.hover_fraction,
+    }
+    cfg = (
+        BridgeConfig.from_toml(args.config, **overrides)
+        if args.config
+        else BridgeConfig(**{k: v for k, v in overrides.items() if v is not None})
+    )
+    flavor = None if args.flavor is None else get_flavor(args.flavor)
+    check = Preflight(args.connect, flavor, cfg, args.timeout, args.apply, _key(args.signing_key))
+    report = check.run()
+    print(json.dumps(report.to_json(), indent=2) if args.json else format_report(report))
+    return 0 if report.would_fly else 1
+
+
+def _add_link_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", required=True, metavar="URL", help="the vehicle link")
+    p.add_argument(
+        "--baud", type=BAUD, default=None, help="serial speed of a device link (default 115200)"
+    )
+    p.add_argument(
+        "--link-capacity",
+        type=number(1.0, 1e9),
+        default=None,
+        metavar="BYTES_PER_S",
+        help="what the link carries each way when it is slower than its port (a telemetry "
+        "radio's air rate); a serial line carries baud/10",
+    )
+    p.add_argument("--config", default=None, help="TOML file with [bridge] options")
+    p.add_argument(
+        "--rate", type=number(1.0, 1000.0), default=None, help="setpoint rate [Hz] (default 50)"
+    )
+    p.add_argument(
+        "--hover-fraction",
+        type=number(0.05, 0.95),
+        default=None,
+        help="hover throttle to ASSUME if the vehicle's hover parameter cannot be read "
+        "(default: refuse to fly without it)",
+    )
+    p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="firmware-bridge",
-        description="Fly a MAVLink vehicle with rtalloc (run), or simulate one (sitl).",
+        description="Fly a MAVLink vehicle with rtalloc (run), check one before flying (check), "
+        "or simulate one (sitl).",
         epilog=CONNECTIONS,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -177,6 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=number(0, 2**31 - 1, integer=True), default=0,
                    help="seed of the turbulence")  # fmt: skip
     s.add_argument(
+        "--without-param",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a parameter this autopilot lacks (unanswered when read; repeat for several)",
+    )
+    s.add_argument(
         "--no-spool-up",
         action="store_true",
         help="motors respond at once after arming (default: the flavor's spool-up delay)",
@@ -200,18 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=CONNECTIONS,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    r.add_argument("--connect", required=True, metavar="URL", help="the vehicle link")
-    r.add_argument(
-        "--baud", type=BAUD, default=None, help="serial speed of a device link (default 115200)"
-    )
-    r.add_argument(
-        "--link-capacity",
-        type=number(1.0, 1e9),
-        default=None,
-        metavar="BYTES_PER_S",
-        help="what the link carries each way when it is slower than its port (a telemetry "
-        "radio's air rate); a serial line carries baud/10",
-    )
+    _add_link_options(r)
     r.add_argument("--flavor", choices=["px4", "ardupilot"], default="px4")
     r.add_argument("--trajectory", default="paper", help="'paper' or a TOML/CSV waypoint file")
     r.add_argument(
@@ -220,16 +268,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="fly the trajectory this many times faster, scaled down by its square "
         "(same accelerations)",
-    )
-    r.add_argument(
-        "--rate", type=number(1.0, 1000.0), default=None, help="setpoint rate [Hz] (default 50)"
-    )
-    r.add_argument(
-        "--hover-fraction",
-        type=number(0.05, 0.95),
-        default=None,
-        help="hover throttle to ASSUME if the vehicle's hover parameter cannot be read "
-        "(default: refuse to fly without it)",
     )
     r.add_argument(
         "--engine",
@@ -244,7 +282,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="the SQP (default) or a baseline with yaw held: tilt-limited (PX4-style), "
         "analytic-saturated",
     )
-    r.add_argument("--config", default=None, help="TOML file with [bridge] options")
     r.add_argument(
         "--setpoints",
         default=None,
@@ -252,10 +289,36 @@ def build_parser() -> argparse.ArgumentParser:
         help="service mode: acceleration setpoints (SET_POSITION_TARGET_LOCAL_NED) "
         "from an upstream planner on this link",
     )
-    r.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
     r.add_argument("--log-dir", default=None, help="folder for bridge.tlog/.npz/.json")
     r.add_argument("--duration", type=DURATION, default=None, help="flight time limit [s]")
     r.set_defaults(func=_run)
+    c = sub.add_parser(
+        "check",
+        help="preflight: what run would do with this vehicle and link (never arms)",
+        description="Connect, identify the autopilot, read the parameters the flight depends "
+        "on, measure the link (what the vehicle sends, frame loss, TIMESYNC round trip, "
+        "RADIO_STATUS) and the state streams, and print what run would do: flavor, mode, "
+        "thrust convention, stream rates, and every reason it would refuse. Never arms, never "
+        "changes a mode; sets a parameter only with --apply (the one run sets: ArduPilot's "
+        "GUID_OPTIONS raw-thrust bit). Exit status: 0 run would fly, 1 it would not (or no "
+        "vehicle), 2 bad input.",
+        epilog=CONNECTIONS,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_link_options(c)
+    c.add_argument(
+        "--flavor", choices=["px4", "ardupilot"], default=None,
+        help="default: from the vehicle's HEARTBEAT",
+    )  # fmt: skip
+    c.add_argument(
+        "--timeout", type=number(0.5, 600.0), default=10.0,
+        help="wait this long for the vehicle, and again for a position [s]",
+    )  # fmt: skip
+    c.add_argument("--json", action="store_true", help="the report as JSON")
+    c.add_argument(
+        "--apply", action="store_true", help="set the parameter run would set (left set)"
+    )
+    c.set_defaults(func=_check)
     return ap
 
 

@@ -416,19 +416,9 @@ class BridgeDaemon:
     def setup(self) -> bool:
         cfg, f, cmd = self.config, self.flavor, self.commander
         self.set_stage("setup")
-        if not self._plan_link():
+        if not self.plan_link():
             return False
-        for msg_id, interval in self._stream_intervals():
-            out = cmd.command(
-                f"interval of message {msg_id}",
-                M.MAV_CMD_SET_MESSAGE_INTERVAL,
-                (msg_id, interval),
-                effect=None,
-                attempts=2,
-            )
-            if not out.ok:  # the streams' default rates may do; a valid position is awaited below
-                self.event(f"SET_MESSAGE_INTERVAL {msg_id}: {out.describe()}; continuing")
-        self._streams_requested_at = self.now()
+        self.request_streams()
         if not self._read_hover():
             return False
         if f.angle_boost_param is not None:
@@ -445,13 +435,7 @@ class BridgeDaemon:
         ):
             self.outcome = "no position"
             return False
-        self._state_ok_since = None
-        if not self.wait_for(
-            lambda: self._state_steady(STATE_STEADY_TIME),
-            cfg.state_wait + STATE_STEADY_TIME,
-            f"state young and frequent for {STATE_STEADY_TIME:g} s",
-        ):
-            self.outcome = f"refusing to arm: {self._state_trouble}"
+        if not self.wait_state_steady():
             return False
         # Ready before armed: whatever loading the allocator takes happens now, never between
         # the arming command and the first setpoint (PX4 leaves offboard after 1 s without one).
@@ -466,16 +450,44 @@ class BridgeDaemon:
         gc.freeze()
         return not self._aborting()
 
-    def _plan_link(self) -> bool:
-        """The link budget (:mod:`budget`). Where the capacity is known, what the vehicle sends
-        on its own and the share of its frames lost are measured for
+    def request_streams(self) -> None:
+        """SET_MESSAGE_INTERVAL for the state streams at the budget's rate (acknowledged; a
+        refusal is an event: the streams' default rates may do, the state checks decide)."""
+        for msg_id, interval in self._stream_intervals():
+            out = self.commander.command(
+                f"interval of message {msg_id}",
+                M.MAV_CMD_SET_MESSAGE_INTERVAL,
+                (msg_id, interval),
+                effect=None,
+                attempts=2,
+            )
+            if not out.ok:
+                self.event(f"SET_MESSAGE_INTERVAL {msg_id}: {out.describe()}; continuing")
+        self._streams_requested_at = self.now()
+
+    def wait_state_steady(self) -> bool:
+        """Wait (up to ``state_wait``) for state young and frequent enough for
+        :data:`STATE_STEADY_TIME` without a break; False: refused (the outcome says why)."""
+        self._state_ok_since = None
+        if not self.wait_for(
+            lambda: self._state_steady(STATE_STEADY_TIME),
+            self.config.state_wait + STATE_STEADY_TIME,
+            f"state young and frequent for {STATE_STEADY_TIME:g} s",
+        ):
+            self.outcome = f"refusing to arm: {self._state_trouble}"
+            return False
+        return True
+
+    def plan_link(self, measure: bool = False) -> bool:
+        """The link budget (:mod:`budget`). Where the capacity is known (or ``measure``), what
+        the vehicle sends on its own and the share of its frames lost are measured for
         :data:`VEHICLE_SENDS_WINDOW` (elsewhere the loss since connecting is used); commands
         are then retried enough for the loss. False: refused (the outcome says why)."""
         cfg, link = self.config, self.link
         key = self.vehicle.vehicle or (0, 0)
         before = dict(link.rx_bytes_by_id), link.frames_from[key], link.lost_from[key]
         sends = 0.0
-        if link.capacity is not None:
+        if link.capacity is not None or measure:
             start = self.now()
             self.wait_for(
                 lambda: self.now() - start >= VEHICLE_SENDS_WINDOW,
@@ -518,7 +530,7 @@ class BridgeDaemon:
     def _state_steady(self, hold: float) -> bool:
         """True once the state has been usable (:meth:`_state_problem`) for ``hold`` seconds
         without a break; a problem restarts the count and is kept for the refusal."""
-        problem, now = self._state_problem(), self.now()
+        problem, now = self.state_problem(), self.now()
         if problem is not None:
             self._state_trouble, self._state_ok_since = problem, None
             return False
@@ -526,7 +538,7 @@ class BridgeDaemon:
             self._state_ok_since = now
         return now - self._state_ok_since >= hold
 
-    def _state_problem(self) -> str | None:
+    def state_problem(self) -> str | None:
         """Why the state is too old or too rare to fly on (with the measured values), or None."""
         v, cfg = self.vehicle, self.config
         age, rate = v.state_age(), v.state_rate()
@@ -826,7 +838,7 @@ class BridgeDaemon:
             return "stop"
         if not v.fresh(cfg.state_timeout):
             return "state stale or missing"
-        problem = self._state_problem()
+        problem = self.state_problem()
         if problem is not None:
             return f"state unusable: {problem}"
         return None

@@ -172,6 +172,7 @@ class PX4Flavor(Flavor):
             "MPC_THR_HOVER": Param(hover, REAL32, 0.1, 0.8),
             "COM_OF_LOSS_T": Param(self.target_timeout, REAL32, 0.0, 60.0),
             "COM_DISARM_LAND": Param(2.0, REAL32, -1.0, 20.0),
+            "COM_OBL_RC_ACT": Param(0.0, INT32, 0.0, 7.0),  # offboard loss, no RC: position
             "COM_SPOOLUP_TIME": Param(self.spool_up_time, REAL32, 0.0, 30.0),
             "MPC_TILTMAX_AIR": Param(45.0, REAL32, 20.0, 89.0),  # deg
             "MC_ROLLRATE_MAX": Param(220.0, REAL32, 0.0, 1800.0),  # deg/s
@@ -217,6 +218,7 @@ class ArduPilotFlavor(Flavor):
         return {
             "GUID_OPTIONS": Param(0.0, INT32, 0.0, 65535.0),
             "GUID_TIMEOUT": Param(self.target_timeout, REAL32, 0.1, 5.0),
+            "FRAME_CLASS": Param(1.0, INT32, 0.0, 15.0),  # 1: quad
             "MOT_THST_HOVER": Param(hover, REAL32, 0.125, 0.6875),
             "WPNAV_SPEED_UP": Param(250.0, REAL32, 10.0, 1000.0),  # cm/s
             "WPNAV_SPEED_DN": Param(150.0, REAL32, 10.0, 500.0),

@@ -145,6 +145,11 @@ class StateFilter:
         self.acks: dict[int, tuple[int, float]] = {}
         self.counts: Counter[str] = Counter()
         self.notifications: deque[Notification] = deque(maxlen=200)
+        #: The vehicle's HEARTBEAT autopilot and type, its AUTOPILOT_VERSION's flight_sw_version
+        #: (where answered), and the last RADIO_STATUS heard from any radio on the link.
+        self.identity: tuple[int, int] | None = None
+        self.firmware_version: int | None = None
+        self.radio_status: Any = None
         self._position_stamps = StampFilter()
         self._attitude_stamps = StampFilter()
         self.clock = VehicleClock()
@@ -174,6 +179,9 @@ class StateFilter:
         if t == "HEARTBEAT":
             self._heartbeat(msg, source)
             return
+        if t == "RADIO_STATUS":  # sent by the radio itself (its own ids), not the autopilot
+            self.radio_status = msg
+            return
         early_notice = (
             self.vehicle is None
             and t in ("STATUSTEXT", "EVENT")
@@ -197,6 +205,7 @@ class StateFilter:
             self.on_event(f"vehicle heartbeat from system {self.vehicle[0]}")
         if not self.from_vehicle(msg):
             return
+        self.identity = (int(msg.autopilot), int(msg.type))
         st = self.state
         st.heartbeat_time = self.now()
         st.custom_mode = int(msg.custom_mode)
@@ -282,6 +291,9 @@ class StateFilter:
     def _on_timesync(self, msg: Any) -> None:
         if int(msg.tc1) != 0:  # an answer (tc1 = 0 is the vehicle's own request)
             self.clock.reply(int(msg.ts1), int(msg.tc1), self.now())
+
+    def _on_autopilot_version(self, msg: Any) -> None:
+        self.firmware_version = int(msg.flight_sw_version)
 
     def _on_extended_sys_state(self, msg: Any) -> None:
         self.state.landed_state = int(msg.landed_state)

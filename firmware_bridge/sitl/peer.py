@@ -69,6 +69,9 @@ class SitlConfig:
         On a ``tcpin`` link, bytes wait this long before they are parsed, and bytes still
         waiting when the client disconnects are lost (ArduPilot SITL; default 20 ms for
         ArduPilot, None = off for PX4).
+    missing_params : tuple of str
+        Parameters this autopilot does not show (an older firmware, a different frame): absent
+        from PARAM_REQUEST_LIST, unanswered when read or set; the simulation keeps using them.
     disturbances : Disturbances, optional
         Wind (mean, Dryden turbulence, gusts; time from boot), drag and a plant vehicle that
         differs from ``params`` (:mod:`rtalloc.sim.disturbances`); sensor models are not
@@ -88,6 +91,7 @@ class SitlConfig:
     tcp_parse_delay: float | None = -1.0  # -1: the flavor's default
     disturbances: Disturbances | None = None
     engine: str = Engine.AUTO.value
+    missing_params: tuple[str, ...] = ()
 
     def resolved(self, flavor: Flavor) -> SitlConfig:
         """The flavor's defaults where a field was left at its marker."""
@@ -149,7 +153,9 @@ class SitlPeer:
             self.plant.reset(x0)
         hover_fraction = self.params.hover_thrust / self.params.max_thrust
         self.parameters = ParameterServer(
-            flavor.parameters(hover_fraction), cfg.unanswered_param_every or 0
+            flavor.parameters(hover_fraction),
+            cfg.unanswered_param_every or 0,
+            hidden=frozenset(cfg.missing_params),
         )
         self.telemetry = TelemetryScheduler(self.links, self.period)
         self.attitude = AttitudeController(default_attitude_gains(), self.params, self.period)

@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,6 +30,30 @@ flavors:
   ardupilot  ArduPilot Copter: GUIDED_NOGPS (20) / GUIDED (4), raw thrust via GUID_OPTIONS bit 3
              (climb-rate thrust otherwise), GUID_TIMEOUT 3 s
 """
+
+
+def under_journald() -> bool:
+    """stderr goes to the systemd journal (systemd sets JOURNAL_STREAM to its device:inode)."""
+    stream = os.environ.get("JOURNAL_STREAM", "")
+    try:
+        st = os.fstat(sys.stderr.fileno())
+    except (OSError, ValueError):
+        return False
+    return stream == f"{st.st_dev}:{st.st_ino}"
+
+
+#: Python logging levels as syslog priorities.
+_SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
+                    logging.CRITICAL: 2}  # fmt: skip
+
+
+class JournalFormatter(logging.Formatter):
+    """One line per record with its syslog priority as a ``<N>`` prefix (systemd reads it as
+    the entry's priority) and no time stamp (the journal adds its own)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record).replace("\n", " | ")
+        return f"<{_SYSLOG_PRIORITY.get(record.levelno, 6)}>{record.name}: {text}"
 
 
 #: A serial speed [bit/s]: a whole number that a UART can run at.
@@ -90,6 +115,9 @@ def _run(args: argparse.Namespace) -> int:
         "hover_fraction": args.hover_fraction,
         "engine": args.engine,
         "allocator": args.allocator,
+        "rt_priority": args.rt_priority,
+        "cpu": args.cpu,
+        "lock_memory": args.lock_memory or None,
     }
     cfg = (
         BridgeConfig.from_toml(args.config, **overrides)
@@ -289,6 +317,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="service mode: acceleration setpoints (SET_POSITION_TARGET_LOCAL_NED) "
         "from an upstream planner on this link",
     )
+    r.add_argument(
+        "--rt-priority", type=number(1, 99, integer=True), default=None,
+        help="SCHED_FIFO priority of the flight loop (warns and carries on if refused)",
+    )  # fmt: skip
+    r.add_argument(
+        "--cpu", type=number(0, 4095, integer=True), default=None,
+        help="pin the daemon to this CPU",
+    )  # fmt: skip
+    r.add_argument(
+        "--lock-memory", action="store_true",
+        help="lock the daemon's memory (mlockall; warns and carries on if refused)",
+    )  # fmt: skip
     r.add_argument("--log-dir", default=None, help="folder for bridge.tlog/.npz/.json")
     r.add_argument("--duration", type=DURATION, default=None, help="flight time limit [s]")
     r.set_defaults(func=_run)
@@ -326,11 +366,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(build_parser(), argv)
     if isinstance(args, int):
         return args
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING,
-        format="%(asctime)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JournalFormatter() if under_journald() else logging.Formatter(
+        "%(asctime)s %(name)s: %(message)s"))  # fmt: skip
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, handlers=[handler])
+    logging.captureWarnings(True)  # a refused real-time request is one logged line too
     return run_command(args.func, args)
 
 

@@ -133,6 +133,18 @@ class BridgeConfig:
     max_distance: float = option(1.0e4, 1.0, 1.0e6, doc="plausible |position| [m]")
     max_speed: float = option(50.0, 1.0, 1000.0, doc="plausible speed [m/s]")
     log_chunk_period: float = option(1.0, 0.05, 60.0, doc="flight log written every [s]")
+    rt_priority: int | None = option(
+        None, 1, 99, doc="SCHED_FIFO priority of the flight loop (warns if refused); unset: none"
+    )
+    cpu: int | None = option(None, 0, 4095, doc="pin the flight loop to this CPU; unset: any")
+    lock_memory: bool = option(False, doc="lock the daemon's memory (mlockall; warns if refused)")
+    setpoint_wait: float = option(
+        0.0,
+        0.0,
+        1e6,
+        doc="service mode: wait this long for the planner's first setpoints before arming "
+        "[s]; 0: for ever (the vehicle is never armed before a planner speaks)",
+    )
 
     def __post_init__(self) -> None:
         validate(self)

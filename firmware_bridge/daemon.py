@@ -99,6 +99,8 @@ _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
 _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
 #: Time, bytes received and sent, bad frames, and bytes per message id each way.
 _LinkSnapshot = tuple[float, int, int, int, dict[int, int], dict[int, int]]
+#: Service mode: a planner's setpoint is used for this long [s].
+SETPOINT_FRESH = 0.5
 #: TIMESYNC requests (the state's age, :mod:`firmware_bridge.state_age`) [s].
 TIMESYNC_PERIOD = 1.0
 #: How long the vehicle's own traffic is measured for the link budget [s].
@@ -628,6 +630,27 @@ class BridgeDaemon:
             self.event(f"{raw} {int(current)} -> {int(wanted)} (raw thrust); restored at the end")
         return True
 
+    def await_setpoints(self) -> bool:
+        """Service mode: nothing arms before the planner has spoken. Wait (``setpoint_wait``,
+        0: for ever, a stop ends it) for its first valid setpoint, keeping the state checks
+        running so that the arming decision sees the state of the whole wait."""
+        if self.setpoint_link is None:
+            return True
+        cfg = self.config
+        self.set_stage("waiting for setpoints")
+        wait = cfg.setpoint_wait if cfg.setpoint_wait > 0 else math.inf
+
+        def heard() -> bool:
+            self._state_steady(0.0)
+            return self.now() - self.setpoint_time < SETPOINT_FRESH
+
+        if not self.wait_for(heard, wait, "the planner's first setpoint"):
+            if not self._aborting():
+                self.outcome = f"no setpoint from the planner in {cfg.setpoint_wait:g} s"
+            return False
+        self.event("planner heard: arming")
+        return True
+
     def arm_and_switch(self) -> bool:
         cfg, f = self.config, self.flavor
         st = self.vehicle.state
@@ -774,7 +797,7 @@ class BridgeDaemon:
                     return None
             else:
                 accel = self.setpoint_accel
-                fresh = now - self.setpoint_time < 0.5 and accel is not None
+                fresh = now - self.setpoint_time < SETPOINT_FRESH and accel is not None
                 tau = accel if fresh and accel is not None else (0.0, 0.0, 0.0)
                 ref = (*pos, math.nan, math.nan, math.nan, *tau)
             result = allocator.allocate(tau, zeta_prev[0], deadline=clock() + budget)
@@ -791,7 +814,10 @@ class BridgeDaemon:
             return None
 
         # The first tick at once: the idle stream of the spool-up was sent one period ago.
-        loop = FixedRateLoop(cfg.rate, step, spin_threshold=100e-6, start_delay=0.0)
+        loop = FixedRateLoop(
+            cfg.rate, step, spin_threshold=100e-6, start_delay=0.0,
+            realtime_priority=cfg.rt_priority, cpu=cfg.cpu, memory_lock=cfg.lock_memory,
+        )  # fmt: skip
         before = self._link_snapshot()
         stats = loop.run(duration=T)
         self.loop_stats = stats
@@ -905,7 +931,13 @@ class BridgeDaemon:
             old = {}  # not the main thread
         flown = False
         try:
-            ok = self.connect() and self.setup() and self.arm_and_switch() and self.spool_up()
+            ok = (
+                self.connect()
+                and self.setup()
+                and self.await_setpoints()
+                and self.arm_and_switch()
+                and self.spool_up()
+            )
             if ok:
                 self.fly(duration)
                 flown = True

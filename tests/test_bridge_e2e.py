@@ -240,13 +240,27 @@ def test_service_mode_allocates_upstream_accelerations(rig) -> None:
     d = daemon("px4", f"udpout:127.0.0.1:{port}", "--setpoints", f"udpin:127.0.0.1:{sport}",
                "--duration", "6")  # fmt: skip
     planner = MavLink(f"udpout:127.0.0.1:{sport}", 1, 195)
+    send = planner.mav.set_position_target_local_ned_send
+    # Nothing arms before the planner speaks: the daemon waits in its own stage.
+    expect(mon, d, lambda m: stage_of(tmp) == "waiting for setpoints", tmp)
+    mon.pump(1.5)
+    assert stage_of(tmp) == "waiting for setpoints" and not mon.modes.count(PX4.offboard_mode)
+    hold = threading.Event()
+
+    def zero_accelerations() -> None:
+        while not hold.wait(0.05):
+            send(0, 1, 191, M.MAV_FRAME_LOCAL_NED, 0xC3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    idle = threading.Thread(target=zero_accelerations, daemon=True)
+    idle.start()
     expect(mon, d, lambda m: m.in_mode(PX4.offboard_mode), tmp)
     # bridge.json is rewritten at every stage: start once the spool-up is over.
     expect(mon, d, lambda m: stage_of(tmp) in ("flying", "securing", "done"), tmp)
+    hold.set()
+    idle.join(2)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 3.0:
         up = -1.0 if time.monotonic() - t0 < 1.5 else 1.0  # NED: up, then brake
-        send = planner.mav.set_position_target_local_ned_send
         send(0, 1, 191, M.MAV_FRAME_LOCAL_NED, 0xC3F, 0, 0, 0, 0, 0, 0, 0, 0, up, 0, 0)
         send(0, 1, 191, M.MAV_FRAME_LOCAL_NED, 0x0, 0, 0, 0, 0, 0, 0, 0, 0, 5, 0, 0)  # refused
         mon.pump(0.02)

@@ -111,10 +111,35 @@ class LoopStats:
         }
 
 
-def request_realtime(priority: int | None, cpu: int | None) -> dict[str, Any]:
-    """Ask for ``SCHED_FIFO`` at ``priority`` and pinning to ``cpu``; warn and carry on where
-    the system refuses. Returns what was granted."""
-    granted: dict[str, Any] = {"scheduler": "default", "affinity": None}
+#: mlockall(2) flags: the pages mapped now and those mapped later.
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+def lock_memory() -> bool:
+    """Lock the process's memory (``mlockall``) so a page fault never stalls the loop; warn
+    and carry on where refused (RLIMIT_MEMLOCK, no CAP_IPC_LOCK, not Linux)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            return True
+        reason = os.strerror(ctypes.get_errno())
+    except (OSError, AttributeError) as exc:
+        reason = str(exc)
+    warnings.warn(f"memory locking refused ({reason}); pages may fault", RuntimeWarning, 2)
+    return False
+
+
+def request_realtime(
+    priority: int | None, cpu: int | None, memory_lock: bool = False
+) -> dict[str, Any]:
+    """Ask for ``SCHED_FIFO`` at ``priority``, pinning to ``cpu`` and locked memory; warn and
+    carry on where the system refuses. Returns what was granted."""
+    granted: dict[str, Any] = {"scheduler": "default", "affinity": None, "memory_locked": False}
+    if memory_lock:
+        granted["memory_locked"] = lock_memory()
     if priority is not None:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
@@ -164,6 +189,8 @@ class FixedRateLoop:
     realtime_priority, cpu : int, optional
         Request ``SCHED_FIFO`` at this priority and pinning to this CPU (see
         :func:`request_realtime`).
+    memory_lock : bool
+        Lock the process's memory (:func:`lock_memory`).
     on_tick : callable, optional
         Called as ``on_tick(stats)`` about once per second, in slack time (live statistics).
     start_delay : float, optional
@@ -186,6 +213,7 @@ class FixedRateLoop:
         cpu: int | None = None,
         on_tick: Callable[[LoopStats], None] | None = None,
         start_delay: float | None = None,
+        memory_lock: bool = False,
     ) -> None:
         if not (math.isfinite(rate) and rate > 0.0):
             raise ValueError(f"rate must be finite and > 0, got {rate!r}")
@@ -206,6 +234,7 @@ class FixedRateLoop:
         self.gc_interval = float(gc_interval)
         self.realtime_priority = realtime_priority
         self.cpu = cpu
+        self.memory_lock = memory_lock
         self.on_tick = on_tick
         if start_delay is not None and not (math.isfinite(start_delay) and start_delay >= 0.0):
             raise ValueError(f"start_delay must be finite and >= 0, got {start_delay!r}")
@@ -227,7 +256,7 @@ class FixedRateLoop:
         returned ``False`` or KeyboardInterrupt (which ends the loop cleanly, flagged in the
         statistics). At least one bound or a step that stops is expected."""
         stats = LoopStats(rate=self.rate)
-        stats.realtime = request_realtime(self.realtime_priority, self.cpu)
+        stats.realtime = request_realtime(self.realtime_priority, self.cpu, self.memory_lock)
         n_cap = self.capacity
         if max_steps is not None:
             n_cap = min(n_cap, max(int(max_steps), 1))

@@ -95,9 +95,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{lat.get('p99', float('nan')):.0f} / {lat.get('max', float('nan')):.0f} | "
               f"{row['exit']} |")  # fmt: skip
     base, rt_row = rows[1]["setpoint_gaps"], rows[2]["setpoint_gaps"]
-    if base["max_ms"] and rt_row["max_ms"]:
-        print(f"\nlongest gap beside the burners, normal / real-time: "
-              f"{base['max_ms'] / rt_row['max_ms']:.1f}x")  # fmt: skip
+    lat_base, lat_rt = rows[1]["lateness_us"] or {}, rows[2]["lateness_us"] or {}
+    if lat_rt.get("p99"):
+        print(f"\nbeside the burners, normal / real-time: lateness p99 "
+              f"{lat_base['p99'] / lat_rt['p99']:.0f}x, setpoint gap p99 {base['p99_ms']} / "
+              f"{rt_row['p99_ms']} ms, max {base['max_ms']} / {rt_row['max_ms']} ms")  # fmt: skip
     RESULTS.mkdir(exist_ok=True)
     out = {"machine": machine(), "hold_s": seconds, "rows": rows}
     (RESULTS / "bridge_rt.json").write_text(json.dumps(out, indent=2))

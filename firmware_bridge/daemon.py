@@ -73,7 +73,7 @@ from rtalloc.core.native import NativeUnavailableError
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
 from rtalloc.core.tilt_limited import TiltLimitedAllocator
-from rtalloc.rt.realtime import FixedRateLoop, LoopStats
+from rtalloc.rt.realtime import FixedRateLoop, LoopStats, lock_memory
 from rtalloc.sim.control import (
     AntiWindup,
     ControllerConfig,
@@ -236,6 +236,7 @@ class BridgeDaemon:
         #: reason it was not.
         self._state_ok_since: float | None = None
         self._state_trouble = "no state yet"
+        self.memory_locked = False
 
     # -- plumbing -------------------------------------------------------------------------------
     def now(self) -> float:
@@ -450,6 +451,11 @@ class BridgeDaemon:
         # frozen now, that collection costs microseconds at take-off instead of tens of ms.
         gc.collect()
         gc.freeze()
+        if cfg.lock_memory:
+            # Locking faults in every page of the process: 0.1-0.2 s measured, so before
+            # arming, never between two setpoints (it was a 200 ms gap at take-off).
+            self.memory_locked = lock_memory()
+            self.event("memory locked" if self.memory_locked else "memory locking refused")
         return not self._aborting()
 
     def request_streams(self) -> None:
@@ -816,10 +822,11 @@ class BridgeDaemon:
         # The first tick at once: the idle stream of the spool-up was sent one period ago.
         loop = FixedRateLoop(
             cfg.rate, step, spin_threshold=100e-6, start_delay=0.0,
-            realtime_priority=cfg.rt_priority, cpu=cfg.cpu, memory_lock=cfg.lock_memory,
+            realtime_priority=cfg.rt_priority, cpu=cfg.cpu,
         )  # fmt: skip
         before = self._link_snapshot()
         stats = loop.run(duration=T)
+        stats.realtime["memory_locked"] = self.memory_locked
         self.loop_stats = stats
         self.link_in_flight = self._link_usage(before)
         return stats

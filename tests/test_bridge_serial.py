@@ -277,3 +277,30 @@ def test_a_router_that_lowers_the_streams_in_flight_fails_safe_at_once(tmp_path)
     # hover thrust without position feedback (the state is too old to use), so it coasts up
     # some tenths of a metre; measured 1.51 m against the path's 1 m. A climb-away would not stop.
     assert f.max_altitude < 2.0
+
+
+def test_check_over_the_57600_line_reports_the_budget_run_would_use(tmp_path) -> None:
+    """``check`` as a process over the paced line: the ArduPilot peer identified, the state
+    streams planned at 50/3 Hz and measured, exit 0; nothing armed, no mode changed."""
+    with PacedRelay(tmp_path, 57600) as relay:
+        mport = free_port()
+        peer = spawn("sitl", "--connect", str(relay.b_path), "--baud", "57600",
+                     "--connect", f"udpin:127.0.0.1:{mport}", "--flavor", "ardupilot")  # fmt: skip
+        assert "SITL peer" in peer.stdout.readline()
+        mon = Monitor(mport)
+        try:
+            check = spawn("check", "--connect", str(relay.a_path), "--baud", "57600", "--json")
+            out, err = check.communicate(timeout=90)
+            mon.pump(1.5)
+        finally:
+            mon.close()
+            peer.terminate()
+            peer.wait(10)
+    assert check.returncode == 0, out + err
+    r = json.loads(out)
+    assert r["flavor"]["name"] == "ardupilot" and r["link"]["kind"] == "serial"
+    assert r["link"]["capacity_bytes_per_s"] == 5760.0
+    assert r["budget"]["state_rate_hz"] == pytest.approx(50.0 / 3)
+    assert r["state"]["rate_hz"] > 12 and r["state"]["age_source"] == "timesync"
+    hb = mon.last["HEARTBEAT"]
+    assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 0  # STABILIZE

@@ -31,6 +31,15 @@ from typing import Any
 
 from firmware_bridge.link import mavlink2
 
+__all__ = [
+    "LinkBudget",
+    "command_attempts",
+    "old_state_risk",
+    "plan",
+    "state_need",
+    "uplink_need",
+    "wire_size",
+]
 M = mavlink2
 
 #: MAVLink 2 header (10) and CRC (2); the signature adds 13.

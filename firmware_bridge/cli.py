@@ -13,6 +13,7 @@ from pathlib import Path
 
 from firmware_bridge.config import BRIDGE_ALLOCATORS
 from firmware_bridge.transports.serial import MAX_BAUD, MIN_BAUD
+from rtalloc import __version__
 from rtalloc.cli_args import DURATION, TIME_CONSTANT, number, parse_args, run_command
 from rtalloc.core.sqp_settings import Engine
 
@@ -219,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     s = sub.add_parser(
         "sitl",

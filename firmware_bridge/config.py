@@ -1,10 +1,10 @@
 """The bridge daemon's options, validated (type and range) before anything connects.
 
-Each field of :class:`BridgeConfig` carries its range or choices (:func:`rtalloc.core.options.
-option`, the mechanism the campaign specs use too); :func:`validate` checks every field against
-its annotated type and range and names the key in the error, so a TOML value
-of the wrong type (``rate = "50"``) or out of range (``hover_fraction = 5``) fails at start-up
-with one line, never after arming.
+Each field of :class:`BridgeConfig` carries its range or choices
+(:func:`rtalloc.core.options.option`, the mechanism the campaign specs use too);
+:func:`validate` checks every field against its annotated type and range and names the key in the
+error, so a TOML value of the wrong type (``rate = "50"``) or out of range (``hover_fraction = 5``)
+fails at start-up with one line, never after arming.
 """
 
 from __future__ import annotations

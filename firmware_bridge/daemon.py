@@ -1,7 +1,7 @@
 """The bridge daemon (``firmware-bridge run``): fly a MAVLink vehicle with SET_ATTITUDE_TARGET.
 
-Sequence (each step's effect is confirmed on the vehicle, see :class:`~firmware_bridge.vehicle.
-Commander`):
+Sequence (each step's effect is confirmed on the vehicle, see
+:class:`~firmware_bridge.vehicle.Commander`):
 
 1. **connect**: send HEARTBEAT (onboard computer, compid 191) at 1 Hz, wait for the vehicle's;
    on ``udpin`` lock the link onto the vehicle's address;
@@ -15,8 +15,9 @@ Commander`):
 4. **spool-up**: the trajectory clock and the integrators start only after the flavor's spool-up
    time (ArduCopter keeps the motors stopped for 2 s after arming);
 5. **fly** the trajectory relative to the start position and heading in a
-   :class:`~rtalloc.rt.realtime.FixedRateLoop`: position PID (eq 21), SQP allocation, SET_ATTITUDE_
-   TARGET (type_mask 7). Yaw is held at the start heading (``yaw_mode = "hold"``) or allocated
+   :class:`~rtalloc.rt.realtime.FixedRateLoop`: position PID (eq 21), SQP allocation,
+   SET_ATTITUDE_TARGET (type_mask 7). Yaw is held at the start heading (``yaw_mode = "hold"``)
+   or allocated
    within Table II's +-7 deg around it (``"free"``); U1 is bounded relative to the hover thrust;
 6. **secure** the vehicle, whatever ended the flight: armed in the air -> LAND until confirmed,
    then wait for the disarm; armed on the ground -> DISARM until confirmed; the outcome says what
@@ -487,8 +488,9 @@ class BridgeDaemon:
         return True
 
     def plan_link(self, measure: bool = False) -> bool:
-        """The link budget (:mod:`budget`). Where the capacity is known (or ``measure``), what
-        the vehicle sends on its own and the share of its frames lost are measured for
+        """The link budget (:mod:`firmware_bridge.budget`). Where the capacity is known (or
+        ``measure``), what the vehicle sends on its own and the share of its frames lost are
+        measured for
         :data:`VEHICLE_SENDS_WINDOW` (elsewhere the loss since connecting is used); commands
         are then retried enough for the loss. False: refused (the outcome says why)."""
         cfg, link = self.config, self.link
@@ -910,7 +912,8 @@ class BridgeDaemon:
 
     # -- ending, whatever the reason ------------------------------------------------------------
     def secure_vehicle(self) -> None:
-        """Leave the vehicle disarmed on the ground or landing in the air (:mod:`securing`)."""
+        """Leave the vehicle disarmed on the ground or landing in the air
+        (:mod:`firmware_bridge.securing`)."""
         self._securing = True
         self._stream = None
         if self.vehicle.vehicle is None:

@@ -1,6 +1,6 @@
 """The bridge's flight log, written so that a kill, a full disk or a bad folder costs only logs.
 
-* Rows go into a preallocated :class:`~rtalloc.sim.simulation.LogRecorder` (nothing allocated per
+* Rows go into a preallocated ``LogRecorder`` (nothing allocated per
   step) and, every ``chunk_period`` seconds, the rows since the last chunk are written to
   ``bridge.chunks/NNNNN.npz`` (written under a temporary name, then renamed: every chunk on disk
   is complete). After a SIGKILL, :func:`read_flight_log` joins the chunks.
@@ -8,7 +8,7 @@
 * ``bridge.json`` (the outcome, counters and events) is rewritten atomically whenever the
   daemon's stage changes, so after a kill it says how far the flight got.
 * Any ``OSError`` (ENOSPC, EFBIG under ``RLIMIT_FSIZE``, a read-only folder) is counted in
-  :attr:`FlightLog.errors`, warned about once, and never raised: logging degrades, the flight
+  ``FlightLog.errors``, warned about once, and never raised: logging degrades, the flight
   goes on.
 """
 

@@ -2,7 +2,7 @@
 drop counters, signing, a tlog.
 
 Connection strings follow pymavlink/MAVProxy: ``udpin:HOST:PORT`` (listen; replies go to the
-senders of valid MAVLink, at most :data:`MAX_UDP_CLIENTS`), ``udpout:HOST:PORT`` (send there,
+senders of valid MAVLink, at most ``MAX_UDP_CLIENTS``), ``udpout:HOST:PORT`` (send there,
 receive the replies), ``tcp:HOST:PORT`` (connect, reconnecting in the background),
 ``tcpin:HOST:PORT`` (accept one client at a time) and a serial device path (with ``baud``;
 reopened in the background when it is unplugged). Each transport is its own module in
@@ -12,9 +12,9 @@ the byte accounting of the link budget, and the tlog.
 Receiving. Every UDP datagram is scanned on its own (:func:`firmware_bridge.framing.scan`): frames
 are located by start marker, header and CRC, so garbage costs only its own bytes and a valid
 frame after garbage in the same datagram is kept. TCP and serial are byte streams; the same scanner
-runs over a carried-over buffer. A datagram longer than :data:`MAX_DATAGRAM` is dropped unread.
+runs over a carried-over buffer. A datagram longer than ``MAX_DATAGRAM`` is dropped unread.
 :meth:`MavLink.poll` drains the transport for at most a time budget, so a flood delays nothing
-else; what it leaves stays queued in a receive buffer of :data:`RECEIVE_BUFFER` bytes.
+else; what it leaves stays queued in a receive buffer of ``RECEIVE_BUFFER`` bytes.
 :meth:`MavLink.lock_peer` restricts a ``udpin`` link to one sender (the vehicle, once its
 heartbeat identified it); datagrams from other addresses are then dropped before parsing.
 
@@ -33,7 +33,7 @@ sequence number is behind the sender's newest are counted as ``reordered`` but d
 numbers are not authenticated, so dropping on them would let one spoofed frame silence a genuine
 stream; stale *state* is rejected by the consumer from the message's own timestamps.
 
-Sending packs with a pymavlink :class:`MAVLink` object (signed when a key is set) and writes the
+Sending packs with a pymavlink ``MAVLink`` object (signed when a key is set) and writes the
 bytes to every destination without blocking; errors are counted (``send_error``), never raised.
 
 ``tlog``: every frame sent and every CRC-valid frame received (also ids pymavlink does not decode,
@@ -194,7 +194,7 @@ class MavLink:
             self._tlog = open(tlog, "wb")
         self._last_seq: dict[tuple[int, int], tuple[int, bytes]] = {}
         #: Per sender (system, component): frames received, and frames missing from its
-        #: sequence numbers (the link's loss, :meth:`frame_loss`).
+        #: sequence numbers (the link's loss, ``frame_loss``).
         self.frames_from: Counter[tuple[int, int]] = Counter()
         self.lost_from: Counter[tuple[int, int]] = Counter()
         self._stream = bytearray()

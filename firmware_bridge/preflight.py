@@ -31,6 +31,7 @@ from firmware_bridge.flavors import ARDUPILOT, GUID_OPTIONS_RAW_THRUST, PX4, Fla
 from firmware_bridge.link import mavlink2
 from rtalloc.sim.trajectory import paper_trajectory
 
+__all__ = ["Preflight", "Report", "firmware_version", "format_report"]
 M = mavlink2
 
 #: Parameters read for the report only (never a reason to refuse), per flavor name.

@@ -1,6 +1,6 @@
 """Ending a flight safely, whatever ended it: the vehicle is left disarmed on the ground or
 landing in the air, every command confirmed, and the result said in words
-(:attr:`Securer.vehicle_state`). Then the parameters changed for the flight are put back, once
+(``Securer.vehicle_state``). Then the parameters changed for the flight are put back, once
 they no longer affect it."""
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ class Securer:
 
     def secure(self, stop_reason: str | None, arm_sent: bool) -> str:
         """Secure the vehicle after a run stopped for ``stop_reason`` (None: the trajectory
-        ran out); returns :attr:`vehicle_state`."""
+        ran out); returns ``vehicle_state``."""
         v, cfg = self.vehicle, self.config
         st = v.state
         self.wait(lambda: False, 0.1)  # fresh state

@@ -29,6 +29,7 @@ from collections import deque
 
 import numpy as np
 
+__all__ = ["Histogram", "RateMeter", "VehicleClock"]
 _WRAP = 1 << 32
 #: TIMESYNC replies kept (about one a second: half a minute, short against clock drift).
 REPLY_WINDOW = 30

@@ -93,7 +93,7 @@ class VehicleState:
     attitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
     body_rates: tuple[float, float, float] = (0.0, 0.0, 0.0)
     #: When the samples arrived (our clock) and when the vehicle measured them (its clock,
-    #: :meth:`VehicleClock.vehicle_seconds`) [s].
+    #: :meth:`~firmware_bridge.state_age.VehicleClock.vehicle_seconds`) [s].
     position_time: float = -math.inf
     attitude_time: float = -math.inf
     position_measured: float = -math.inf
@@ -205,7 +205,7 @@ class StateFilter:
             self.on_event(f"vehicle heartbeat from system {self.vehicle[0]}")
         if not self.from_vehicle(msg):
             return
-        self.identity = (int(msg.autopilot), int(msg.type))
+        self.identity = (int(getattr(msg, "autopilot", 0)), int(msg.type))
         st = self.state
         st.heartbeat_time = self.now()
         st.custom_mode = int(msg.custom_mode)
@@ -423,7 +423,7 @@ class Commander:
         self.attempts = attempts
         self.history: list[CommandOutcome] = []
         #: Per command id: when the vehicle had processed its last send (ACK time, or send time
-        #: plus :data:`_PROCESSING_TIME`); state heard after that shows its effect.
+        #: plus ``_PROCESSING_TIME``); state heard after that shows its effect.
         self.last_processed: dict[int, float] = {}
 
     def target(self) -> tuple[int, int]:
@@ -446,7 +446,7 @@ class Commander:
         UNSUPPORTED, FAILED) stops the retries.
 
         The effect is judged only on a heartbeat received after the command was processed
-        (after its ACK, or :data:`_PROCESSING_TIME` after sending when no ACK came): a
+        (after its ACK, or ``_PROCESSING_TIME`` after sending when no ACK came): a
         heartbeat already on its way would show the state from before. ``effect=None`` is for
         commands whose effect no heartbeat shows (SET_MESSAGE_INTERVAL): an ACCEPTED ACK is
         the confirmation, without waiting up to a heartbeat period for nothing."""

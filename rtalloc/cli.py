@@ -22,6 +22,7 @@ from rtalloc import (
     SaturatedClosedFormAllocator,
     SQPAllocator,
     SQPSettings,
+    __version__,
 )
 from rtalloc.cli_args import (
     ACCELERATION,
@@ -508,6 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
         "from desired accelerations, by closed form (eqs 22-24) or SQP with OSQP subproblems "
         "under the bounds of Table II.",
     )
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     a = sub.add_parser(
         "allocate",

@@ -113,6 +113,18 @@ def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
     assert "Traceback" not in f.output
 
 
+#: For tests about something else than the age bound: on a loaded 2-core CI machine (three
+#: flights at once, each with its peer, daemon and relay) the processes' own scheduling delays
+#: were seen to make a 57,600-baud state 0.27 s old now and then, against the 0.25 s default.
+LOADED_MACHINE = "[bridge]\nmax_state_age = 0.6\nstate_wait = 10.0\n"
+
+
+def _lenient_config(tmp: Path) -> str:
+    path = tmp / "lenient.toml"
+    path.write_text(LOADED_MACHINE)
+    return str(path)
+
+
 def _tracking_rms(logs: Path) -> float:
     log = np.load(logs / "bridge.npz")
     err = log["position_ref"] - log["position"]
@@ -184,10 +196,12 @@ def test_unplugged_for_a_second_in_flight_is_a_lost_link_then_secured(tmp_path) 
         relay.plug()
 
     f = _fly(tmp_path, 57600, "ardupilot", "--trajectory", str(tmp_path / "hop.csv"),
-             during=unplug)  # fmt: skip
+             "--config", _lenient_config(tmp_path), during=unplug)  # fmt: skip
     s = f.summary
     assert f.code == 3, f.output[-3000:]
-    assert s["failsafe_reason"].startswith("state unusable: state 0.2"), s["failsafe_reason"]
+    # The arrival timeout (0.5 s) or the age bound (0.6 s here), whichever the tick sees first.
+    reason = s["failsafe_reason"]
+    assert reason == "state stale or missing" or reason.startswith("state unusable"), reason
     assert s["vehicle_state"] == "landed and disarmed"
     assert s["link"]["serial_disconnect"] >= 1 and s["link"]["serial_connect"] >= 1
     assert s["loop"]["lateness_us"]["max"] < 50e3
@@ -289,7 +303,8 @@ def test_check_over_the_57600_line_reports_the_budget_run_would_use(tmp_path) ->
         assert "SITL peer" in peer.stdout.readline()
         mon = Monitor(mport)
         try:
-            check = spawn("check", "--connect", str(relay.a_path), "--baud", "57600", "--json")
+            check = spawn("check", "--connect", str(relay.a_path), "--baud", "57600", "--json",
+                          "--config", _lenient_config(tmp_path))  # fmt: skip
             out, err = check.communicate(timeout=90)
             mon.pump(1.5)
         finally:

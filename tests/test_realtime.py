@@ -156,7 +156,17 @@ def test_refused_realtime_requests_warn_and_carry_on(monkeypatch) -> None:
     monkeypatch.setattr("os.sched_setaffinity", refuse)
     with pytest.warns(RuntimeWarning, match="refused"):
         granted = request_realtime(50, 0)
-    assert granted == {"scheduler": "default", "affinity": None}
+    assert granted == {"scheduler": "default", "affinity": None, "memory_locked": False}
+
+    class NoLock:
+        def mlockall(self, flags: int) -> int:
+            return -1
+
+    monkeypatch.setattr("ctypes.CDLL", lambda *a, **k: NoLock())
+    monkeypatch.setattr("ctypes.get_errno", lambda: 12)
+    with pytest.warns(RuntimeWarning, match="memory locking refused"):
+        granted = request_realtime(None, None, memory_lock=True)
+    assert granted["memory_locked"] is False
     clock = FakeClock()
     with pytest.warns(RuntimeWarning):
         stats = make_loop(clock, lambda k, d: None, realtime_priority=50).run(max_steps=3)

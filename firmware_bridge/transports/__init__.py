@@ -1,5 +1,5 @@
 """The transports under :class:`~firmware_bridge.link.MavLink`, one module each behind one
-interface (:class:`~firmware_bridge.transports.base.Transport`): UDP, TCP and serial devices.
+interface (``Transport``): UDP, TCP and serial devices.
 
 :func:`open_transport` picks one by the connection string (pymavlink/MAVProxy syntax).
 """

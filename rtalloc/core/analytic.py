@@ -67,7 +67,7 @@ class FixedYawAllocator(AllocatorBase):
 
     def unclipped_zeta(self, tau: NDArray[np.float64]) -> tuple[NDArray[np.float64], bool]:
         """``zeta`` before the per-sample box, and whether the strategy limited ``tau`` on the
-        way (the closed forms never do; :class:`~rtalloc.core.tilt_limited.TiltLimitedAllocator`
+        way (the closed forms never do; ``TiltLimitedAllocator``
         does)."""
         return self.exact_zeta(tau), False
 

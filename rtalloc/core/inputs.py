@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 #: Largest desired acceleration accepted [m/s^2] (about 100,000 g). Beyond it the products in
-#: eq 10 and in ``||tau - B||^2`` overflow double precision (|tau| >= 1e154 gave an infinite
+#: eq 10 and in ``||tau - B||^2`` overflow double precision (``|tau| >= 1e154`` gave an infinite
 #: residual), and no vehicle can ask for it: such input is handled like non-finite input.
 MAX_ACCELERATION = 1.0e6
 

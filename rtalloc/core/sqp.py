@@ -166,7 +166,7 @@ class SQPAllocator(AllocatorBase):
     ) -> AllocationResult:
         """``zeta = [phi, theta, psi, U1]`` for the desired world acceleration ``tau`` [m/s^2,
         z up] from ``zeta_prev`` (start point and centre of the rate box, eq 8); ``deadline``
-        is absolute on :attr:`clock`, ``budget`` seconds from now (the earlier one wins).
+        is absolute on ``clock``, ``budget`` seconds from now (the earlier one wins).
         ``zeta`` is always finite and inside the per-sample box."""
         t0 = self.clock()
         if budget is not None:

@@ -21,7 +21,7 @@ class Engine(StrEnum):
 
 
 class Hessian(StrEnum):
-    """The QP subproblem's Hessian (see :mod:`rtalloc.core.engine.python_sqp`)."""
+    """The QP subproblem's Hessian (see ``python_sqp``)."""
 
     EXACT = "exact"
     GAUSS_NEWTON = "gauss-newton"
@@ -135,8 +135,8 @@ class SQPSettings:
 
     @classmethod
     def realtime(cls, **overrides: object) -> SQPSettings:
-        """Bounded worst case for a hard loop: at most :data:`REALTIME_MAX_ITERATIONS`
-        iterations and :data:`REALTIME_MAX_FUNCTION_EVALUATIONS` evaluations of ``B`` per sample
+        """Bounded worst case for a hard loop: at most ``REALTIME_MAX_ITERATIONS``
+        iterations and ``REALTIME_MAX_FUNCTION_EVALUATIONS`` evaluations of ``B`` per sample
         (each iteration costs one QP solve)."""
         base = cls(
             max_iterations=REALTIME_MAX_ITERATIONS,

@@ -188,9 +188,9 @@ class FixedRateLoop:
         Minimum time between slack-time collections [s].
     realtime_priority, cpu : int, optional
         Request ``SCHED_FIFO`` at this priority and pinning to this CPU (see
-        :func:`request_realtime`).
+        :func:`~rtalloc.rt.realtime.request_realtime`).
     memory_lock : bool
-        Lock the process's memory (:func:`lock_memory`).
+        Lock the process's memory (:func:`~rtalloc.rt.realtime.lock_memory`).
     on_tick : callable, optional
         Called as ``on_tick(stats)`` about once per second, in slack time (live statistics).
     start_delay : float, optional

@@ -7,9 +7,10 @@ what the loop reads: the trajectory sampled at every control sample, the wind fr
 :class:`~rtalloc.sim.disturbances.WindField` and the sensor noise from the same seeded numpy
 generator the Python loop draws from, in the same order, so both loops fly the same air.
 
-Allocators it runs: the closed form, the saturated closed form, and :class:`SQPAllocator` on
-the native engine (the C loop calls ``rtalloc_solve`` on that allocator's own problem,
-settings and warm-start state). Anything else flies in the Python loop (:func:`loop_for`).
+Allocators it runs: the closed form, the saturated closed form, and
+:class:`~rtalloc.SQPAllocator` on the native engine (the C loop calls ``rtalloc_solve`` on that
+allocator's own problem, settings and warm-start state). Anything else flies in the Python loop
+(:func:`loop_for`).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ FLIGHT_STATUSES = (*STATUSES, AllocationStatus.SATURATED)
 _STATUS_VALUES = np.array([s.value for s in FLIGHT_STATUSES])
 _FALLBACK_CODES = np.array([s in FALLBACK_STATUSES for s in FLIGHT_STATUSES])
 CLOSED_FORM, SATURATED, SQP, TILT_LIMITED = 0, 1, 2, 3
-#: ``enum rtalloc_flight_anti_windup``, by :class:`~rtalloc.sim.control.AntiWindup`.
+#: ``enum rtalloc_flight_anti_windup``, by ``AntiWindup``.
 ANTI_WINDUP = {AntiWindup.CONDITIONAL: 0, AntiWindup.BACK_CALCULATION: 1}
 DONE, CRASHED, BAD_INPUT = 0, 1, 2
 MAX_DELAY = 100
@@ -268,7 +269,7 @@ class NativeFlight:
             f.allocator = CLOSED_FORM
 
     def attach(self, arrays: dict[str, NDArray]) -> None:
-        """Log into ``arrays`` (a :class:`LogRecorder`'s, at least ``n`` rows; row k = sample
+        """Log into ``arrays`` (a ``LogRecorder``'s, at least ``n`` rows; row k = sample
         k), from now on."""
         self.arrays = arrays
         self._log = FlightLog(
@@ -292,7 +293,8 @@ class NativeFlight:
         return flown, int(end.value)
 
     def hold(self, samples: int) -> None:
-        """:meth:`ClosedLoop.hold`: fly ``samples`` periods on the held reference, unlogged."""
+        """:meth:`~rtalloc.ClosedLoop.hold`: fly ``samples`` periods on the held reference,
+        unlogged."""
         f, st, _ = self._refs
         if self.lib.rtalloc_flight_hold(f, st, samples) != 0:
             raise ValueError("holding a flight with sensor noise is not supported")
@@ -321,7 +323,7 @@ class NativePlant:
         self.reset()
 
     def reset(self, state: ArrayLike | None = None, time: float = 0.0) -> None:
-        """As :meth:`QuadrotorPlant.reset` (checked the same way)."""
+        """As :meth:`~rtalloc.QuadrotorPlant.reset` (checked the same way)."""
         checker = QuadrotorPlant(self.params, self.config, state)
         x = (_d * 16)(*checker.state_values())
         self.lib.rtalloc_plant_reset(*self._refs, x)

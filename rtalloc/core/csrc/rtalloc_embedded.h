@@ -1,4 +1,5 @@
-/*
+/**
+ * @file
  * rtalloc native allocator: the SQP of rtalloc (eqs 4-17 of "Trajectory Control of a Quadrotor
  * Using a Control Allocation Approach") in C, with its QP subproblems solved by an OSQP workspace
  * generated for the fixed 4x4 sparsity (embedded mode 2: P's values change, A = I).
@@ -46,7 +47,7 @@
 #ifndef RTALLOC_EMBEDDED_H
 #define RTALLOC_EMBEDDED_H
 
-/* The library's version: the Python package's (rtalloc.__version__), checked by the tests. */
+/** The library's version: the Python package's (rtalloc.__version__), checked by the tests. */
 #define RTALLOC_VERSION "0.1.0"
 #define RTALLOC_VERSION_MAJOR 0
 #define RTALLOC_VERSION_MINOR 1
@@ -62,104 +63,113 @@ typedef float rt_real;
 typedef double rt_real;
 #endif
 
-/* Status codes (the same meanings as rtalloc.AllocationStatus). Every zeta_out is safe to
+/** Status codes (the same meanings as rtalloc.AllocationStatus). Every zeta_out is safe to
  * command; 0 is the constrained optimum, 1-5 and 7 the best iterate found (use it, count it),
  * 6 and 8 a safety fallback (the held reference or level hover: count it, and fail safe if it
  * persists). */
 enum rtalloc_status {
-  RTALLOC_STATUS_CONVERGED = 0,         /* first-order optimal to optimality_tolerance */
-  RTALLOC_STATUS_FUNCTION_TOLERANCE = 1, /* the objective stopped improving */
-  RTALLOC_STATUS_STEP_TOLERANCE = 2,    /* the step became negligible */
-  RTALLOC_STATUS_MAX_ITERATIONS = 3,    /* the iteration cap: best iterate */
-  RTALLOC_STATUS_MAX_FUNCTION_EVALUATIONS = 4, /* the evaluation cap: best iterate */
-  RTALLOC_STATUS_QP_FAILED = 5,         /* a QP step failed: best iterate */
-  RTALLOC_STATUS_INVALID_INPUT = 6, /* zeta_out = prev projected onto its box, or level hover */
-  RTALLOC_STATUS_DEADLINE = 7,      /* the budget ran out: best iterate so far */
-  RTALLOC_STATUS_FALLBACK = 8       /* the budget ran out before any improvement: start point */
+  RTALLOC_STATUS_CONVERGED = 0,         /**< first-order optimal to optimality_tolerance */
+  RTALLOC_STATUS_FUNCTION_TOLERANCE = 1, /**< the objective stopped improving */
+  RTALLOC_STATUS_STEP_TOLERANCE = 2,    /**< the step became negligible */
+  RTALLOC_STATUS_MAX_ITERATIONS = 3,    /**< the iteration cap: best iterate */
+  RTALLOC_STATUS_MAX_FUNCTION_EVALUATIONS = 4, /**< the evaluation cap: best iterate */
+  RTALLOC_STATUS_QP_FAILED = 5,         /**< a QP step failed: best iterate */
+  RTALLOC_STATUS_INVALID_INPUT = 6, /**< zeta_out = prev projected onto its box, or level hover */
+  RTALLOC_STATUS_DEADLINE = 7,      /**< the budget ran out: best iterate so far */
+  RTALLOC_STATUS_FALLBACK = 8       /**< the budget ran out before any improvement: start point */
 };
 
-enum rtalloc_hessian { RTALLOC_HESSIAN_EXACT = 0, RTALLOC_HESSIAN_GAUSS_NEWTON = 1 };
+/** The Hessian of the SQP's quadratic model (rtalloc_settings.hessian). */
+enum rtalloc_hessian {
+  RTALLOC_HESSIAN_EXACT = 0,       /**< the exact Hessian, repaired to positive definite */
+  RTALLOC_HESSIAN_GAUSS_NEWTON = 1 /**< J'J plus the weights */
+};
 
-/* The problem: vehicle, bounds and objective weights (absolute, not relative). */
+/** The problem: vehicle, bounds and objective weights (absolute, not relative). */
 typedef struct {
-  rt_real mass;         /* kg */
-  rt_real g;            /* m/s^2 */
-  rt_real hover_thrust; /* N, for the level-hover safe output */
-  rt_real lower[4], upper[4], rate[4]; /* magnitude bounds, per-sample rate bounds */
-  int fixed_yaw;        /* 1: psi = yaw (scenario 1); 0: psi free inside its bounds */
-  rt_real yaw;          /* rad, with fixed_yaw */
-  rt_real weight[4];    /* w: tie-break plus rate smoothing, on zeta - zeta0 */
-  rt_real yaw_weight;   /* w_yaw >= 0: preference for psi_target when the command allows */
-  rt_real yaw_target;   /* rad */
-  rt_real max_acceleration; /* |tau_i| above this is invalid input */
+  rt_real mass;         /**< kg */
+  rt_real g;            /**< m/s^2 */
+  rt_real hover_thrust; /**< N, for the level-hover safe output */
+  rt_real lower[4], upper[4], rate[4]; /**< magnitude bounds, per-sample rate bounds */
+  int fixed_yaw;        /**< 1: psi = yaw (scenario 1); 0: psi free inside its bounds */
+  rt_real yaw;          /**< rad, with fixed_yaw */
+  rt_real weight[4];    /**< w: tie-break plus rate smoothing, on zeta - zeta0 */
+  rt_real yaw_weight;   /**< w_yaw >= 0: preference for psi_target when the command allows */
+  rt_real yaw_target;   /**< rad */
+  rt_real max_acceleration; /**< |tau_i| above this is invalid input */
 } rtalloc_problem;
 
-/* The iteration (defaults: Table I; see rtalloc.core.sqp_settings.SQPSettings). */
+/** The iteration (defaults: Table I; see rtalloc.core.sqp_settings.SQPSettings). */
 typedef struct {
   int max_iterations;
   int max_function_evaluations;
   int stall_iterations;
-  int hessian; /* enum rtalloc_hessian */
+  int hessian; /**< enum rtalloc_hessian */
   int interior_step, active_set_guess, second_order;
-  int predicted_start; /* closed loop: also try 2 zeta_prev - the last call's zeta_prev */
+  int predicted_start; /**< closed loop: also try 2 zeta_prev - the last call's zeta_prev */
   rt_real optimality_tolerance, function_tolerance, constraint_tolerance, step_tolerance;
   rt_real armijo, backtrack;
-  rt_real refine_tolerance; /* of the active-set refinement of an OSQP answer */
+  rt_real refine_tolerance; /**< of the active-set refinement of an OSQP answer */
 } rtalloc_settings;
 
-/* What carries over from one call to the next. Zero-initialise (or rtalloc_state_reset). */
+/** What carries over from one call to the next. Zero-initialise (or rtalloc_state_reset). */
 typedef struct {
-  int side[4];           /* active set of the last QP step: -1 lower, +1 upper, 0 free */
-  rt_real qp_x[4], qp_y[4]; /* OSQP warm start of this state */
-  double qp_rho;         /* its ADMM step size (adapted by OSQP); 0: OSQP's initial value */
-  double (*clock)(void); /* seconds, monotonic; NULL: budgets are ignored */
-  rt_real last_prev[4], last_out[4]; /* the last call's zeta_prev and answer */
-  int have_last;                     /* they are set (PythonSQPEngine._last) */
+  int side[4];           /**< active set of the last QP step: -1 lower, +1 upper, 0 free */
+  rt_real qp_x[4], qp_y[4]; /**< OSQP warm start of this state */
+  double qp_rho;         /**< its ADMM step size (adapted by OSQP); 0: OSQP's initial value */
+  double (*clock)(void); /**< seconds, monotonic; NULL: budgets are ignored */
+  rt_real last_prev[4], last_out[4]; /**< the last call's zeta_prev and answer */
+  int have_last;                     /**< they are set (PythonSQPEngine._last) */
 } rtalloc_state;
 
+/** What one allocation did (filled by rtalloc_solve and rtalloc_allocate). */
 typedef struct {
-  int status;              /* enum rtalloc_status */
-  int iterations;          /* SQP iterations */
-  int qp_iterations;       /* OSQP ADMM iterations, summed */
-  int qp_calls;            /* OSQP solves */
+  int status;              /**< enum rtalloc_status */
+  int iterations;          /**< SQP iterations */
+  int qp_iterations;       /**< OSQP ADMM iterations, summed */
+  int qp_calls;            /**< OSQP solves */
   int function_evaluations;
-  int box_relaxed;         /* prev lay more than one rate step outside the bounds */
-  rt_real residual;        /* ||tau - B(zeta)|| */
-  rt_real optimality;      /* ||zeta - P(zeta - grad f)||_inf */
+  int box_relaxed;         /**< prev lay more than one rate step outside the bounds */
+  rt_real residual;        /**< ||tau - B(zeta)|| */
+  rt_real optimality;      /**< ||zeta - P(zeta - grad f)||_inf */
 } rtalloc_info;
 
-/* One allocation. budget: seconds from now (needs state->clock; INFINITY or <= 0 with no clock:
+/** One allocation. budget: seconds from now (needs state->clock; INFINITY or <= 0 with no clock:
  * none). zeta_out is always finite and inside the per-sample box. Returns the status. */
 int rtalloc_solve(const rtalloc_problem *problem, const rtalloc_settings *settings,
                   rtalloc_state *state, const rt_real tau[3], const rt_real zeta_prev[4],
                   double budget, rt_real zeta_out[4], rtalloc_info *info);
 
-/* Table I's settings with the exact Hessian and every step option on. */
+/** Table I's settings with the exact Hessian and every step option on. */
 void rtalloc_default_settings(rtalloc_settings *settings);
 
-/* Forget a state's warm starts (keeps its clock). */
+/** Forget a state's warm starts (keeps its clock). */
 void rtalloc_state_reset(rtalloc_state *state);
 
-/* The baked problem of rtalloc_params.h (rtalloc_default.c): one allocation, one static state. */
+/** The baked problem of rtalloc_params.h (rtalloc_default.c): one allocation, one static state. */
 int rtalloc_allocate(const rt_real tau[3], const rt_real zeta_prev[4], rt_real zeta_out[4],
                      rtalloc_info *info);
-/* Forget the baked allocator's warm start. */
+/** Forget the baked allocator's warm start. */
 void rtalloc_reset(void);
+/** The baked problem (rtalloc_params.h). */
 const rtalloc_problem *rtalloc_baked_problem(void);
+/** The baked settings (rtalloc_params.h). */
 const rtalloc_settings *rtalloc_baked_settings(void);
+/** The baked allocator's one static state. */
 rtalloc_state *rtalloc_baked_state(void);
 
-/* The QP step alone: min 1/2 x'Px + q'x, l <= x <= u, P given by its upper triangle in CSC
+/** The QP step alone: min 1/2 x'Px + q'x, l <= x <= u, P given by its upper triangle in CSC
  * order (p00 p01 p11 p02 p12 p22 p03 p13 p23 p33), from the workspace's own warm start.
  * Returns OSQP's status_val (1 = solved); x, y and the ADMM iteration count are written. */
 int rtalloc_qp_solve(const rt_real P_upper[10], const rt_real q[4], const rt_real l[4],
                      const rt_real u[4], rt_real x[4], rt_real y[4], int *iterations);
-/* Set the workspace's warm start (x, y); zeros with NULL. */
+/** Set the workspace's warm start (x, y); zeros with NULL. */
 void rtalloc_qp_warm_start(const rt_real x[4], const rt_real y[4]);
-/* Zero the OSQP warm start. */
+/** Zero the OSQP warm start. */
 void rtalloc_qp_reset(void);
-/* The workspace's current ADMM step size rho, and setting it (refactors the KKT matrix). */
+/** The workspace's current ADMM step size rho. */
 double rtalloc_qp_rho(void);
+/** Set the workspace's ADMM step size rho (refactors the KKT matrix). */
 void rtalloc_qp_set_rho(double rho);
 
 #ifdef __cplusplus

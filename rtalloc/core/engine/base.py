@@ -1,6 +1,6 @@
 """What an SQP engine is given and what it must do.
 
-An engine solves, per sample, the allocation problem of :mod:`rtalloc.core.engine.python_sqp`'s
+An engine solves, per sample, the allocation problem of ``rtalloc.core.engine.python_sqp``'s
 docstring (eqs 4-17) for one vehicle, one set of bounds and one set of weights, fixed at
 construction (:class:`SQPProblem`); only the yaw preference's heading changes between calls.
 """

@@ -5,10 +5,10 @@
 (``setup.py``). Nothing is compiled at run time. The problem, settings and warm-start state are
 ctypes structures owned here (built once; the yaw target changes between calls); the extension's
 ``Caller`` reads ``tau`` and ``zeta_prev`` straight from float64 arrays and builds the
-:class:`AllocationResult` in C, about 1 us of overhead on this machine. The same shared object
-is opened with ctypes (one OSQP workspace) for the state reset and for timing inside C. The GIL
-is held throughout (``ctypes.PyDLL``; the extension does not release it), so two Python threads
-never enter the shared OSQP workspace at once.
+:class:`~rtalloc.AllocationResult` in C, about 1 us of overhead on this machine. The same
+shared object is opened with ctypes (one OSQP workspace) for the state reset and for timing inside
+C. The GIL is held throughout (``ctypes.PyDLL``; the extension does not release it), so two Python
+threads never enter the shared OSQP workspace at once.
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ class OSQPSettings:
     polishing : bool
         OSQP's own polishing. Off: it prints "Polishing not needed ..." to stdout from C
         whenever no bound is active, whatever ``verbose`` says (osqp 1.1.3). The same
-        refinement is done here instead, silently (:func:`refine_active_set`).
+        refinement is done here instead, silently (``refine_active_set``).
     adaptive_rho : bool
         Let OSQP adapt the ADMM step size.
     adaptive_rho_interval : int
@@ -132,7 +132,7 @@ def osqp_solution(
 ) -> BoxQPSolution:
     """Classify OSQP's ``status_val`` and never trust ``x`` blindly: solved, or inaccurate
     (inaccurate, iteration or time limit) with a finite iterate, is usable and is then refined
-    exactly on its active set (:func:`refine_active_set`); anything else (infeasible, non-convex,
+    exactly on its active set (``refine_active_set``); anything else (infeasible, non-convex,
     non-finite) is FAILED. Shared by the Python-interface and the generated-code back ends."""
     if status_val == _SOLVED:
         status = QPStatus.SOLVED

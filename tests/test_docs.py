@@ -1,0 +1,169 @@
+"""The documentation site: built with warnings as errors and every cross-reference checked, its
+doctests run, its figure script run on a short flight, and proof that a broken reference or a
+wrong doctest output fails the build. Python only (Sphinx in a subprocess)."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import firmware_bridge.budget
+import firmware_bridge.preflight
+import rtalloc
+from firmware_bridge.cli import build_parser as bridge_parser
+from firmware_bridge.config import BridgeConfig
+from rtalloc.cli import build_parser as rtalloc_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+
+
+def _sphinx(src: Path, out: Path, builder: str = "html") -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sphinx",
+            "-E",
+            "-W",
+            "--keep-going",
+            "-n",
+            "-q",
+            "-b",
+            builder,
+            str(src),
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("html")
+    done = _sphinx(DOCS, out)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return out
+
+
+def test_the_site_builds_clean_and_offline(site: Path) -> None:
+    index = (site / "index.html").read_text()
+    assert f"rtalloc {rtalloc.__version__}" in index
+    assert (site / "_static/mathjax/tex-svg.js").stat().st_size > 1_000_000  # MathJax, local
+    method = (site / "method.html").read_text()
+    assert "mathjax/tex-svg.js" in method and "https://cdn" not in method
+    assert "\\tag{1}" in method or "(1)" in method
+    for png in ("fig3_trajectory.png", "fig9_control_efforts.png"):
+        assert (site / "_images" / png).exists()
+
+
+def test_every_public_python_name_is_in_the_reference(site: Path) -> None:
+    python = (site / "reference/python.html").read_text()
+    for name in rtalloc.__all__:
+        if name != "__version__":
+            assert f'id="rtalloc.{name}"' in python, name
+    for module in (firmware_bridge.budget, firmware_bridge.preflight):
+        for name in module.__all__:
+            assert f'id="{module.__name__}.{name}"' in python, name
+
+
+def test_every_c_function_type_and_status_is_in_the_reference(site: Path) -> None:
+    header = (ROOT / "rtalloc/core/csrc/rtalloc_embedded.h").read_text()
+    c_page = (site / "reference/c.html").read_text()
+    functions = re.findall(r"^\w[\w *]*?\b(rtalloc_\w+)\(", header, re.MULTILINE)
+    types = re.findall(r"^} (rtalloc_\w+);", header, re.MULTILINE)
+    statuses = re.findall(r"^\s+(RTALLOC_STATUS_\w+) =", header, re.MULTILINE)
+    assert len(functions) >= 12 and len(types) == 4 and len(statuses) == 9
+    for name in functions + types + statuses:
+        assert name in c_page, name
+
+
+def test_every_cli_option_and_config_key_is_in_the_reference(site: Path) -> None:
+    cli = (site / "reference/cli.html").read_text()
+    for parser in (rtalloc_parser(), bridge_parser()):
+        subs = next(a for a in parser._actions if hasattr(a, "choices") and a.choices)
+        for name, sub in subs.choices.items():
+            assert f"{parser.prog} {name}" in cli, name
+            for action in sub._actions:
+                for opt in action.option_strings:
+                    assert opt in cli, (name, opt)
+    config = (site / "reference/config.html").read_text()
+    for field in BridgeConfig.__dataclass_fields__:
+        assert f"<code class=\"docutils literal notranslate\"><span class=\"pre\">{field}</span>" \
+            in config, field  # fmt: skip
+
+
+def test_the_doctests_pass(tmp_path: Path) -> None:
+    done = _sphinx(DOCS, tmp_path, "doctest")
+    assert done.returncode == 0, done.stdout + done.stderr
+    report = (tmp_path / "output.txt").read_text()
+    assert "0 failures in tests" in report and re.search(r"\b(1\d|[2-9]\d) tests\b", report)
+
+
+def _broken_copy(tmp: Path, page: str) -> Path:
+    src = tmp / "docs"
+    shutil.copytree(DOCS, src, ignore=shutil.ignore_patterns("_build"))
+    (src / "broken.md").write_text(page)
+    index = src / "index.md"
+    index.write_text(index.read_text().replace("changelog\n```", "changelog\nbroken\n```"))
+    return src
+
+
+def test_a_broken_cross_reference_fails_the_build(tmp_path: Path) -> None:
+    src = _broken_copy(tmp_path, "# Broken\n\nSee {py:func}`rtalloc.no_such_function`.\n")
+    done = _sphinx(src, tmp_path / "out")
+    assert done.returncode != 0
+    assert "rtalloc.no_such_function" in done.stderr
+
+
+def test_a_wrong_doctest_output_fails(tmp_path: Path) -> None:
+    page = "# Broken\n\n```{doctest}\n>>> 1 + 1\n3\n```\n"
+    done = _sphinx(_broken_copy(tmp_path, page), tmp_path / "out", "doctest")
+    assert done.returncode != 0
+    assert "1 failure" in (tmp_path / "out" / "output.txt").read_text()
+
+
+def test_the_figure_script_makes_every_figure_the_docs_show(tmp_path: Path) -> None:
+    script = ROOT / "scripts/make-doc-figures.sh"
+    env = {"PYTHON": sys.executable, "PATH": "/usr/bin:/bin"}
+    done = subprocess.run(
+        ["bash", str(script), str(tmp_path), "2"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    shown = re.findall(r"figures/(fig\w+\.png)", (DOCS / "getting-started.md").read_text())
+    assert len(shown) == 7
+    for png in shown:
+        assert (tmp_path / png).stat().st_size > 10_000, png
+
+
+def test_the_version_is_the_same_everywhere(capsys) -> None:
+    from firmware_bridge.cli import main as bridge_main
+    from rtalloc.cli import main as rtalloc_main
+
+    assert rtalloc_main(["--version"]) == 0
+    assert bridge_main(["--version"]) == 0
+    out = capsys.readouterr().out.split()
+    assert out == ["rtalloc", rtalloc.__version__, "firmware-bridge", rtalloc.__version__]
+    header = (ROOT / "rtalloc/core/csrc/rtalloc_embedded.h").read_text()
+    assert f'#define RTALLOC_VERSION "{rtalloc.__version__}"' in header
+    assert f"## {rtalloc.__version__}" in (DOCS / "changelog.md").read_text()
+
+
+def test_the_readme_is_a_front_page_whose_commands_and_links_hold() -> None:
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 200
+    ci = (ROOT / ".ci/run").read_text().strip().splitlines()[-1]
+    assert ci in readme  # the test command is exactly what CI runs
+    for link in re.findall(r"\]\(([^)#]+)\)", readme):
+        assert (ROOT / link).exists(), link

@@ -502,15 +502,12 @@ def _pil(args: argparse.Namespace) -> int:
     return 0 if all(result[n]["nonfinite_references"] == 0 for n in ("paper", "disturbed")) else 1
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="rtalloc",
-        description="Real-time control allocation for quadrotors: reference attitude and thrust "
-        "from desired accelerations, by closed form (eqs 22-24) or SQP with OSQP subproblems "
-        "under the bounds of Table II.",
-    )
-    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = ap.add_subparsers(dest="command", required=True)
+#: The sub-command registry of the parser (one ``_add_<command>`` function each).
+_Commands = argparse._SubParsersAction  # the type argparse gives ``add_subparsers``
+
+
+def _add_allocate(sub: _Commands) -> None:
+    """``rtalloc allocate``."""
     a = sub.add_parser(
         "allocate",
         help="allocate one desired acceleration and print the references",
@@ -552,6 +549,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.set_defaults(func=_allocate)
 
+
+def _add_simulate(sub: _Commands) -> None:
+    """``rtalloc simulate``."""
     s = sub.add_parser(
         "simulate",
         help="fly the paper's scenarios on the internal plant (the default command)",
@@ -592,6 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_simulate)
 
+
+def _add_run(sub: _Commands) -> None:
+    """``rtalloc run``."""
     r = sub.add_parser(
         "run",
         help="fly the closed loop in real time against the internal plant",
@@ -633,6 +636,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_sqp_options(r)
     r.set_defaults(func=_run)
 
+
+def _add_campaign(sub: _Commands) -> None:
+    """``rtalloc campaign``."""
     c = sub.add_parser(
         "campaign",
         help="fly many flights under wind, model error and noise on Dask",
@@ -650,6 +656,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_campaign)
 
+
+def _add_codegen(sub: _Commands) -> None:
+    """``rtalloc codegen``."""
     g = sub.add_parser(
         "codegen",
         help="generate and build the embedded allocator (OSQP codegen + C SQP)",
@@ -692,6 +701,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.set_defaults(func=_codegen)
 
+
+def _add_pil(sub: _Commands) -> None:
+    """``rtalloc pil``."""
     p = sub.add_parser(
         "pil",
         help="processor in the loop: every allocation on a Cortex-M under QEMU",
@@ -704,6 +716,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (builds and pil.json)")
     p.add_argument("--duration", type=DURATION, default=None, help="flight time [s] (100)")
     p.set_defaults(func=_pil)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="rtalloc",
+        description="Real-time control allocation for quadrotors: reference attitude and thrust "
+        "from desired accelerations, by closed form (eqs 22-24) or SQP with OSQP subproblems "
+        "under the bounds of Table II.",
+    )
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True)
+    _add_allocate(sub)
+    _add_simulate(sub)
+    _add_run(sub)
+    _add_campaign(sub)
+    _add_codegen(sub)
+    _add_pil(sub)
     return ap
 
 

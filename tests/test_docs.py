@@ -167,3 +167,42 @@ def test_the_readme_is_a_front_page_whose_commands_and_links_hold() -> None:
     assert ci in readme  # the test command is exactly what CI runs
     for link in re.findall(r"\]\(([^)#]+)\)", readme):
         assert (ROOT / link).exists(), link
+
+
+#: The short commands the docs show, run here exactly as shown (``.venv/bin/`` is this
+#: interpreter's folder).
+SHORT_COMMANDS = (
+    ".venv/bin/rtalloc allocate --tau 6 0 0",
+    ".venv/bin/rtalloc simulate --duration 2 --no-figures --quiet --out sim-2s",
+)
+
+
+def _shown_commands() -> list[tuple[str, str, bool]]:
+    """(page, command line, marked long-running or needing hardware) for every shell block."""
+    out = []
+    for page in [ROOT / "README.md", *sorted(DOCS.rglob("*.md"))]:
+        if "_build" in page.parts:
+            continue
+        for block in re.findall(r"```(?:sh|bash|console)\n(.*?)```", page.read_text(), re.S):
+            marked = False
+            for line in block.splitlines():
+                text = line.strip()
+                if text.startswith(("# long run", "# needs")):
+                    marked = True
+                elif text and not text.startswith("#"):
+                    long = marked or "# long run" in text or "# needs" in text
+                    out.append((page.name, text, long))
+    return out
+
+
+def test_every_shell_command_shown_is_run_here_or_marked_long(tmp_path: Path) -> None:
+    shown = _shown_commands()
+    assert len(shown) >= 15
+    unmarked = [(page, cmd) for page, cmd, long in shown if not long]
+    assert sorted(cmd for _, cmd in unmarked) == sorted(SHORT_COMMANDS), unmarked
+    bin_dir = Path(sys.executable).parent
+    for cmd in SHORT_COMMANDS:
+        argv = cmd.replace(".venv/bin/", f"{bin_dir}/").split()
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert done.returncode == 0, (cmd, done.stdout[-2000:], done.stderr[-2000:])
+    assert (tmp_path / "sim-2s" / "metrics.json").exists()

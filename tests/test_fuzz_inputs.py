@@ -201,3 +201,46 @@ def test_a_baseline_allocator_needs_the_yaw_held() -> None:
         BridgeConfig(allocator="pid")
     code = bridge_cli.main(["run", "--connect", "udpout:127.0.0.1:9", "--allocator", "nope"])
     assert code == 2
+
+
+#: Waypoint values a file might hold: ordinary, huge, tiny, special (TOML and CSV alike).
+waypoint_value = st.one_of(
+    st.sampled_from([0.0, 1.0, -3.5, 1e6, 1e6 + 1, 1e300, -1e300, 1e-300, 86_400.0, 86_401.0]),
+    st.floats(-1e9, 1e9, allow_nan=False),
+)
+
+
+def _waypoint_file(tmp, kind: str, rows: list[list[float]]) -> str:
+    if kind == "csv":
+        text = "t,x,y,z\n" + "".join(",".join(repr(v) for v in r) + "\n" for r in rows)
+    else:
+        text = "".join(
+            f"[[waypoint]]\nt = {r[0]!r}\nposition = [{r[1]!r}, {r[2]!r}, {r[3]!r}]\n" for r in rows
+        )
+    path = tmp / f"path.{kind}"
+    path.write_text(text.replace("inf", "1e999"))
+    return str(path)
+
+
+@settings(FUZZ, max_examples=25)
+@given(
+    kind=st.sampled_from(["csv", "toml"]),
+    rows=st.lists(st.lists(waypoint_value, min_size=4, max_size=4), min_size=2, max_size=4),
+)
+def test_a_waypoint_file_flies_or_is_refused_in_one_line(tmp_path_factory, kind, rows) -> None:
+    """Python loop and engine (``--engine python``): any waypoint file either flies a short
+    simulation (exit 0, finite log) or is one line naming the waypoint and the limit (exit 2);
+    never a traceback (1e300 m used to end in an IndexError in compute_metrics)."""
+    tmp = tmp_path_factory.mktemp("wp")
+    rows = sorted(rows, key=lambda r: r[0])
+    path = _waypoint_file(tmp, kind, rows)
+    err = io.StringIO()
+    argv = ["simulate", "--waypoints", path, "--duration", "0.2", "--no-figures", "--quiet",
+            "--engine", "python", "--scenario", "fixed-yaw", "--out", str(tmp / "out")]  # fmt: skip
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = rtalloc_cli.main(argv)
+    text = err.getvalue().strip()
+    assert "Traceback" not in text
+    assert code in (0, 2), text
+    if code == 2:
+        assert len(text.splitlines()) == 1 and "waypoint" in text, text

@@ -403,6 +403,7 @@ class WaypointTrajectory:
             raise ValueError("waypoint times and positions must be finite")
         if np.any(np.diff(t) <= 0.0):
             raise ValueError("waypoint times must be strictly increasing")
+        _check_extent(t, p)
         self.times = t - t[0]
         self.points = p
         # Imported here: scipy.interpolate costs half a second, and only waypoint paths need it.
@@ -412,6 +413,23 @@ class WaypointTrajectory:
         self._d1 = self._spline.derivative(1)
         self._d2 = self._spline.derivative(2)
         self._duration = float(self.times[-1])
+        self._check_motion()
+
+    def _check_motion(self) -> None:
+        """Refuse a path whose speed or acceleration between waypoints is beyond what the plant,
+        the allocators and the log represent (the spline sampled 32 times a segment)."""
+        for i in range(len(self.times) - 1):
+            ts = np.linspace(self.times[i], self.times[i + 1], 32)
+            checks = (("speed", self._d1, MAX_WAYPOINT_SPEED),
+                      ("acceleration", self._d2, MAX_WAYPOINT_ACCELERATION))  # fmt: skip
+            for what, d, limit in checks:
+                peak = float(np.max(np.linalg.norm(d(ts), axis=1)))
+                if not peak <= limit:
+                    raise ValueError(
+                        f"between waypoints {i + 1} and {i + 2} (t = {self.times[i]:g} .. "
+                        f"{self.times[i + 1]:g} s) the path's {what} reaches {peak:.3g}, beyond "
+                        f"{limit:g} (SI units): space the waypoints further apart in time"
+                    )
 
     @property
     def duration(self) -> float:
@@ -434,6 +452,29 @@ class WaypointTrajectory:
         out[:, 6:9] = self._d2(tc)
         out[(t < 0.0) | (t > self._duration), 3:] = 0.0
         return out
+
+
+#: What a waypoint path may ask for: positions [m], times [s] (a day), and along the spline
+#: speed [m/s] and acceleration [m/s^2]. Beyond them the plant, the allocators' input checks
+#: (``MAX_ACCELERATION``) or the flight log (rows per second of flight) cannot follow.
+MAX_WAYPOINT_POSITION = 1.0e6
+MAX_WAYPOINT_TIME = 86_400.0
+MAX_WAYPOINT_SPEED = 1.0e3
+MAX_WAYPOINT_ACCELERATION = 1.0e4
+
+
+def _check_extent(t: NDArray[np.float64], p: NDArray[np.float64]) -> None:
+    """Name the first waypoint whose time or position is beyond its limit."""
+    for i, (ti, pi) in enumerate(zip(t.tolist(), p.tolist(), strict=True)):
+        if abs(ti - t[0]) > MAX_WAYPOINT_TIME:
+            raise ValueError(
+                f"waypoint {i + 1}: t = {ti:g} s is more than {MAX_WAYPOINT_TIME:g} s after the "
+                "first"
+            )
+        if max(abs(v) for v in pi) > MAX_WAYPOINT_POSITION:
+            raise ValueError(
+                f"waypoint {i + 1}: position {pi} is beyond {MAX_WAYPOINT_POSITION:g} m"
+            )
 
 
 def load_waypoints(path: str | Path) -> WaypointTrajectory:

@@ -51,9 +51,32 @@ def worst_difference(a: SimulationLog, b: SimulationLog) -> tuple[float, str]:
         if name in TIMED or a.n == 0:
             continue
         d = float(np.max(np.abs(a[name] - b[name]) / (1.0 + np.abs(a[name]))))
-        if not d <= worst:  # NaN counts as a difference
+        if math.isnan(d):  # a NaN in either log is the worst difference: nothing overwrites it
+            return math.nan, name
+        if d > worst:
             worst, where = d, name
     return worst, where
+
+
+def assert_bit_equal(a: SimulationLog, b: SimulationLog) -> None:
+    """Every logged array identical, NaN included in the same places (the docs say
+    bit-identical for the nominal flights)."""
+    for name in LOG_FIELDS:
+        if name not in TIMED:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_worst_difference_keeps_a_nan() -> None:
+    """A NaN in one field must not be hidden by a finite difference in a later field."""
+    a = fly("analytic", "python", duration=0.5)
+    b = fly("analytic", "python", duration=0.5)
+    first = next(n for n in LOG_FIELDS if n not in TIMED)
+    last = [n for n in LOG_FIELDS if n not in TIMED][-1]
+    b[first][3] = np.nan
+    b[last][-1] = b[last][-1] + 1.0
+    worst, where = worst_difference(a, b)
+    assert math.isnan(worst) and where == first
+    assert not worst <= 1e-9  # so every "<= tolerance" assertion fails on it
 
 
 def disturbed(seed: int = 7) -> Disturbances:
@@ -83,6 +106,7 @@ def test_nominal_paper_flight_native_loop_equals_python_loop(method: str) -> Non
     assert py.n == na.n == 10_001 and py.crash is None and na.crash is None
     worst, where = worst_difference(py, na)
     assert worst <= 1e-9, (worst, where)
+    assert_bit_equal(py, na)
     np.testing.assert_array_equal(py["status"], na["status"])
     np.testing.assert_array_equal(py["fallback"], na["fallback"])
 

@@ -363,18 +363,25 @@ class BridgeDaemon:
 
     def send_attitude(self, phi: float, theta: float, psi: float, u1: float) -> bool:
         """SET_ATTITUDE_TARGET for paper-frame references; refuses (and sends level hover
-        instead) anything not finite or out of range. Returns True if sent as asked."""
-        q = frames.attitude_quaternion_ned(phi, theta, psi)
-        thrust = self.thrust_of(u1)
-        n = math.sqrt(sum(v * v for v in q))
+        instead) anything not finite, beyond 90 deg of tilt or outside the flight's bounds
+        (roll, pitch and U1 of :attr:`bounds`). Returns True if sent as asked."""
         lim = math.pi / 2
-        ok = (
-            all(math.isfinite(v) for v in (*q, thrust, phi, theta, psi, u1))
-            and abs(n - 1.0) < 1e-6
-            and abs(phi) < lim
-            and abs(theta) < lim
-            and 0.0 <= thrust <= 1.0
-        )
+        ok = all(map(math.isfinite, (phi, theta, psi, u1))) and abs(phi) < lim and abs(theta) < lim
+        b = self.bounds
+        if ok and b is not None:  # the flight's own bounds (Table II, U1 below full thrust)
+            lo, hi = b.lower, b.upper
+            ok = all(lo[i] - 1e-9 <= v <= hi[i] + 1e-9 for i, v in ((0, phi), (1, theta), (3, u1)))
+        q: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
+        thrust = 0.0
+        if ok:  # checked first: math.cos(inf) raises, and so would the flight
+            try:
+                q = frames.attitude_quaternion_ned(phi, theta, psi)
+                thrust = self.thrust_of(u1)
+            except (ValueError, ArithmeticError):
+                ok = False
+            else:
+                n = math.sqrt(sum(v * v for v in q))
+                ok = math.isfinite(thrust) and abs(n - 1.0) < 1e-6 and 0.0 <= thrust <= 1.0
         if not ok:
             self.counts["unsafe_setpoints"] += 1
             q = frames.attitude_quaternion_ned(0.0, 0.0, self.vehicle.state.attitude[2])

@@ -232,3 +232,50 @@ def test_tcp_drop_mid_flight_never_blocks_the_loop(tmp_path):
     # 1 s offboard timeout).
     assert stats is not None and stats.lateness.max() < 0.25
     assert not f.peer.armed and code in (0, 3)
+
+
+#: Allocations replaced by what no allocator may send: NaN, infinity, a roll past 90 deg, a
+#: thrust past full (call number: zeta).
+POISON = {
+    30: [math.nan, 0.0, 0.0, 6.0],
+    40: [0.0, math.inf, 0.0, 6.0],
+    50: [2.0, 0.0, 0.0, 6.0],
+    60: [0.0, 0.0, 0.0, 1e6],
+}
+
+
+class _Poisoned:
+    """The flight's allocator, with the answers of :data:`POISON` replaced."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.calls = inner, 0
+
+    def allocate(self, tau, zeta_prev, deadline=None):
+        result = self.inner.allocate(tau, zeta_prev, deadline=deadline)
+        self.calls += 1
+        bad = POISON.get(self.calls)
+        if bad is not None:
+            result.zeta = np.array(bad)
+        return result
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+
+def test_a_setpoint_that_is_not_finite_or_out_of_range_is_never_sent(tmp_path):
+    """The daemon's last guard (send_attitude): whatever the allocator answers, the vehicle
+    gets a unit quaternion and a thrust in [0, 1]; the bad ones become level hover, counted."""
+    f = Flight(tmp_path, PX4)
+    d = f.daemon
+    prepare = d._prepare_allocator
+
+    def poisoned(heading: float):
+        d.allocator = _Poisoned(prepare(heading))
+        return d.allocator
+
+    d._prepare_allocator = poisoned  # type: ignore[method-assign]
+    f.start()
+    assert f.finish() == 0, d.events
+    assert d.counts["unsafe_setpoints"] == len(POISON)
+    assert f.peer.rejected_targets == 0  # nothing non-unit, non-finite or out of range arrived
+    assert d.vehicle_state == "landed and disarmed"

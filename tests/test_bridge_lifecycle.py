@@ -17,10 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from firmware_bridge import framing
 from firmware_bridge.config import BridgeConfig
 from firmware_bridge.daemon import BridgeDaemon
 from firmware_bridge.flavors import ARDUPILOT, PX4, Flavor
 from firmware_bridge.flightlog import read_flight_log
+from firmware_bridge.link import mavlink2 as M
 from firmware_bridge.sitl import SitlConfig, SitlPeer
 from rtalloc.sim.trajectory import load_waypoints
 
@@ -279,3 +281,63 @@ def test_a_setpoint_that_is_not_finite_or_out_of_range_is_never_sent(tmp_path):
     assert d.counts["unsafe_setpoints"] == len(POISON)
     assert f.peer.rejected_targets == 0  # nothing non-unit, non-finite or out of range arrived
     assert d.vehicle_state == "landed and disarmed"
+
+
+def _in_flight(f: Flight, seconds: float) -> None:
+    assert f.wait_stage("flying"), f.daemon.events
+    time.sleep(seconds)
+
+
+def test_lost_vehicle_heartbeat_fails_safe_and_an_unconfirmed_landing_is_exit_4(tmp_path):
+    """The vehicle's HEARTBEATs stop (its state keeps coming): the heartbeat failsafe, LAND
+    sent blind, and since the vehicle never speaks again exit 4, "vehicle lost"."""
+    long_hop = "t,x,y,z\n0,0,0,0\n2,0,0,0.6\n9,0,0,0.6\n10,0,0,0\n"
+    f = Flight(tmp_path, PX4, path=long_hop, connect_timeout=3.0)
+    link = f.peer.links[0]
+    write = link.transport.write
+    mute = threading.Event()
+
+    def no_heartbeat(data: bytes) -> bool:
+        if mute.is_set() and framing.message_id(data) == M.MAVLINK_MSG_ID_HEARTBEAT:
+            return True  # "sent": the daemon never hears it
+        return write(data)
+
+    link.transport.write = no_heartbeat  # type: ignore[method-assign]
+    f.start()
+    _in_flight(f, 0.5)
+    mute.set()
+    code = f.finish()
+    d = f.daemon
+    assert d.failsafe_reason == "vehicle heartbeat lost", d.events
+    assert code == 4 and d.vehicle_state.startswith("UNKNOWN: vehicle lost"), d.vehicle_state
+
+
+def test_tracking_error_fails_safe_then_lands(tmp_path):
+    """Thrust cut to 30 % after lift-off: the position error passes max_position_error and
+    stays, the tracking failsafe fires after tracking_error_time, the vehicle is landed."""
+    f = Flight(tmp_path, PX4, path="t,x,y,z\n0,0,0,0\n2,0,0,1\n8,0,0,1\n10,0,0,0\n",
+               max_position_error=0.3, tracking_error_time=0.5)  # fmt: skip
+    f.start()
+    _in_flight(f, 2.5)
+    values = f.peer.param_values
+    values["SIM_ENGINE_MUL"] = values["SIM_ENGINE_MUL"].with_value(0.3)
+    code = f.finish()
+    d = f.daemon
+    assert d.failsafe_reason == "tracking error above 0.3 m for 0.5 s", d.events
+    assert code == 3 and d.outcome == "failsafe"
+    assert d.vehicle_state in ("landed and disarmed", "disarmed on the ground"), d.vehicle_state
+
+
+def test_a_pilot_taking_over_stops_the_commands_and_leaves_the_vehicle_to_them(tmp_path):
+    f = Flight(tmp_path, PX4)
+    f.start()
+    _in_flight(f, 0.8)
+    sent = f.daemon.counts["setpoints_sent"]
+    f.peer._set_mode(PX4.hold_mode)  # the pilot's switch: the vehicle leaves OFFBOARD
+    code = f.finish()
+    d = f.daemon
+    assert code == 3 and d.outcome == "pilot took over", d.events
+    assert d.vehicle_state.startswith("in the pilot's hands"), d.vehicle_state
+    assert f.peer.armed  # not disarmed, not landed by the daemon
+    assert d.counts["setpoints_sent"] - sent < 0.5 * d.config.rate  # stopped within a tick or so
+    assert not any(c.name == "land" for c in d.commander.history)

@@ -36,14 +36,20 @@ def build(folder: Path, single: bool, *options: str) -> Path:
     return out
 
 
+#: The groups of rtalloc_test.c, each a CTest test.
+C_GROUPS = ("random_fixed_yaw", "random_free_yaw", "invalid_input", "limits", "deadline",
+            "baked_entry_point")  # fmt: skip
+
+
 def ctest(build_dir: Path) -> str:
     proc = subprocess.run(["ctest", "--output-on-failure"], cwd=build_dir, capture_output=True,
                           text=True, timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr
     log = (build_dir / "Testing" / "Temporary" / "LastTest.log").read_text()
-    m = re.search(r"checks (\d+) failures (\d+)", log)
-    assert m is not None, log
-    assert int(m[1]) > 50_000 and int(m[2]) == 0, log
+    runs = re.findall(r"\) (\w+): checks (\d+) failures (\d+)", log)
+    assert sorted(g for g, _, _ in runs) == sorted(C_GROUPS), log  # each group ran once
+    assert all(int(f) == 0 and int(c) > 0 for _, c, f in runs), log
+    assert sum(int(c) for _, c, _ in runs) > 50_000, log
     return log
 
 
@@ -62,8 +68,21 @@ def test_c_unit_tests_pass_under_ctest(builds: dict[str, Path], precision: str) 
     log = ctest(builds[precision])
     assert f"({precision})" in log
     # Every status of the 2 x 10,000 random commands is a known one, and most converged.
-    for line in re.findall(r"random commands \((?:fixed|free) yaw\): converged (\d+)", log):
-        assert int(line) > 9000
+    converged = re.findall(r"random commands \((?:fixed|free) yaw\): converged (\d+)", log)
+    assert len(converged) == 2, log  # a changed line must fail here, not check nothing
+    assert all(int(n) > 9000 for n in converged), converged
+
+
+def test_ctest_lists_each_group_as_its_own_test(builds: dict[str, Path]) -> None:
+    """A firmware team sees which group failed: one CTest test per group, labelled."""
+    out = subprocess.run(["ctest", "-N"], cwd=builds["double"], capture_output=True, text=True,
+                         timeout=60, check=True).stdout  # fmt: skip
+    for group in [*C_GROUPS, "fixed_sequence"]:
+        assert f"rtalloc_{group}" in out, out
+    assert f"Total Tests: {len(C_GROUPS) + 1}" in out
+    slow = subprocess.run(["ctest", "-N", "-L", "slow"], cwd=builds["double"], text=True,
+                          capture_output=True, timeout=60, check=True).stdout  # fmt: skip
+    assert "Total Tests: 2" in slow
 
 
 def test_float_build_tracks_the_double_build(builds: dict[str, Path]) -> None:
@@ -121,6 +140,6 @@ def test_float_unit_tests_pass_on_the_cortex_m4f(tmp_path: Path) -> None:
     target's own float library: newlib's sinf, atan2f...)."""
     elf = cortexm.build_tests(tmp_path, "cortex-m4f", single_precision=True)
     code, out = cortexm.run_tests(elf, "cortex-m4f")
-    m = re.search(r"rtalloc \S+ \(float\): checks (\d+) failures (\d+)", out)
+    m = re.search(r"rtalloc \S+ \(float\) all: checks (\d+) failures (\d+)", out)
     assert m is not None, out
     assert int(m[1]) > 100_000 and int(m[2]) == 0 and code == 0, out

@@ -74,7 +74,16 @@ if(RTALLOC_BUILD_TESTS AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/rtalloc_test.c)
   enable_testing()
   add_executable(rtalloc_test rtalloc_test.c)
   target_link_libraries(rtalloc_test rtalloc_embedded)
-  add_test(NAME rtalloc_test COMMAND rtalloc_test)
+  # One CTest test per group, so that a failure names its group; the random-command groups
+  # (10,000 allocations each, KKT-checked) are labelled slow: ctest -LE slow skips them.
+  foreach(group random_fixed_yaw random_free_yaw invalid_input limits deadline baked_entry_point)
+    add_test(NAME rtalloc_${group} COMMAND rtalloc_test ${group})
+    set_tests_properties(rtalloc_${group} PROPERTIES LABELS fast)
+  endforeach()
+  set_tests_properties(rtalloc_random_fixed_yaw rtalloc_random_free_yaw PROPERTIES LABELS slow)
+  # The fixed sequence that tests/test_c_library.py compares between float and double.
+  add_test(NAME rtalloc_fixed_sequence COMMAND rtalloc_test --dump)
+  set_tests_properties(rtalloc_fixed_sequence PROPERTIES LABELS fast)
 endif()
 
 # ---- the CMake package: find_package(rtalloc) gives rtalloc::rtalloc ----------------------

@@ -3,7 +3,9 @@
  * (cmake -DRTALLOC_BUILD_TESTS=ON; ctest). Plain C99 with asserts of its own (no framework):
  * every check counts, a failing one prints its line and the program exits 1.
  *
- *   rtalloc_test          the tests
+ *   rtalloc_test          every group of tests
+ *   rtalloc_test GROUP    one group (random_fixed_yaw, random_free_yaw, invalid_input, limits,
+ *                         deadline, baked_entry_point): each is its own CTest test
  *   rtalloc_test --dump   the answers to a fixed sequence, one line per sample (the float and
  *                         double builds are compared by tests/test_c_library.py)
  *
@@ -343,18 +345,43 @@ static void dump(void) {
   }
 }
 
+static void test_random_fixed_yaw(void) { test_random_commands(1); }
+static void test_random_free_yaw(void) { test_random_commands(0); }
+
+/* The groups, each its own CTest test (CMakeLists.txt); no argument runs them all. */
+static const struct {
+  const char *name;
+  void (*run)(void);
+} GROUPS[] = {
+    {"random_fixed_yaw", test_random_fixed_yaw},
+    {"random_free_yaw", test_random_free_yaw},
+    {"invalid_input", test_invalid_input},
+    {"limits", test_limits},
+    {"deadline", test_deadline},
+    {"baked_entry_point", test_baked_entry_point},
+};
+#define N_GROUPS (sizeof GROUPS / sizeof GROUPS[0])
+
 int main(int argc, char **argv) {
+  size_t i;
+  int ran = 0;
   if (argc > 1 && strcmp(argv[1], "--dump") == 0) {
     dump();
     return 0;
   }
-  test_random_commands(1);
-  test_random_commands(0);
-  test_invalid_input();
-  test_limits();
-  test_deadline();
-  test_baked_entry_point();
-  printf("rtalloc %s (%s): checks %d failures %d\n", RTALLOC_VERSION,
-         sizeof(rt_real) == 4 ? "float" : "double", g_checks, g_failures);
+  for (i = 0; i < N_GROUPS; ++i) {
+    if (argc > 1 && strcmp(argv[1], GROUPS[i].name) != 0) continue;
+    GROUPS[i].run();
+    ++ran;
+  }
+  if (!ran) {
+    printf("unknown test group %s; the groups:", argv[1]);
+    for (i = 0; i < N_GROUPS; ++i) printf(" %s", GROUPS[i].name);
+    printf("\n");
+    return 2;
+  }
+  printf("rtalloc %s (%s) %s: checks %d failures %d\n", RTALLOC_VERSION,
+         sizeof(rt_real) == 4 ? "float" : "double", argc > 1 ? argv[1] : "all", g_checks,
+         g_failures);
   return g_failures ? 1 : 0;
 }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from bridge_rig import rig  # noqa: F401  (the process-level bridge fixture)
@@ -48,3 +50,10 @@ ENGINE_HESSIANS = [
 def engine(request: pytest.FixtureRequest) -> str:
     """The SQP engine under test (the test runs once per engine)."""
     return str(request.param)
+
+
+def needs_tools(available: bool, what: str) -> pytest.MarkDecorator:
+    """Skip where the tools are missing on a developer's machine; in CI (``CI`` set, as
+    ``.ci/run`` runs) never: there a missing tool is a failed install step, so the tests run
+    and fail instead of hiding it."""
+    return pytest.mark.skipif(not available and not os.environ.get("CI"), reason=f"needs {what}")

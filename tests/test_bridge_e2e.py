@@ -216,11 +216,18 @@ def test_signing_on_both_ends_ignores_unsigned_commands(rig) -> None:
     unsigned = monitor(mport)
     d = daemon("px4", f"udpout:127.0.0.1:{port}", "--trajectory", str(tmp / "hop.csv"),
                "--signing-key", str(key))  # fmt: skip
-    time.sleep(4.0)
-    for _ in range(5):  # an unsigned DISARM (forced) must be ignored
+    # In flight and airborne (not after a fixed sleep, which could land before take-off):
+    # an unsigned forced DISARM must be ignored.
+    end = time.monotonic() + 90.0
+    while stage_of(tmp) != "flying" and time.monotonic() < end and d.poll() is None:
+        time.sleep(0.05)
+    assert stage_of(tmp) == "flying"
+    time.sleep(1.0)  # the HOP path is climbing by now
+    for _ in range(5):
         unsigned.link.mav.command_long_send(1, 1, 400, 0, 0, 21196, 0, 0, 0, 0, 0)
         unsigned.pump(0.2)
     assert "HEARTBEAT" not in unsigned.last  # the peer ignores the unsigned link entirely
+    assert stage_of(tmp) == "flying"  # still flying: the DISARM did nothing
     code, out = finish(d)
     assert code == 0, out
     summary = json.loads((tmp / "logs" / "bridge.json").read_text())

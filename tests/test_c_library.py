@@ -14,14 +14,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import needs_tools
 
 import rtalloc
 from rtalloc.embedded import cortexm
 from rtalloc.embedded.codegen import generate
 from rtalloc.embedded.tools import run_tool
 
-pytestmark = pytest.mark.skipif(
-    shutil.which("cmake") is None or shutil.which("gcc") is None, reason="needs cmake and gcc"
+pytestmark = needs_tools(
+    shutil.which("cmake") is not None and shutil.which("gcc") is not None, "cmake and gcc"
 )
 
 
@@ -134,7 +135,7 @@ def test_header_version_is_the_package_version() -> None:
     assert ".".join(p[1] for p in parts if p) == rtalloc.__version__
 
 
-@pytest.mark.skipif(not cortexm.tools_available(), reason="needs the cross tools")
+@needs_tools(cortexm.tools_available(), "the cross tools")
 def test_float_unit_tests_pass_on_the_cortex_m4f(tmp_path: Path) -> None:
     """The same C unit tests, float build, cross-compiled and run on QEMU's Cortex-M4F (the
     target's own float library: newlib's sinf, atan2f...)."""

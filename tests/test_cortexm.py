@@ -9,14 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import needs_tools
 
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings
 from rtalloc.cli import main
 from rtalloc.embedded import cortexm
 
-pytestmark = pytest.mark.skipif(
-    not cortexm.tools_available(), reason="arm-none-eabi-gcc / qemu-system-arm not installed"
-)
+pytestmark = needs_tools(cortexm.tools_available(), "arm-none-eabi-gcc and qemu-system-arm")
 P = QuadParams()
 B = AllocationBounds.paper()
 

@@ -12,7 +12,7 @@ import pytest
 from rtalloc import QuadParams
 from rtalloc.campaign import SpecError, parse_spec
 from rtalloc.campaign.flight import fly
-from rtalloc.campaign.results import by_demand, summarise
+from rtalloc.campaign.results import TIE_TOLERANCE_M, by_demand, summarise
 from rtalloc.sim.envelope import ALTITUDE, THRUST_MAX, TURN_RADIUS, envelope_trajectory
 from rtalloc.sim.trajectory import sample_many
 
@@ -84,7 +84,14 @@ def test_an_envelope_campaign_flies_and_summarises_per_demand(engine: str) -> No
     assert sum(b["cases"] for b in bins) == 6
     s = summarise(spec, rows, 1.0, 1)
     assert s["by_demand"]["tilt-limited vs sqp-fixed-yaw"]
-    assert s["paired"]["tilt-limited vs sqp-fixed-yaw"]["rms_ties"] >= 0
+    # The pairing, recomputed from the rows (A = tilt-limited): wins and ties as summarised.
+    pair = s["paired"]["tilt-limited vs sqp-fixed-yaw"]
+    rms = {(r["method"], r["case"]): r["rms_error_m"] for r in rows}
+    cases = sorted({r["case"] for r in rows})
+    gaps = [rms["tilt-limited", c] - rms["sqp-fixed-yaw", c] for c in cases]
+    assert pair["cases"] == len(cases) == 6
+    assert pair["rms_ties"] == sum(abs(g) <= TIE_TOLERANCE_M for g in gaps)
+    assert pair["rms_a_better"]["wins"] == sum(g < -TIE_TOLERANCE_M for g in gaps)
 
 
 def test_the_demand_draws_leave_other_kinds_unchanged() -> None:

@@ -177,20 +177,21 @@ def test_non_real_or_misshapen_input_is_a_value_error(bad) -> None:
 
 
 @pytest.mark.parametrize(
-    "argv",
+    ("argv", "says"),
     [
-        ["simulate", "--waypoints", "{wp}"],  # the last waypoint at t = 1e12 s, no --duration
-        ["simulate", "--duration", "1e6"],  # within --duration's range, but a 37 GiB log
-        ["run", "--rate", "1e5", "--duration", "86400"],
+        # The last waypoint at t = 1e12 s, no --duration: refused by the waypoint limits.
+        (["simulate", "--waypoints", "{wp}"], "waypoint 2: t = 1e+12 s is more than 86400 s"),
+        (["simulate", "--duration", "1e6"], "GiB"),  # within --duration's range: a 37 GiB log
+        (["run", "--rate", "1e5", "--duration", "86400"], "GiB"),
     ],
 )
-def test_huge_flights_are_refused_in_one_line_before_anything_runs(argv, tmp_path, capsys):
+def test_huge_flights_are_refused_in_one_line_before_anything_runs(argv, says, tmp_path, capsys):
     wp = tmp_path / "far.csv"
     wp.write_text("t,x,y,z\n0,0,0,0\n1e12,1,0,1\n")
     args = [a.format(wp=wp) for a in argv] + ["--out", str(tmp_path / "out")]
     assert rtalloc_cli.main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error:") and "GiB" in err[0], err
+    assert len(err) == 1 and err[0].startswith("error:") and says in err[0], err
 
 
 def test_a_baseline_allocator_needs_the_yaw_held() -> None:

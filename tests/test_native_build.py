@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import ctypes
 import itertools
-import math
 import re
 from importlib import resources
 
@@ -203,4 +202,3 @@ def test_unrolled_cholesky_solve_matches_the_general_spd_solve() -> None:
         np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(H @ np.array(x), q, rtol=1e-8, atol=1e-10)
     assert cholesky4([1.0, 2.0, 0, 0, 2.0, 1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0]) is None
-    assert math.isfinite(1.0)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import needs_tools
 
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings
 from rtalloc.embedded import cortexm
@@ -15,7 +16,7 @@ from rtalloc.embedded.pil import PILAllocator, compare_flights
 from rtalloc.sim.simulation import SimulationConfig, simulate
 from rtalloc.sim.trajectory import paper_trajectory
 
-pytestmark = pytest.mark.skipif(not cortexm.tools_available(), reason="needs the cross tools")
+pytestmark = needs_tools(cortexm.tools_available(), "the cross tools")
 P = QuadParams()
 FLOAT = SQPSettings(optimality_tolerance=1e-4, constraint_tolerance=1e-4, function_tolerance=1e-5)
 

@@ -74,7 +74,9 @@ def test_tracking_and_landing(logs, metrics) -> None:
 def test_closed_form_exceeds_bounds_that_the_numerical_method_keeps(metrics) -> None:
     assert metrics["analytic"]["max_abs_reference_angle_deg"][1] > 18.0
     assert metrics["analytic"]["samples_outside_bounds"] > 100
-    for m in ("analytic-saturated", "sqp-fixed-yaw", "sqp-bounded-yaw"):
+    bounded = [m for m in METHODS if m != "analytic"]
+    assert {"tilt-limited", "sqp-yaw-return"} <= set(bounded)  # every bounded method, checked
+    for m in bounded:
         assert metrics[m]["samples_outside_bounds"] == 0, m
         assert metrics[m]["samples_over_rate_limit"] == 0, m
 

@@ -4,7 +4,9 @@ while a flood hits its port during a flight.
 Part 1 (in process): the cost of :func:`firmware_bridge.framing.scan` and of the link's
 datagram path for each kind of datagram, p50/p99/max over many repetitions, against a valid
 frame in the same run. Part 2 (processes on loopback): the SITL peer flies a 16 s hop with the
-daemon listening on ``udpin``; during 10 s of the flight a flooder sends one kind of traffic to
+daemon listening on ``udpin``, its kernel filter on (the socket connected to the vehicle once
+heard: the kernel drops other senders) and off (every datagram read and dropped in user space);
+during 10 s of the flight a flooder sends one kind of traffic to
 the daemon's port; the daemon's CPU time over that window (from /proc) is compared with a
 window of the same flight without traffic, and the flight's outcome and failsafe are read from
 ``bridge.json``. Targets: 50,000 junk datagrams/s for 10 s with no failsafe; 64 KB datagrams at
@@ -101,7 +103,8 @@ port, rate, seconds, kind = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
 payload = {"junk": bytes([0xFD, 9, 0, 0, 0, 1, 1, 0, 0, 0]) + bytes(11),
-           "mtu": b"\\xfe" * 1472, "64k": b"\\xfe" * 65000}[kind]
+           "mtu": b"\\xfe" * 1472, "64k": b"\\xfe" * 65000,
+           "frames": bytes.fromhex(sys.argv[5]) if len(sys.argv) > 5 else b""}[kind]
 start = time.monotonic(); sent = 0
 while (now := time.monotonic()) - start < seconds:
     due = int((now - start) * rate)
@@ -134,16 +137,28 @@ def _stage(log_dir: Path) -> str | None:
         return None
 
 
-def flood_flight(kind: str | None, rate: float, seconds: float) -> dict[str, object]:
+def _foreign_frame() -> str:
+    """A valid HEARTBEAT from another system (sysid 200): CRC-checked and decoded in user
+    space, then dropped as not the vehicle's."""
+    mav = mavlink2.MAVLink(None, 200, 1)
+    return bytes(mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav)).hex()
+
+
+def flood_flight(
+    kind: str | None, rate: float, seconds: float, kernel_filter: bool = True
+) -> dict[str, object]:
     """One flight with ``kind`` traffic at ``rate``/s for ``seconds`` into the daemon's port
-    (None: no traffic). CPU of the daemon over the window, outcome of the flight."""
+    (None: no traffic), the daemon's kernel filter on or off. CPU of the daemon over the
+    window, outcome of the flight."""
     tmp = Path(tempfile.mkdtemp(prefix="rtalloc-attack-"))
     (tmp / "hop.csv").write_text(HOP)
+    config = tmp / "bridge.toml"
+    config.write_text(f"[bridge]\nudp_kernel_filter = {str(kernel_filter).lower()}\n")
     port = _free_port()
     py = [sys.executable, "-m", "firmware_bridge"]
     daemon = subprocess.Popen(
         [*py, "run", "--connect", f"udpin:127.0.0.1:{port}", "--trajectory",
-         str(tmp / "hop.csv"), "--log-dir", str(tmp / "logs")],
+         str(tmp / "hop.csv"), "--log-dir", str(tmp / "logs"), "--config", str(config)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     time.sleep(0.5)
@@ -160,7 +175,8 @@ def flood_flight(kind: str | None, rate: float, seconds: float) -> dict[str, obj
         sent = 0
         if kind is not None:
             flood = subprocess.run(
-                [sys.executable, "-c", FLOODER, str(port), str(rate), str(seconds), kind],
+                [sys.executable, "-c", FLOODER, str(port), str(rate), str(seconds), kind,
+                 _foreign_frame()],
                 capture_output=True, text=True, check=True,
             )  # fmt: skip
             sent = int(flood.stdout)
@@ -177,6 +193,7 @@ def flood_flight(kind: str | None, rate: float, seconds: float) -> dict[str, obj
     link = s["link"]
     return {
         "traffic": kind or "none",
+        "kernel_filter": kernel_filter,
         "rate_per_s": rate if kind else 0.0,
         "sent": sent,
         "daemon_cpu_percent": 100.0 * (c1 - c0) / (t1 - t0),
@@ -209,15 +226,16 @@ def main() -> None:
           f"{over['p99_us']:8.1f} {over['max_us']:8.1f}  (dropped unread)")  # fmt: skip
     flights = [
         flood_flight(None, 0.0, seconds),
-        flood_flight("junk", 50_000.0, seconds),
-        flood_flight("mtu", 1_400_000 / 1472, seconds),
-        flood_flight("64k", 100.0, seconds),
-    ]
+        *(flood_flight(kind, rate, seconds, kf) for kind, rate in
+          (("junk", 50_000.0), ("frames", 50_000.0), ("mtu", 1_400_000 / 1472), ("64k", 100.0))
+          for kf in (True, False)),
+    ]  # fmt: skip
     print(f"\nflights with traffic into the daemon's port for {seconds:.0f} s")
-    print(f"{'traffic':<8} {'rate/s':>9} {'sent':>8} {'daemon CPU %':>12} {'outcome':<16} "
-          f"{'failsafe':<10} {'vehicle':<20} {'missed':>6}")  # fmt: skip
+    print(f"{'traffic':<8} {'filter':<7} {'rate/s':>9} {'sent':>8} {'daemon CPU %':>12} "
+          f"{'outcome':<16} {'failsafe':<10} {'vehicle':<20} {'missed':>6}")  # fmt: skip
     for f in flights:
-        print(f"{f['traffic']:<8} {f['rate_per_s']:>9.0f} {f['sent']:>8} "
+        flt = "kernel" if f["kernel_filter"] else "user"
+        print(f"{f['traffic']:<8} {flt:<7} {f['rate_per_s']:>9.0f} {f['sent']:>8} "
               f"{f['daemon_cpu_percent']:>12.1f} {f['outcome']:<16} "
               f"{f['failsafe_reason']!s:<10} {f['vehicle_state']:<20} "
               f"{f['loop_missed']:>6}")  # fmt: skip

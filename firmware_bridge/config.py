@@ -50,6 +50,11 @@ class BridgeConfig:
         doc="bytes/s the link carries each way, where it is slower than its port (a radio's "
         "air rate); a serial line carries baud / 10; unset on UDP/TCP: no budget",
     )
+    udp_kernel_filter: bool = option(
+        True,
+        doc="udpin: once the vehicle is heard, connect the socket to it so the kernel drops "
+        "every other sender's datagrams (a flood from elsewhere costs nothing)",
+    )
     link_margin: float = option(
         0.8, 0.1, 1.0, doc="share of the link's capacity the budget may plan to use"
     )

@@ -168,6 +168,7 @@ class BridgeDaemon:
             signing_key=signing_key,
             tlog=tlog,
             capacity=cfg.link_capacity,
+            kernel_filter=cfg.udp_kernel_filter,
         )
         self.setpoint_link = (
             MavLink(setpoints_url, cfg.system_id, cfg.component_id, signing_key=signing_key)

@@ -148,6 +148,9 @@ class MavLink:
     capacity : float, optional
         Bytes per second the link carries each way, where the transport cannot know it (a
         radio whose air rate is below its UART's); a serial line's is its baud rate / 10.
+    kernel_filter : bool
+        ``udpin``: once locked onto the vehicle, connect the socket to it so the kernel drops
+        every other sender (``UdpTransport.lock``).
 
     Messages that carry ``target_system``/``target_component`` are accepted when addressed to
     this end's ids or broadcast (0).
@@ -163,6 +166,7 @@ class MavLink:
         tlog: str | Path | None = None,
         link_id: int = 0,
         capacity: float | None = None,
+        kernel_filter: bool = True,
     ) -> None:
         for name, v in (("source_system", source_system), ("source_component", source_component)):
             if not 0 < v < 256:
@@ -174,7 +178,7 @@ class MavLink:
         #: Bytes of CRC-valid frames received / sent, per message id (the link budget's input).
         self.rx_bytes_by_id: Counter[int] = Counter()
         self.tx_bytes_by_id: Counter[int] = Counter()
-        self.transport = open_transport(url, self.counters, baud, capacity)
+        self.transport = open_transport(url, self.counters, baud, capacity, kernel_filter)
         self.mav = MAVLink(_Sink(self), source_system, source_component)
         # Receiving decodes with a separate object that has no key: signatures are checked here
         # (framing.SignatureChecker) before pymavlink sees the frame.

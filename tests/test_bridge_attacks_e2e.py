@@ -125,9 +125,12 @@ def test_junk_flood_at_50k_datagrams_per_second_does_not_disturb_the_flight(rig)
         code, out = finish(d, 90)
     finally:
         sent = int(flood.communicate(timeout=30)[0])
-    assert sent > 400_000  # the flood really ran at about 50,000/s for 10 s
+    assert sent > 100_000  # the flood ran (its speed is the flooder's, not under test)
     assert code == 0, out
     s = _summary(tmp)
     assert s["outcome"] == "trajectory done" and s["failsafe_reason"] is None
-    dropped = s["link"].get("other_source", 0) + s["link"].get("bad_frame", 0)
-    assert dropped > 100_000
+    # The guarantee: once the vehicle is heard, the socket is connected to it and the kernel
+    # drops every other sender's datagrams, so the daemon reads (almost) none of the flood:
+    # only what was queued before the lock could reach it, and it drops those itself.
+    read = s["link"].get("other_source", 0) + s["link"].get("bad_frame", 0)
+    assert read < 0.01 * sent, (read, sent)

@@ -165,7 +165,9 @@ def test_several_frames_after_garbage_in_one_datagram_through_the_link() -> None
 
 
 def test_locked_link_drops_other_senders_and_replies_only_to_the_vehicle() -> None:
-    rx = MavLink("udpin:127.0.0.1:0", 1, 191)
+    # The user-space filter (the kernel's is the next test): a datagram from another sender is
+    # read, counted and dropped.
+    rx = MavLink("udpin:127.0.0.1:0", 1, 191, kernel_filter=False)
     port = rx.local_address[1]
     vehicle = MavLink(f"udpout:127.0.0.1:{port}", 1, 1)
     intruder = MavLink(f"udpout:127.0.0.1:{port}", 1, 1)
@@ -263,3 +265,32 @@ def test_runs_of_start_markers_are_skipped_whole_and_a_frame_after_them_is_found
         framing._candidate = real
     assert [f.data for f in res.frames] == [good]
     assert len(calls) < 60  # not one header decode per byte
+
+
+@pytest.mark.parametrize("kernel_filter", [True, False])
+def test_a_locked_udpin_link_drops_other_senders_in_the_kernel(kernel_filter: bool) -> None:
+    """Once locked onto the vehicle, a udpin socket connected to it never even reads another
+    sender's datagrams (the kernel drops them: nothing is counted); without the kernel filter
+    they are read and dropped in user space (``other_source``). The vehicle's frames arrive
+    either way, and replies go to the vehicle only."""
+    rx = MavLink("udpin:127.0.0.1:0", 1, 191, kernel_filter=kernel_filter)
+    port = rx.local_address[1]
+    vehicle = MavLink(f"udpout:127.0.0.1:{port}", 1, 1)
+    stranger = MavLink(f"udpout:127.0.0.1:{port}", 7, 1)
+    try:
+        vehicle.mav.heartbeat_send(2, 12, 0, 0, 4)
+        assert len(_drain(rx)) == 1
+        rx.lock_peer(rx.last_source)
+        for k in range(200):
+            stranger.mav.heartbeat_send(2, 12, 0, 0, 4)
+            if k % 20 == 0:
+                vehicle.mav.heartbeat_send(2, 12, 0, 0, 4)
+        got = _drain(rx)
+        assert len(got) == 10 and all(m.get_srcSystem() == 1 for m in got)
+        assert rx.counters["other_source"] == (0 if kernel_filter else 200)
+        assert rx.transport.connected is kernel_filter
+        rx.mav.heartbeat_send(6, 8, 0, 0, 4)  # a reply reaches the vehicle, not the stranger
+        assert len(_drain(vehicle)) == 1 and _drain(stranger) == []
+    finally:
+        for link in (rx, vehicle, stranger):
+            link.close()

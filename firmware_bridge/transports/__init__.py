@@ -29,7 +29,11 @@ DEFAULT_BAUD = 115200
 
 
 def open_transport(
-    url: str, counters: Counter[str], baud: int | None = None, capacity: float | None = None
+    url: str,
+    counters: Counter[str],
+    baud: int | None = None,
+    capacity: float | None = None,
+    kernel_filter: bool = True,
 ) -> UdpTransport | TcpTransport | SerialTransport:
     """The transport for ``url``; ValueError naming the URL when it is not one.
 
@@ -39,7 +43,7 @@ def open_transport(
         raise ValueError(f"link capacity {capacity!r} must be a positive number of bytes/s")
     kind, _, _ = url.partition(":")
     if kind in ("udpin", "udpout", "udp"):
-        return UdpTransport(url, counters, capacity)
+        return UdpTransport(url, counters, capacity, kernel_filter)
     if kind in ("tcp", "tcpin"):
         return TcpTransport(url, counters, capacity)
     if is_serial_url(url):

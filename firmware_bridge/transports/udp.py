@@ -40,11 +40,19 @@ class UdpTransport:
 
     is_stream = False
 
-    def __init__(self, url: str, counters: Counter[str], capacity: float | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        counters: Counter[str],
+        capacity: float | None = None,
+        kernel_filter: bool = True,
+    ) -> None:
         kind, _, _ = url.partition(":")
         host, port = parse_host_port(url, listen=kind != "udpout")
         self.counters = counters
         self.capacity = capacity
+        self.kernel_filter = kernel_filter
+        self.connected = False
         self.dest: Address | None = None
         self.locked: Address | None = None
         self.clients: OrderedDict[Address, None] = OrderedDict()
@@ -58,6 +66,7 @@ class UdpTransport:
             sock.bind((host, port))
         sock.setblocking(False)
         self.sock = sock
+        self._bound = (host, port)
         self._rx = bytearray(65536)
         self._view = memoryview(self._rx)
 
@@ -66,12 +75,33 @@ class UdpTransport:
         return self.sock.getsockname()
 
     def lock(self, addr: Address | None) -> None:
-        """Accept datagrams from ``addr`` only (``udpin``); replies go there only. None unlocks."""
+        """Accept datagrams from ``addr`` only (``udpin``); replies go there only. None unlocks.
+
+        With ``kernel_filter`` the socket is also connected to ``addr``: the kernel then drops
+        every other sender's datagrams before they are queued, so a flood from elsewhere costs
+        the daemon nothing and cannot push the vehicle's frames out of the receive buffer.
+        Datagrams queued before the lock are still checked here (``other_source``)."""
         if self.dest is not None:
             return
+        if addr is None and self.connected:
+            self._reopen()  # a connected UDP socket cannot be unconnected portably
         self.locked = addr
         if addr is not None:
             self.clients = OrderedDict([(addr, None)])
+            if self.kernel_filter and not self.connected:
+                try:
+                    self.sock.connect(addr)
+                    self.connected = True
+                except OSError:
+                    self.counters["connect_error"] += 1  # the user-space filter still holds
+
+    def _reopen(self) -> None:
+        self.sock.close()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        _grow_receive_buffer(sock)
+        sock.bind(self._bound)
+        sock.setblocking(False)
+        self.sock, self.connected = sock, False
 
     def heard(self, addr: Address) -> None:
         """``addr`` sent valid MAVLink: it gets replies (``udpin``)."""
@@ -101,8 +131,11 @@ class UdpTransport:
                 return self._view[:n].tobytes(), addr
 
     def write(self, data: bytes) -> bool:
-        dests = [self.dest] if self.dest is not None else list(self.clients)
         try:
+            if self.connected:
+                self.sock.send(data)
+                return True
+            dests = [self.dest] if self.dest is not None else list(self.clients)
             for d in dests:
                 self.sock.sendto(data, d)
         except OSError:

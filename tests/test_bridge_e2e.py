@@ -266,10 +266,12 @@ def test_service_mode_allocates_upstream_accelerations(rig) -> None:
     hold.set()
     idle.join(2)
     t0 = time.monotonic()
+    refused = 0
     while time.monotonic() - t0 < 3.0:
         up = -1.0 if time.monotonic() - t0 < 1.5 else 1.0  # NED: up, then brake
         send(0, 1, 191, M.MAV_FRAME_LOCAL_NED, 0xC3F, 0, 0, 0, 0, 0, 0, 0, 0, up, 0, 0)
         send(0, 1, 191, M.MAV_FRAME_LOCAL_NED, 0x0, 0, 0, 0, 0, 0, 0, 0, 0, 5, 0, 0)  # refused
+        refused += 1
         mon.pump(0.02)
     z_up = -mon.last["LOCAL_POSITION_NED"].z
     code, out = finish(d, 30)
@@ -277,7 +279,8 @@ def test_service_mode_allocates_upstream_accelerations(rig) -> None:
     assert code == 0, out
     assert z_up > 0.5  # 1.5 s at 1 m/s^2 up, then braking: about 1.1 m
     summary = json.loads((tmp / "logs" / "bridge.json").read_text())
-    assert summary["counts"]["rejected_setpoints"] > 50  # the mask-0 setpoints
+    # Every mask-0 setpoint sent was refused (however many a loaded machine managed to send).
+    assert refused > 10 and summary["counts"]["rejected_setpoints"] == refused
 
 
 def test_tcp_link_as_ardupilot_sitl_offers(rig, tmp_path: Path) -> None:

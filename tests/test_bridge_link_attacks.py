@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import resource
 import socket
 import struct
 import time
@@ -224,6 +225,7 @@ def test_tcp_client_never_blocks_and_reconnects_in_the_background() -> None:
     srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     srv.bind(("127.0.0.1", 0))
     srv.listen(1)
+    srv.settimeout(10.0)  # a broken reconnect fails here instead of hanging the suite
     port = srv.getsockname()[1]
     link = MavLink(f"tcp:127.0.0.1:{port}", 1, 191)
     conn, _ = srv.accept()
@@ -231,14 +233,20 @@ def test_tcp_client_never_blocks_and_reconnects_in_the_background() -> None:
     link.mav.heartbeat_send(6, 8, 0, 0, 4)
     assert conn.recv(100)
     conn.close()  # the autopilot drops the link
+    # "Never blocks", measured so that a loaded machine cannot change the verdict: a call that
+    # blocks (a sleep, a blocking connect or write) gives up the CPU voluntarily; being
+    # preempted by other load is an involuntary switch and does not count.
+    blocked = 0
     worst = 0.0
     for _ in range(200):
+        before = resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw
         t = time.perf_counter()
         link.poll()
         link.mav.heartbeat_send(6, 8, 0, 0, 4)
         worst = max(worst, time.perf_counter() - t)
+        blocked += resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw - before
         time.sleep(0.01)
-    assert worst < 0.05  # pymavlink's autoreconnect slept about 5 s here
+    assert blocked == 0, (blocked, worst)  # pymavlink's autoreconnect slept about 5 s here
     conn2, _ = srv.accept()  # the link came back by itself
     link.poll()
     link.mav.heartbeat_send(6, 8, 0, 0, 4)

@@ -81,14 +81,12 @@ class _Recorder:
 
 
 def test_a_late_tick_still_gives_the_allocator_a_budget() -> None:
-    import time
-
+    """An injected clock: the verdict does not depend on how busy the machine is."""
+    now = [100.0]
     closed = _FakeClosed(0.001)
-    step = RealTimeStep(closed, _Recorder(), allocation_fraction=0.5)  # type: ignore[arg-type]
-    late_deadline = time.perf_counter() - 0.01  # this tick's deadline passed 10 ms ago
-    before = time.perf_counter()
-    step(0, late_deadline)
-    assert closed.deadlines[0] >= before + MIN_BUDGET_FRACTION * 0.001
-    on_time = time.perf_counter() + 0.001
-    step(1, on_time)
-    assert math.isclose(closed.deadlines[1], on_time - 0.001 + 0.0005)
+    step = RealTimeStep(closed, _Recorder(), allocation_fraction=0.5, clock=lambda: now[0])  # type: ignore[arg-type]
+    step(0, now[0] - 0.01)  # this tick's deadline passed 10 ms ago
+    assert math.isclose(closed.deadlines[0], now[0] + MIN_BUDGET_FRACTION * 0.001)
+    now[0] = 200.0
+    step(1, now[0] + 0.001)  # on time: the tick started now, half the period to allocate
+    assert math.isclose(closed.deadlines[1], now[0] + 0.0005)

@@ -66,9 +66,14 @@ class RealTimeStep:
     """
 
     def __init__(
-        self, closed: ClosedLoop, recorder: LogRecorder, allocation_fraction: float = 0.5
+        self,
+        closed: ClosedLoop,
+        recorder: LogRecorder,
+        allocation_fraction: float = 0.5,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.closed = closed
+        self.clock = clock  # the loop's clock (injectable for tests)
         self.recorder = recorder
         self.offset = 0
         self.period = closed.config.control_period
@@ -85,7 +90,7 @@ class RealTimeStep:
         # A tick that starts late still gives the allocator a small budget from now: with a
         # zero budget it could only hold the last reference (a flagged fallback), while its own
         # bounded worst case (SQPSettings.realtime) keeps the overrun small.
-        alloc_deadline = max(deadline - self.period + self.budget, time.perf_counter() + self.floor)
+        alloc_deadline = max(deadline - self.period + self.budget, self.clock() + self.floor)
         closed.step(deadline=alloc_deadline)
         rec = self.recorder
         rec.record(closed, x_before, t)

@@ -118,6 +118,12 @@ print(sent)
 
 def test_junk_flood_at_50k_datagrams_per_second_does_not_disturb_the_flight(rig) -> None:
     d, _, _, tmp, dport = start_udpin_hop(rig)
+    # From the moment the vehicle is heard (the set-up starts right after): before it, nothing
+    # filters a flood, and a flood then can only delay the connection (a safe refusal).
+    end = time.monotonic() + 60.0
+    while stage_of(tmp) in (None, "connecting") and time.monotonic() < end and d.poll() is None:
+        time.sleep(0.02)
+    assert stage_of(tmp) not in (None, "connecting")
     flood = subprocess.Popen(
         [sys.executable, "-c", FLOOD, str(dport), "50000", "10"], stdout=subprocess.PIPE, text=True
     )

@@ -825,6 +825,8 @@ class BridgeDaemon:
                 unmet[0] = unmet_acceleration(tau, z, self.params)
             self.state_ages.add(self.vehicle.state_age())
             state = (*pos, *st.velocity, *st.attitude, *st.body_rates)
+            if flog.full():  # chunks could not be written for a long while: the row is lost
+                flog.dropped_rows += 1
             rec.record_values(t, state, ref, tau, result, (z[3], math.nan, math.nan, math.nan))
             flog.maybe_write_chunk(t)
             return None
@@ -1036,18 +1038,18 @@ class BridgeDaemon:
     def write_logs(self) -> None:
         if self.flightlog.errors:
             self.counts["log_errors"] = self.counts.get("log_errors", 0) + self.flightlog.errors
+        if self.flightlog.dropped_rows:
+            self.counts["log_dropped_rows"] = self.flightlog.dropped_rows
         self.flightlog.finish(self.summary())
         self._write_metrics()
 
     def _write_metrics(self) -> None:
         """``metrics.json`` in the schema of ``rtalloc simulate`` and ``run`` (mode "bridge")."""
-        rec, bounds = self.flightlog.recorder, self.bounds
-        if self.log_dir is None or rec is None or rec.n < 2 or bounds is None:
+        whole, bounds = self.flightlog.whole_log(), self.bounds
+        if self.log_dir is None or whole is None or whole.n < 2 or bounds is None:
             return
         try:
-            metrics = compute_metrics(
-                rec.log("bridge"), bounds, fixed_yaw=self.config.yaw_mode == "hold"
-            )
+            metrics = compute_metrics(whole, bounds, fixed_yaw=self.config.yaw_mode == "hold")
             setup = {"control_period_s": self.period, "flavor": self.flavor.name}
             alloc = getattr(self, "allocator", None)
             entry = {

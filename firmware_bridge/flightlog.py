@@ -4,7 +4,12 @@
   step) and, every ``chunk_period`` seconds, the rows since the last chunk are written to
   ``bridge.chunks/NNNNN.npz`` (written under a temporary name, then renamed: every chunk on disk
   is complete). After a SIGKILL, :func:`read_flight_log` joins the chunks.
-* At the end, ``bridge.npz`` holds every row (the same arrays as ``rtalloc simulate``).
+* With a log folder the buffer is a rolling one of at most :data:`ROLLING_ROWS` rows: once a
+  chunk is on disk its rows are forgotten, so resident memory does not grow with the flight
+  (service mode may fly for hours). A chunk that cannot be written keeps its rows in memory
+  until the buffer is full; then rows are dropped and counted (``dropped_rows``).
+* At the end, ``bridge.npz`` holds every row (the same arrays as ``rtalloc simulate``), joined
+  from the chunks.
 * ``bridge.json`` (the outcome, counters and events) is rewritten atomically whenever the
   daemon's stage changes, so after a kill it says how far the flight got.
 * Any ``OSError`` (ENOSPC, EFBIG under ``RLIMIT_FSIZE``, a read-only folder) is counted in
@@ -23,11 +28,14 @@ from typing import Any
 import numpy as np
 
 from rtalloc.sim.outputs import save_log
-from rtalloc.sim.simulation import LogRecorder
+from rtalloc.sim.simulation import LogRecorder, SimulationLog
 
 log = logging.getLogger(__name__)
 
 CHUNK_DIR = "bridge.chunks"
+#: Rows the rolling buffer holds (a minute at 1 kHz, 20 minutes at 50 Hz): at least a few chunks
+#: that could not be written.
+ROLLING_ROWS = 60_000
 
 
 class FlightLog:
@@ -38,7 +46,9 @@ class FlightLog:
         self.recorder: LogRecorder | None = None
         self.chunk_period = chunk_period
         self.errors = 0
-        self._written = 0  # rows already in chunks
+        self._written = 0  # rows of the buffer already in chunks
+        self.rows = 0  # rows recorded in the flight (chunks and buffer)
+        self.dropped_rows = 0
         self._next_chunk_time = chunk_period
         self._chunks = 0
         self._warned = False
@@ -46,20 +56,31 @@ class FlightLog:
             self._try(lambda: (log_dir / CHUNK_DIR).mkdir(parents=True, exist_ok=True))
 
     def allocate(self, capacity: int) -> LogRecorder:
-        """The row buffer for a flight of up to ``capacity`` samples (allocated once)."""
+        """The row buffer for a flight of up to ``capacity`` samples (allocated once; with a
+        log folder at most :data:`ROLLING_ROWS`, rolled over as chunks are written)."""
+        if self.dir is not None:
+            capacity = min(capacity, ROLLING_ROWS)
         self.recorder = LogRecorder(capacity)
         return self.recorder
+
+    def full(self) -> bool:
+        """The buffer is full: the next row would be dropped (counted)."""
+        rec = self.recorder
+        return rec is not None and rec.n >= rec.capacity
 
     def _try(self, action: Any) -> bool:
         try:
             action()
             return True
         except OSError as exc:
-            self.errors += 1
-            if not self._warned:
-                log.warning("flight log degraded (%s); the flight continues", exc)
-                self._warned = True
+            self._failed(exc)
             return False
+
+    def _failed(self, exc: Exception) -> None:
+        self.errors += 1
+        if not self._warned:
+            log.warning("flight log degraded (%s); the flight continues", exc)
+            self._warned = True
 
     def maybe_write_chunk(self, t: float) -> None:
         """Write the rows since the last chunk when ``chunk_period`` has passed (flight time)."""
@@ -82,8 +103,11 @@ class FlightLog:
             os.replace(tmp, path)
 
         if self._try(write):
+            self.rows += n - self._written
             self._written = n
             self._chunks += 1
+            if self.dir is not None and n >= rec.capacity // 2:
+                rec.n = self._written = 0  # on disk: the buffer rolls over
 
     def finish(self, summary: dict[str, Any]) -> None:
         """The last chunk, ``bridge.npz`` and ``bridge.json``."""
@@ -92,8 +116,26 @@ class FlightLog:
             return
         if rec is not None:
             self.write_chunk()
-            self._try(lambda: save_log(rec.log("bridge"), d / "bridge.npz"))
+            whole = self.whole_log()
+            if whole is not None:
+                self._try(lambda: save_log(whole, d / "bridge.npz"))
         self.write_summary(summary)
+
+    def whole_log(self) -> SimulationLog | None:
+        """Every row of the flight: the chunks on disk and the buffer's unwritten rows."""
+        rec = self.recorder
+        if rec is None:
+            return None
+        if self.dir is None or self._chunks == 0:
+            return rec.log("bridge")
+        try:
+            parts = [dict(np.load(p)) for p in sorted((self.dir / CHUNK_DIR).glob("*.npz"))]
+        except (OSError, ValueError) as exc:  # a chunk lost on disk: what the buffer still has
+            self._failed(exc)
+            return rec.log("bridge")
+        tail = {k: v[self._written : rec.n] for k, v in rec.arrays.items()}
+        arrays = {k: np.concatenate([*(c[k] for c in parts), tail[k]]) for k in rec.arrays}
+        return SimulationLog(arrays, "bridge")
 
     def write_summary(self, summary: dict[str, Any]) -> None:
         if self.dir is None:

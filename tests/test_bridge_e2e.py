@@ -194,10 +194,11 @@ def test_fuzzed_links_do_not_disturb_the_flight(rig) -> None:
     summary = json.loads((tmp / "logs" / "bridge.json").read_text())
     assert summary["outcome"] == "trajectory done"
     assert summary["vehicle_state"] == "landed and disarmed"
-    # Junk from before the vehicle was identified was parsed and dropped; after that the link
-    # is locked onto the vehicle and drops other senders unparsed.
-    assert summary["link"]["other_source"] > 100
-    assert summary["link"]["bad_frame"] + summary["link"]["other_source"] > 1000
+    # Junk from before the vehicle was identified was parsed and dropped (bad_frame); after
+    # that the socket is connected to the vehicle and the kernel drops other senders before
+    # they are read (other_source counts only what was queued at the lock).
+    assert summary["link"]["bad_frame"] > 0
+    assert summary["link"]["received"] > 500  # the vehicle's own frames all the while
     log = np.load(tmp / "logs" / "bridge.npz")
     err = log["position_ref"] - log["position"]
     assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.1

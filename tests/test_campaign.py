@@ -300,5 +300,6 @@ def test_finished_batches_do_not_stay_in_the_workers_memory(tmp_path: Path) -> N
     assert summary["flights"] == 16 and len(held) == 16
     # At the last batch every result has been collected; those released may still be on their
     # way to the worker (one message each). Keeping them all held 16 here (measured: 16, 16),
-    # releasing them 1 (1, 1, 1), while the worker ran up to 7 batches ahead of the client.
-    assert held[-1] <= 4, held
+    # releasing them 1 (1, 1, 1), while the worker ran up to 7 batches ahead of the client: the
+    # bound separates the two whatever the machine's load (a lag of up to 7 releases passes).
+    assert held[-1] < len(held) // 2, held

@@ -3,7 +3,8 @@ bytes each way at a baud rate (10 bits a byte, 8N1), the way a UART or a telemet
 
 ``a_path`` and ``b_path`` are stable paths (symlinks to the pseudo-terminals' slave ends) that
 the daemon and the SITL peer open as serial devices. Options: byte loss and bit errors (each
-byte independently), a bounded buffer per direction (a radio's: bytes beyond it are lost),
+byte independently), a bounded buffer per direction (default 4 KiB, a flight controller's
+serial buffer: 0.7 s at 57,600 baud; bytes beyond it are lost, as a UART or a radio drops them),
 bytes injected into one direction (a router sharing the port), and :meth:`unplug` /
 :meth:`replug` (the master ends close, the paths vanish, then come back on new pseudo-terminals).
 """
@@ -88,7 +89,7 @@ class PacedRelay:
         baud: int,
         loss: float = 0.0,
         bit_error: float = 0.0,
-        buffer_bytes: int = 1 << 20,
+        buffer_bytes: int = 4096,
         seed: int = 0,
     ) -> None:
         self.folder = folder

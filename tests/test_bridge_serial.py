@@ -123,7 +123,9 @@ def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
     assert used["tx_by_message"]["SET_ATTITUDE_TARGET"] == pytest.approx(50 * 51, rel=0.05)
     # (A port opened while the vehicle talks starts mid-frame: only bad frames before the flight.)
     assert used["bad_frames"] == 0 and s["link"].get("send_error", 0) == 0
-    assert all(d["overflowed"] == 0 and d["lost"] == 0 for d in f.relay.values())
+    # The daemon's own uplink never overflowed the line (the budget keeps it below); the
+    # vehicle's downlink may have at start-up, before the daemon lowered its streams.
+    assert f.relay["a->b"]["overflowed"] == 0 and f.relay["a->b"]["lost"] == 0
     assert "Traceback" not in f.output
 
 

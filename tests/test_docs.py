@@ -19,6 +19,10 @@ from firmware_bridge.cli import build_parser as bridge_parser
 from firmware_bridge.config import BridgeConfig
 from rtalloc.cli import build_parser as rtalloc_parser
 
+# The Sphinx builds take a core each: one worker runs them all (--dist loadgroup), so they never
+# crowd out the wall-clock flights of the end-to-end tests.
+pytestmark = pytest.mark.xdist_group("docs")
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 

@@ -112,16 +112,23 @@ def test_the_doctests_pass(tmp_path: Path) -> None:
 
 
 def _broken_copy(tmp: Path, page: str) -> Path:
+    """The site's configuration (conf.py and its extension: the same -W -n rules) around one
+    page: the build takes seconds, and it is the configuration that is under test."""
     src = tmp / "docs"
-    shutil.copytree(DOCS, src, ignore=shutil.ignore_patterns("_build"))
-    (src / "broken.md").write_text(page)
-    index = src / "index.md"
-    index.write_text(index.read_text().replace("changelog\n```", "changelog\nbroken\n```"))
+    src.mkdir(parents=True)
+    shutil.copy2(DOCS / "conf.py", src / "conf.py")
+    shutil.copytree(DOCS / "_ext", src / "_ext")
+    (src / "_static").mkdir()
+    (src / "index.md").write_text(page)
     return src
 
 
 def test_a_broken_cross_reference_fails_the_build(tmp_path: Path) -> None:
-    src = _broken_copy(tmp_path, "# Broken\n\nSee {py:func}`rtalloc.no_such_function`.\n")
+    sound = "# Fine\n\n```{eval-rst}\n.. autofunction:: rtalloc.load_waypoints\n```\n\n"
+    good = _broken_copy(tmp_path / "good", sound + "See {py:func}`rtalloc.load_waypoints`.\n")
+    done = _sphinx(good, tmp_path / "good-out")
+    assert done.returncode == 0, done.stderr  # the same set-up builds a sound page
+    src = _broken_copy(tmp_path / "bad", "# Broken\n\nSee {py:func}`rtalloc.no_such_function`.\n")
     done = _sphinx(src, tmp_path / "out")
     assert done.returncode != 0
     assert "rtalloc.no_such_function" in done.stderr

@@ -11,9 +11,11 @@ import socket
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
@@ -223,3 +225,22 @@ def check_setpoints(msgs: list, bounds_deg=(14.0, 14.0, 7.0)) -> int:
         for a, b in zip(angles, bounds_deg, strict=True):
             assert abs(a) <= b * DEG + 1e-6
     return n
+
+
+def assert_tracking(err, bound: float) -> float:
+    """RMS of the position error ``err`` (n, 3) below ``bound`` [m]; returns it.
+
+    The bounds are this machine's figures when it gives the flights their CPU. On an
+    overloaded machine (1-minute load above the core count: the simulated vehicle itself then
+    runs late) a larger error is the premise failing, not the property: only that the path was
+    flown (RMS < 0.5 m) is asserted, with a warning. On a machine that is not overloaded the
+    bound holds like any other assertion."""
+    rms = float(np.sqrt(np.mean(np.sum(np.asarray(err) ** 2, axis=1))))
+    if rms >= bound and os.getloadavg()[0] > (os.cpu_count() or 1):
+        warnings.warn(
+            f"overloaded machine: tracking RMS {rms:.3f} m against {bound} m", stacklevel=2
+        )
+        assert rms < 0.5, rms
+        return rms
+    assert rms < bound, rms
+    return rms

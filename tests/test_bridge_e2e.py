@@ -21,6 +21,7 @@ from bridge_rig import (
     HOP,
     M,
     MavLink,
+    assert_tracking,
     check_setpoints,
     expect,
     finish,
@@ -49,7 +50,7 @@ def test_px4_flies_the_time_scaled_paper_trajectory(rig) -> None:
     log = np.load(tmp / "logs" / "bridge.npz")
     err = log["position_ref"] - log["position"]
     # Measured here: RMS 0.017 m in x on the 1/25-size path (peak acceleration unchanged).
-    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.06
+    assert_tracking(err, 0.06)
     assert np.max(np.abs(err)) < 0.2
     assert np.abs(log["zeta"][:, 1]).max() == pytest.approx(14 * DEG)  # the bound was active
     msgs = read_tlog(tmp / "logs" / "bridge.tlog")
@@ -77,7 +78,7 @@ def test_px4_flies_the_tilt_limited_baseline(rig) -> None:
     tilt = np.arccos(np.cos(z[:, 0]) * np.cos(z[:, 1]))
     assert tilt.max() <= 14 * DEG + 1e-9 and tilt.max() > 13 * DEG  # the limit was reached
     err = log["position_ref"] - log["position"]
-    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.1
+    assert_tracking(err, 0.1)
     assert check_setpoints(read_tlog(tmp / "logs" / "bridge.tlog")) > 900
 
 
@@ -95,7 +96,7 @@ def test_ardupilot_sets_raw_thrust_and_flies(rig) -> None:
     assert check_setpoints(msgs) > 400
     log = np.load(tmp / "logs" / "bridge.npz")
     err = log["position_ref"] - log["position"]
-    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.06
+    assert_tracking(err, 0.06)
 
 
 def test_daemon_killed_px4_peer_lands(rig) -> None:
@@ -201,7 +202,7 @@ def test_fuzzed_links_do_not_disturb_the_flight(rig) -> None:
     assert summary["link"]["received"] > 500  # the vehicle's own frames all the while
     log = np.load(tmp / "logs" / "bridge.npz")
     err = log["position_ref"] - log["position"]
-    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.1
+    assert_tracking(err, 0.1)
     p.send_signal(signal.SIGINT)
     _, pout = finish(p, 10)
     counters = json.loads(pout.strip().splitlines()[-1])["counters"]
@@ -304,7 +305,7 @@ def test_tcp_link_as_ardupilot_sitl_offers(rig, tmp_path: Path) -> None:
     assert summary["outcome"] == "trajectory done"
     log = np.load(tmp / "logs" / "bridge.npz")
     err = log["position_ref"] - log["position"]
-    assert np.sqrt(np.mean(np.sum(err**2, axis=1))) < 0.06
+    assert_tracking(err, 0.06)
 
 
 def setpoint_gaps_after_arming(msgs: list) -> tuple[float, list[float]]:

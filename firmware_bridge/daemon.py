@@ -17,8 +17,8 @@ Sequence (each step's effect is confirmed on the vehicle, see
 5. **fly** the trajectory relative to the start position and heading in a
    :class:`~rtalloc.rt.realtime.FixedRateLoop`: position PID (eq 21), SQP allocation,
    SET_ATTITUDE_TARGET (type_mask 7). Yaw is held at the start heading (``yaw_mode = "hold"``)
-   or allocated
-   within Table II's +-7 deg around it (``"free"``); U1 is bounded relative to the hover thrust;
+   or allocated within Table II's +-7 deg around it (``"free"``); U1 is bounded relative to the
+   hover thrust;
 6. **secure** the vehicle, whatever ended the flight: armed in the air -> LAND until confirmed,
    then wait for the disarm; armed on the ground -> DISARM until confirmed; the outcome says what
    the vehicle did (``vehicle_state``).
@@ -84,6 +84,7 @@ from rtalloc.sim.control import (
 from rtalloc.sim.methods import engine_of
 from rtalloc.sim.metrics import compute_metrics
 from rtalloc.sim.outputs import metrics_document, write_json
+from rtalloc.sim.simulation import SimulationLog
 from rtalloc.sim.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -498,9 +499,9 @@ class BridgeDaemon:
     def plan_link(self, measure: bool = False) -> bool:
         """The link budget (:mod:`firmware_bridge.budget`). Where the capacity is known (or
         ``measure``), what the vehicle sends on its own and the share of its frames lost are
-        measured for
-        :data:`VEHICLE_SENDS_WINDOW` (elsewhere the loss since connecting is used); commands
-        are then retried enough for the loss. False: refused (the outcome says why)."""
+        measured for :data:`VEHICLE_SENDS_WINDOW` (elsewhere the loss since connecting is
+        used); commands are then retried enough for the loss. False: refused (the outcome says
+        why)."""
         cfg, link = self.config, self.link
         key = self.vehicle.vehicle or (0, 0)
         before = dict(link.rx_bytes_by_id), link.frames_from[key], link.lost_from[key]
@@ -546,7 +547,7 @@ class BridgeDaemon:
         ]
 
     def _state_steady(self, hold: float) -> bool:
-        """True once the state has been usable (:meth:`_state_problem`) for ``hold`` seconds
+        """True once the state has been usable (:meth:`state_problem`) for ``hold`` seconds
         without a break; a problem restarts the count and is kept for the refusal."""
         problem, now = self.state_problem(), self.now()
         if problem is not None:
@@ -682,7 +683,7 @@ class BridgeDaemon:
         if self._aborting():
             return False
         steady = self._state_steady(0.0)
-        since = self._state_ok_since
+        since = self._state_ok_since  # set whenever steady
         if not steady or since is None or since > prestream_start:
             # The pre-stream loads the uplink: the state must have stayed usable throughout.
             self.outcome = f"refusing to arm: {self._state_trouble}"
@@ -1040,12 +1041,11 @@ class BridgeDaemon:
             self.counts["log_errors"] = self.counts.get("log_errors", 0) + self.flightlog.errors
         if self.flightlog.dropped_rows:
             self.counts["log_dropped_rows"] = self.flightlog.dropped_rows
-        self.flightlog.finish(self.summary())
-        self._write_metrics()
+        self._write_metrics(self.flightlog.finish(self.summary()))
 
-    def _write_metrics(self) -> None:
+    def _write_metrics(self, whole: SimulationLog | None) -> None:
         """``metrics.json`` in the schema of ``rtalloc simulate`` and ``run`` (mode "bridge")."""
-        whole, bounds = self.flightlog.whole_log(), self.bounds
+        bounds = self.bounds
         if self.log_dir is None or whole is None or whole.n < 2 or bounds is None:
             return
         try:

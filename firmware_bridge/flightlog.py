@@ -47,7 +47,6 @@ class FlightLog:
         self.chunk_period = chunk_period
         self.errors = 0
         self._written = 0  # rows of the buffer already in chunks
-        self.rows = 0  # rows recorded in the flight (chunks and buffer)
         self.dropped_rows = 0
         self._next_chunk_time = chunk_period
         self._chunks = 0
@@ -103,23 +102,25 @@ class FlightLog:
             os.replace(tmp, path)
 
         if self._try(write):
-            self.rows += n - self._written
             self._written = n
             self._chunks += 1
-            if self.dir is not None and n >= rec.capacity // 2:
+            if n >= rec.capacity // 2:
                 rec.n = self._written = 0  # on disk: the buffer rolls over
 
-    def finish(self, summary: dict[str, Any]) -> None:
-        """The last chunk, ``bridge.npz`` and ``bridge.json``."""
+    def finish(self, summary: dict[str, Any]) -> SimulationLog | None:
+        """The last chunk, ``bridge.npz`` and ``bridge.json``; returns the whole log (joined
+        from the chunks once, for whoever needs it next: the metrics)."""
         d, rec = self.dir, self.recorder
-        if d is None:
-            return
+        whole = None
         if rec is not None:
             self.write_chunk()
             whole = self.whole_log()
-            if whole is not None:
-                self._try(lambda: save_log(whole, d / "bridge.npz"))
+        if d is None:
+            return whole
+        if whole is not None:
+            self._try(lambda: save_log(whole, d / "bridge.npz"))
         self.write_summary(summary)
+        return whole
 
     def whole_log(self) -> SimulationLog | None:
         """Every row of the flight: the chunks on disk and the buffer's unwritten rows."""
@@ -129,7 +130,7 @@ class FlightLog:
         if self.dir is None or self._chunks == 0:
             return rec.log("bridge")
         try:
-            parts = [dict(np.load(p)) for p in sorted((self.dir / CHUNK_DIR).glob("*.npz"))]
+            parts = _load_chunks(self.dir)
         except (OSError, ValueError) as exc:  # a chunk lost on disk: what the buffer still has
             self._failed(exc)
             return rec.log("bridge")
@@ -157,8 +158,16 @@ def read_flight_log(log_dir: str | Path) -> dict[str, np.ndarray]:
     if whole.exists():
         with np.load(whole) as z:
             return {k: z[k] for k in z.files}
-    parts = sorted((d / CHUNK_DIR).glob("*.npz"))
-    if not parts:
+    loaded = _load_chunks(d)
+    if not loaded:
         raise FileNotFoundError(f"no flight log in {d}")
-    loaded = [dict(np.load(p)) for p in parts]
     return {k: np.concatenate([c[k] for c in loaded]) for k in loaded[0]}
+
+
+def _load_chunks(d: Path) -> list[dict[str, np.ndarray]]:
+    """The chunks of ``d``, in order, each read whole and its file closed."""
+    out = []
+    for path in sorted((d / CHUNK_DIR).glob("*.npz")):
+        with np.load(path) as z:
+            out.append({k: z[k] for k in z.files})
+    return out

@@ -18,7 +18,17 @@ from typing import Any
 
 import numpy as np
 import pytest
-from bridge_rig import HOP, M, Monitor, check_setpoints, finish, free_port, read_tlog, spawn
+from bridge_rig import (
+    HOP,
+    M,
+    Monitor,
+    check_setpoints,
+    finish,
+    free_port,
+    read_tlog,
+    spawn,
+    stage_of,
+)
 from serial_rig import PacedRelay
 
 pytestmark = pytest.mark.e2e
@@ -80,18 +90,11 @@ def _fly(
     return Flight(code, out, summary, stats, top[0], logs, [e[1] for e in summary["events"]])
 
 
-def _stage(logs: Path) -> str | None:
-    try:
-        return json.loads((logs / "bridge.json").read_text())["stage"]
-    except (OSError, ValueError, KeyError):
-        return None
-
-
 def _wait_for_stage(logs: Path, stage: str, timeout: float = 90.0) -> None:
     end = time.monotonic() + timeout
-    while time.monotonic() < end and _stage(logs) != stage:
+    while time.monotonic() < end and stage_of(logs.parent) != stage:
         time.sleep(0.05)
-    assert _stage(logs) == stage, _stage(logs)
+    assert stage_of(logs.parent) == stage, stage_of(logs.parent)
 
 
 def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:

@@ -120,13 +120,19 @@ class SerialTransport:
     def connected(self) -> bool:
         return self.port is not None
 
+    def _close_port(self) -> bool:
+        """Close the port if open; True if it was."""
+        if self.port is None:
+            return False
+        try:
+            self.port.close()
+        except (OSError, self._serial_module.SerialException):
+            pass
+        self.port = None
+        return True
+
     def _lost(self, why: str) -> None:
-        if self.port is not None:
-            try:
-                self.port.close()
-            except (OSError, self._serial_module.SerialException):
-                pass
-            self.port = None
+        if self._close_port():
             self.counters["serial_disconnect"] += 1
             log.warning("serial device %s lost: %s", self.path, why)
         self.backlog.clear()
@@ -190,9 +196,4 @@ class SerialTransport:
         return self.port is not None
 
     def close(self) -> None:
-        if self.port is not None:
-            try:
-                self.port.close()
-            except (OSError, self._serial_module.SerialException):
-                pass
-            self.port = None
+        self._close_port()

@@ -179,7 +179,10 @@ def test_one_percent_corrupted_bytes_is_refused_before_arming_with_the_numbers(t
     assert f.code == 1, f.output[-2000:]
     assert s["outcome"].startswith("link budget: the link loses ")
     assert "of the vehicle's frames" in s["outcome"] and "older than 0.25 s" in s["outcome"]
-    assert 0.15 < s["link_budget"]["frame_loss"] < 0.5
+    # Corruption alone loses 15-50 % of the frames; the relay's own buffer adds to that only
+    # when a starved machine let the peer's output outrun the line (bytes it had to drop).
+    loss = s["link_budget"]["frame_loss"]
+    assert 0.15 < loss and (loss < 0.5 or f.relay["b->a"]["overflowed"] > 0), (loss, f.relay)
     assert s["vehicle_state"] == "never armed" and s["counts"]["setpoints_sent"] == 0
     assert s["link"]["bad_frame"] > 20
     assert f.relay["b->a"]["corrupted"] > 0 and "Traceback" not in f.output

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from rtalloc.core.allocator_base import box_optimality
-from rtalloc.core.engine import python_sqp
+from rtalloc.core.engine.python_sqp import engine, line_search, qp_subproblem, saddle, stopping
 from rtalloc.core.native import engine as native
 from rtalloc.core.native.workspace import WORKSPACE_SETTINGS
 from rtalloc.core.qp.active_set import solve_on_active_set, solve_on_active_set4
@@ -131,18 +131,18 @@ def test_hessian_codes_match_the_header() -> None:
 
 def test_c_constants_match_the_python_engine() -> None:
     d = c_defines(c_source("rtalloc_sqp.c"))
-    assert int(d["RTALLOC_ACTIVE_SET_PASSES"]) == python_sqp._ACTIVE_SET_PASSES
-    assert float(d["RTALLOC_SAME_REFERENCE"]) == python_sqp._SAME_REFERENCE
-    assert int(d["RTALLOC_VALLEY_ITERATION"]) == python_sqp._VALLEY_ITERATION
+    assert int(d["RTALLOC_ACTIVE_SET_PASSES"]) == qp_subproblem.ACTIVE_SET_PASSES
+    assert float(d["RTALLOC_SAME_REFERENCE"]) == engine.SAME_REFERENCE
+    assert int(d["RTALLOC_VALLEY_ITERATION"]) == engine.VALLEY_ITERATION
     assert int(d["RTALLOC_VALLEY_GRID"]) == GRID_INTERVALS
     assert int(d["RTALLOC_VALLEY_GOLDEN_STEPS"]) == GOLDEN_STEPS
-    assert float(d["RTALLOC_FLAT_SLOPE"]) == python_sqp._FLAT_SLOPE
+    assert float(d["RTALLOC_FLAT_SLOPE"]) == saddle.FLAT_SLOPE
     # The double build's rounding (the float build has its own epsilon).
     doubles = re.findall(
         r"#define RTALLOC_ROUNDING \(8 \* ([0-9.e-]+)\)", c_source("rtalloc_sqp.c")
     )
-    assert [8 * float(v) for v in doubles] == [python_sqp._ROUNDING]
-    assert native.REFINE_TOLERANCE == python_sqp._REFINE_TOLERANCE
+    assert [8 * float(v) for v in doubles] == [line_search.ROUNDING]
+    assert native.REFINE_TOLERANCE == qp_subproblem.REFINE_TOLERANCE
     assert native.REFINE_TOLERANCE == OSQPSettings().refine_tolerance
 
 
@@ -188,7 +188,7 @@ def test_unrolled_box_optimality_is_the_general_one_bit_for_bit() -> None:
         hi = rng.uniform(0, 1, 4)
         z = np.clip(rng.normal(size=4), lo, hi)
         grad = rng.normal(size=4) * 10.0 ** rng.integers(-8, 2)
-        fast = python_sqp._box_optimality(z.tolist(), grad.tolist(), lo.tolist(), hi.tolist())
+        fast = stopping.box_optimality(z.tolist(), grad.tolist(), lo.tolist(), hi.tolist())
         assert fast == box_optimality(z, grad, lo, hi)
 
 

@@ -17,11 +17,11 @@ class Engine(StrEnum):
 
     AUTO = "auto"  # native when it is installed and serves the configuration, else Python
     NATIVE = "native"  # the C SQP of rtalloc/core/csrc, built at install
-    PYTHON = "python"  # the readable reference (rtalloc/core/engine/python_sqp.py)
+    PYTHON = "python"  # the readable reference (rtalloc/core/engine/python_sqp/)
 
 
 class Hessian(StrEnum):
-    """The QP subproblem's Hessian (see ``python_sqp``)."""
+    """The QP subproblem's Hessian (see ``python_sqp.hessian``)."""
 
     EXACT = "exact"
     GAUSS_NEWTON = "gauss-newton"
@@ -78,7 +78,7 @@ class SQPSettings:
         (used to compare back ends on identical work).
     second_order : bool
         At a first-order point, check the exact Hessian for negative curvature and leave a
-        saddle along it (see ``_negative_curvature``). Off: stop at any first-order point (what
+        saddle along it (see ``python_sqp.saddle``). Off: stop at any first-order point (what
         the generated C allocator does).
     active_set_guess : bool
         Before calling the back end, try the active set of the previous QP step (carried across

@@ -3,7 +3,7 @@
 With yaw free, an attainable command ``tau`` has a one-parameter family of exact solutions: the
 thrust direction ``n = (tau + g e3) / ||tau + g e3||`` and ``U1 = m ||tau + g e3||`` are fixed,
 and every yaw ``psi`` has its roll and pitch
-(eq 10 inverted, :func:`rtalloc.core.allocation_model.attitude_for_direction`)::
+(eq 10 inverted, ``rtalloc.core.allocation_model.attitude_for_direction``)::
 
     phi(psi) = arcsin(sin psi n_x - cos psi n_y)
     theta(psi) = atan2(cos psi n_x + sin psi n_y, n_z)

@@ -173,6 +173,7 @@ class PacedRelay:
             with self._lock:
                 if self._ptys is not ptys:
                     continue
+                waiting = {key: d.queued for key, d in self.dirs.items()}  # before this read
                 for src, dst, key in ((ptys[0], ptys[1], "a->b"), (ptys[1], ptys[0], "b->a")):
                     d = self.dirs[key]
                     try:
@@ -180,8 +181,12 @@ class PacedRelay:
                     except OSError as exc:  # EAGAIN: nothing; EIO: no opener on the slave yet
                         if exc.errno not in (errno.EAGAIN, errno.EIO):
                             raise
-                    # The line carries rate bytes/s, never a burst of more than 2 ms of them.
-                    d.credit = min(d.credit + dt * self.rate, 0.002 * self.rate + 1.0)
+                    # The line carries rate bytes/s, never a burst of more than 2 ms of them
+                    # after an idle spell; after this thread was starved, the bytes that were
+                    # waiting then went out meanwhile, as a UART goes on sending whatever the
+                    # CPU does (so the rig's own stalls do not shrink the line).
+                    cap = max(0.002 * self.rate + 1.0, min(dt * self.rate, waiting[key]))
+                    d.credit = min(d.credit + dt * self.rate, cap)
                     n = int(d.credit)
                     if n <= 0 or not d.queue:
                         continue

@@ -31,7 +31,11 @@ from bridge_rig import (
 )
 from serial_rig import PacedRelay
 
-pytestmark = pytest.mark.e2e
+# One xdist group: each flight here is three busy processes (peer, daemon, and the relay in
+# this one) whose bounds are this machine's figures when it gives them their CPU; two at once
+# on a 2-core machine starve each other's relay (seen: 25 % of its time in gaps over 5 ms,
+# state ages p99 101 ms against 97 alone).
+pytestmark = [pytest.mark.e2e, pytest.mark.xdist_group("serial-flights")]
 
 
 @dataclass

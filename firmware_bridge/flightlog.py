@@ -2,8 +2,9 @@
 
 * Rows go into a preallocated ``LogRecorder`` (nothing allocated per
   step) and, every ``chunk_period`` seconds, the rows since the last chunk are written to
-  ``bridge.chunks/NNNNN.npz`` (written under a temporary name, then renamed: every chunk on disk
-  is complete). After a SIGKILL, :func:`read_flight_log` joins the chunks.
+  ``bridge.chunks/NNNNN.npz`` by :class:`rtalloc.sim.chunks.ChunkWriter` (under a temporary
+  name, then renamed: every chunk on disk is complete). After a SIGKILL,
+  :func:`read_flight_log` joins the chunks.
 * With a log folder the buffer is a rolling one of at most :data:`ROLLING_ROWS` rows: once a
   chunk is on disk its rows are forgotten, so resident memory does not grow with the flight
   (service mode may fly for hours). A chunk that cannot be written keeps its rows in memory
@@ -27,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from rtalloc.sim.chunks import ChunkWriter, join_rows, load_chunks
 from rtalloc.sim.outputs import save_log
 from rtalloc.sim.simulation import LogRecorder, SimulationLog
 
@@ -49,10 +51,8 @@ class FlightLog:
         self._written = 0  # rows of the buffer already in chunks
         self.dropped_rows = 0
         self._next_chunk_time = chunk_period
-        self._chunks = 0
         self._warned = False
-        if log_dir is not None:
-            self._try(lambda: (log_dir / CHUNK_DIR).mkdir(parents=True, exist_ok=True))
+        self._writer = None if log_dir is None else ChunkWriter(log_dir / CHUNK_DIR, self._failed)
 
     def allocate(self, capacity: int) -> LogRecorder:
         """The row buffer for a flight of up to ``capacity`` samples (allocated once; with a
@@ -88,22 +88,14 @@ class FlightLog:
             self.write_chunk()
 
     def write_chunk(self) -> None:
-        rec = self.recorder
-        if self.dir is None or rec is None or rec.n <= self._written:
+        """The rows since the last chunk, whole (a tick at the daemon's rate has the time);
+        if they cannot be written they stay in the buffer for the next chunk."""
+        rec, writer = self.recorder, self._writer
+        if writer is None or rec is None or rec.n <= self._written:
             return
         n = rec.n
-        rows = {k: v[self._written : n] for k, v in rec.arrays.items()}
-        path = self.dir / CHUNK_DIR / f"{self._chunks:05d}.npz"
-        tmp = path.with_suffix(".tmp")
-
-        def write() -> None:
-            with open(tmp, "wb") as f:
-                np.savez(f, **rows)  # type: ignore[arg-type]
-            os.replace(tmp, path)
-
-        if self._try(write):
+        if writer.write({k: v[self._written : n] for k, v in rec.arrays.items()}):
             self._written = n
-            self._chunks += 1
             if n >= rec.capacity // 2:
                 rec.n = self._written = 0  # on disk: the buffer rolls over
 
@@ -127,16 +119,15 @@ class FlightLog:
         rec = self.recorder
         if rec is None:
             return None
-        if self.dir is None or self._chunks == 0:
+        if self._writer is None or self._writer.chunks == 0:
             return rec.log("bridge")
         try:
-            parts = _load_chunks(self.dir)
+            parts = load_chunks(self._writer.folder)
         except (OSError, ValueError) as exc:  # a chunk lost on disk: what the buffer still has
             self._failed(exc)
             return rec.log("bridge")
         tail = {k: v[self._written : rec.n] for k, v in rec.arrays.items()}
-        arrays = {k: np.concatenate([*(c[k] for c in parts), tail[k]]) for k in rec.arrays}
-        return SimulationLog(arrays, "bridge")
+        return SimulationLog(join_rows(parts, tail), "bridge")
 
     def write_summary(self, summary: dict[str, Any]) -> None:
         if self.dir is None:
@@ -158,16 +149,7 @@ def read_flight_log(log_dir: str | Path) -> dict[str, np.ndarray]:
     if whole.exists():
         with np.load(whole) as z:
             return {k: z[k] for k in z.files}
-    loaded = _load_chunks(d)
+    loaded = load_chunks(d / CHUNK_DIR)
     if not loaded:
         raise FileNotFoundError(f"no flight log in {d}")
-    return {k: np.concatenate([c[k] for c in loaded]) for k in loaded[0]}
-
-
-def _load_chunks(d: Path) -> list[dict[str, np.ndarray]]:
-    """The chunks of ``d``, in order, each read whole and its file closed."""
-    out = []
-    for path in sorted((d / CHUNK_DIR).glob("*.npz")):
-        with np.load(path) as z:
-            out.append({k: z[k] for k in z.files})
-    return out
+    return join_rows(loaded)

@@ -267,8 +267,9 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out) if args.out else fresh_directory(Path.cwd(), "rtalloc-run")
     live = sys.stderr.isatty() and not args.quiet
+    pace = "in real time" if args.time_scale == 1.0 else f"{args.time_scale:g}x real time"
     print(
-        f"flying {method} in real time at {args.rate:g} Hz for {args.duration:g} s "
+        f"flying {method} {pace} at {args.rate:g} Hz for {args.duration:g} s "
         "(Ctrl-C stops and still writes the outputs)"
     )
     run = run_realtime(
@@ -282,6 +283,7 @@ def _run(args: argparse.Namespace) -> int:
         figures=not args.no_figures,
         on_tick=_live_line if live else None,
         options=sqp_options(args),
+        time_scale=args.time_scale,
     )
     if live:
         sys.stderr.write("\n")
@@ -297,6 +299,8 @@ def _run(args: argparse.Namespace) -> int:
         f"allocator engine {run.engine}"
     )
     print(summary_table({method: run}))
+    if run.lost_rows:
+        print(f"warning: {run.lost_rows} log rows could not be written ({run.log_errors} errors)")
     print(
         f"outputs in {out}/ ({method}.npz, metrics.json, loop.json"
         + ("" if args.no_figures else ", fig*.png")
@@ -603,8 +607,19 @@ def _add_run(sub: _Commands) -> None:
         "the loop; live loop statistics; writes the simulate outputs plus loop.json.",
     )
     r.add_argument("--rate", type=number(1.0, 1e5), default=500.0, help="control loop rate [Hz]")
-    r.add_argument("--duration", type=number(0.0, 86400.0, lo_open=True), default=60.0,
-                   help="wall time [s] (at most a day)")  # fmt: skip
+    r.add_argument(
+        "--duration",
+        type=number(0.0, 86400.0, lo_open=True),
+        default=60.0,
+        help="flight time [s] (at most a day; wall time unless --time-scale)",
+    )
+    r.add_argument(
+        "--time-scale",
+        type=number(0.0, 1000.0, lo_open=True),
+        default=1.0,
+        help="fly this many seconds of flight per second of wall time (soak tests; deadlines "
+        "and loop statistics stay in wall time)",
+    )
     r.add_argument(
         "--scenario",
         choices=list(SCENARIOS),

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from firmware_bridge import flightlog
 from firmware_bridge.flightlog import ROLLING_ROWS, FlightLog, read_flight_log
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator
+from rtalloc.sim import chunks
 
 RESULT = SQPAllocator(QuadParams(), AllocationBounds.paper()).allocate(
     [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, QuadParams().hover_thrust]
@@ -45,7 +45,7 @@ def test_chunks_that_cannot_be_written_cost_counted_rows_never_a_crash(tmp_path,
     def full_disk(*_a, **_k):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(flightlog.np, "savez", full_disk)
+    monkeypatch.setattr(chunks.zipfile, "ZipFile", full_disk)  # every chunk file fails
     _fly(log, ROLLING_ROWS + 100, chunk_every=500)
     assert log.dropped_rows == 100 and log.errors > 0
     assert log.recorder is not None and log.recorder.n == ROLLING_ROWS

@@ -74,6 +74,7 @@ class _FakeClosed:
 class _Recorder:
     def __init__(self) -> None:
         self.n = 0
+        self.capacity = 10
         self.arrays = {"t": np.zeros(10)}
 
     def record(self, closed, x, t) -> None:

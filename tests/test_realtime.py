@@ -18,7 +18,7 @@ from rtalloc.rt.realtime import FixedRateLoop, request_realtime
 from rtalloc.rt.realtime_sim import loop_config, run_realtime
 from rtalloc.sim.methods import SQPOptions
 from rtalloc.sim.scenarios import make_allocator
-from rtalloc.sim.simulation import ClosedLoop, LogRecorder
+from rtalloc.sim.simulation import ClosedLoop, LogRecorder, SimulationLog
 from rtalloc.sim.trajectory import WaypointTrajectory
 
 
@@ -291,31 +291,42 @@ def test_run_command(tmp_path: Path, capsys) -> None:
     assert main(["run", "--rate", "-5", "--quiet"]) == 2
 
 
-def test_native_real_time_step_flies_what_the_python_step_flies() -> None:
-    """The compiled per-tick step (NativeRealTimeStep) against RealTimeStep on a fake clock
-    with overruns (ticks 30-32 and 100-104 skipped: the plant is flown through them on the held
-    reference): the same ticks, the same rows, the same values. The closed form, so no
-    wall-clock deadline enters."""
-    from rtalloc.rt.realtime_sim import NativeRealTimeStep, RealTimeStep
+def _fly_both_steps(tmp_path: Path, chunked: bool) -> dict[str, tuple[SimulationLog, int]]:
+    """RealTimeStep and NativeRealTimeStep on a fake clock with overruns (ticks 30-32 and
+    100-104 skipped); chunked: every 37 rows to disk, the Python recorder 212 rows, the
+    compiled loop's reference and log rings of 40 rows (the skips make the ring come round
+    before a chunk is due). ``{kind: (log, skipped ticks)}``."""
+    from rtalloc.rt.realtime_sim import ChunkedRows, NativeRealTimeStep, RealTimeStep
+    from rtalloc.sim.chunks import ChunkWriter
     from rtalloc.sim.native_loop import NativeFlight
     from rtalloc.sim.simulation import plant_setup
 
     params, config = QuadParams(), loop_config(250.0)
-    bounds = AllocationBounds.paper().rescaled(config.control_period)
+    period = config.control_period
+    bounds = AllocationBounds.paper().rescaled(period)
     traj = WaypointTrajectory([0.0, 1.0, 2.0, 3.0], [[0, 0, 0], [0, 0, 1], [1, 1, 1], [1, 1, 1]])
     n = 250 * 2 + 2
     logs = {}
     for kind in ("python", "native"):
         clock = FakeClock()
         alloc = make_allocator("analytic-saturated", params, bounds)
+        folder = tmp_path / f"{kind}.chunks"
+        chunks = ChunkedRows(ChunkWriter(folder) if chunked else None, 37)
+        inner: RealTimeStep | NativeRealTimeStep
         if kind == "python":
-            inner = RealTimeStep(ClosedLoop(alloc, traj, params, config), LogRecorder(n))
+            rec = LogRecorder(4 * 37 + 64 if chunked else n)
+            closed = ClosedLoop(alloc, traj, params, config)
+            inner = RealTimeStep(closed, rec, chunks=chunks, samples=n)
         else:
             _, plant_cfg, x0 = plant_setup(traj, params, config, None)
-            ref = np.array([traj.sample(k * config.control_period) for k in range(n)])
-            periods = (config.control_period, config.attitude_period)
-            flight = NativeFlight(alloc, (params, plant_cfg), config.controller, periods, x0, ref)
-            inner = NativeRealTimeStep(flight, n, config.control_period, 0.5)
+            rows = 40 if chunked else n
+            ref = np.array([traj.sample(k * period) for k in range(rows)])
+            periods = (period, config.attitude_period)
+            flight = NativeFlight(alloc, (params, plant_cfg), config.controller, periods, x0, ref,
+                                  samples=n)  # fmt: skip
+            assert flight.ring == (40 if chunked else 0)
+            inner = NativeRealTimeStep(flight, n, period, 0.5, chunks=chunks,
+                                       reference=lambda k: traj.sample(k * period))  # fmt: skip
 
         def step(k: int, deadline: float, inner=inner, clock=clock) -> bool | None:
             if k in (29, 99):
@@ -323,13 +334,94 @@ def test_native_real_time_step_flies_what_the_python_step_flies() -> None:
             return inner(k, deadline)
 
         stats = make_loop(clock, step, rate=250.0).run(duration=2.0)
-        logs[kind] = (
-            inner.log("x") if isinstance(inner, NativeRealTimeStep) else inner.recorder.log("x"),
-            stats.skipped,
-        )
-    (py, py_skipped), (na, na_skipped) = logs["python"], logs["native"]
+        logs[kind] = (inner.log("x"), stats.skipped)
+        if chunked:
+            assert chunks.writer is not None
+            assert chunks.writer.chunks >= 10 and chunks.writer.lost_rows == 0
+    return logs
+
+
+def test_native_real_time_step_flies_what_the_python_step_flies(tmp_path: Path) -> None:
+    """The compiled per-tick step against the Python one: the same ticks, the same rows, the
+    same values (the closed form, so no wall-clock deadline enters); and each step's log
+    written in chunks, with rolling buffers, is its in-memory log bit for bit."""
+    plain = _fly_both_steps(tmp_path / "plain", chunked=False)
+    (py, py_skipped), (na, na_skipped) = plain["python"], plain["native"]
     assert py_skipped == na_skipped == 8
     assert py.n == na.n > 400 and na.loop == "native"
-    for name in ("t", "position", "velocity", "attitude", "zeta", "tau", "controls"):
+    for name in ("t", "position", "velocity", "attitude", "zeta", "tau", "controls", "status"):
         np.testing.assert_array_equal(py[name], na[name], err_msg=name)
     assert np.ptp(na["position"][:, 2]) > 0.5  # it flew
+    chunked = _fly_both_steps(tmp_path / "chunked", chunked=True)
+    for kind in ("python", "native"):
+        whole, parts = plain[kind][0], chunked[kind][0]
+        assert parts.arrays.keys() == whole.arrays.keys()
+        for name in set(whole.arrays) - {"solve_time"}:  # the one field read off the clock
+            np.testing.assert_array_equal(parts[name], whole[name], err_msg=f"{kind} {name}")
+        assert parts["solve_time"].shape == whole["solve_time"].shape
+
+
+class _SteadyClock:
+    """A fake clock that keeps nothing per tick (FakeClock records its sleeps)."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        self.now += dt
+
+
+@pytest.mark.parametrize("kind", ["python", "native"])
+def test_a_chunked_real_time_flight_does_not_grow_with_its_length(tmp_path: Path, kind) -> None:
+    """12,000 samples (48 s at 250 Hz, the saturated closed form on a fake clock), the log on
+    disk every second: after the first 3,000 samples the memory in use grows by less than
+    64 KB (the in-memory log grows by 401 B a sample, 3.6 MB over the 9,000), the step's
+    buffers are the same for a flight of five hours, and the chunks joined hold every
+    sample flown."""
+    from rtalloc.rt.realtime_sim import CHUNK_SECONDS, NativeRealTimeStep, real_time_step
+
+    params, config = QuadParams(), loop_config(250.0)
+    bounds = AllocationBounds.paper().rescaled(config.control_period)
+    alloc = make_allocator("analytic-saturated", params, bounds)
+    traj = WaypointTrajectory([0.0, 2.0, 30.0, 48.0], [[0, 0, 0], [0, 0, 1], [3, 2, 1], [0, 0, 1]])
+
+    def buffers(samples: int, folder: Path) -> int:
+        step = real_time_step(alloc, traj, params, config, samples, chunk_dir=folder, engine=kind)
+        if isinstance(step, NativeRealTimeStep):
+            arrays = [*step.full.arrays.values(), step.flight.ref, step.flight.codes, step.rows]
+        else:
+            arrays = list(step.recorder.arrays.values())
+        return sum(a.nbytes for a in arrays)
+
+    five_hours = 5 * 3600 * 250
+    assert buffers(12_002, tmp_path / "a") == buffers(five_hours, tmp_path / "b")
+    assert buffers(five_hours, tmp_path / "b") < 2e6  # a few chunks' rows
+    step = real_time_step(alloc, traj, params, config, 12_002, chunk_dir=tmp_path / "c",
+                          engine=kind)  # fmt: skip
+    assert (kind == "native") == isinstance(step, NativeRealTimeStep)
+    clock = _SteadyClock()
+    marks: dict[str, int] = {}
+
+    def tick(k: int, deadline: float) -> bool | None:
+        if k == 3_000:
+            gc.collect()
+            marks["mid"] = tracemalloc.get_traced_memory()[0]
+        return step(k, deadline)
+
+    tracemalloc.start()
+    try:
+        stats = make_loop(clock, tick, rate=250.0).run(max_steps=12_000)  # type: ignore[arg-type]
+        gc.collect()
+        end = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    writer = step.chunks.writer
+    assert writer is not None and writer.chunks >= 40 * CHUNK_SECONDS and writer.lost_rows == 0
+    assert end - marks["mid"] < 64 * 1024, (marks, end)
+    log = step.log("x")
+    assert log.n == stats.steps == 12_000
+    np.testing.assert_allclose(np.diff(log["t"]), config.control_period)  # every sample, in order
+    assert np.ptp(log["position"][:, 0]) > 2.0  # it flew the path

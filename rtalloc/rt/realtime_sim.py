@@ -4,12 +4,19 @@
 Each tick measures the plant, runs the position PID and the allocator with a deadline, then
 advances the plant (attitude PID and physics) to the next tick. When the loop skips ticks after an
 overrun, the plant is flown through them on the held references, so simulated time stays equal
-to wall time. This is ``rtalloc run``; the outputs are those of ``rtalloc simulate`` plus
-``loop.json`` with the loop statistics.
+to wall time (or ``time_scale`` times it). This is ``rtalloc run``; the outputs are those of
+``rtalloc simulate`` plus ``loop.json`` with the loop statistics.
+
+With an output folder the log is written as it flies (:mod:`rtalloc.sim.chunks`): a chunk of
+:data:`CHUNK_SECONDS` of flight to ``<out>/<method>.chunks/`` one field per tick, so resident
+memory does not grow with the flight; the compiled loop's inputs (the reference) and log are
+rolling buffers refilled and drained the same way. At the end the chunks are joined into
+``<method>.npz`` (and removed once it is written); after a kill they are what is left.
 """
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,11 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
+from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPSettings
 from rtalloc.core.sqp_settings import Engine
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
+from rtalloc.sim.chunks import ChunkWriter, join_rows, load_chunks
 from rtalloc.sim.methods import SQPOptions, engine_of
 from rtalloc.sim.metrics import RunMetrics, compute_metrics
 from rtalloc.sim.native_loop import DONE, NativeFlight, loop_for
@@ -37,6 +46,11 @@ from rtalloc.sim.simulation import (
 )
 from rtalloc.sim.trajectory import Trajectory, paper_trajectory
 
+#: Seconds of flight per log chunk.
+CHUNK_SECONDS = 1.0
+#: Share of the period an allocation always gets, even on a tick that started late.
+MIN_BUDGET_FRACTION = 0.05
+
 
 def loop_config(rate: float, motor_time_constant: float = 0.0) -> SimulationConfig:
     """Rates for a control loop at ``rate`` Hz: attitude at 500 Hz or the control rate if
@@ -50,8 +64,34 @@ def loop_config(rate: float, motor_time_constant: float = 0.0) -> SimulationConf
     return SimulationConfig(control_period=control, attitude_period=attitude, plant=plant)
 
 
-#: Share of the period an allocation always gets, even on a tick that started late.
-MIN_BUDGET_FRACTION = 0.05
+class ChunkedRows:
+    """A flight's rows on their way to disk: every ``rows_per_chunk`` rows a chunk is started
+    (:meth:`ChunkWriter.begin` on copies), and each tick writes one field of it.
+
+    ``None`` as the writer keeps every row in memory instead (no output folder)."""
+
+    def __init__(self, writer: ChunkWriter | None, rows_per_chunk: int) -> None:
+        self.writer = writer
+        self.rows_per_chunk = max(1, rows_per_chunk)
+
+    def tick(self, rows: Callable[[], dict[str, np.ndarray]], pending: int) -> bool:
+        """One tick with ``pending`` rows not yet in a chunk; ``rows()`` gives them (copies).
+        True when a chunk was started (the caller forgets those rows)."""
+        writer = self.writer
+        if writer is None:
+            return False
+        if pending >= self.rows_per_chunk:
+            writer.begin(rows())
+            return True
+        writer.step()
+        return False
+
+    def whole(self, tail: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Every row: the chunks on disk, then ``tail`` (the rows not yet in one)."""
+        if self.writer is None:
+            return tail
+        self.writer.finish()
+        return join_rows(load_chunks(self.writer.folder), tail)
 
 
 class RealTimeStep:
@@ -61,8 +101,10 @@ class RealTimeStep:
     references (:meth:`ClosedLoop.hold`); the allocator gets the deadline
     ``tick start + allocation_fraction * period``, but at least
     :data:`MIN_BUDGET_FRACTION` of the period from the moment it is called (the closed forms
-    ignore it). Each sample is
-    recorded into ``recorder``; the step returns False (stop) once the recorder is full.
+    ignore it); ``period`` is the loop's, ``control_period / time_scale``. Each sample is
+    recorded into ``recorder``; the step returns False (stop) after ``samples`` samples
+    (default: the recorder's capacity). With ``chunks``, the recorder's rows go to disk every
+    chunk and the recorder starts again (it needs only a chunk's rows and a few ticks).
     """
 
     def __init__(
@@ -71,12 +113,18 @@ class RealTimeStep:
         recorder: LogRecorder,
         allocation_fraction: float = 0.5,
         clock: Callable[[], float] = time.perf_counter,
+        chunks: ChunkedRows | None = None,
+        samples: int | None = None,
+        time_scale: float = 1.0,
     ) -> None:
         self.closed = closed
         self.clock = clock  # the loop's clock (injectable for tests)
         self.recorder = recorder
+        self.chunks = chunks or ChunkedRows(None, 1)
+        self.samples = recorder.capacity if samples is None else samples
+        self.recorded = 0
         self.offset = 0
-        self.period = closed.config.control_period
+        self.period = closed.config.control_period / time_scale
         self.budget = allocation_fraction * self.period
         self.floor = MIN_BUDGET_FRACTION * self.period
 
@@ -94,14 +142,30 @@ class RealTimeStep:
         closed.step(deadline=alloc_deadline)
         rec = self.recorder
         rec.record(closed, x_before, t)
-        return rec.n < rec.arrays["t"].shape[0]
+        self.recorded += 1
+        if self.chunks.tick(self._rows, rec.n):
+            rec.n = 0
+        return self.recorded < self.samples and rec.n < rec.capacity
+
+    def _rows(self) -> dict[str, np.ndarray]:
+        n = self.recorder.n
+        return {name: a[:n].copy() for name, a in self.recorder.arrays.items()}
+
+    def log(self, method: str) -> SimulationLog:
+        """Every sample flown (joined from the chunks)."""
+        rec = self.recorder
+        return SimulationLog(self.chunks.whole(rec.log(method).arrays), method)
 
 
 class NativeRealTimeStep:
     """:class:`RealTimeStep` with the closed loop compiled (:class:`NativeFlight`): the same
     ticks, deadlines and held references, one call into C per tick. The C log is indexed by
-    control sample; :meth:`log` keeps the samples a tick flew, in order, as the Python step
-    records them."""
+    control sample (modulo the flight's :attr:`~NativeFlight.ring`); :meth:`log` keeps the
+    samples a tick flew, in order, as the Python step records them.
+
+    With a ring, ``reference(k)`` gives sample k's reference row: the row of each sample
+    flown is refilled with the sample one ring ahead, and the rows flown go to ``chunks``
+    before the ring comes round to them."""
 
     def __init__(
         self,
@@ -110,12 +174,23 @@ class NativeRealTimeStep:
         period: float,
         allocation_fraction: float,
         recorder: LogRecorder | None = None,
+        chunks: ChunkedRows | None = None,
+        reference: Callable[[int], tuple[float, ...]] | None = None,
     ) -> None:
         self.flight = flight
-        self.full = recorder if recorder is not None else LogRecorder(capacity)
+        self.ring = flight.ring
+        if self.ring and reference is None:
+            raise ValueError("a flight with rolling buffers needs its reference function")
+        rows = self.ring or capacity
+        self.full = recorder if recorder is not None else LogRecorder(rows)
         flight.attach(self.full.arrays)
-        self.rows = np.zeros(capacity, dtype=np.intp)
+        self.samples = capacity
+        self.chunks = chunks or ChunkedRows(None, 1)
+        self.reference = reference
+        self.filled = len(flight.ref)  # the reference rows hold samples < filled
+        self.rows = np.zeros(rows, dtype=np.intp)  # samples flown since the last chunk
         self.count = 0
+        self.flown = 0
         self.offset = 0
         self.period = period
         self.budget = allocation_fraction * period
@@ -127,24 +202,52 @@ class NativeRealTimeStep:
         behind = k - self.offset - state.k
         if behind > 0:
             flight.hold(behind)  # ticks skipped after an overrun
-        if state.k >= len(self.rows):
+        if state.k >= self.samples:
             return False
+        sample = state.k
+        if self.count and self.ring and sample - self.rows[0] >= self.ring:
+            self._drain()  # the ring is about to come round to rows not yet in a chunk
         now = time.perf_counter()
         budget = max(deadline - self.period + self.budget, now + self.floor) - now
-        sample = state.k
         flown, end = flight.run(sample + 1, budget)
         if flown:
             self.rows[self.count] = sample
             self.count += 1
+            self.flown += 1
         if end != DONE:
             self.crash = f"the flight ended at sample {sample} (code {end})"
             return False
-        return self.count < len(self.rows)
+        if self.ring:
+            self._refill()
+            if self.chunks.tick(self._chunk_rows, self.count):
+                self.count = 0
+        return self.flown < self.samples and self.count < len(self.rows)
+
+    def _refill(self) -> None:
+        """The reference rows of the samples flown or held: the samples one ring ahead."""
+        assert self.reference is not None
+        ref, ring = self.flight.ref, self.ring
+        k = max(self.filled, self.flight.state.k)
+        end = self.flight.state.k + ring
+        while k < end:
+            ref[k % ring] = self.reference(k)
+            k += 1
+        self.filled = k
+
+    def _chunk_rows(self) -> dict[str, np.ndarray]:
+        index = self.rows[: self.count] % self.ring if self.ring else self.rows[: self.count]
+        return {name: a[index] for name, a in self.full.arrays.items()}
+
+    def _drain(self) -> None:
+        writer = self.chunks.writer
+        if writer is None:
+            raise RuntimeError("a ring without a chunk writer would lose rows")
+        writer.begin(self._chunk_rows())
+        self.count = 0
 
     def log(self, method: str) -> SimulationLog:
-        rows = self.rows[: self.count]
-        arrays = {name: a[rows] for name, a in self.full.arrays.items()}
-        return SimulationLog(arrays, method, loop="native", crash=self.crash)
+        tail = self._chunk_rows()
+        return SimulationLog(self.chunks.whole(tail), method, loop="native", crash=self.crash)
 
 
 @dataclass
@@ -157,6 +260,54 @@ class RealTimeRun:
     metrics: RunMetrics
     #: "native", "python" (the SQP's engine) or "closed-form".
     engine: str = "closed-form"
+    #: Rows that could not be written to disk (a full disk, say), and the errors.
+    lost_rows: int = 0
+    log_errors: int = 0
+
+
+def real_time_step(
+    allocator: AllocatorBase,
+    trajectory: Trajectory,
+    params: QuadParams,
+    config: SimulationConfig,
+    samples: int,
+    allocation_fraction: float = 0.5,
+    time_scale: float = 1.0,
+    chunk_dir: Path | None = None,
+    engine: Engine | str = Engine.AUTO,
+) -> RealTimeStep | NativeRealTimeStep:
+    """The step of a real-time flight of ``samples`` control samples: compiled when ``engine``
+    allows (:func:`~rtalloc.sim.native_loop.loop_for`). With ``chunk_dir`` the log goes there
+    in chunks and the step's buffers hold a few chunks' rows whatever the flight's length;
+    without, the whole log is kept in memory."""
+    LogRecorder.check_capacity(samples)  # the outputs hold the whole log at the end
+    period = config.control_period
+    chunk_rows = max(1, round(CHUNK_SECONDS / period))
+    # A chunk's rows, plus the ticks a chunk takes to write (one field each) and a margin.
+    rows = samples if chunk_dir is None else min(samples, 4 * chunk_rows + 64)
+    writer = None
+    if chunk_dir is not None:
+        shutil.rmtree(chunk_dir, ignore_errors=True)  # an earlier run's leftovers
+        writer = ChunkWriter(chunk_dir)
+    chunks = ChunkedRows(writer, chunk_rows)
+    if loop_for(engine, allocator) is Engine.NATIVE:
+        _, plant_cfg, x0 = plant_setup(trajectory, params, config, None)
+        sample = trajectory.sample
+        ref = np.array([sample(k * period) for k in range(rows)], dtype=np.float64)
+        periods = (period, config.attitude_period)
+        flight = NativeFlight(allocator, (params, plant_cfg), config.controller, periods, x0, ref,
+                              samples=samples)  # fmt: skip
+        return NativeRealTimeStep(
+            flight,
+            samples,
+            period / time_scale,
+            allocation_fraction,
+            chunks=chunks,
+            reference=lambda k: sample(k * period),
+        )
+    closed = ClosedLoop(allocator, trajectory, params, config)
+    return RealTimeStep(closed, LogRecorder(rows), allocation_fraction, chunks=chunks,
+                        samples=samples, time_scale=time_scale)  # fmt: skip
 
 
 def run_realtime(
@@ -174,15 +325,21 @@ def run_realtime(
     on_tick: Callable[[LoopStats], None] | None = None,
     spin_threshold: float = 200e-6,
     options: SQPOptions | None = None,
+    time_scale: float = 1.0,
 ) -> RealTimeRun:
-    """Fly ``method`` on the internal plant at ``rate`` Hz for ``duration`` seconds of wall time.
+    """Fly ``method`` on the internal plant at ``rate`` Hz for ``duration`` seconds of flight.
 
     ``allocation_fraction`` of each period is the SQP's deadline (the rest is for the plant,
     the attitude loop and logging); the real-time SQP profile (:meth:`SQPSettings.realtime`) is
-    the default. KeyboardInterrupt ends the run early and the outputs are still written.
+    the default. ``time_scale`` flies that many seconds of flight per second of wall time (the
+    loop ticks at ``rate * time_scale``; deadlines and loop statistics are in wall time): a soak
+    test of hours in minutes. With ``out_dir`` the log is written as it flies (see the module
+    docstring). KeyboardInterrupt ends the run early and the outputs are still written.
     """
     if not 0.0 < allocation_fraction <= 1.0:
         raise ValueError(f"allocation_fraction must be in (0, 1], got {allocation_fraction!r}")
+    if not (0.0 < time_scale <= 1000.0):
+        raise ValueError(f"time_scale must be in (0, 1000], got {time_scale!r}")
     params = params or QuadParams()
     config = loop_config(rate)
     bounds = AllocationBounds.paper().rescaled(config.control_period)
@@ -191,31 +348,22 @@ def run_realtime(
     allocator = make_allocator(
         method, params, bounds, settings or SQPSettings.realtime(), options=options
     )
-    capacity = int(duration * rate) + 2
-    loop_kind = loop_for((options or SQPOptions()).engine, allocator)
-    step: RealTimeStep | NativeRealTimeStep
-    if loop_kind is Engine.NATIVE:
-        _, plant_cfg, x0 = plant_setup(trajectory, params, config, None)
-        times = np.arange(capacity) * config.control_period
-        ref = np.array([trajectory.sample(float(t)) for t in times], dtype=np.float64)
-        flight = NativeFlight(allocator, (params, plant_cfg), config.controller,
-                              (config.control_period, config.attitude_period), x0, ref)  # fmt: skip
-        step = NativeRealTimeStep(flight, capacity, config.control_period, allocation_fraction)
-    else:
-        rec = LogRecorder(capacity)
-        step = RealTimeStep(ClosedLoop(allocator, trajectory, params, config), rec,
-                            allocation_fraction)  # fmt: skip
-
+    samples = int(duration * rate) + 2
+    chunk_dir = None if out_dir is None else Path(out_dir) / f"{method}.chunks"
+    engine = (options or SQPOptions()).engine
+    step = real_time_step(allocator, trajectory, params, config, samples, allocation_fraction,
+                          time_scale, chunk_dir, engine)  # fmt: skip
+    writer = step.chunks.writer
     loop = FixedRateLoop(
-        rate,
+        rate * time_scale,
         step,
         spin_threshold=spin_threshold,
         realtime_priority=realtime_priority,
         cpu=cpu,
         on_tick=on_tick,
     )
-    stats = loop.run(duration=duration)
-    log = step.log(method) if isinstance(step, NativeRealTimeStep) else rec.log(method)
+    stats = loop.run(duration=duration / time_scale)
+    log = step.log(method)
     metrics = compute_metrics(
         log,
         bounds,
@@ -224,9 +372,13 @@ def run_realtime(
         wall_time=stats.wall_time,
     )
     run = RealTimeRun(method, log, stats, metrics, engine_of(allocator))
+    if writer is not None:
+        run.lost_rows, run.log_errors = writer.lost_rows, writer.errors
     if out_dir is not None:
         name = "paper" if is_paper else type(trajectory).__name__
         write_outputs(run, Path(out_dir), bounds, params, config, figures, name)
+        if writer is not None and (Path(out_dir) / f"{method}.npz").exists():
+            shutil.rmtree(writer.folder, ignore_errors=True)  # all in <method>.npz now
     return run
 
 
@@ -250,7 +402,8 @@ def write_outputs(
         trajectory=trajectory_name,
     )
     write_json(out_dir / "metrics.json", doc)
-    write_json(out_dir / "loop.json", run.stats.summary())
+    log = {"lost_rows": run.lost_rows, "errors": run.log_errors}
+    write_json(out_dir / "loop.json", {**run.stats.summary(), "log": log})
     if figures and run.log.n > 1:
         from rtalloc.sim.figures import write_figures
 

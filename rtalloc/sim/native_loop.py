@@ -47,6 +47,8 @@ CLOSED_FORM, SATURATED, SQP, TILT_LIMITED = 0, 1, 2, 3
 ANTI_WINDUP = {AntiWindup.CONDITIONAL: 0, AntiWindup.BACK_CALCULATION: 1}
 DONE, CRASHED, BAD_INPUT = 0, 1, 2
 MAX_DELAY = 100
+#: Samples of one native flight (the C loop counts them in an ``int``).
+_MAX_SAMPLES = 2**31 - 1
 
 
 class Flight(ctypes.Structure):
@@ -82,6 +84,7 @@ class Flight(ctypes.Structure):
         ("zeta0", _v4),
         ("x0", _d * 16),
         ("n", _i),
+        ("ring", _i),
         ("ref", _p),
         ("wind", _p),
         ("noise", _p),
@@ -160,7 +163,10 @@ class NativeFlight:
     """One flight for the compiled loop: its inputs (kept alive here) and its state.
 
     ``ref`` (n x 9), ``wind`` (n x 3 or None) and ``noise`` (n x (6 + 6 n_att) or None) are
-    what :class:`~rtalloc.sim.simulation.ClosedLoop` computes or draws sample by sample.
+    what :class:`~rtalloc.sim.simulation.ClosedLoop` computes or draws sample by sample. With
+    ``samples`` larger than ``len(ref)``, the inputs and the log are rolling buffers of
+    ``len(ref)`` rows (:attr:`ring`): sample k is row ``k % ring``, and the caller refills the
+    inputs and drains the log as the flight goes (``rtalloc run``).
     """
 
     def __init__(
@@ -174,9 +180,11 @@ class NativeFlight:
         wind: NDArray[np.float64] | None = None,
         noise: NDArray[np.float64] | None = None,
         sensors: SensorModel | None = None,
+        samples: int | None = None,
     ) -> None:
         """``plant``: the plant's vehicle and options; ``periods``: the control and attitude
-        periods [s]; the controllers and the allocator fly ``allocator.params``."""
+        periods [s]; the controllers and the allocator fly ``allocator.params``; ``samples``:
+        the flight's length when the arrays are rolling buffers (default: ``len(ref)``)."""
         reason = unsupported(allocator)
         if reason is not None:
             raise ValueError(f"the native loop cannot fly {reason}")
@@ -195,7 +203,13 @@ class NativeFlight:
         self._controllers(f, allocator.params, controller, *periods)
         self._allocator(f, allocator)
         f.x0[:] = [*x0, *([0.0] * (16 - len(x0)))]
-        f.n = len(self.ref)
+        rows = len(self.ref)
+        #: Rows of the rolling buffers (0: none, row k is sample k).
+        self.ring = 0 if samples is None or samples <= rows else rows
+        if samples is not None and not 0 <= samples <= _MAX_SAMPLES:
+            raise ValueError(f"a native flight has at most {_MAX_SAMPLES:,} samples, got {samples}")
+        f.n = rows if self.ring == 0 else int(samples)  # type: ignore[arg-type]
+        f.ring = self.ring
         f.ref = _array(self.ref)
         f.wind = _array(self.wind)
         f.noise = _array(self.noise)
@@ -287,9 +301,12 @@ class NativeFlight:
         f, st, log = self._refs
         flown = self._run(f, st, log, k_end, ctypes.c_double(budget), ctypes.byref(self._end))
         end = self._end
-        codes = self.codes[k_begin : k_begin + flown]
-        arrays["status"][k_begin : k_begin + flown] = _STATUS_VALUES[codes]
-        arrays["fallback"][k_begin : k_begin + flown] = _FALLBACK_CODES[codes]
+        rows: slice | NDArray[np.intp] = slice(k_begin, k_begin + flown)
+        if self.ring:
+            rows = np.arange(k_begin, k_begin + flown) % self.ring
+        codes = self.codes[rows]
+        arrays["status"][rows] = _STATUS_VALUES[codes]
+        arrays["fallback"][rows] = _FALLBACK_CODES[codes]
         return flown, int(end.value)
 
     def hold(self, samples: int) -> None:

@@ -282,12 +282,7 @@ class LogRecorder:
     SAMPLE_BYTES = sum(8 * math.prod(shape) for shape in LOG_FIELDS.values()) + 24 * 4 + 1
 
     def __init__(self, n: int) -> None:
-        if not 0 <= n <= MAX_LOG_BYTES // self.SAMPLE_BYTES:
-            raise ValueError(
-                f"a log of {n:.4g} samples would take {n * self.SAMPLE_BYTES / 2**30:.3g} GiB "
-                f"(at most {MAX_LOG_BYTES / 2**30:g} GiB, "
-                f"{MAX_LOG_BYTES // self.SAMPLE_BYTES:,} samples): shorten the duration"
-            )
+        self.check_capacity(n)
         # np.full writes every page now (np.zeros would commit them lazily as the log fills).
         self.arrays: dict[str, NDArray] = {
             name: np.full((n, *shape), 0.0) for name, shape in LOG_FIELDS.items()
@@ -296,6 +291,16 @@ class LogRecorder:
         self.arrays["fallback"] = np.zeros(n, dtype=bool)
         self.capacity = n
         self.n = 0
+
+    @classmethod
+    def check_capacity(cls, n: int) -> None:
+        """ValueError unless a log of ``n`` samples fits :data:`MAX_LOG_BYTES`."""
+        if not 0 <= n <= MAX_LOG_BYTES // cls.SAMPLE_BYTES:
+            raise ValueError(
+                f"a log of {n:.4g} samples would take {n * cls.SAMPLE_BYTES / 2**30:.3g} GiB "
+                f"(at most {MAX_LOG_BYTES / 2**30:g} GiB, "
+                f"{MAX_LOG_BYTES // cls.SAMPLE_BYTES:,} samples): shorten the duration"
+            )
 
     def record(self, loop: ClosedLoop, x_before: list[float], t: float) -> None:
         """Row for the sample just stepped: state ``x_before`` at time ``t`` and its commands."""

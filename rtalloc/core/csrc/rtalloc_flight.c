@@ -343,7 +343,7 @@ static int finite_vector(const double *v, int n) {
 int rtalloc_flight_start(const rtalloc_flight *f, rtalloc_flight_state *s) {
   plant_t pl;
   memset(s, 0, sizeof *s);
-  if (f->n < 0 || !f->ref || f->n_att < 1 || f->n_phys < 1 || f->delay_samples < 0 ||
+  if (f->n < 0 || f->ring < 0 || !f->ref || f->n_att < 1 || f->n_phys < 1 || f->delay_samples < 0 ||
       f->delay_samples > RTALLOC_FLIGHT_MAX_DELAY ||
       (f->allocator == RTALLOC_FLIGHT_SQP && (!f->problem || !f->settings || !f->state)))
     return RTALLOC_FLIGHT_BAD_INPUT;
@@ -390,7 +390,7 @@ static void measure_position(const rtalloc_flight *f, rtalloc_flight_state *s,
   }
 }
 
-/* The allocation of one sample: zeta_out, and the log's status, residual and counters. */
+/* The allocation of one sample: zeta_out, and the log's status, residual and counters in row k. */
 static void allocate(const rtalloc_flight *f, rtalloc_flight_state *s, const double tau[3],
                      double z[4], rtalloc_flight_log *log, int k, double budget) {
   double t0 = rtalloc_monotonic();
@@ -458,11 +458,14 @@ static void hold(const rtalloc_flight *f, rtalloc_flight_state *s, const double 
   }
 }
 
+/* The row of sample k in the inputs and the log (f->ring: a rolling buffer). */
+static int row_of(const rtalloc_flight *f, int k) { return f->ring > 0 ? k % f->ring : k; }
+
 int rtalloc_flight_hold(const rtalloc_flight *f, rtalloc_flight_state *s, int samples) {
   int j;
   if (f->noise) return -1; /* held samples would draw attitude noise only: not supported */
   if (f->wind && s->k < f->n)
-    for (j = 0; j < 3; ++j) s->wind[j] = f->wind[3 * s->k + j];
+    for (j = 0; j < 3; ++j) s->wind[j] = f->wind[3 * row_of(f, s->k) + j];
   for (j = 0; j < samples; ++j) hold(f, s, 0);
   s->k += samples;
   return 0;
@@ -475,8 +478,9 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
   *end = RTALLOC_FLIGHT_DONE;
   if (k_end > f->n) k_end = f->n;
   for (k = s->k; k < k_end; ++k) {
-    const double *ref = f->ref + 9 * k;
-    const double *noise = f->noise ? f->noise + (size_t)stride * k : 0;
+    const int r = row_of(f, k);
+    const double *ref = f->ref + 9 * r;
+    const double *noise = f->noise ? f->noise + (size_t)stride * r : 0;
     const double *x = s->x;
     double pos[3], vel[3], e[3], tau[3], z[4], ctrl[4];
     if (!finite_vector(x, 16)) {
@@ -484,16 +488,16 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
       break;
     }
     /* Row k: the state measured at t_k (simulate's x_before) and its commands. */
-    log->t[k] = k * f->control_period;
+    log->t[r] = k * f->control_period;
     for (i = 0; i < 3; ++i) {
-      log->position[3 * k + i] = x[i];
-      log->velocity[3 * k + i] = x[3 + i];
-      log->attitude[3 * k + i] = x[6 + i];
-      log->body_rates[3 * k + i] = x[9 + i];
-      log->position_ref[3 * k + i] = ref[i];
-      log->velocity_ref[3 * k + i] = ref[3 + i];
+      log->position[3 * r + i] = x[i];
+      log->velocity[3 * r + i] = x[3 + i];
+      log->attitude[3 * r + i] = x[6 + i];
+      log->body_rates[3 * r + i] = x[9 + i];
+      log->position_ref[3 * r + i] = ref[i];
+      log->velocity_ref[3 * r + i] = ref[3 + i];
     }
-    for (i = 0; i < 4; ++i) log->rotor_speeds[4 * k + i] = x[12 + i];
+    for (i = 0; i < 4; ++i) log->rotor_speeds[4 * r + i] = x[12 + i];
     measure_position(f, s, noise, pos, vel);
     /* PositionController.update (eq 21). */
     for (i = 0; i < 3; ++i) e[i] = ref[i] - pos[i];
@@ -510,21 +514,21 @@ int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc
       *end = RTALLOC_FLIGHT_CRASHED; /* a command no allocator takes: the flight is lost */
       break;
     }
-    allocate(f, s, tau, z, log, k, budget);
-    s->saturated = log->residual[k] > f->saturation_tolerance;
+    allocate(f, s, tau, z, log, r, budget);
+    s->saturated = log->residual[r] > f->saturation_tolerance;
     if (f->anti_windup == RTALLOC_FLIGHT_BACK_CALCULATION) unmet(f, tau, z, s->excess);
     memcpy(s->zeta, z, sizeof z);
-    for (i = 0; i < 3; ++i) log->tau[3 * k + i] = tau[i];
-    for (i = 0; i < 4; ++i) log->zeta[4 * k + i] = z[i];
+    for (i = 0; i < 3; ++i) log->tau[3 * r + i] = tau[i];
+    for (i = 0; i < 4; ++i) log->zeta[4 * r + i] = z[i];
     if (f->wind)
-      for (i = 0; i < 3; ++i) s->wind[i] = f->wind[3 * k + i];
+      for (i = 0; i < 3; ++i) s->wind[i] = f->wind[3 * r + i];
     hold(f, s, noise);
     if (!finite_vector(s->x, 16)) {
       *end = RTALLOC_FLIGHT_CRASHED; /* the state blew up within the sample: not logged */
       break;
     }
     wrench(f, s->x + 12, ctrl);
-    for (i = 0; i < 4; ++i) log->controls[4 * k + i] = ctrl[i];
+    for (i = 0; i < 4; ++i) log->controls[4 * r + i] = ctrl[i];
     ++flown;
   }
   s->k = k;

@@ -73,15 +73,19 @@ typedef struct {
   double x0[16];   /* the plant's start */
   /* Inputs per control sample. */
   int n;              /* samples */
-  const double *ref;  /* n x 9 */
-  const double *wind; /* n x 3 (world m/s), or NULL: calm */
-  const double *noise; /* n x (6 + 6 n_att) standard normals, or NULL: perfect sensors */
+  int ring;           /* 0: ref, wind, noise and the log have n rows, row k for sample k; else
+                         they have ring rows and sample k is row k % ring (a real-time loop's
+                         rolling buffers, refilled and drained by the caller as it flies) */
+  const double *ref;  /* n (or ring) x 9 */
+  const double *wind; /* n (or ring) x 3 (world m/s), or NULL: calm */
+  const double *noise; /* n (or ring) x (6 + 6 n_att) standard normals, or NULL: perfect sensors */
   double position_noise, velocity_noise, attitude_noise, rate_noise;
   double position_bias[3], velocity_bias[3], attitude_bias[3], rate_bias[3];
   int delay_samples; /* position/velocity delay, 0..100 control samples */
 } rtalloc_flight;
 
-/* The log: every array n rows (the caller's), row k the state at t_k and its commands. */
+/* The log: every array n rows (the caller's; ring rows with a ring), row k (k % ring) the state
+ * at t_k and its commands. */
 typedef struct {
   double *t, *position, *velocity, *position_ref, *velocity_ref, *attitude, *body_rates;
   double *zeta, *tau, *controls, *rotor_speeds, *residual, *solve_time, *iterations;
@@ -110,7 +114,8 @@ typedef struct {
  * RTALLOC_FLIGHT_BAD_INPUT for an invalid configuration. */
 int rtalloc_flight_start(const rtalloc_flight *f, rtalloc_flight_state *s);
 
-/* Fly samples s->k .. k_end - 1 (at most f->n) into the log rows of the same index, each
+/* Fly samples s->k .. k_end - 1 (at most f->n) into the log rows of the same index (modulo
+ * f->ring when it is set), each
  * allocation within budget seconds (INFINITY: none; the SQP needs its state's clock). Returns
  * the number flown and sets *end (RTALLOC_FLIGHT_CRASHED stops before the bad sample). */
 int rtalloc_flight_run(const rtalloc_flight *f, rtalloc_flight_state *s, rtalloc_flight_log *log,

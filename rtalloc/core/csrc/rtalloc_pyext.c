@@ -225,6 +225,7 @@ static PyObject *layout(PyObject *self, PyObject *unused) {
       FIELD(rtalloc_flight, zeta0),
       FIELD(rtalloc_flight, x0),
       FIELD(rtalloc_flight, n),
+      FIELD(rtalloc_flight, ring),
       FIELD(rtalloc_flight, ref),
       FIELD(rtalloc_flight, wind),
       FIELD(rtalloc_flight, noise),

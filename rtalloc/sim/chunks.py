@@ -1,0 +1,154 @@
+"""A flight's log written in chunks while it flies, so that memory does not grow with the flight.
+
+A chunk holds the rows logged since the previous one, in ``<folder>/NNNNN.npz`` (the arrays of
+:class:`~rtalloc.sim.simulation.SimulationLog`), written under a temporary name and then
+renamed: every chunk on disk is complete, and after a kill :func:`load_chunks` reads what was
+written. Used by ``rtalloc run`` and by the bridge daemon's flight log.
+
+Writing a chunk whole takes a few milliseconds (3.5 ms for 500 rows of the 17 fields on a
+2-core EPYC), longer than a tick at 500 Hz; a loop with a short period writes one field per
+tick instead (:meth:`ChunkWriter.begin`, then :meth:`ChunkWriter.step` once per tick), about
+0.2 ms each.
+
+Errors: any ``OSError`` (ENOSPC, EFBIG under ``RLIMIT_FSIZE``, a read-only folder) goes to the
+writer's ``on_error`` (by default: counted in ``errors`` and warned about once) and is never
+raised: the rows of that chunk are lost from disk (counted in ``lost_rows``), the flight goes
+on.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+
+Rows = dict[str, NDArray]
+
+
+class ChunkWriter:
+    """Chunks ``00000.npz``, ``00001.npz``, ... in ``folder``.
+
+    Parameters
+    ----------
+    folder : Path
+        Created if missing (a failure is an error as any other).
+    on_error : callable, optional
+        Called with each ``OSError`` instead of the default (count and warn once).
+    """
+
+    def __init__(self, folder: Path, on_error: Callable[[Exception], None] | None = None) -> None:
+        self.folder = folder
+        self.chunks = 0  # complete chunks on disk
+        self.errors = 0
+        self.lost_rows = 0
+        self._on_error = on_error or self._count
+        self._warned = False
+        self._pending: list[tuple[str, NDArray]] = []
+        self._rows = 0
+        self._zip: zipfile.ZipFile | None = None
+        self._tmp = folder / "chunk.tmp"
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            self._on_error(exc)
+
+    @property
+    def busy(self) -> bool:
+        """A chunk is being written (fields left, or its file not yet closed)."""
+        return self._zip is not None
+
+    def begin(self, rows: Rows) -> None:
+        """Start the chunk of ``rows`` (arrays of equal length that the writer keeps until the
+        chunk is done: give copies, or views nobody writes to meanwhile). A chunk still being
+        written is finished first."""
+        self.finish()
+        n = len(next(iter(rows.values())))
+        if n == 0:
+            return
+        try:
+            self._zip = zipfile.ZipFile(self._tmp, "w", zipfile.ZIP_STORED, allowZip64=True)
+        except OSError as exc:
+            self._lose(exc, n)
+            return
+        self._pending = list(rows.items())[::-1]
+        self._rows = n
+
+    def step(self) -> bool:
+        """Write one field of the chunk in progress, or close and rename it after the last;
+        True when a chunk was completed by this call."""
+        zf = self._zip
+        if zf is None:
+            return False
+        try:
+            if self._pending:
+                name, array = self._pending.pop()
+                with zf.open(name + ".npy", "w", force_zip64=True) as f:
+                    _write_array(f, array)
+                return False
+            zf.close()
+            self._zip = None
+            os.replace(self._tmp, self.folder / f"{self.chunks:05d}.npz")
+        except OSError as exc:
+            self._abandon(exc)
+            return False
+        self.chunks += 1
+        return True
+
+    def finish(self) -> None:
+        """Complete the chunk in progress now."""
+        while self._zip is not None:
+            self.step()
+
+    def write(self, rows: Rows) -> bool:
+        """Write the chunk of ``rows`` now, whole; True if it is on disk."""
+        before = self.chunks
+        self.begin(rows)
+        self.finish()
+        return self.chunks > before
+
+    def _abandon(self, exc: OSError) -> None:
+        zf, self._zip, self._pending = self._zip, None, []
+        try:
+            if zf is not None:
+                zf.close()
+            self._tmp.unlink(missing_ok=True)
+        except OSError:
+            pass  # the disk that failed the chunk may fail its clean-up too
+        self._lose(exc, self._rows)
+
+    def _lose(self, exc: OSError, rows: int) -> None:
+        self.lost_rows += rows
+        self._on_error(exc)
+
+    def _count(self, exc: Exception) -> None:
+        self.errors += 1
+        if not self._warned:
+            log.warning("flight log degraded (%s); the flight continues", exc)
+            self._warned = True
+
+
+def _write_array(f: IO[bytes], array: NDArray) -> None:
+    np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
+
+
+def load_chunks(folder: Path) -> list[Rows]:
+    """The complete chunks of ``folder``, in order, each read whole and its file closed."""
+    out = []
+    for path in sorted(folder.glob("*.npz")):
+        with np.load(path) as z:
+            out.append({k: z[k] for k in z.files})
+    return out
+
+
+def join_rows(parts: list[Rows], tail: Rows | None = None) -> Rows:
+    """The chunks' rows and then ``tail``'s, field by field."""
+    every = [*parts, *([tail] if tail is not None else [])]
+    return {k: np.concatenate([p[k] for p in every]) for k in every[0]}

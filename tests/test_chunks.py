@@ -1,0 +1,111 @@
+"""The chunked flight log (rtalloc.sim.chunks): chunks written a field at a time appear whole
+or not at all, read back bit for bit, and a disk that fails costs counted rows, never an
+exception. Python only (no engine)."""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rtalloc.sim.chunks import ChunkWriter, join_rows, load_chunks
+from rtalloc.sim.simulation import LogRecorder
+
+
+def _rows(n: int, seed: int) -> dict[str, np.ndarray]:
+    """A recorder's arrays with n rows of random values (the log's real fields and dtypes)."""
+    rng = np.random.default_rng(seed)
+    rec = LogRecorder(n)
+    out = {}
+    for name, a in rec.arrays.items():
+        if a.dtype == bool:
+            out[name] = rng.random(a.shape) < 0.5
+        elif a.dtype.kind == "U":
+            out[name] = rng.choice(["converged", "deadline", "fallback"], a.shape)
+        else:
+            out[name] = rng.normal(size=a.shape)
+    return out
+
+
+def test_a_chunk_written_one_field_per_step_appears_whole_and_reads_back_bit_for_bit(
+    tmp_path: Path,
+) -> None:
+    w = ChunkWriter(tmp_path / "c")
+    rows = _rows(500, 1)
+    w.begin(rows)
+    steps = 0
+    while w.busy:
+        assert load_chunks(w.folder) == []  # nothing on disk until the chunk is complete
+        steps += 1
+        done = w.step()
+        assert done == (not w.busy)
+    assert steps == len(rows) + 1  # one field per step, then the rename
+    (back,) = load_chunks(w.folder)
+    assert back.keys() == rows.keys()
+    for name, a in rows.items():
+        np.testing.assert_array_equal(back[name], a, err_msg=name)
+        assert back[name].dtype == a.dtype
+    assert w.chunks == 1 and w.errors == 0 and w.lost_rows == 0
+
+
+def test_chunks_join_in_order_and_a_new_chunk_finishes_the_one_in_progress(tmp_path: Path) -> None:
+    w = ChunkWriter(tmp_path / "c")
+    parts = [_rows(n, seed) for seed, n in enumerate((7, 300, 1))]
+    w.begin(parts[0])
+    w.step()  # one field only
+    w.begin(parts[1])  # the first is completed before the second starts
+    assert w.chunks == 1
+    assert w.write(parts[2]) and w.chunks == 3
+    tail = _rows(5, 9)
+    whole = join_rows(load_chunks(w.folder), tail)
+    for name in tail:
+        np.testing.assert_array_equal(
+            whole[name], np.concatenate([p[name] for p in (*parts, tail)]), err_msg=name
+        )
+    w.begin({name: a[:0] for name, a in tail.items()})  # no rows: no chunk
+    assert not w.busy and w.chunks == 3
+
+
+def test_a_failing_disk_costs_counted_rows_and_one_warning_never_an_exception(
+    tmp_path: Path, monkeypatch, caplog
+) -> None:
+    w = ChunkWriter(tmp_path / "c")
+    real_replace = os.replace
+
+    def full_disk(*_a, **_k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    with caplog.at_level(logging.WARNING):
+        for seed in range(3):
+            w.begin(_rows(100, seed))
+            w.finish()
+    assert w.chunks == 0 and w.errors == 3 and w.lost_rows == 300
+    assert sum("flight log degraded" in r.message for r in caplog.records) == 1
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert w.write(_rows(10, 5)) and w.chunks == 1  # the disk is back: chunks again
+    assert len(load_chunks(w.folder)) == 1 and w.lost_rows == 300
+
+
+def test_an_unwritable_folder_is_an_error_like_any_other(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    seen: list[Exception] = []
+    w = ChunkWriter(blocker / "c", on_error=seen.append)
+    assert not w.write(_rows(3, 0))
+    assert len(seen) == 2 and all(isinstance(e, OSError) for e in seen)  # mkdir, then the chunk
+    assert w.lost_rows == 3 and not w.busy
+
+
+@pytest.mark.parametrize("n", [1, 64])
+def test_the_temporary_file_is_never_read_as_a_chunk(tmp_path: Path, n: int) -> None:
+    w = ChunkWriter(tmp_path / "c")
+    w.begin(_rows(n, 0))
+    w.step()
+    assert (w.folder / "chunk.tmp").exists() and load_chunks(w.folder) == []
+    w.finish()
+    assert not (w.folder / "chunk.tmp").exists() and len(load_chunks(w.folder)) == 1

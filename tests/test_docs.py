@@ -4,6 +4,7 @@ wrong doctest output fails the build. Python only (Sphinx in a subprocess)."""
 
 from __future__ import annotations
 
+import datetime
 import re
 import shutil
 import subprocess
@@ -217,3 +218,43 @@ def test_every_shell_command_shown_is_run_here_or_marked_long(tmp_path: Path) ->
         done = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=tmp_path)
         assert done.returncode == 0, (cmd, done.stdout[-2000:], done.stderr[-2000:])
     assert (tmp_path / "sim-2s" / "metrics.json").exists()
+
+
+#: Tables that are not measurements (indexes, lists of what was tried, inputs).
+NOT_MEASURED = ("| benchmark | command |", "| attack or fault |", "| spec | manoeuvre |",
+                "| scenario | methods |", "| page | what is there |")  # fmt: skip
+MEASURED = re.compile(r"^Measured (\d{4}-\d{2}-\d{2}) \(commit `([0-9a-f]{7,40})`\)\.$")
+
+
+def _tables(text: str) -> list[tuple[int, str]]:
+    """``(line index after the table, header)`` of each pipe table."""
+    lines, out, i = text.splitlines(), [], 0
+    while i < len(lines) - 2:
+        if lines[i].startswith("|") and re.fullmatch(r"\|[-:| ]+\|", lines[i + 1].strip()):
+            j = i + 2
+            while j < len(lines) and lines[j].startswith("|"):
+                j += 1
+            out.append((j, lines[i]))
+            i = j
+        else:
+            i += 1
+    return out
+
+
+def test_every_benchmark_table_says_when_it_was_measured() -> None:
+    """Under every table of measured figures, in the guides, the performance and reliability
+    pages and the README: "Measured DATE (commit `HASH`)." with a real date."""
+    pages = [DOCS / "performance.md", DOCS / "reliability.md", ROOT / "README.md",
+             *sorted((DOCS / "guides").glob("*.md"))]  # fmt: skip
+    checked = 0
+    for page in pages:
+        lines = page.read_text().splitlines()
+        for end, header in _tables(page.read_text()):
+            if header.startswith(NOT_MEASURED):
+                continue
+            after = next((ln for ln in lines[end : end + 3] if ln.strip()), "")
+            m = MEASURED.match(after)
+            assert m, f"{page.name}: the table '{header[:60]}' does not say when it was measured"
+            assert datetime.date.fromisoformat(m.group(1)) <= datetime.date.today(), after
+            checked += 1
+    assert checked >= 20

@@ -4,16 +4,18 @@
  * Using a Control Allocation Approach") in C, with its QP subproblems solved by an OSQP workspace
  * generated for the fixed 4x4 sparsity (embedded mode 2: P's values change, A = I).
  *
- *   zeta = [phi, theta, psi, U1] (rad, rad, rad, N) minimising
- *       1/2 ||tau - B(zeta)||^2 + 1/2 sum_j w_j (zeta_j - zeta0_j)^2
- *                              + 1/2 w_yaw (psi - psi_target)^2
- *   over the per-sample box max(lower, prev - rate) <= zeta <= min(upper, prev + rate),
- *   tau = desired world acceleration (m/s^2, z up), zeta0 = prev projected onto the box.
+ * @verbatim
+   zeta = [phi, theta, psi, U1] (rad, rad, rad, N) minimising
+       1/2 ||tau - B(zeta)||^2 + 1/2 sum_j w_j (zeta_j - zeta0_j)^2
+                              + 1/2 w_yaw (psi - psi_target)^2
+   over the per-sample box max(lower, prev - rate) <= zeta <= min(upper, prev + rate),
+   tau = desired world acceleration (m/s^2, z up), zeta0 = prev projected onto the box.
+   @endverbatim
  *
- * It is step for step rtalloc.core.engine.python_sqp.PythonSQPEngine (engine="python"): the exact Hessian with its
- * positive-definite repair (or Gauss-Newton J'J + W), the second-order escape from saddles (a
- * cyclic-Jacobi eigen-solve of the free block), the interior Newton step, the KKT-verified
- * active-set guess, OSQP with the exact active-set refinement, the projected-gradient fallback,
+ * It is step for step the Python engine (rtalloc.core.engine.python_sqp, engine="python",
+ * one module per step): the exact Hessian with its positive-definite repair (or Gauss-Newton
+ * J'J + W), the second-order escape from saddles (a cyclic-Jacobi eigen-solve of the free
+ * block), the interior Newton step, the KKT-verified active-set guess, OSQP with the exact active-set refinement, the projected-gradient fallback,
  * Armijo backtracking, the stopping rules of Table I and an optional time budget.
  *
  * Everything about the vehicle and the problem is a run-time rtalloc_problem, everything about
@@ -27,21 +29,22 @@
  * with the problem and settings of rtalloc_params.h.
  *
  * The contract, for firmware:
- *   Frames and units. World frame of the paper: x, y horizontal, z up (a NED autopilot negates
+ *
+ * - Frames and units. World frame of the paper: x, y horizontal, z up (a NED autopilot negates
  *     its down axis and swaps north/east into this frame); tau in m/s^2, the acceleration the
  *     position loop wants (gravity not included: hover is tau = 0). zeta = [phi, theta, psi, U1]:
  *     roll, pitch, yaw in rad with R = Rz(psi) Ry(theta) Rx(phi), collective thrust in N.
- *   Ownership. The caller owns every array and struct passed in; nothing is kept after a call
+ * - Ownership. The caller owns every array and struct passed in; nothing is kept after a call
  *     except in rtalloc_state (and the static OSQP workspace). No dynamic memory, no libc
  *     beyond <math.h>.
- *   Threads. Not reentrant: the OSQP workspace is one static object. Call from one task, or
+ * - Threads. Not reentrant: the OSQP workspace is one static object. Call from one task, or
  *     serialise the calls; separate states do not make concurrent calls safe.
- *   Output. zeta_out is finite and inside the per-sample box (eqs 7-8) whatever the input and
+ * - Output. zeta_out is finite and inside the per-sample box (eqs 7-8) whatever the input and
  *     the status: every status is usable, the status says how good it is (enum rtalloc_status).
- *   Worst case. Each call does at most max_iterations QP steps and max_function_evaluations
- *     evaluations of B (rtalloc_params.h for the baked entry point); README, "Worst case", for
- *     what that costs on Cortex-M4F and M7.
- *   Precision. rt_real is double, or float with RTALLOC_SINGLE_PRECISION (the OSQP workspace
+ * - Worst case. Each call does at most max_iterations QP steps and max_function_evaluations
+ *     evaluations of B (rtalloc_params.h for the baked entry point); the firmware guide's
+ *     "Worst case" for what that costs on Cortex-M4F and M7.
+ * - Precision. rt_real is double, or float with RTALLOC_SINGLE_PRECISION (the OSQP workspace
  *     must have been generated to match: rtalloc codegen --float).
  */
 #ifndef RTALLOC_EMBEDDED_H

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import socket
 import subprocess
 import sys
@@ -35,6 +34,7 @@ import time
 from pathlib import Path
 
 from machine_info import machine
+from process_figures import folder_bytes, proc_figures
 from pymavlink.dialects.v20 import common as M
 
 from firmware_bridge.link import MavLink
@@ -60,20 +60,6 @@ def _bridge(*args: str, log: Path) -> subprocess.Popen:
             stderr=subprocess.STDOUT,
             text=True,
         )
-
-
-def proc_figures(pid: int) -> tuple[float, int]:
-    """(resident memory [MiB], open descriptors) of a live process."""
-    rss = 0.0
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                rss = int(line.split()[1]) / 1024.0
-    return rss, len(os.listdir(f"/proc/{pid}/fd"))
-
-
-def folder_bytes(d: Path) -> int:
-    return sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
 
 
 class Peer:

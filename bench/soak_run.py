@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -24,6 +23,7 @@ import time
 from pathlib import Path
 
 from machine_info import machine
+from process_figures import folder_bytes, proc_figures
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RATE = 500.0
@@ -31,26 +31,6 @@ RATE = 500.0
 #: that cannot keep up skips ticks and flies them on held references: the memory figures
 #: stand, the loop's do not).
 DEFAULT_SCALE = {"native": 5.0, "python": 2.0}
-
-
-def proc_figures(pid: int) -> tuple[float, int]:
-    """(resident memory [MiB], open descriptors) of a live process."""
-    rss = 0.0
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                rss = int(line.split()[1]) / 1024.0
-    return rss, len(os.listdir(f"/proc/{pid}/fd"))
-
-
-def folder_bytes(d: Path) -> int:
-    total = 0
-    for p in d.rglob("*"):
-        try:
-            total += p.stat().st_size if p.is_file() else 0
-        except FileNotFoundError:
-            pass  # a chunk renamed meanwhile
-    return total
 
 
 def soak(engine: str, minutes: float, scale: float) -> dict:

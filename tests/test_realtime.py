@@ -296,8 +296,8 @@ def _fly_both_steps(tmp_path: Path, chunked: bool) -> dict[str, tuple[Simulation
     100-104 skipped); chunked: every 37 rows to disk, the Python recorder 212 rows, the
     compiled loop's reference and log rings of 40 rows (the skips make the ring come round
     before a chunk is due). ``{kind: (log, skipped ticks)}``."""
-    from rtalloc.rt.realtime_sim import ChunkedRows, NativeRealTimeStep, RealTimeStep
-    from rtalloc.sim.chunks import ChunkWriter
+    from rtalloc.rt.realtime_sim import NativeRealTimeStep, RealTimeStep
+    from rtalloc.sim.chunks import ChunkedRows, ChunkWriter
     from rtalloc.sim.native_loop import NativeFlight
     from rtalloc.sim.simulation import plant_setup
 

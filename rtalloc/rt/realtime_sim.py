@@ -30,7 +30,7 @@ from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPSettings
 from rtalloc.core.sqp_settings import Engine
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
-from rtalloc.sim.chunks import ChunkWriter, join_rows, load_chunks
+from rtalloc.sim.chunks import ChunkedRows, ChunkWriter
 from rtalloc.sim.methods import SQPOptions, engine_of
 from rtalloc.sim.metrics import RunMetrics, compute_metrics
 from rtalloc.sim.native_loop import DONE, NativeFlight, loop_for
@@ -62,36 +62,6 @@ def loop_config(rate: float, motor_time_constant: float = 0.0) -> SimulationConf
     physics = attitude / max(1, round(attitude / 0.001))
     plant = PlantConfig(physics_dt=physics, motor_time_constant=motor_time_constant)
     return SimulationConfig(control_period=control, attitude_period=attitude, plant=plant)
-
-
-class ChunkedRows:
-    """A flight's rows on their way to disk: every ``rows_per_chunk`` rows a chunk is started
-    (:meth:`ChunkWriter.begin` on copies), and each tick writes one field of it.
-
-    ``None`` as the writer keeps every row in memory instead (no output folder)."""
-
-    def __init__(self, writer: ChunkWriter | None, rows_per_chunk: int) -> None:
-        self.writer = writer
-        self.rows_per_chunk = max(1, rows_per_chunk)
-
-    def tick(self, rows: Callable[[], dict[str, np.ndarray]], pending: int) -> bool:
-        """One tick with ``pending`` rows not yet in a chunk; ``rows()`` gives them (copies).
-        True when a chunk was started (the caller forgets those rows)."""
-        writer = self.writer
-        if writer is None:
-            return False
-        if pending >= self.rows_per_chunk:
-            writer.begin(rows())
-            return True
-        writer.step()
-        return False
-
-    def whole(self, tail: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Every row: the chunks on disk, then ``tail`` (the rows not yet in one)."""
-        if self.writer is None:
-            return tail
-        self.writer.finish()
-        return join_rows(load_chunks(self.writer.folder), tail)
 
 
 class RealTimeStep:

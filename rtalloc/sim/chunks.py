@@ -135,6 +135,36 @@ class ChunkWriter:
             self._warned = True
 
 
+class ChunkedRows:
+    """A flight's rows on their way to disk: every ``rows_per_chunk`` rows a chunk is started
+    (:meth:`ChunkWriter.begin` on copies), and each tick writes one field of it.
+
+    ``None`` as the writer keeps every row in memory instead (no output folder)."""
+
+    def __init__(self, writer: ChunkWriter | None, rows_per_chunk: int) -> None:
+        self.writer = writer
+        self.rows_per_chunk = max(1, rows_per_chunk)
+
+    def tick(self, rows: Callable[[], dict[str, np.ndarray]], pending: int) -> bool:
+        """One tick with ``pending`` rows not yet in a chunk; ``rows()`` gives them (copies).
+        True when a chunk was started (the caller forgets those rows)."""
+        writer = self.writer
+        if writer is None:
+            return False
+        if pending >= self.rows_per_chunk:
+            writer.begin(rows())
+            return True
+        writer.step()
+        return False
+
+    def whole(self, tail: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Every row: the chunks on disk, then ``tail`` (the rows not yet in one)."""
+        if self.writer is None:
+            return tail
+        self.writer.finish()
+        return join_rows(load_chunks(self.writer.folder), tail)
+
+
 def _write_array(f: IO[bytes], array: NDArray) -> None:
     np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
 

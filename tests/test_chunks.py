@@ -43,7 +43,7 @@ def test_a_chunk_written_one_field_per_step_appears_whole_and_reads_back_bit_for
         steps += 1
         done = w.step()
         assert done == (not w.busy)
-    assert steps == len(rows) + 1  # one field per step, then the rename
+    assert steps == len(rows) + 3  # the file, one field per step, its close, its rename
     (back,) = load_chunks(w.folder)
     assert back.keys() == rows.keys()
     for name, a in rows.items():

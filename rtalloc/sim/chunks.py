@@ -7,8 +7,8 @@ written. Used by ``rtalloc run`` and by the bridge daemon's flight log.
 
 Writing a chunk whole takes a few milliseconds (3.5 ms for 500 rows of the 17 fields on a
 2-core EPYC), longer than a tick at 500 Hz; a loop with a short period writes one field per
-tick instead (:meth:`ChunkWriter.begin`, then :meth:`ChunkWriter.step` once per tick), about
-0.2 ms each.
+tick instead (:meth:`ChunkWriter.begin`, then :meth:`ChunkWriter.step` once per tick: create
+the file, one field, close, rename), about 0.1 ms each.
 
 Errors: any ``OSError`` (ENOSPC, EFBIG under ``RLIMIT_FSIZE``, a read-only folder) goes to the
 writer's ``on_error`` (by default: counted in ``errors`` and warned about once) and is never
@@ -53,6 +53,7 @@ class ChunkWriter:
         self._warned = False
         self._pending: list[tuple[str, NDArray]] = []
         self._rows = 0
+        self._stage: str | None = None  # "open", "fields", "rename"; None: idle
         self._zip: zipfile.ZipFile | None = None
         self._tmp = folder / "chunk.tmp"
         try:
@@ -62,49 +63,54 @@ class ChunkWriter:
 
     @property
     def busy(self) -> bool:
-        """A chunk is being written (fields left, or its file not yet closed)."""
-        return self._zip is not None
+        """A chunk is being written (its file not yet complete and renamed)."""
+        return self._stage is not None
 
     def begin(self, rows: Rows) -> None:
         """Start the chunk of ``rows`` (arrays of equal length that the writer keeps until the
         chunk is done: give copies, or views nobody writes to meanwhile). A chunk still being
-        written is finished first."""
+        written is finished first. Nothing touches the disk until :meth:`step`."""
         self.finish()
         n = len(next(iter(rows.values())))
         if n == 0:
             return
-        try:
-            self._zip = zipfile.ZipFile(self._tmp, "w", zipfile.ZIP_STORED, allowZip64=True)
-        except OSError as exc:
-            self._lose(exc, n)
-            return
         self._pending = list(rows.items())[::-1]
         self._rows = n
+        self._stage = "open"
 
     def step(self) -> bool:
-        """Write one field of the chunk in progress, or close and rename it after the last;
-        True when a chunk was completed by this call."""
-        zf = self._zip
-        if zf is None:
+        """One step of the chunk in progress, each about 0.1 ms: create its file, write one
+        field, close the file after the last, rename it. True when a chunk was completed by
+        this call."""
+        stage = self._stage
+        if stage is None:
             return False
         try:
-            if self._pending:
-                name, array = self._pending.pop()
-                with zf.open(name + ".npy", "w", force_zip64=True) as f:
-                    _write_array(f, array)
-                return False
-            zf.close()
-            self._zip = None
-            os.replace(self._tmp, self.folder / f"{self.chunks:05d}.npz")
+            if stage == "open":
+                self._zip = zipfile.ZipFile(self._tmp, "w", zipfile.ZIP_STORED, allowZip64=True)
+                self._stage = "fields"
+            elif stage == "fields":
+                assert self._zip is not None
+                if self._pending:
+                    name, array = self._pending.pop()
+                    with self._zip.open(name + ".npy", "w", force_zip64=True) as f:
+                        _write_array(f, array)
+                else:
+                    self._zip.close()
+                    self._zip = None
+                    self._stage = "rename"
+            else:
+                os.replace(self._tmp, self.folder / f"{self.chunks:05d}.npz")
+                self._stage = None
+                self.chunks += 1
+                return True
         except OSError as exc:
             self._abandon(exc)
-            return False
-        self.chunks += 1
-        return True
+        return False
 
     def finish(self) -> None:
         """Complete the chunk in progress now."""
-        while self._zip is not None:
+        while self._stage is not None:
             self.step()
 
     def write(self, rows: Rows) -> bool:
@@ -115,7 +121,7 @@ class ChunkWriter:
         return self.chunks > before
 
     def _abandon(self, exc: OSError) -> None:
-        zf, self._zip, self._pending = self._zip, None, []
+        zf, self._zip, self._pending, self._stage = self._zip, None, [], None
         try:
             if zf is not None:
                 zf.close()

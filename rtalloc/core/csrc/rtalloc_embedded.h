@@ -12,11 +12,12 @@
    tau = desired world acceleration (m/s^2, z up), zeta0 = prev projected onto the box.
    @endverbatim
  *
- * It is step for step the Python engine (rtalloc.core.engine.python_sqp, engine="python",
- * one module per step): the exact Hessian with its positive-definite repair (or Gauss-Newton
- * J'J + W), the second-order escape from saddles (a cyclic-Jacobi eigen-solve of the free
- * block), the interior Newton step, the KKT-verified active-set guess, OSQP with the exact active-set refinement, the projected-gradient fallback,
- * Armijo backtracking, the stopping rules of Table I and an optional time budget.
+ * It is step for step the Python engine (rtalloc.core.engine.python_sqp, engine="python", one
+ * module per step): the exact Hessian with its positive-definite repair (or Gauss-Newton J'J + W),
+ * the second-order escape from saddles (a cyclic-Jacobi eigen-solve of the free block), the
+ * interior Newton step, the KKT-verified active-set guess, OSQP with the exact active-set
+ * refinement, the projected-gradient fallback, Armijo backtracking, the stopping rules of Table I
+ * and an optional time budget.
  *
  * Everything about the vehicle and the problem is a run-time rtalloc_problem, everything about
  * the iteration an rtalloc_settings, so one compiled library serves every vehicle and sample

@@ -343,8 +343,8 @@ static int finite_vector(const double *v, int n) {
 int rtalloc_flight_start(const rtalloc_flight *f, rtalloc_flight_state *s) {
   plant_t pl;
   memset(s, 0, sizeof *s);
-  if (f->n < 0 || f->ring < 0 || !f->ref || f->n_att < 1 || f->n_phys < 1 || f->delay_samples < 0 ||
-      f->delay_samples > RTALLOC_FLIGHT_MAX_DELAY ||
+  if (f->n < 0 || f->ring < 0 || !f->ref || f->n_att < 1 || f->n_phys < 1 ||
+      f->delay_samples < 0 || f->delay_samples > RTALLOC_FLIGHT_MAX_DELAY ||
       (f->allocator == RTALLOC_FLIGHT_SQP && (!f->problem || !f->settings || !f->state)))
     return RTALLOC_FLIGHT_BAD_INPUT;
   memcpy(s->x, f->x0, sizeof s->x);
@@ -390,7 +390,8 @@ static void measure_position(const rtalloc_flight *f, rtalloc_flight_state *s,
   }
 }
 
-/* The allocation of one sample: zeta_out, and the log's status, residual and counters in row k. */
+/* The allocation of one sample: zeta_out, and the log's status, residual and counters
+ * (in row k). */
 static void allocate(const rtalloc_flight *f, rtalloc_flight_state *s, const double tau[3],
                      double z[4], rtalloc_flight_log *log, int k, double budget) {
   double t0 = rtalloc_monotonic();

@@ -2,14 +2,14 @@
  * The closed loop of rtalloc.sim.simulation.ClosedLoop in C: one call flies a whole flight.
  *
  * Per control sample: the trajectory reference (sampled beforehand, n x 9: p_r, v_r, a_r), the
- * measured position and velocity (plus noise and bias, optionally delayed), the position PID
- * with its anti-windup (eq 21; conditional or back-calculation), the allocator (closed form,
- * saturated closed form, tilt limit or the C SQP), then n_att attitude samples of the attitude PID (eq 28), each
- * holding the wrench over n_phys RK4 steps of the plant (eqs 1-3: rotor saturation, motor lag,
- * ground contact, drag on the air-relative velocity). The random streams (wind, sensor noise)
- * are generated in numpy and passed in, so this and the Python loop fly the same air; every
- * expression follows the Python code operation for operation (built with -ffp-contract=off),
- * so the two agree to rounding.
+ * measured position and velocity (plus noise and bias, optionally delayed), the position PID with
+ * its anti-windup (eq 21; conditional or back-calculation), the allocator (closed form, saturated
+ * closed form, tilt limit or the C SQP), then n_att attitude samples of the attitude PID (eq 28),
+ * each holding the wrench over n_phys RK4 steps of the plant (eqs 1-3: rotor saturation, motor lag,
+ * ground contact, drag on the air-relative velocity). The random streams (wind, sensor noise) are
+ * generated in numpy and passed in, so this and the Python loop fly the same air; every expression
+ * follows the Python code operation for operation (built with -ffp-contract=off), so the two agree
+ * to rounding.
  *
  * Units SI, angles in rad, world frame z up (the paper's). Host-only (uses <math.h> and the
  * rtalloc_solve of rtalloc_sqp.c); no allocation: the caller owns every array.

@@ -1,7 +1,8 @@
 /*
- * The SQP of rtalloc.core.engine.python_sqp.PythonSQPEngine in C (see rtalloc_embedded.h for the problem and the
- * contract). Each function names the Python function it mirrors: the two engines agree to
- * rounding, and the Python one is the readable reference.
+ * The SQP of the Python engine (rtalloc.core.engine.python_sqp) in C (see rtalloc_embedded.h
+ * for the problem and the contract). Each function names the Python function it mirrors (in
+ * that package's modules: objective, hessian, qp_subproblem, line_search, saddle, stopping,
+ * engine): the two engines agree to rounding, and the Python one is the readable reference.
  */
 #include <math.h>
 
@@ -27,19 +28,19 @@
  * promote it implicitly). */
 #define RT_INF ((rt_real)INFINITY)
 
-/* Passes of the active-set iteration before OSQP (python_sqp._ACTIVE_SET_PASSES).
+/* Passes of the active-set iteration before OSQP (qp_subproblem.ACTIVE_SET_PASSES).
  * tests/test_native_build.py holds every constant here equal to its Python twin. */
 #define RTALLOC_ACTIVE_SET_PASSES 6
-/* zeta_prev counts as the last answer for the predicted start (python_sqp._SAME_REFERENCE). */
+/* zeta_prev counts as the last answer for the predicted start (engine.SAME_REFERENCE). */
 #define RTALLOC_SAME_REFERENCE 1e-9
-/* Iterations after which a free-yaw iteration tries the valley point (python_sqp._VALLEY_ITERATION),
+/* Iterations after which a free-yaw iteration tries the valley point (engine.VALLEY_ITERATION),
  * and the valley search's grid and golden-section steps (valley.GRID_INTERVALS, GOLDEN_STEPS). */
 #define RTALLOC_VALLEY_ITERATION 8
 #define RTALLOC_VALLEY_GRID 32
 #define RTALLOC_VALLEY_GOLDEN_STEPS 60
-/* Slope along a saddle-escape direction treated as zero (python_sqp._FLAT_SLOPE). */
+/* Slope along a saddle-escape direction treated as zero (saddle.FLAT_SLOPE). */
 #define RTALLOC_FLAT_SLOPE 1e-12
-/* Relative size of f's rounding for the line search (python_sqp._ROUNDING). */
+/* Relative size of f's rounding for the line search (line_search.ROUNDING). */
 #ifdef RTALLOC_SINGLE_PRECISION
 #define RTALLOC_ROUNDING (8 * (rt_real)1.1920929e-07)
 #else
@@ -146,7 +147,7 @@ static void curvature(const rtalloc_problem *p, const rt_real z[4], const rt_rea
   C[9] = 0;
 }
 
-/* f, s, J and grad f with the tie-break and the yaw preference: PythonSQPEngine._evaluate. */
+/* f, s, J and grad f with the tie-break and the yaw preference: Objective.evaluate. */
 static void objective(const rtalloc_problem *p, const rt_real tau[3], const rt_real z[4],
                       const rt_real z0[4], point *pt) {
   const rt_real *w = p->weight;
@@ -166,7 +167,7 @@ static void objective(const rtalloc_problem *p, const rt_real tau[3], const rt_r
                           p->yaw_weight * e * e);
 }
 
-/* ||z - clip(z - g, lo, hi)||_inf: python_sqp._box_optimality. */
+/* ||z - clip(z - g, lo, hi)||_inf: stopping.box_optimality. */
 static rt_real box_optimality(const rt_real z[4], const rt_real g[4], const rt_real lo[4],
                               const rt_real hi[4]) {
   rt_real worst = 0;
@@ -376,7 +377,7 @@ static void smallest_eigenpair(int n, const rt_real *A, rt_real *value, rt_real 
   for (i = 0; i < n; ++i) vec[i] = v[i * n + best];
 }
 
-/* ---- Hessians (python_sqp._ExactHessian, python_sqp._GaussNewtonHessian) -------------------------------- */
+/* ---- Hessians (hessian.ExactHessian, hessian.GaussNewtonHessian) ----------------------------- */
 
 static void decouple(rt_real H[16], int j, rt_real diagonal) {
   int k;
@@ -384,7 +385,7 @@ static void decouple(rt_real H[16], int j, rt_real diagonal) {
   H[5 * j] = diagonal;
 }
 
-/* J'J + W (W: the weights, the yaw preference on psi): PythonSQPEngine._gauss_newton. */
+/* J'J + W (W: the weights, the yaw preference on psi): Objective.gauss_newton. */
 static void gauss_newton(const rtalloc_problem *p, const rt_real J[12], rt_real H[16]) {
   int a, b;
   for (a = 0; a < 4; ++a)
@@ -395,7 +396,7 @@ static void gauss_newton(const rtalloc_problem *p, const rt_real J[12], rt_real 
     }
 }
 
-/* J'J + W - C: PythonSQPEngine._exact_hessian. */
+/* J'J + W - C: Objective.exact_hessian. */
 static void exact_hessian(const rtalloc_problem *p, const rt_real z[4], const point *pt,
                           rt_real H[16]) {
   static const int row[10] = {0, 0, 0, 0, 1, 1, 1, 2, 2, 3}, col[10] = {0, 1, 2, 3, 1, 2, 3, 2, 3, 3};
@@ -423,7 +424,7 @@ static int is_binding(const rt_real z[4], const rt_real g[4], const rt_real lo[4
 }
 
 /* The QP matrix, its Cholesky factor (have_L) and whether the exact Hessian was PD:
- * PythonSQPEngine._exact_matrix / _gauss_newton_matrix and _make_positive_definite. */
+ * ExactHessian.matrix / GaussNewtonHessian.matrix and make_positive_definite. */
 static int hessian_matrix(const rtalloc_problem *p, const rtalloc_settings *cfg, const rt_real z[4],
                           const point *pt, const rt_real lo[4], const rt_real hi[4], rt_real H[16],
                           rt_real L[10], int *have_L) {
@@ -461,7 +462,7 @@ static int hessian_matrix(const rtalloc_problem *p, const rtalloc_settings *cfg,
     }
   if (any && cholesky4(Hs, L)) {
     /* The exact curvature with only the holding bounds decoupled is PD: no saddle among the
-     * other components either (python_sqp._exact_matrix). */
+     * other components either (ExactHessian.matrix). */
     for (j = 0; j < 16; ++j) H[j] = Hs[j];
     *have_L = 1;
     return 1;
@@ -474,7 +475,7 @@ static int hessian_matrix(const rtalloc_problem *p, const rtalloc_settings *cfg,
 /* ---- the step chain ----------------------------------------------------------------------- */
 
 /* A direction of negative curvature among the strictly free components, scaled to the box and
- * signed not to increase f to first order: PythonSQPEngine._saddle_escape. */
+ * signed not to increase f to first order: saddle.saddle_escape. */
 static int saddle_escape(const rtalloc_problem *p, const rt_real z[4], const point *pt,
                          const rt_real lo[4], const rt_real hi[4], rt_real d[4]) {
   rt_real H[16], block[16], zero[4] = {0, 0, 0, 0}, x[4], e[4] = {0, 0, 0, 0}, vec[4], value;
@@ -510,7 +511,7 @@ static int saddle_escape(const rtalloc_problem *p, const rt_real z[4], const poi
   return 1;
 }
 
-/* The Newton step -H^-1 g if strictly inside the step box: PythonSQPEngine._interior_step. */
+/* The Newton step -H^-1 g if strictly inside the step box: QPSubproblem.interior_step. */
 static int interior_step(const rtalloc_problem *p, const rt_real L[10], const rt_real g[4],
                          const rt_real dl[4], const rt_real du[4], rt_real d[4]) {
   rt_real b[4], n[4];
@@ -610,7 +611,7 @@ static int active_set_iteration(const rt_real H[16], const rt_real q[4], const r
 }
 
 /* The previous step's active set, then the bounds binding now, then the active-set iteration
- * from the binding bounds: PythonSQPEngine._guess_active_set. */
+ * from the binding bounds: QPSubproblem.guess_active_set. */
 static int guess_active_set(const rtalloc_problem *p, const rtalloc_settings *cfg,
                             rtalloc_state *st, const rt_real H[16], const rt_real g[4],
                             const rt_real dl[4], const rt_real du[4], const rt_real z[4],
@@ -642,7 +643,7 @@ static int guess_active_set(const rtalloc_problem *p, const rtalloc_settings *cf
   return 0;
 }
 
-/* The QP (eq 15) through OSQP with the exact refinement: PythonSQPEngine._qp_step with the OSQP
+/* The QP (eq 15) through OSQP with the exact refinement: QPSubproblem.backend_step with the OSQP
  * back end (qp.osqp_solver). 1 if usable. */
 static int qp_step(const rtalloc_settings *cfg, rtalloc_state *st, const rt_real H[16],
                    const rt_real g[4], const rt_real dl[4], const rt_real du[4], rt_real d[4],
@@ -686,7 +687,7 @@ static int qp_step(const rtalloc_settings *cfg, rtalloc_state *st, const rt_real
     side[j] = (x[j] - dl[j] < -y[j]) ? -1 : ((du[j] - x[j] < y[j]) ? 1 : 0);
   }
   /* The exact refinement on OSQP's active set; when that set is not quite right, the
-   * active-set iteration from it (python_sqp._qp_step). */
+   * active-set iteration from it (QPSubproblem.backend_step). */
   if (active_set_iteration(H, g, dl, du, side, cfg->refine_tolerance, RTALLOC_ACTIVE_SET_PASSES,
                            xr, side2))
     for (j = 0; j < 4; ++j) x[j] = xr[j];
@@ -700,7 +701,7 @@ static int qp_step(const rtalloc_settings *cfg, rtalloc_state *st, const rt_real
 }
 
 /* An escape step as it is; a failed or non-descent step replaced by the scaled projected
- * gradient: python_sqp._descent_step. 1 with the step and its slope, 0 if nothing descends. */
+ * gradient: qp_subproblem.descent_step. 1 with the step and its slope, 0 if nothing descends. */
 static int descent_step(int have_d, int escaping, const rt_real H[16], const rt_real g[4],
                         const rt_real dl[4], const rt_real du[4], rt_real d[4], rt_real *slope) {
   rt_real hmax = 0, scale;
@@ -735,7 +736,7 @@ static int final_status(int stop, const counters *c, int improved) {
   return stop;
 }
 
-/* Table I's stopping rules and the deadline, in PythonSQPEngine._stop_reason's order; -1: go on. */
+/* Table I's stopping rules and the deadline, in stopping.stop_reason's order; -1: go on. */
 static int stop_reason(const rtalloc_settings *cfg, const rtalloc_state *st, rt_real last_step,
                        int stalls, const counters *c, double deadline) {
   if (last_step <= cfg->step_tolerance) return RTALLOC_STATUS_STEP_TOLERANCE;
@@ -823,7 +824,8 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
     if (!descent_step(have_d, escaping, H, cur->grad, dl, du, d, &slope))
       return final_status(RTALLOC_STATUS_STEP_TOLERANCE, c, 1);
     /* Armijo backtracking (eq 17); the box is convex, the clip guards against rounding. With
-     * the exact curvature PD, a decrease below f's rounding is accepted (python_sqp._iterate). */
+     * the exact curvature PD, a decrease below f's rounding is accepted
+     * (line_search.rounding_allowance, line_search.line_search). */
     allowance = (exact_pd && -slope < RTALLOC_ROUNDING * RFABS(cur->f))
                     ? RTALLOC_ROUNDING * RFABS(cur->f)
                     : 0;

@@ -243,7 +243,11 @@ def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
     import signal
 
     spec = tmp_path / "spec.toml"
-    spec.write_text(SPEC.replace("cases = 4", "cases = 10").replace("batch = 2", "batch = 1"))
+    # Enough work (60 flights of 12 s, about 16 s for one worker here) that the signal lands
+    # while flights are still to run: with 20 flights of 6 s a loaded CI machine once had
+    # them all done in the worker by the time the first part was on disk (exit 0, 20 of 20).
+    spec.write_text(SPEC.replace("cases = 4", "cases = 30").replace("batch = 2", "batch = 1")
+                    .replace("duration = 6.0", "duration = 12.0"))  # fmt: skip
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "rtalloc", "campaign", str(spec), "--out", str(out), "--quiet",
            "--workers", "1"]  # fmt: skip
@@ -257,10 +261,10 @@ def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
     assert proc.returncode == 130, stdout + stderr
     assert "interrupted" in stdout
     kept = len(pq.read_table(out / "flights.parquet"))
-    assert 0 < kept < 20
+    assert 0 < kept < 60
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stdout + again.stderr
-    assert len(pq.read_table(out / "flights.parquet")) == 20
+    assert len(pq.read_table(out / "flights.parquet")) == 60
 
 
 def test_embedded_workers_keep_flight_logs_in_the_heap() -> None:

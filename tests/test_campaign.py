@@ -243,15 +243,17 @@ def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
     import signal
 
     spec = tmp_path / "spec.toml"
-    # Enough work (60 flights of 12 s, about 16 s for one worker here) that the signal lands
-    # while flights are still to run: with 20 flights of 6 s a loaded CI machine once had
-    # them all done in the worker by the time the first part was on disk (exit 0, 20 of 20).
-    spec.write_text(SPEC.replace("cases = 4", "cases = 30").replace("batch = 2", "batch = 1")
-                    .replace("duration = 6.0", "duration = 12.0"))  # fmt: skip
+    spec.write_text(SPEC.replace("cases = 4", "cases = 10").replace("batch = 2", "batch = 1"))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "rtalloc", "campaign", str(spec), "--out", str(out), "--quiet",
            "--workers", "1"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # The command gets SIGINT's default disposition whatever this run inherited: a test run
+    # started in the background of a non-interactive shell (as CI scripts do) has SIGINT
+    # ignored, Python then installs no KeyboardInterrupt handler, and the campaign (rightly)
+    # flew on to 20 of 20 with exit 0 in three CI runs.
+    default_sigint = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_sigint)  # fmt: skip
     deadline = time.monotonic() + 120
     while not list((out / "parts").glob("*.parquet")):  # wait for the first finished flight
         assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
@@ -261,10 +263,10 @@ def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
     assert proc.returncode == 130, stdout + stderr
     assert "interrupted" in stdout
     kept = len(pq.read_table(out / "flights.parquet"))
-    assert 0 < kept < 60
+    assert 0 < kept < 20
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stdout + again.stderr
-    assert len(pq.read_table(out / "flights.parquet")) == 60
+    assert len(pq.read_table(out / "flights.parquet")) == 20
 
 
 def test_embedded_workers_keep_flight_logs_in_the_heap() -> None:

@@ -31,9 +31,11 @@ from rtalloc.cli_args import (
     RATE,
     SAMPLE_TIME,
     TIME_CONSTANT,
+    Terminated,
     number,
     parse_args,
     run_command,
+    sigterm_as_interrupt,
 )
 from rtalloc.core.sqp_settings import (
     REALTIME_MAX_FUNCTION_EVALUATIONS,
@@ -270,7 +272,7 @@ def _run(args: argparse.Namespace) -> int:
     pace = "in real time" if args.time_scale == 1.0 else f"{args.time_scale:g}x real time"
     print(
         f"flying {method} {pace} at {args.rate:g} Hz for {args.duration:g} s "
-        "(Ctrl-C stops and still writes the outputs)"
+        "(Ctrl-C or SIGTERM stops and still writes the outputs)"
     )
     run = run_realtime(
         method,
@@ -659,7 +661,8 @@ def _add_campaign(sub: _Commands) -> None:
         help="fly many flights under wind, model error and noise on Dask",
         description="Sample the spec's paired cases, fly every method on each on a Dask cluster "
         "(embedded LocalCluster by default), and write flights.parquet, summary.json and "
-        "figures to --out. Re-running the same command resumes; Ctrl-C keeps finished flights.",
+        "figures to --out. Re-running the same command resumes; Ctrl-C or SIGTERM keeps "
+        "finished flights.",
     )
     c.add_argument("spec", help="campaign spec (TOML, see rtalloc.campaign.spec)")
     c.add_argument("--out", required=True, help="output folder (resumed if it holds this spec)")
@@ -739,6 +742,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Real-time control allocation for quadrotors: reference attitude and thrust "
         "from desired accelerations, by closed form (eqs 22-24) or SQP with OSQP subproblems "
         "under the bounds of Table II.",
+        epilog="Exit status: 0 done; 2 bad input or an environment problem (one line on stderr); "
+        "130 stopped by Ctrl-C, 143 by SIGTERM, finished work kept (a campaign's flights; "
+        "'run' writes its outputs and exits 0).",
     )
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -758,7 +764,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(build_parser(), argv)
     if isinstance(args, int):
         return args
-    return run_command(args.func, args)
+    # SIGTERM (a service manager's stop, ``kill``) stops as Ctrl-C does, with Ctrl-C's exit
+    # status but 143 for 130: a campaign keeps its flights, ``rtalloc run`` writes its outputs.
+    try:
+        with sigterm_as_interrupt() as term:
+            status = run_command(args.func, args)
+    except Terminated:  # in the few instructions between the command's return and ``done``
+        return 143
+    return 143 if term.arrived and status == 130 else status
 
 
 if __name__ == "__main__":

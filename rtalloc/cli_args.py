@@ -1,5 +1,6 @@
 """What the two command lines (``rtalloc`` and ``firmware-bridge``) share: checked number
-arguments, parsing that returns instead of exiting, and the one-line error policy.
+arguments, parsing that returns instead of exiting, the one-line error policy, and SIGTERM as a
+clean stop (``rtalloc`` only: the bridge daemon has its own handlers, which secure the vehicle).
 
 ``argparse`` turns an :class:`argparse.ArgumentTypeError` raised here into its usual one-line
 ``error: argument --x: ...`` and exit status 2, so NaN, infinities and out-of-range values never
@@ -9,9 +10,13 @@ reach the code behind an option.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from types import FrameType
 from typing import Any
 
 
@@ -60,11 +65,59 @@ def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> A
         return exc.code if isinstance(exc.code, int) else 2
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C raises :class:`KeyboardInterrupt` (see
+    :func:`sigterm_as_interrupt`): every clean stop written for Ctrl-C (the real-time loop
+    writing its outputs, a campaign keeping its finished flights) serves a service manager's
+    stop as well."""
+
+
+class TermSignal:
+    """What :func:`sigterm_as_interrupt` yields: ``arrived`` once a SIGTERM came (raised as
+    :class:`Terminated` until ``done``, only recorded after), ``installed`` when the handler
+    was installed."""
+
+    def __init__(self) -> None:
+        self.arrived = False
+        self.installed = False
+        self.done = False
+
+    def __call__(self, signum: int, frame: FrameType | None) -> None:
+        self.arrived = True
+        if not self.done:
+            raise Terminated
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[TermSignal]:
+    """Within, SIGTERM raises :class:`Terminated` (a :class:`KeyboardInterrupt`).
+
+    Only where SIGTERM has its default disposition (it would kill the process without its
+    outputs) and in the main thread (the only one Python delivers signals to); a SIGTERM the
+    parent ignores stays ignored, and another handler is left alone. The previous disposition
+    is restored on the way out."""
+    term = TermSignal()
+    if threading.current_thread() is threading.main_thread():
+        if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, term)
+            term.installed = True
+    try:
+        yield term
+    finally:
+        term.done = True  # the command has returned: a SIGTERM now changes nothing
+        if term.installed:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def run_command(func: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
     """Run a subcommand: bad input and environment problems end in one line on stderr and exit
-    status 2, Ctrl-C in 130; a traceback is left only for a bug."""
+    status 2, Ctrl-C in 130 and :class:`Terminated` (SIGTERM) in 143; a traceback is left only
+    for a bug."""
     try:
         return int(func(args))
+    except Terminated:
+        print("terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -236,31 +236,35 @@ def test_median_interval_covers_the_median_at_the_stated_rate() -> None:
     assert 0.94 <= covered / 2000 <= 0.985  # at least 95 % by construction (discrete law)
 
 
-@pytest.mark.e2e  # wall clock: SIGINT must land while flights are still running
-def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
-    """SIGINT to the real command mid-campaign: exit 130, finished flights kept; the same
-    command again completes the campaign."""
+@pytest.mark.e2e  # wall clock: the signal must land while flights are still running
+@pytest.mark.parametrize(("signame", "status"), [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_stops_cleanly_and_a_rerun_resumes(
+    tmp_path: Path, signame: str, status: int
+) -> None:
+    """Ctrl-C (SIGINT) or a service manager's stop (SIGTERM) to the real command mid-campaign:
+    exit 130 or 143, finished flights kept; the same command again completes the campaign."""
     import signal
 
+    sig = getattr(signal, signame)
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC.replace("cases = 4", "cases = 10").replace("batch = 2", "batch = 1"))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "rtalloc", "campaign", str(spec), "--out", str(out), "--quiet",
            "--workers", "1"]  # fmt: skip
-    # The command gets SIGINT's default disposition whatever this run inherited: a test run
+    # The command gets the signal's default disposition whatever this run inherited: a test run
     # started in the background of a non-interactive shell (as CI scripts do) has SIGINT
     # ignored, Python then installs no KeyboardInterrupt handler, and the campaign (rightly)
     # flew on to 20 of 20 with exit 0 in three CI runs.
-    default_sigint = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
+    default = lambda: signal.signal(sig, signal.SIG_DFL)  # noqa: E731
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=default_sigint)  # fmt: skip
+                            preexec_fn=default)  # fmt: skip
     deadline = time.monotonic() + 120
     while not list((out / "parts").glob("*.parquet")):  # wait for the first finished flight
         assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 130, stdout + stderr
+    assert proc.returncode == status, stdout + stderr
     assert "interrupted" in stdout
     kept = len(pq.read_table(out / "flights.parquet"))
     assert 0 < kept < 20

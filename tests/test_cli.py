@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import argparse
+import signal
 import subprocess
 import sys
 
+import pytest
+
 from rtalloc.cli import main
+from rtalloc.cli_args import Terminated, TermSignal, run_command, sigterm_as_interrupt
 
 
 def test_help_runs() -> None:
@@ -26,3 +31,51 @@ def test_allocate_prints_each_method(capsys) -> None:
 def test_allocate_reports_bad_input(capsys) -> None:
     assert main(["allocate", "--tau", "nan", "0", "0", "--method", "sqp"]) == 2
     assert "finite" in capsys.readouterr().err
+
+
+@pytest.fixture
+def sigterm_default():
+    """SIGTERM at its default disposition for the test, whatever the run inherited."""
+    old = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    yield
+    signal.signal(signal.SIGTERM, old)
+
+
+def test_sigterm_raises_terminated_within_and_is_restored_after(sigterm_default) -> None:
+    with pytest.raises(Terminated), sigterm_as_interrupt() as term:
+        assert term.installed
+        signal.raise_signal(signal.SIGTERM)  # the handler runs as the call returns
+        pytest.fail("SIGTERM did not stop the block")
+    assert term.arrived
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    assert issubclass(Terminated, KeyboardInterrupt)  # every Ctrl-C clean stop handles it
+
+
+def test_a_sigterm_the_parent_ignores_stays_ignored(sigterm_default) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    with sigterm_as_interrupt() as term:
+        signal.raise_signal(signal.SIGTERM)
+    assert not term.installed and not term.arrived
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+
+
+def test_a_sigterm_after_the_command_returned_is_only_recorded() -> None:
+    term = TermSignal()
+    with pytest.raises(Terminated):
+        term(signal.SIGTERM, None)
+    term.done = True
+    term(signal.SIGTERM, None)  # nothing raised: the command's own status stands
+    assert term.arrived
+
+
+def test_run_command_exit_status_for_ctrl_c_and_sigterm(capsys) -> None:
+    def raising(exc: type[BaseException]):
+        def func(args: argparse.Namespace) -> int:
+            raise exc
+
+        return func
+
+    assert run_command(raising(KeyboardInterrupt), argparse.Namespace()) == 130
+    assert capsys.readouterr().err == "interrupted\n"
+    assert run_command(raising(Terminated), argparse.Namespace()) == 143
+    assert capsys.readouterr().err == "terminated\n"

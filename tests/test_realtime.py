@@ -291,6 +291,39 @@ def test_run_command(tmp_path: Path, capsys) -> None:
     assert main(["run", "--rate", "-5", "--quiet"]) == 2
 
 
+@pytest.mark.e2e  # wall clock: a real run, stopped after its first second of flight
+def test_sigterm_stops_a_run_and_its_outputs_are_written(tmp_path: Path) -> None:
+    """``kill`` or a service manager's stop ends ``rtalloc run`` as Ctrl-C does: exit 0, the
+    log of what was flown joined, the loop flagged interrupted (SIGTERM's default disposition
+    killed it with no outputs at all)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    method = "sqp-bounded-yaw"
+    cmd = [sys.executable, "-m", "rtalloc", "run", "--rate", "100", "--duration", "120",
+           "--out", str(tmp_path), "--quiet", "--no-figures"]  # fmt: skip
+    default = lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL)  # noqa: E731
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default)  # fmt: skip
+    first_chunk = tmp_path / f"{method}.chunks" / "00000.npz"
+    deadline = time.monotonic() + 60
+    while not first_chunk.exists():  # a second of flight is on disk: the loop is flying
+        assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stdout + stderr
+    assert "(interrupted)" in stdout
+    loop = json.loads((tmp_path / "loop.json").read_text())
+    assert loop["interrupted"] is True
+    with np.load(tmp_path / f"{method}.npz") as z:
+        n = len(z["t"])
+    assert 100 <= n == loop["steps"] < 120 * 100  # the chunk on disk and the rest, not 120 s
+    assert (tmp_path / "metrics.json").exists() and not first_chunk.parent.exists()
+
+
 def _fly_both_steps(tmp_path: Path, chunked: bool) -> dict[str, tuple[SimulationLog, int]]:
     """RealTimeStep and NativeRealTimeStep on a fake clock with overruns (ticks 30-32 and
     100-104 skipped); chunked: every 37 rows to disk, the Python recorder 212 rows, the

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from rtalloc.sim.chunks import ChunkWriter, join_rows, load_chunks
+from rtalloc.sim.chunks import ChunkWriter, load_joined
 from rtalloc.sim.outputs import save_log
 from rtalloc.sim.simulation import LogRecorder, SimulationLog
 
@@ -121,13 +121,12 @@ class FlightLog:
             return None
         if self._writer is None or self._writer.chunks == 0:
             return rec.log("bridge")
+        tail = {k: v[self._written : rec.n] for k, v in rec.arrays.items()}
         try:
-            parts = load_chunks(self._writer.folder)
+            return SimulationLog(load_joined(self._writer.folder, tail), "bridge")
         except (OSError, ValueError) as exc:  # a chunk lost on disk: what the buffer still has
             self._failed(exc)
             return rec.log("bridge")
-        tail = {k: v[self._written : rec.n] for k, v in rec.arrays.items()}
-        return SimulationLog(join_rows(parts, tail), "bridge")
 
     def write_summary(self, summary: dict[str, Any]) -> None:
         if self.dir is None:
@@ -149,7 +148,7 @@ def read_flight_log(log_dir: str | Path) -> dict[str, np.ndarray]:
     if whole.exists():
         with np.load(whole) as z:
             return {k: z[k] for k in z.files}
-    loaded = load_chunks(d / CHUNK_DIR)
-    if not loaded:
+    joined = load_joined(d / CHUNK_DIR)
+    if not joined:
         raise FileNotFoundError(f"no flight log in {d}")
-    return join_rows(loaded)
+    return joined

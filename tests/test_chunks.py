@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtalloc.sim.chunks import ChunkWriter, join_rows, load_chunks
+from rtalloc.sim.chunks import ChunkWriter, load_chunks, load_joined
 from rtalloc.sim.simulation import LogRecorder
 
 
@@ -61,7 +61,7 @@ def test_chunks_join_in_order_and_a_new_chunk_finishes_the_one_in_progress(tmp_p
     assert w.chunks == 1
     assert w.write(parts[2]) and w.chunks == 3
     tail = _rows(5, 9)
-    whole = join_rows(load_chunks(w.folder), tail)
+    whole = load_joined(w.folder, tail)
     for name in tail:
         np.testing.assert_array_equal(
             whole[name], np.concatenate([p[name] for p in (*parts, tail)]), err_msg=name
@@ -109,3 +109,62 @@ def test_the_temporary_file_is_never_read_as_a_chunk(tmp_path: Path, n: int) -> 
     assert (w.folder / "chunk.tmp").exists() and load_chunks(w.folder) == []
     w.finish()
     assert not (w.folder / "chunk.tmp").exists() and len(load_chunks(w.folder)) == 1
+
+
+def test_the_join_holds_the_log_once_not_twice(tmp_path: Path) -> None:
+    """Joined into arrays allocated once and filled chunk by chunk: the join's peak is the log
+    and one chunk (reading every chunk and concatenating, the old join, peaked at twice the
+    log). Counted by tracemalloc, which sees numpy's buffers."""
+    import tracemalloc
+
+    w = ChunkWriter(tmp_path / "c")
+    parts = [_rows(500, seed) for seed in range(40)]
+    for rows in parts:
+        assert w.write(rows)
+    size = sum(a.nbytes for rows in parts for a in rows.values())
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        whole = load_joined(w.folder)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert sum(a.nbytes for a in whole.values()) == size
+    assert peak - before < 1.25 * size, (peak - before) / size
+    for name in whole:
+        np.testing.assert_array_equal(whole[name], np.concatenate([p[name] for p in parts]))
+
+
+def test_the_join_of_nothing_and_of_a_tail_alone(tmp_path: Path) -> None:
+    folder = tmp_path / "none"
+    folder.mkdir()
+    assert load_joined(folder) == {}
+    tail = _rows(3, 1)
+    joined = load_joined(folder, tail)
+    assert all(np.array_equal(joined[k], tail[k]) for k in tail)
+
+
+@pytest.mark.parametrize("defect", ["missing field", "wrong trailing shape", "unequal lengths",
+                                    "not a zip", "tail with other fields"])  # fmt: skip
+def test_a_chunk_that_does_not_fit_the_log_is_a_clear_error(tmp_path: Path, defect: str) -> None:
+    """Never a silently broadcast or misaligned log: a chunk of (3,) vectors where the log has
+    (3, 3) matrices would be broadcast into every row by numpy's assignment."""
+    w = ChunkWriter(tmp_path / "c")
+    assert w.write(_rows(10, 0))
+    bad = _rows(10, 1)
+    name = next(k for k, a in bad.items() if a.ndim == 2)
+    tail = None
+    if defect == "missing field":
+        del bad[name]
+    elif defect == "wrong trailing shape":
+        bad[name] = bad[name][:, :1]
+    elif defect == "unequal lengths":
+        bad[name] = bad[name][:5]
+    elif defect == "tail with other fields":
+        tail, bad = {"t": np.zeros(2)}, None
+    if defect == "not a zip":
+        (w.folder / "00001.npz").write_bytes(b"PK\x03\x04 half a chunk")
+    elif bad is not None:
+        assert w.write(bad)
+    with pytest.raises(ValueError, match=r"00001\.npz|tail"):
+        load_joined(w.folder, tail)

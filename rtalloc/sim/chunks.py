@@ -2,7 +2,7 @@
 
 A chunk holds the rows logged since the previous one, in ``<folder>/NNNNN.npz`` (the arrays of
 :class:`~rtalloc.sim.simulation.SimulationLog`), written under a temporary name and then
-renamed: every chunk on disk is complete, and after a kill :func:`load_chunks` reads what was
+renamed: every chunk on disk is complete, and after a kill :func:`load_joined` reads what was
 written. Used by ``rtalloc run`` and by the bridge daemon's flight log.
 
 Writing a chunk whole takes a few milliseconds (3.5 ms for 500 rows of the 17 fields on a
@@ -168,7 +168,7 @@ class ChunkedRows:
         if self.writer is None:
             return tail
         self.writer.finish()
-        return join_rows(load_chunks(self.writer.folder), tail)
+        return load_joined(self.writer.folder, tail)
 
 
 def _write_array(f: IO[bytes], array: NDArray) -> None:
@@ -184,7 +184,77 @@ def load_chunks(folder: Path) -> list[Rows]:
     return out
 
 
-def join_rows(parts: list[Rows], tail: Rows | None = None) -> Rows:
-    """The chunks' rows and then ``tail``'s, field by field."""
-    every = [*parts, *([tail] if tail is not None else [])]
-    return {k: np.concatenate([p[k] for p in every]) for k in every[0]}
+def load_joined(folder: Path, tail: Rows | None = None) -> Rows:
+    """The rows of ``folder``'s complete chunks in order, then ``tail``'s, one array per field.
+
+    Each field is allocated once at its whole length (from the chunks' ``.npy`` headers) and
+    filled a chunk at a time, so joining needs the log and one chunk in memory; reading every
+    chunk and then concatenating held the log twice. Dtypes combine as in
+    :func:`numpy.concatenate`. No chunk and no tail: ``{}``.
+
+    Raises
+    ------
+    ValueError
+        A chunk that is not an ``.npz`` of equal-length arrays with the first chunk's fields.
+    """
+    paths = sorted(folder.glob("*.npz"))
+    layouts = [_chunk_layout(path) for path in paths]
+    if tail is not None:
+        layouts.append({k: (v.shape, v.dtype) for k, v in tail.items()})
+    if not layouts:
+        return {}
+    fields = list(layouts[0])  # in the first chunk's order
+    where = [*paths, "tail"][: len(layouts)]
+    lengths = [_rows_of(layout, layouts[0], w) for layout, w in zip(layouts, where, strict=True)]
+    out: Rows = {}
+    for k in fields:
+        shape = layouts[0][k][0]
+        dtype = np.result_type(*(layout[k][1] for layout in layouts))
+        out[k] = np.empty((sum(lengths), *shape[1:]), dtype)
+    start = 0
+    for path, n in zip(paths, lengths[: len(paths)], strict=True):
+        with np.load(path) as z:
+            for k in fields:
+                out[k][start : start + n] = z[k]  # one field of one chunk in memory at a time
+        start += n
+    if tail is not None:
+        for k in fields:
+            out[k][start:] = tail[k]
+    return out
+
+
+Layout = dict[str, tuple[tuple[int, ...], np.dtype]]
+
+
+def _chunk_layout(path: Path) -> Layout:
+    """Each field's shape and dtype, from its ``.npy`` header (no data read)."""
+    fmt = np.lib.format
+    layout: Layout = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for name in zf.namelist():
+                with zf.open(name) as f:
+                    version = fmt.read_magic(f)
+                    read = (
+                        fmt.read_array_header_1_0
+                        if version == (1, 0)
+                        else fmt.read_array_header_2_0
+                    )
+                    shape, _, dtype = read(f)
+                layout[name.removesuffix(".npy")] = (shape, dtype)
+    except zipfile.BadZipFile as exc:
+        raise ValueError(f"{path}: not a complete chunk ({exc})") from None
+    return layout
+
+
+def _rows_of(layout: Layout, first: Layout, where: object) -> int:
+    """The rows of a chunk with ``first``'s fields, each of the same length and of ``first``'s
+    trailing shape (numpy would broadcast a mismatch silently)."""
+    if sorted(layout) != sorted(first):
+        raise ValueError(f"{where}: fields {sorted(layout)} differ from {sorted(first)}")
+    shapes = [layout[k][0] for k in first]
+    if any(not s or s[1:] != first[k][0][1:] for s, k in zip(shapes, first, strict=True)):
+        raise ValueError(f"{where}: a field's shape differs from the first chunk's")
+    if len({s[0] for s in shapes}) != 1:
+        raise ValueError(f"{where}: fields of unequal lengths")
+    return shapes[0][0]

@@ -7,7 +7,11 @@ over what the process held before is reported against the log's size, for the jo
 the earlier one (every chunk read, then concatenated), in the same run. Writes
 ``bench/results/log_join.json``.
 
-    python bench/bench_log_join.py [--minutes 10 30 60] [--rate 500]
+With ``--run MINUTES``, also a whole ``rtalloc run`` (native engine, 500 Hz, ``--time-scale``
+10, no figures) of that many minutes of flight with each join, in fresh processes: the peak RSS
+of the run (flight, join, metrics, ``<method>.npz``) against the log's size.
+
+    python bench/bench_log_join.py [--minutes 10 30 60] [--rate 500] [--run 10]
 """
 
 from __future__ import annotations
@@ -49,6 +53,29 @@ print(json.dumps({"peak_over_base": (peak - base) * 1024, "log_bytes": size, "se
 """
 
 
+#: A whole run in a fresh interpreter, the earlier join patched in for "concatenate".
+RUN = """
+import json, resource, sys, tempfile
+from pathlib import Path
+import numpy as np
+import rtalloc.sim.chunks as chunks
+from rtalloc.rt.realtime_sim import run_realtime
+from rtalloc.sim.methods import SQPOptions
+minutes, how = float(sys.argv[1]), sys.argv[2]
+def concatenate(folder, tail=None):
+    parts = [*chunks.load_chunks(folder), *([tail] if tail is not None else [])]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+if how == "concatenate":
+    chunks.load_joined = concatenate
+with tempfile.TemporaryDirectory() as tmp:
+    run = run_realtime(rate=500.0, duration=60 * minutes, out_dir=Path(tmp), figures=False,
+                       options=SQPOptions(engine="native"), time_scale=10.0)
+    size = sum(a.nbytes for a in run.log.arrays.values())
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+print(json.dumps({"peak_rss": peak, "log_bytes": size, "samples": run.log.n}))
+"""
+
+
 def write_chunks(folder: Path, chunks: int, rows: int) -> None:
     """``chunks`` chunks of ``rows`` rows with the log's real fields and dtypes."""
     arrays = LogRecorder(rows).arrays
@@ -64,10 +91,27 @@ def join(folder: Path, how: str) -> dict:
     return json.loads(out.stdout)
 
 
+def whole_runs(minutes: float) -> list[dict]:
+    """The whole run with each join, alternated twice."""
+    print(f"\nrtalloc run, native, 500 Hz, {minutes:g} min of flight at 10x, no figures\n")
+    print("| join | samples | log [MB] | peak RSS of the run [MB] | peak / log |")
+    print("|---|---|---|---|---|")
+    runs = []
+    for how in ("concatenate", "load_joined") * 2:
+        cmd = [sys.executable, "-c", RUN, str(minutes), how]
+        r = {"join": how, **json.loads(subprocess.run(cmd, capture_output=True, text=True,
+                                                      check=True).stdout)}  # fmt: skip
+        runs.append(r)
+        print(f"| {how} | {r['samples']} | {r['log_bytes'] / 1e6:.1f} | {r['peak_rss'] / 1e6:.1f} "
+              f"| {r['peak_rss'] / r['log_bytes']:.2f} |", flush=True)  # fmt: skip
+    return runs
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, nargs="+", default=[10.0, 30.0, 60.0])
     ap.add_argument("--rate", type=float, default=500.0)
+    ap.add_argument("--run", type=float, default=None, help="minutes of a whole rtalloc run")
     args = ap.parse_args(argv)
     rows_per_chunk = int(args.rate)  # a chunk per second of flight, as in rtalloc run
     print(f"machine: {machine()}; {args.rate:g} Hz, a chunk per second\n")
@@ -87,9 +131,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"| {minutes:g} | {mb:.1f} | {how} | {r['peak_over_base'] / 1e6:.1f} | "
                       f"{r['peak_over_base'] / r['log_bytes']:.2f} | {r['seconds']:.2f} |",
                       flush=True)  # fmt: skip
+    runs = [] if args.run is None else whole_runs(args.run)
     RESULTS.mkdir(exist_ok=True)
     out = {"machine": machine(), "date": time.strftime("%Y-%m-%d"), "rate": args.rate,
-           "rows": rows}  # fmt: skip
+           "rows": rows, "runs": runs}  # fmt: skip
     (RESULTS / "log_join.json").write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {RESULTS / 'log_join.json'}")
     return 0

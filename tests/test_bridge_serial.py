@@ -22,6 +22,7 @@ from bridge_rig import (
     HOP,
     M,
     Monitor,
+    assert_tracking,
     check_setpoints,
     finish,
     free_port,
@@ -157,10 +158,11 @@ def _lenient_config(tmp: Path) -> str:
     return str(path)
 
 
-def _tracking_rms(logs: Path) -> float:
+def _tracking_error(logs: Path) -> np.ndarray:
+    """The flight's position error (n, 3) [m], for ``assert_tracking`` (whose bound holds when
+    the machine gives the flights their CPU, like every tracking bound of the e2e tests)."""
     log = np.load(logs / "bridge.npz")
-    err = log["position_ref"] - log["position"]
-    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+    return log["position_ref"] - log["position"]
 
 
 def test_paper_path_at_57600_baud_flies_on_slower_state_within_the_budget(tmp_path) -> None:
@@ -170,7 +172,7 @@ def test_paper_path_at_57600_baud_flies_on_slower_state_within_the_budget(tmp_pa
     _assert_budgeted_flight(f, 50.0 / 3)
     assert "each sample used for 3 loop tick(s)" in " ".join(f.events)
     # Measured here: RMS 0.02-0.03 m (0.017 m over UDP at 50 Hz state) on the 1/25-size path.
-    assert _tracking_rms(f.logs) < 0.06
+    assert_tracking(_tracking_error(f.logs), 0.06)
     assert check_setpoints(read_tlog(f.logs / "bridge.tlog")) > 900
 
 
@@ -180,7 +182,7 @@ def test_paper_path_at_921600_baud_is_a_udp_flight(tmp_path) -> None:
     f = _fly(tmp_path, 921600, "ardupilot", "--time-scale", "5")
     _assert_budgeted_flight(f, 50.0)
     assert f.summary["link_in_flight"]["rx_utilisation"] < 0.15
-    assert _tracking_rms(f.logs) < 0.06
+    assert_tracking(_tracking_error(f.logs), 0.06)
 
 
 def test_one_percent_corrupted_bytes_is_refused_before_arming_with_the_numbers(tmp_path):

@@ -237,15 +237,14 @@ def test_median_interval_covers_the_median_at_the_stated_rate() -> None:
 
 
 @pytest.mark.e2e  # wall clock: the signal must land while flights are still running
-@pytest.mark.parametrize(("signame", "status"), [("SIGINT", 130), ("SIGTERM", 143)])
-def test_a_signal_stops_cleanly_and_a_rerun_resumes(
-    tmp_path: Path, signame: str, status: int
-) -> None:
-    """Ctrl-C (SIGINT) or a service manager's stop (SIGTERM) to the real command mid-campaign:
-    exit 130 or 143, finished flights kept; the same command again completes the campaign."""
+def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
+    """SIGINT to the real command mid-campaign: exit 130, finished flights kept; the same
+    command again completes the campaign. (SIGTERM is raised as a KeyboardInterrupt too and
+    takes this same path: tests/test_cli.py; flown once more here, it was one more Dask
+    campaign beside the suite's wall-clock flights.)"""
     import signal
 
-    sig = getattr(signal, signame)
+    sig, status = signal.SIGINT, 130
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC.replace("cases = 4", "cases = 10").replace("batch = 2", "batch = 1"))
     out = tmp_path / "out"

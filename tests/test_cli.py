@@ -79,3 +79,21 @@ def test_run_command_exit_status_for_ctrl_c_and_sigterm(capsys) -> None:
     assert capsys.readouterr().err == "interrupted\n"
     assert run_command(raising(Terminated), argparse.Namespace()) == 143
     assert capsys.readouterr().err == "terminated\n"
+
+
+def test_main_gives_143_when_sigterm_stopped_a_command_that_returns_130(
+    sigterm_default, monkeypatch, tmp_path
+) -> None:
+    """A campaign stopped by SIGTERM: its clean stop (KeyboardInterrupt, 130) becomes 143."""
+    import rtalloc.cli as cli
+
+    def campaign(args: argparse.Namespace) -> int:
+        try:
+            signal.raise_signal(signal.SIGTERM)
+        except KeyboardInterrupt:
+            return 130  # what the campaign command returns after keeping its flights
+        return 0
+
+    monkeypatch.setattr(cli, "_campaign", campaign)
+    assert main(["campaign", str(tmp_path / "spec.toml"), "--out", str(tmp_path)]) == 143
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL

@@ -31,40 +31,42 @@ from rtalloc.sim.simulation import LogRecorder
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
+#: The earlier join (every chunk read, then concatenated), for both child scripts.
+OLD_JOIN = """
+import numpy as np
+import rtalloc.sim.chunks as chunks
+def concatenate(folder, tail=None):
+    parts = [*chunks.load_chunks(folder), *([tail] if tail is not None else [])]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+"""
+
 #: Run in a fresh interpreter: the join, its time and its peak RSS over the baseline [bytes].
-CHILD = """
+CHILD = (
+    OLD_JOIN
+    + """
 import json, resource, sys, time
 from pathlib import Path
-import numpy as np
-from rtalloc.sim.chunks import load_chunks, load_joined
 folder, how = Path(sys.argv[1]), sys.argv[2]
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 t0 = time.perf_counter()
-if how == "concatenate":
-    parts = load_chunks(folder)
-    whole = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    del parts
-else:
-    whole = load_joined(folder)
+whole = concatenate(folder) if how == "concatenate" else chunks.load_joined(folder)
 wall = time.perf_counter() - t0
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 size = sum(a.nbytes for a in whole.values())
 print(json.dumps({"peak_over_base": (peak - base) * 1024, "log_bytes": size, "seconds": wall}))
 """
+)
 
 
 #: A whole run in a fresh interpreter, the earlier join patched in for "concatenate".
-RUN = """
+RUN = (
+    OLD_JOIN
+    + """
 import json, resource, sys, tempfile
 from pathlib import Path
-import numpy as np
-import rtalloc.sim.chunks as chunks
 from rtalloc.rt.realtime_sim import run_realtime
 from rtalloc.sim.methods import SQPOptions
 minutes, how = float(sys.argv[1]), sys.argv[2]
-def concatenate(folder, tail=None):
-    parts = [*chunks.load_chunks(folder), *([tail] if tail is not None else [])]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 if how == "concatenate":
     chunks.load_joined = concatenate
 with tempfile.TemporaryDirectory() as tmp:
@@ -74,6 +76,7 @@ with tempfile.TemporaryDirectory() as tmp:
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 print(json.dumps({"peak_rss": peak, "log_bytes": size, "samples": run.log.n}))
 """
+)
 
 
 def write_chunks(folder: Path, chunks: int, rows: int) -> None:

@@ -227,6 +227,12 @@ def check_setpoints(msgs: list, bounds_deg=(14.0, 14.0, 7.0)) -> int:
     return n
 
 
+def overloaded() -> bool:
+    """More runnable than cores over the last minute: the premise of the flights' timing and
+    tracking bounds (the machine gives the flights their CPU) does not hold."""
+    return os.getloadavg()[0] > (os.cpu_count() or 1)
+
+
 def assert_tracking(err, bound: float) -> float:
     """RMS of the position error ``err`` (n, 3) below ``bound`` [m]; returns it.
 
@@ -236,7 +242,7 @@ def assert_tracking(err, bound: float) -> float:
     flown (RMS < 0.5 m) is asserted, with a warning. On a machine that is not overloaded the
     bound holds like any other assertion."""
     rms = float(np.sqrt(np.mean(np.sum(np.asarray(err) ** 2, axis=1))))
-    if rms >= bound and os.getloadavg()[0] > (os.cpu_count() or 1):
+    if rms >= bound and overloaded():
         warnings.warn(
             f"overloaded machine: tracking RMS {rms:.3f} m against {bound} m", stacklevel=2
         )

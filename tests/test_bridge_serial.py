@@ -7,7 +7,6 @@ which does not change what is asserted (link and safety behaviour, not numerics)
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 import warnings
@@ -26,6 +25,7 @@ from bridge_rig import (
     check_setpoints,
     finish,
     free_port,
+    overloaded,
     read_tlog,
     spawn,
     stage_of,
@@ -107,7 +107,6 @@ def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
     budget, the bytes and the utilisation in bridge.json; nothing lost inside the daemon."""
     s = f.summary
     loop = s["loop"] or {}
-    overloaded = os.getloadavg()[0] > (os.cpu_count() or 1)  # more runnable than cores
     # The premise of the timing figures: the machine gave the flight its CPU. Starved (an
     # overloaded machine on which the daemon's own loop missed ticks: seen beside two CPU
     # burners with three flights at once on 2 cores, 851 ms between two setpoints, and in one
@@ -115,7 +114,7 @@ def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
     # 40), the vehicle, the relay and the daemon all run late, and gaps and ages measure the
     # machine, not the link. On a machine that is not overloaded, missed ticks fail below like
     # any other regression.
-    starved = loop.get("missed", 0) > 0 and overloaded
+    starved = loop.get("missed", 0) > 0 and overloaded()
     if f.code == 3 and starved:  # what is left to hold is the safe ending
         assert s["failsafe_reason"].startswith(("state", "vehicle heartbeat")), s
         assert s["vehicle_state"] == "landed and disarmed"

@@ -70,6 +70,7 @@ def _key(path: str | None) -> bytes | None:
 def _sitl(args: argparse.Namespace) -> int:
     from firmware_bridge.flavors import get_flavor
     from firmware_bridge.sitl import SitlConfig, SitlPeer
+    from firmware_bridge.sitl.clock import ClockModel
     from rtalloc.sim.disturbances import INTENSITY_W20, Disturbances, DrydenTurbulence
 
     turbulence = None
@@ -90,6 +91,12 @@ def _sitl(args: argparse.Namespace) -> int:
         disturbances=dist if dist.has_wind or args.drag != [0.0, 0.0] else None,
         engine=args.engine,
         missing_params=tuple(args.without_param),
+        vehicle_clock=ClockModel(
+            args.clock_rate,
+            tuple(map(tuple, args.clock_step)),
+            tuple(map(tuple, args.clock_stall)),
+        ),
+        answer_timesync=not args.no_timesync,
     )
     peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
     print(f"SITL peer ({args.flavor}) on {', '.join(args.connect)}; Ctrl-C stops", flush=True)
@@ -276,6 +283,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=Engine.AUTO.value,
         help="the plant in C (native), in Python, or auto (native where installed)",
     )
+    s.add_argument(
+        "--clock-rate", type=number(0.5, 2.0), default=1.0,
+        help="vehicle seconds per host second of time_boot_ms and TIMESYNC (PX4 SIH ran 0.988)",
+    )  # fmt: skip
+    s.add_argument(
+        "--clock-step", type=number(-1e6, 1e6), nargs=2, action="append", default=[],
+        metavar=("T", "SECONDS"), help="the vehicle's clock steps by SECONDS at T s (repeatable)",
+    )  # fmt: skip
+    s.add_argument(
+        "--clock-stall", type=number(0.0, 1e6), nargs=2, action="append", default=[],
+        metavar=("T", "SECONDS"),
+        help="the vehicle stands still (clock, links) for SECONDS at T s, as a lockstep "
+        "simulation under load (repeatable)",
+    )  # fmt: skip
+    s.add_argument("--no-timesync", action="store_true", help="leave TIMESYNC requests unanswered")
     s.set_defaults(func=_sitl)
     r = sub.add_parser(
         "run",

@@ -67,6 +67,12 @@ class BridgeConfig:
         10.0,
         doc="oldest position/attitude (since the vehicle measured it) the loop flies on [s]",
     )
+    allow_unsynced_clock: bool = option(
+        False,
+        doc="fly on state ages that are only lower bounds when the vehicle does not answer "
+        "TIMESYNC (a router that drops it); unset: refuse to arm without its answers, and fail "
+        "safe when they stop for 10 s in flight (a queue on the downlink would go unseen)",
+    )
     state_wait: float = option(
         5.0, 0.0, 600.0, doc="before arming, wait this long for state young and frequent enough [s]"
     )

@@ -103,8 +103,9 @@ _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
 _LinkSnapshot = tuple[float, int, int, int, dict[int, int], dict[int, int]]
 #: Service mode: a planner's setpoint is used for this long [s].
 SETPOINT_FRESH = 0.5
-#: TIMESYNC requests (the state's age, :mod:`firmware_bridge.state_age`) [s].
-TIMESYNC_PERIOD = 1.0
+#: The vehicle's own TIMESYNC requests are answered at most this often (a forged flood of
+#: them cannot fill the uplink) [s].
+TIMESYNC_ANSWER_PERIOD = 0.2
 #: How long the vehicle's own traffic is measured for the link budget [s].
 VEHICLE_SENDS_WINDOW = 2.0
 #: Streams below this share of the planned rate are requested again, at most this often [s].
@@ -232,7 +233,7 @@ class BridgeDaemon:
         self.setpoint_gaps = Histogram()
         self.state_ages = Histogram()
         self.link_in_flight: dict[str, Any] | None = None
-        self._last_timesync = -math.inf
+        self._last_timesync_answer = -math.inf
         self._streams_requested_at: float | None = None
         self._last_rerequest = -math.inf
         #: Since when the state has been usable without a break (None: it is not), and the last
@@ -272,9 +273,8 @@ class BridgeDaemon:
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE
             )
             self._last_hb_sent = now
-        if now - self._last_timesync >= TIMESYNC_PERIOD:
+        if self.vehicle.clock.due(now):
             self.link.mav.timesync_send(0, self.vehicle.clock.request(now))
-            self._last_timesync = now
         self._maintain_streams(now)
 
     def _maintain_streams(self, now: float) -> None:
@@ -306,10 +306,24 @@ class BridgeDaemon:
             v.digest(msg, self.link.last_source)
             if not known and v.vehicle is not None and v.vehicle_address is not None:
                 self.link.lock_peer(v.vehicle_address)
+        if v.timesync_requests:
+            self._answer_timesync()
         if self.setpoint_link is not None:
             for msg in self.setpoint_link.poll():
                 if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                     self._digest_setpoint(msg)
+
+    def _answer_timesync(self) -> None:
+        """Answer the vehicle's newest TIMESYNC request as MAVLink specifies (``tc1`` = our
+        time [ns], ``ts1`` = the request's), at most every :data:`TIMESYNC_ANSWER_PERIOD`."""
+        requests, now = self.vehicle.timesync_requests, self.now()
+        if now - self._last_timesync_answer < TIMESYNC_ANSWER_PERIOD:
+            return
+        ts1 = requests.pop()
+        requests.clear()  # older ones are stale: their round trip would mislead the vehicle
+        self.link.mav.timesync_send(max(int(now * 1e9), 1), ts1)
+        self._last_timesync_answer = now
+        self._count("timesync_answers")
 
     def _digest_setpoint(self, msg: Any) -> None:
         mask = int(msg.type_mask)
@@ -566,6 +580,13 @@ class BridgeDaemon:
             shown = f"{age:.3f} s" if math.isfinite(age) else "of unknown age"
             problems.append(
                 f"state {shown} old (bound {cfg.max_state_age:g} s; age by {v.clock.source})"
+            )
+        elif not v.clock.bounded and not cfg.allow_unsynced_clock:
+            c = v.clock.counts
+            problems.append(
+                f"state age not bounded: {v.clock.source} ({c['timesync_replies']} TIMESYNC "
+                f"replies taken, {c['timesync_refused']} refused; allow_unsynced_clock flies "
+                "on lower bounds)"
             )
         if rate < RATE_TOLERANCE * cfg.min_state_rate:
             problems.append(

@@ -3,8 +3,9 @@
 This module knows the wire format and nothing about transports or pymavlink's parser state, so a
 hostile byte string costs a bounded, linear amount of work:
 
-* a candidate frame is rejected from its header alone (unknown ``incompat_flags`` bits, a payload
-  longer than its message allows) before any checksum is computed;
+* a candidate frame is rejected from its header alone (unknown ``incompat_flags`` bits, a
+  MAVLink 1 payload longer than its message allows) before any checksum is computed; a MAVLink 2
+  payload may be longer than this side's definition (extension fields of a newer one);
 * a start marker whose claimed frame does not validate costs one byte, so a valid frame that
   follows garbage in the same datagram is still found;
 * the checksum work per buffer is capped at a small multiple of the buffer's size.
@@ -95,7 +96,8 @@ class ExtraDefinition:
         return bytes(out)
 
     def unpack(self, payload: bytes) -> dict[str, Any]:
-        data = payload + bytes(self.length - len(payload))  # MAVLink 2 trims trailing zeros
+        # MAVLink 2 trims trailing zeros, and a newer definition may append extension fields
+        data = payload[: self.length] + bytes(max(self.length - len(payload), 0))
         out: dict[str, Any] = {}
         offset = 0
         for ftype, fname, n in self.fields:
@@ -304,8 +306,12 @@ def scan(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResul
         info = KNOWN_IDS.get(mid)
         v2 = buf[i] == V2
         header_len = 10 if v2 else 6
-        if info is not None and plen > info[1]:
-            in_garbage = _reject(res, in_garbage)  # longer than its message: not a frame
+        if info is not None and plen > info[1] and not v2:
+            # Longer than its message: not a MAVLink 1 frame. A MAVLink 2 frame may be: a newer
+            # definition's extension fields (PX4 v1.15's TIMESYNC answers carry target ids that
+            # pymavlink 2.4.50's common dialect lacks); its checksum decides, the decoder
+            # reads the fields it knows.
+            in_garbage = _reject(res, in_garbage)
             i += 1
             continue
         if i + length > n:

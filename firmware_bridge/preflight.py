@@ -190,8 +190,11 @@ class Preflight:
         rtt = d.vehicle.clock.round_trip()
         r.link["timesync_round_trip_ms"] = round(rtt * 1e3, 2) if math.isfinite(rtt) else None
         r.link["radio_status"] = self._radio_status()
-        if r.link["timesync_round_trip_ms"] is None:
-            r.notes.append("TIMESYNC unanswered: state ages are lower bounds (arrival history)")
+        if not d.vehicle.clock.synced and d.config.allow_unsynced_clock:
+            r.notes.append(
+                "TIMESYNC unanswered: state ages are lower bounds (arrival history); "
+                "allow_unsynced_clock lets run fly on them"
+            )
 
     def _read_parameters(self) -> None:
         d, r = self.daemon, self.report

@@ -153,6 +153,9 @@ class StateFilter:
         self._position_stamps = StampFilter()
         self._attitude_stamps = StampFilter()
         self.clock = VehicleClock()
+        #: The vehicle's own TIMESYNC requests (their ts1), waiting for an answer (bounded:
+        #: a flood of requests costs a few answers, not memory).
+        self.timesync_requests: deque[int] = deque(maxlen=4)
         self.position_rate = RateMeter()
         self.attitude_rate = RateMeter()
         self._jump: tuple[tuple[float, float, float], int] | None = None
@@ -238,8 +241,7 @@ class StateFilter:
             self.counts["stale_state" if why == "stale" else why] += 1
             return False
         if stamps.resets != resets:  # the vehicle's clock restarted (a reboot): new offset
-            self.clock.reset()
-            self.clock.counts["clock_resets"] += 1
+            self.clock.restart(now)
         return True
 
     def _measured(self, ms: int, now: float) -> float:
@@ -289,8 +291,10 @@ class StateFilter:
         self.attitude_rate.arrived(now)
 
     def _on_timesync(self, msg: Any) -> None:
-        if int(msg.tc1) != 0:  # an answer (tc1 = 0 is the vehicle's own request)
+        if int(msg.tc1) != 0:  # an answer to one of ours
             self.clock.reply(int(msg.ts1), int(msg.tc1), self.now())
+        else:  # the vehicle's own request (tc1 = 0): the daemon answers it
+            self.timesync_requests.append(int(msg.ts1))
 
     def _on_autopilot_version(self, msg: Any) -> None:
         self.firmware_version = int(msg.flight_sw_version)

@@ -242,3 +242,43 @@ def test_tlog_is_readable_by_pymavlink(tmp_path: Path) -> None:
         if m.get_type() != "BAD_DATA":
             types.append(m.get_type())
     assert types.count("NAMED_VALUE_FLOAT") == 5 and types.count("HEARTBEAT") == 2
+
+
+#: A TIMESYNC answer from PX4 v1.15 SITL (SIH) on this machine, in flight: 18 bytes of payload,
+#: the two past the 16 of pymavlink 2.4.50's definition being the newer definition's
+#: target_system and target_component. The scanner once refused every such frame as "longer
+#: than its message": PX4's in-flight answers were all lost and the state's age unbounded.
+PX4_TIMESYNC_WITH_TARGETS = bytes.fromhex(
+    "fd1200008201016f0000006353c704000000a1b02ded010000003c0d1b0a"
+)
+
+
+def test_mavlink2_extension_fields_newer_than_the_dialect_are_accepted() -> None:
+    res = scan(PX4_TIMESYNC_WITH_TARGETS, final=True)
+    assert len(res.frames) == 1 and res.bad == 0
+    rx, tx, port = pair()
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.sendto(PX4_TIMESYNC_WITH_TARGETS, ("127.0.0.1", port))
+    got = drain(rx, 1)
+    assert [m.get_type() for m in got] == ["TIMESYNC"]
+    assert got[0].tc1 == 20524000000 and got[0].ts1 == 8274161825
+    # A MAVLink 1 frame longer than its message is still not a frame, and a longer MAVLink 2
+    # frame still needs its checksum.
+    from pymavlink.generator.mavcrc import x25crc
+
+    body = bytes((0xFE, 11, 0, 7, 1, 0)) + bytes(11)  # HEARTBEAT (9 bytes) with 11
+    crc = x25crc(body[1:] + bytes((mavlink2.MAVLink_heartbeat_message.crc_extra,))).crc
+    assert scan(body + crc.to_bytes(2, "little"), final=True).frames == []
+    corrupt = bytearray(PX4_TIMESYNC_WITH_TARGETS)
+    corrupt[-3] ^= 0x01
+    assert scan(bytes(corrupt), final=True).frames == []
+    rx.close(), tx.close(), raw.close()
+
+
+def test_an_extra_message_with_extension_bytes_decodes() -> None:
+    from firmware_bridge.framing import EXTRA_MESSAGES
+
+    d = EXTRA_MESSAGES[411]  # CURRENT_EVENT_SEQUENCE
+    longer = bytes(range(1, d.length + 1)) + b"\x07\x08"
+    fields = d.unpack(longer)
+    assert fields == d.unpack(longer[: d.length])

@@ -135,6 +135,7 @@ def test_timesync_makes_ages_upper_bounds_even_for_a_queue_from_the_start() -> N
     for k in range(3):
         ts1, tc1, r = veh.timesync(clock, 101.0 + k)
         assert clock.reply(ts1, tc1, r)
+        clock.arrival(clock.vehicle_seconds(veh.ms(r)), r + veh.delay)  # checks the reply
     assert clock.synced and clock.source == "timesync"
     measured = 105.0
     age = clock.age(clock.vehicle_seconds(veh.ms(measured)), measured + veh.delay)
@@ -145,22 +146,30 @@ def test_timesync_makes_ages_upper_bounds_even_for_a_queue_from_the_start() -> N
 def test_timesync_refuses_what_one_bad_packet_could_do() -> None:
     veh = _Vehicle(offset=-50.0, up=0.005, delay=0.005)
     clock = VehicleClock()
+
+    def answered(ts1: int, tc1: int, r: float) -> int:
+        """The reply, then the next sample (measured after it), which checks it."""
+        taken = clock.counts["timesync_replies"]
+        assert clock.reply(ts1, tc1, r)
+        clock.arrival(clock.vehicle_seconds(veh.ms(r)), r + veh.delay)
+        return clock.counts["timesync_replies"] - taken
+
     clock.arrival(clock.vehicle_seconds(veh.ms(10.0)), 10.0 + veh.delay)
     assert not clock.reply(123456789, 1, 10.1)  # not an outstanding request of ours
     ts1, tc1, r = veh.timesync(clock, 10.2)
-    assert clock.reply(ts1, tc1, r)
+    assert answered(ts1, tc1, r) == 1
     assert not clock.reply(ts1, tc1, r)  # replayed
     ts1, tc1, r = veh.timesync(clock, 10.3)
-    assert clock.reply(ts1, tc1, r)
+    assert answered(ts1, tc1, r) == 1
     genuine = clock.offset_low()
     # A reply with our ts1 but claiming the vehicle's clock 5 s behind (state would look 5 s
-    # younger) contradicts the arrivals: refused.
+    # younger) contradicts the next sample: refused.
     ts1, tc1, r = veh.timesync(clock, 10.4)
-    assert not clock.reply(ts1, tc1 - int(5e9), r)
+    assert answered(ts1, tc1 - int(5e9), r) == 0
     assert clock.counts["timesync_refused"] == 1
-    # One that stays within the arrival bound still cannot decide: the second largest counts.
+    # One that stays within the sample's bound still cannot decide: the second largest counts.
     ts1, tc1, r = veh.timesync(clock, 10.5)
-    assert clock.reply(ts1, tc1 - int(4e6), r)
+    assert answered(ts1, tc1 - int(4e6), r) == 1
     assert clock.offset_low() == pytest.approx(genuine, abs=2e-3)
 
 

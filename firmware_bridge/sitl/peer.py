@@ -18,6 +18,7 @@ from typing import Any, ClassVar
 from firmware_bridge import frames
 from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, SIM_ENGINE_MUL, SIM_POS_BLOCK, Flavor
 from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.sitl.clock import ClockModel
 from firmware_bridge.sitl.hold import PositionHold, climb_rate_thrust
 from firmware_bridge.sitl.parameters import ParameterServer
 from firmware_bridge.sitl.targets import AttitudeTargetInput
@@ -69,6 +70,11 @@ class SitlConfig:
         On a ``tcpin`` link, bytes wait this long before they are parsed, and bytes still
         waiting when the client disconnects are lost (ArduPilot SITL; default 20 ms for
         ArduPilot, None = off for PX4).
+    vehicle_clock : ClockModel
+        The clock of ``time_boot_ms`` and of TIMESYNC answers against the host's (a rate, steps,
+        stalls during which the peer neither reads nor sends: :mod:`firmware_bridge.sitl.clock`).
+    answer_timesync : bool
+        Answer TIMESYNC requests (an autopilot or a router that does not: False).
     missing_params : tuple of str
         Parameters this autopilot does not show (an older firmware, a different frame): absent
         from PARAM_REQUEST_LIST, unanswered when read or set; the simulation keeps using them.
@@ -92,6 +98,8 @@ class SitlConfig:
     disturbances: Disturbances | None = None
     engine: str = Engine.AUTO.value
     missing_params: tuple[str, ...] = ()
+    vehicle_clock: ClockModel = field(default_factory=ClockModel)
+    answer_timesync: bool = True
 
     def resolved(self, flavor: Flavor) -> SitlConfig:
         """The flavor's defaults where a field was left at its marker."""
@@ -179,8 +187,12 @@ class SitlPeer:
         """Seconds since boot on the peer's clock (wall time; injectable for tests)."""
         return self.clock() - self.t_boot
 
+    def vehicle_time(self) -> float:
+        """The vehicle's own clock [s] (:attr:`SitlConfig.vehicle_clock` of :meth:`now`)."""
+        return self.config.vehicle_clock.vehicle(self.now())
+
     def time_boot_ms(self) -> int:
-        return int(self.now() * 1000) & 0xFFFFFFFF
+        return int(self.vehicle_time() * 1000) & 0xFFFFFFFF
 
     def param(self, name: str) -> float:
         return self.parameters[name]
@@ -309,8 +321,8 @@ class SitlPeer:
     def _on_timesync(self, link: MavLink, msg: Any) -> None:
         # Answer requests (tc1 = 0) with the boot clock in ns, the clock of time_boot_ms, as
         # ArduPilot and PX4 do: the daemon aligns the state's time stamps with it.
-        if int(msg.tc1) == 0:
-            link.mav.timesync_send(int(self.now() * 1e9), int(msg.ts1))
+        if int(msg.tc1) == 0 and self.config.answer_timesync:
+            link.mav.timesync_send(int(self.vehicle_time() * 1e9), int(msg.ts1))
 
     def _on_command_long(self, link: MavLink, msg: Any) -> None:
         result = self._command(link, int(msg.command), msg)
@@ -442,7 +454,10 @@ class SitlPeer:
 
     # -- running --------------------------------------------------------------------------------
     def tick(self, k: int, deadline: float) -> bool | None:
-        """The FixedRateLoop step: receive, control, telemetry."""
+        """The FixedRateLoop step: receive, control, telemetry (none of it in a stall of the
+        vehicle's clock: a lockstep simulation stands still, its links queue)."""
+        if self.config.vehicle_clock.stalled(self.now()):
+            return not self._stop
         for link in self.links:
             for msg in link.poll():
                 self.handle(link, msg)

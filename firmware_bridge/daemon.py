@@ -52,6 +52,7 @@ import logging
 import math
 import signal
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -103,9 +104,8 @@ _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
 _LinkSnapshot = tuple[float, int, int, int, dict[int, int], dict[int, int]]
 #: Service mode: a planner's setpoint is used for this long [s].
 SETPOINT_FRESH = 0.5
-#: The vehicle's own TIMESYNC requests are answered at most this often (a forged flood of
-#: them cannot fill the uplink) [s].
-TIMESYNC_ANSWER_PERIOD = 0.2
+#: The vehicle's own TIMESYNC requests answered at most this many a second.
+TIMESYNC_ANSWERS_PER_S = 12
 #: How long the vehicle's own traffic is measured for the link budget [s].
 VEHICLE_SENDS_WINDOW = 2.0
 #: Streams below this share of the planned rate are requested again, at most this often [s].
@@ -233,7 +233,7 @@ class BridgeDaemon:
         self.setpoint_gaps = Histogram()
         self.state_ages = Histogram()
         self.link_in_flight: dict[str, Any] | None = None
-        self._last_timesync_answer = -math.inf
+        self._timesync_answered: deque[float] = deque()
         self._streams_requested_at: float | None = None
         self._last_rerequest = -math.inf
         #: Since when the state has been usable without a break (None: it is not), and the last
@@ -314,16 +314,19 @@ class BridgeDaemon:
                     self._digest_setpoint(msg)
 
     def _answer_timesync(self) -> None:
-        """Answer the vehicle's newest TIMESYNC request as MAVLink specifies (``tc1`` = our
-        time [ns], ``ts1`` = the request's), at most every :data:`TIMESYNC_ANSWER_PERIOD`."""
+        """Answer the vehicle's TIMESYNC requests at once, as MAVLink specifies (``tc1`` = our
+        time [ns], ``ts1`` = the request's): PX4 takes an answer only within 10 ms of its
+        request. At most :data:`TIMESYNC_ANSWERS_PER_S` a second (PX4 asks ten a second
+        until it has converged), so a forged flood of requests cannot fill the uplink."""
         requests, now = self.vehicle.timesync_requests, self.now()
-        if now - self._last_timesync_answer < TIMESYNC_ANSWER_PERIOD:
-            return
-        ts1 = requests.pop()
-        requests.clear()  # older ones are stale: their round trip would mislead the vehicle
-        self.link.mav.timesync_send(max(int(now * 1e9), 1), ts1)
-        self._last_timesync_answer = now
-        self._count("timesync_answers")
+        answered = self._timesync_answered
+        while answered and answered[0] < now - 1.0:
+            answered.popleft()
+        while requests and len(answered) < TIMESYNC_ANSWERS_PER_S:
+            self.link.mav.timesync_send(max(int(now * 1e9), 1), requests.popleft())
+            answered.append(now)
+            self._count("timesync_answers")
+        requests.clear()  # beyond the rate: dropped (a late answer would mislead the vehicle)
 
     def _digest_setpoint(self, msg: Any) -> None:
         mask = int(msg.type_mask)
@@ -709,6 +712,8 @@ class BridgeDaemon:
             # The pre-stream loads the uplink: the state must have stayed usable throughout.
             self.outcome = f"refusing to arm: {self._state_trouble}"
             return False
+        if f.mode_before_arm and not self._switch_to_offboard():
+            return False
         self.set_stage("arming")
         self._arm_sent = True
         arm = self.commander.command(
@@ -720,6 +725,13 @@ class BridgeDaemon:
         self.event("armed")
         if self._aborting():
             return False
+        if not f.mode_before_arm and not self._switch_to_offboard():
+            return False
+        return not self._aborting()
+
+    def _switch_to_offboard(self) -> bool:
+        """The flavor's offboard mode, until acknowledged and shown in the heartbeat."""
+        f, st = self.flavor, self.vehicle.state
         self.set_stage("mode switch")
         mode = f.mode_name(f.offboard_mode)
         switch = self.commander.command(

@@ -95,6 +95,12 @@ class Flavor:
     #: Parameter enabling the autopilot's own angle boost of raw thrust (ArduCopter
     #: ATC_ANG_BOOST: thrust / cos(tilt)), which the bridge must undo; None: no such boost.
     angle_boost_param: str | None
+    #: Switch to the offboard mode before arming (ArduCopter: a vehicle left in LAND by an
+    #: earlier flight refuses to arm, "Arm: LAND mode not armable"; GUIDED_NOGPS arms), or
+    #: arm first (PX4).
+    mode_before_arm: bool
+    #: custom_modes in which arming is refused (the SITL peer models it).
+    unarmable_modes: tuple[int, ...]
     #: SITL peer: leave one PARAM_REQUEST_READ in this many unanswered (0: answer all).
     unanswered_param_every: int
     #: SITL peer over ``tcpin``: hold received bytes this long and lose them on a disconnect.
@@ -269,6 +275,8 @@ PX4 = PX4Flavor(
     raw_thrust_param=None,
     spool_up_time=1.0,  # COM_SPOOLUP_TIME
     angle_boost_param=None,
+    mode_before_arm=False,
+    unarmable_modes=(),
     unanswered_param_every=5,  # PX4 SITL left one request in five unanswered
     tcp_parse_delay=None,
 )
@@ -290,6 +298,8 @@ ARDUPILOT = ArduPilotFlavor(
     raw_thrust_param="GUID_OPTIONS",
     spool_up_time=2.5,  # motors stopped 2 s after arming, at flight level by 2.3 s (observed)
     angle_boost_param="ATC_ANG_BOOST",
+    mode_before_arm=True,
+    unarmable_modes=(APM_LAND,),
     unanswered_param_every=0,
     tcp_parse_delay=0.02,  # ArduCopter SITL drops unparsed bytes when the client disconnects
 )

@@ -152,7 +152,6 @@ class RateMeter:
             t.popleft()
 
 
-
 class VehicleClock:
     """The vehicle's boot clock on ours (see the module docstring). Times in seconds."""
 
@@ -161,6 +160,8 @@ class VehicleClock:
             "timesync_requests": 0,
             "timesync_replies": 0,
             "timesync_refused": 0,
+            "timesync_refused_behind": 0,  # contradicted by a sample measured after it
+            "timesync_refused_ahead": 0,  # contradicted by the replies taken
             "clock_resets": 0,
             "clock_steps": 0,
             "clock_rate_refused": 0,
@@ -283,6 +284,8 @@ class VehicleClock:
             ahead = hi < self._reply_offset - self._slack(abs(rep.vehicle - self._anchor))
         if behind or ahead:
             self.counts["timesync_refused"] += 1
+            why = "timesync_refused_behind" if behind else "timesync_refused_ahead"
+            self.counts[why] += 1
             return False
         before = self._reply_offset
         self._replies.append(rep)

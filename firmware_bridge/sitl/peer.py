@@ -36,6 +36,7 @@ log = logging.getLogger(__name__)
 M = mavlink2
 ACCEPTED = M.MAV_RESULT_ACCEPTED
 DENIED = M.MAV_RESULT_DENIED
+FAILED = M.MAV_RESULT_FAILED
 UNSUPPORTED = M.MAV_RESULT_UNSUPPORTED
 TEMPORARILY_REJECTED = M.MAV_RESULT_TEMPORARILY_REJECTED
 
@@ -114,6 +115,7 @@ class SitlConfig:
 
 #: Event ids the PX4-flavoured peer sends (its own: PX4's ids live in PX4's event metadata).
 _EVENT_ARMED, _EVENT_DISARMED, _EVENT_FAILSAFE, _EVENT_LANDED = 0x1000, 0x1001, 0x1002, 0x1003
+_EVENT_ARM_REFUSED = 0x1004
 
 
 class SitlPeer:
@@ -250,6 +252,10 @@ class SitlPeer:
 
     def _arm(self, arm: bool, force: bool = False) -> int:
         if arm:
+            if not self.armed and self.custom_mode in self.flavor.unarmable_modes:
+                name = self.flavor.mode_name(self.custom_mode)
+                self.notify(f"Arm: {name} mode not armable", _EVENT_ARM_REFUSED)
+                return FAILED
             if not self.armed:
                 self.armed_time = self.now()
                 self.notify("armed", _EVENT_ARMED)

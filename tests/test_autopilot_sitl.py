@@ -1,0 +1,165 @@
+"""The daemon against real autopilots: PX4 v1.15 SITL (SIH) and ArduCopter 4.7 SITL, from
+``../shared/sitl`` (:mod:`autopilot_rig`). ``pytest -m sitl`` runs these alone.
+
+Every flight is judged by what the autopilot itself reports on another port (its HEARTBEAT's
+armed flag, its EXTENDED_SYS_STATE), as well as by the daemon's own log: the paper path ends
+"trajectory done", landed and disarmed, with no failsafe and no unsafe setpoint; ``check``
+exits 0 for a ready vehicle and 1, with its reasons, for one that is not; SIGTERM in flight
+ends in a confirmed LAND and a disarmed vehicle on the ground.
+
+The tracking bounds are this machine's measured figures with a margin (the daemon's position
+loop against these autopilots is the subject of its own benchmark, not of these tests):
+PX4 SIH at time scale 2, RMS 0.31 m and max 0.50 m (one axis) on an idle machine; ArduCopter
+over TCP likewise (see ``docs/guides/bridge.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from autopilot_rig import MAV_LANDED_STATE_ON_GROUND, Autopilot, Observer, Rig, autopilots
+from bridge_rig import read_tlog, spawn
+
+pytestmark = [pytest.mark.sitl, pytest.mark.e2e]
+__all__ = ["autopilots"]  # the fixture, imported for the tests below
+
+#: Tracking bounds [m]: RMS of the position error's norm and the largest error on one axis.
+RMS_BOUND, MAX_BOUND = 0.5, 0.9
+#: State age in flight (the daemon's bound is 0.25 s): p99 [ms].
+AGE_P99_MS = 100.0
+
+
+def _run(ap: Autopilot, tmp: Path, *extra: str) -> subprocess.Popen:
+    return spawn(
+        "run", "--connect", ap.daemon_url, "--flavor", ap.flavor, "--log-dir", str(tmp), *extra
+    )
+
+
+def _finish(d: subprocess.Popen, ap: Autopilot, timeout: float) -> tuple[int, str]:
+    try:
+        out, err = d.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        d.send_signal(signal.SIGINT)
+        out, err = d.communicate(timeout=60)
+        pytest.fail(f"daemon still running after {timeout:g} s\n{err[-3000:]}")
+    return d.returncode, f"{out[-2000:]}\n{err[-4000:]}\nautopilot: {ap.output()[-1500:]}"
+
+
+def _summary(tmp: Path) -> dict:
+    return json.loads((tmp / "bridge.json").read_text())
+
+
+def _metrics(tmp: Path) -> dict:
+    return json.loads((tmp / "metrics.json").read_text())["methods"]["bridge"]
+
+
+def _assert_landed_and_disarmed(obs: Observer) -> None:
+    """As the autopilot reports it: it was armed, and now is not, on the ground."""
+    assert obs.ever_armed, obs.heartbeats[-3:]
+    assert obs.wait(lambda o: o.armed is False, 20.0), obs.heartbeats[-3:]
+    assert obs.wait(lambda o: o.landed_state == MAV_LANDED_STATE_ON_GROUND, 10.0), obs.landed_state
+
+
+def _assert_paper_flight(code: int, out: str, logs: Path, obs: Observer) -> dict:
+    assert code == 0, out
+    s = _summary(logs)
+    assert s["outcome"] == "trajectory done", (s["outcome"], s["events"][-8:])
+    assert s["vehicle_state"] == "landed and disarmed"
+    assert s["failsafe_reason"] is None and s["counts"]["unsafe_setpoints"] == 0
+    _assert_landed_and_disarmed(obs)
+    m = _metrics(logs)
+    assert m["rms_position_error_norm_m"] < RMS_BOUND, m["rms_position_error_norm_m"]
+    assert max(m["max_abs_position_error_m"]) < MAX_BOUND, m["max_abs_position_error_m"]
+    assert m["samples_outside_bounds"] == 0
+    st = s["state"]
+    assert st["age_source"] == "timesync" and st["clock_steps"] == 0
+    # ArduCopter SITL: 1 of 178 replies refused once (its clock advances in simulation steps)
+    assert st["timesync_refused"] <= 0.02 * st["timesync_replies"], st
+    assert st["ages_in_flight"]["p99_ms"] < AGE_P99_MS, st
+    return s
+
+
+def _sigterm_in_flight(ap: Autopilot, obs: Observer, logs: Path) -> None:
+    """SIGTERM once the vehicle is airborne: LAND confirmed, then disarmed on the ground."""
+    d = _run(ap, logs, "--time-scale", "2")
+    stage = None
+    end = time.monotonic() + 120
+    while time.monotonic() < end and d.poll() is None:
+        try:
+            stage = _summary(logs)["stage"]
+        except (OSError, ValueError, KeyError):
+            stage = None
+        if stage == "flying" and (obs.altitude or 0.0) > 0.3:
+            break
+        time.sleep(0.1)
+    assert stage == "flying", (stage, d.poll())
+    time.sleep(1.0)
+    d.send_signal(signal.SIGTERM)
+    code, out = _finish(d, ap, 90)
+    assert code == 0, out
+    s = _summary(logs)
+    assert s["vehicle_state"] == "landed and disarmed", s["events"][-8:]
+    land = [c for c in s["commands"] if c["name"] == "land"]
+    assert land and land[-1]["confirmed"], s["commands"]
+    _assert_landed_and_disarmed(obs)
+
+
+def _check(ap: Autopilot, *extra: str, timeout: float = 90) -> tuple[int, dict]:
+    p = spawn("check", "--connect", ap.daemon_url, "--json", *extra)
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, json.loads(out) if out.strip().startswith("{") else {"raw": out + err}
+
+
+def test_px4_check_fly_and_sigterm_over_udp(autopilots: Rig, tmp_path: Path) -> None:
+    """PX4 SITL: check with the wrong and the right flavor, the paper path at time scale 2,
+    then a flight stopped by SIGTERM, on one booted autopilot."""
+    ap = autopilots.start("px4")
+    obs = autopilots.observe(ap)
+    code, report = _check(ap, "--flavor", "ardupilot")
+    assert code == 1, report
+    assert any("flavor" in r or "autopilot" in r for r in report["reasons"]), report["reasons"]
+    code, report = _check(ap, "--flavor", "px4")
+    assert code == 0, report
+    logs = tmp_path / "paper"
+    code, out = _finish(_run(ap, logs, "--time-scale", "2"), ap, 240)
+    s = _assert_paper_flight(code, out, logs, obs)
+    # PX4's own TIMESYNC requests were answered, within its 10 ms acceptance window mostly.
+    assert s["counts"]["timesync_answers"] > 20
+    rtt = _answer_delays(logs / "bridge.tlog")
+    assert sorted(rtt)[len(rtt) // 2] < 0.010, rtt[:20]
+    _sigterm_in_flight(ap, obs, tmp_path / "sigterm")
+
+
+def _answer_delays(tlog: Path) -> list[float]:
+    """Time from each of the vehicle's TIMESYNC requests to our answer, from the tlog."""
+    asked: dict[int, float] = {}
+    delays = []
+    for m in read_tlog(tlog):
+        if m.get_type() != "TIMESYNC":
+            continue
+        if m.tc1 == 0 and m.get_srcComponent() == 1:
+            asked[int(m.ts1)] = m._timestamp
+        elif m.tc1 != 0 and m.get_srcComponent() != 1 and int(m.ts1) in asked:
+            delays.append(m._timestamp - asked.pop(int(m.ts1)))
+    return delays
+
+
+def test_arducopter_check_fly_and_sigterm_over_tcp(autopilots: Rig, tmp_path: Path) -> None:
+    """ArduCopter SITL on serial 0 (TCP): check before its estimator is ready (exit 1), the
+    paper path at time scale 2, then a flight stopped by SIGTERM, on one booted autopilot."""
+    ap = autopilots.start("ardupilot")
+    code, report = _check(ap, "--flavor", "ardupilot", "--timeout", "5")
+    assert code == 1, report
+    assert any("position" in r for r in report["reasons"]), report["reasons"]
+    obs = autopilots.observe(ap)
+    logs = tmp_path / "paper"
+    code, out = _finish(_run(ap, logs, "--time-scale", "2"), ap, 300)
+    _assert_paper_flight(code, out, logs, obs)
+    code, report = _check(ap, "--flavor", "ardupilot")
+    assert code == 0, report
+    _sigterm_in_flight(ap, obs, tmp_path / "sigterm")

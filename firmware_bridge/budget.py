@@ -4,8 +4,10 @@ A link of known capacity ``C`` (bytes per second each way: a serial line's baud 
 ``link_capacity`` for a radio whose air rate is below its UART's) may be planned up to
 ``margin * C`` in each direction:
 
-* **uplink** (daemon -> vehicle): setpoints at the loop rate, the 1 Hz HEARTBEAT and TIMESYNC;
-  they cannot be slowed (the loop rate is the user's), so a loop that does not fit is refused;
+* **uplink** (daemon -> vehicle): setpoints at the loop rate, the 1 Hz HEARTBEAT, the TIMESYNC
+  requests (:data:`~firmware_bridge.state_age.REQUEST_PERIOD`) and the answers to the vehicle's
+  own (at most :data:`TIMESYNC_ANSWERS_BUDGETED`); they cannot be slowed (the loop rate is the
+  user's), so a loop that does not fit is refused;
 * **downlink** (vehicle -> daemon): what the vehicle already sends (measured during set-up, the
   streams the daemon requests excluded) plus the state streams (LOCAL_POSITION_NED and
   ATTITUDE_QUATERNION at the same rate), EXTENDED_SYS_STATE and the TIMESYNC replies. The state
@@ -30,6 +32,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from firmware_bridge.link import mavlink2
+from firmware_bridge.state_age import REQUEST_PERIOD
 
 __all__ = [
     "LinkBudget",
@@ -50,6 +53,10 @@ LANDED_STREAM, LANDED_INTERVAL = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 0.2
 #: Accepted chance per state sample that the state grows older than its bound through loss
 #: (at 25 Hz: once in about 7 minutes).
 LOSS_RISK = 1e-4
+#: The vehicle's own TIMESYNC requests answered at most this many a second: on a link of
+#: unknown capacity (PX4 asks ten a second until its estimate of our clock has converged), and
+#: on a budgeted one (answers are a courtesy to the vehicle: the setpoints come first).
+TIMESYNC_ANSWERS_PER_S, TIMESYNC_ANSWERS_BUDGETED = 12, 2
 #: Messages that answer the daemon (not part of what the vehicle sends on its own).
 ANSWERS = (
     M.MAVLINK_MSG_ID_PARAM_VALUE,
@@ -109,9 +116,13 @@ def _kb(bytes_per_s: float) -> str:
 
 
 def uplink_need(rate: float, signed: bool) -> float:
-    """Bytes per second the daemon sends: setpoints, HEARTBEAT and TIMESYNC at 1 Hz."""
-    return rate * wire_size(M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, signed) + sum(
-        wire_size(m, signed) for m in (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_TIMESYNC)
+    """Bytes per second the daemon sends: setpoints, HEARTBEAT, TIMESYNC requests and the
+    answers to the vehicle's."""
+    timesync = 1.0 / REQUEST_PERIOD + TIMESYNC_ANSWERS_BUDGETED
+    return (
+        rate * wire_size(M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, signed)
+        + wire_size(M.MAVLINK_MSG_ID_HEARTBEAT, signed)
+        + timesync * wire_size(M.MAVLINK_MSG_ID_TIMESYNC, signed)
     )
 
 
@@ -121,7 +132,7 @@ def state_need(state_rate: float, signed: bool) -> float:
     return (
         state_rate * per_sample
         + wire_size(LANDED_STREAM, signed) / LANDED_INTERVAL
-        + wire_size(M.MAVLINK_MSG_ID_TIMESYNC, signed)
+        + wire_size(M.MAVLINK_MSG_ID_TIMESYNC, signed) / REQUEST_PERIOD
     )
 
 

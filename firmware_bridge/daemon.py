@@ -104,8 +104,6 @@ _SETUP_FAILURES_CODE, _ABORT_CODE, _UNSECURED_CODE = 1, 3, 4
 _LinkSnapshot = tuple[float, int, int, int, dict[int, int], dict[int, int]]
 #: Service mode: a planner's setpoint is used for this long [s].
 SETPOINT_FRESH = 0.5
-#: The vehicle's own TIMESYNC requests answered at most this many a second.
-TIMESYNC_ANSWERS_PER_S = 12
 #: How long the vehicle's own traffic is measured for the link budget [s].
 VEHICLE_SENDS_WINDOW = 2.0
 #: Streams below this share of the planned rate are requested again, at most this often [s].
@@ -172,6 +170,7 @@ class BridgeDaemon:
             capacity=cfg.link_capacity,
             kernel_filter=cfg.udp_kernel_filter,
         )
+        self.link.decode_ids = StateFilter.message_ids()  # the rest is counted and logged only
         self.setpoint_link = (
             MavLink(setpoints_url, cfg.system_id, cfg.component_id, signing_key=signing_key)
             if setpoints_url
@@ -316,13 +315,17 @@ class BridgeDaemon:
     def _answer_timesync(self) -> None:
         """Answer the vehicle's TIMESYNC requests at once, as MAVLink specifies (``tc1`` = our
         time [ns], ``ts1`` = the request's): PX4 takes an answer only within 10 ms of its
-        request. At most :data:`TIMESYNC_ANSWERS_PER_S` a second (PX4 asks ten a second
-        until it has converged), so a forged flood of requests cannot fill the uplink."""
+        request. At most :data:`~firmware_bridge.budget.TIMESYNC_ANSWERS_PER_S` a second
+        (PX4 asks ten a second until it has converged; fewer on a budgeted link), so a forged
+        flood of requests cannot fill the uplink."""
         requests, now = self.vehicle.timesync_requests, self.now()
         answered = self._timesync_answered
+        most = budget.TIMESYNC_ANSWERS_PER_S
+        if self.link.capacity is not None:
+            most = budget.TIMESYNC_ANSWERS_BUDGETED
         while answered and answered[0] < now - 1.0:
             answered.popleft()
-        while requests and len(answered) < TIMESYNC_ANSWERS_PER_S:
+        while requests and len(answered) < most:
             self.link.mav.timesync_send(max(int(now * 1e9), 1), requests.popleft())
             answered.append(now)
             self._count("timesync_answers")
@@ -1063,6 +1066,7 @@ class BridgeDaemon:
         rtt = v.clock.round_trip()
         return {
             "age_source": v.clock.source,
+            "clock_rate": round(v.clock.rate, 6),
             "ages_in_flight": self.state_ages.summary_ms(),
             "rate_hz_last_second": round(v.state_rate(), 1),
             "timesync_round_trip_ms": round(rtt * 1e3, 2) if math.isfinite(rtt) else None,

@@ -262,6 +262,24 @@ def _crc_ok(buf: bytes | bytearray, i: int, header_len: int, plen: int, extra: i
     return crc == (buf[end] | buf[end + 1] << 8)
 
 
+def _whole_frame(buf: bytes | bytearray, n: int) -> Frame | None:
+    """``buf`` as one valid frame of a known id with no unknown flags, exactly filling it (what
+    :func:`scan` would find, with nothing else: no garbage, no other frame), or None."""
+    if n < 8 or buf[0] not in (V1, V2):
+        return None
+    cand = _candidate(buf, 0, n)
+    if cand is None or cand[0] != n:
+        return None
+    length, mid, iflags, plen = cand
+    info = KNOWN_IDS.get(mid)
+    v2 = buf[0] == V2
+    if info is None or iflags & ~IFLAG_SIGNED or (plen > info[1] and not v2):
+        return None
+    if not _crc_ok(buf, 0, 10 if v2 else 6, plen, info[0]):
+        return None
+    return _frame(buf, 0, length, mid, v2, iflags)
+
+
 def scan(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResult:
     """Find every valid frame in ``buf``.
 
@@ -270,6 +288,9 @@ def scan(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResul
     ``work_factor * len(buf) + MAX_FRAME`` bytes are checksummed.
     """
     n = len(buf)
+    whole = _whole_frame(buf, n)
+    if whole is not None:  # the usual datagram: one valid frame, nothing else
+        return ScanResult([whole], n)
     res = ScanResult([], 0)
     budget = work_factor * n + MAX_FRAME
     i = 0

@@ -82,6 +82,13 @@ MAVLink = mavlink2.MAVLink
 MAVError = mavlink2.MAVError
 #: Default time budget of one :meth:`MavLink.poll` [s].
 POLL_BUDGET = 0.004
+#: Ids of the messages that carry a target system or component (always decoded: the link
+#: drops those addressed to others).
+_TARGETED_IDS = frozenset(
+    mid
+    for mid, cls in mavlink2.mavlink_map.items()
+    if {"target_system", "target_component"} & set(cls.fieldnames)
+)
 #: The longest run of missing sequence numbers one frame can count as lost.
 MAX_COUNTED_GAP = 10
 #: How often the tlog is flushed [s].
@@ -204,6 +211,7 @@ class MavLink:
         self._stream = bytearray()
         #: Source address of the last datagram parsed (UDP), for :meth:`lock_peer`.
         self.last_source: tuple[str, int] | None = None
+        self.decode_ids = None
 
     # -- transport ------------------------------------------------------------------------------
     @property
@@ -346,10 +354,27 @@ class MavLink:
                     continue
                 s = self.mav.signing
                 s.timestamp = max(s.timestamp, self._signer.newest)
+            if self.decode_ids is not None and frame.msg_id not in self._decoded:
+                self._accept(None, frame)  # counted and logged like any other, not decoded
+                continue
             msg = self._decode(frame)
             if msg is not None and self._accept(msg, frame):
                 msgs.append(msg)
         return msgs
+
+    @property
+    def decode_ids(self) -> frozenset[int] | None:
+        """Message ids :meth:`poll` returns (None: all). Frames of other ids are checked,
+        counted and logged in the tlog as before, but not decoded: on a chatty link (PX4's
+        onboard link, about 30 kinds of message) decoding what nobody reads was most of the
+        receive path's cost. Ids whose messages carry target ids are decoded whatever is
+        asked, so that ``other_target`` counts as before."""
+        return self._decode_ids
+
+    @decode_ids.setter
+    def decode_ids(self, ids: frozenset[int] | None) -> None:
+        self._decode_ids = ids
+        self._decoded = frozenset() if ids is None else ids | _TARGETED_IDS
 
     def _decode(self, frame: framing.Frame) -> Any | None:
         if frame.msg_id in framing.EXTRA_MESSAGES:
@@ -397,7 +422,7 @@ class MavLink:
             return False
         self.counters["received"] += 1
         self.rx_bytes_by_id[frame.msg_id] += len(frame.data)
-        if isinstance(msg, framing.ExtraMessage):
+        if frame.msg_id in framing.EXTRA_MESSAGES:
             self.counters["extra_id"] += 1
         self._log_frame(frame.data)
         return True

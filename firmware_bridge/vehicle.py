@@ -31,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from firmware_bridge import frames
+from firmware_bridge import framing, frames
 from firmware_bridge.link import MavLink, mavlink2
 from firmware_bridge.state_age import RateMeter, VehicleClock
 
@@ -159,6 +159,14 @@ class StateFilter:
         self.position_rate = RateMeter()
         self.attitude_rate = RateMeter()
         self._jump: tuple[tuple[float, float, float], int] | None = None
+
+    @classmethod
+    def message_ids(cls) -> frozenset[int]:
+        """Ids of the messages :meth:`digest` reads (the link need not decode others)."""
+        by_name = {d.name: mid for mid, d in framing.EXTRA_MESSAGES.items()}
+        by_name.update({c.msgname: mid for mid, c in M.mavlink_map.items()})
+        names = {n.removeprefix("_on_").upper() for n in dir(cls) if n.startswith("_on_")}
+        return frozenset(by_name[n] for n in names | {"HEARTBEAT", "RADIO_STATUS"})
 
     def from_vehicle(self, msg: Any) -> bool:
         return (

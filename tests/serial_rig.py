@@ -135,6 +135,12 @@ class PacedRelay:
         with self._lock:
             self.dirs[direction].put(data)
 
+    def device(self, side: str) -> str:
+        """The pseudo-terminal behind ``a_path`` or ``b_path`` (``"a"``/``"b"``), for a program
+        that wants the device itself (ArduPilot SITL's ``--serial0 uart:DEVICE:BAUD``)."""
+        assert self._ptys is not None, "unplugged"
+        return self._ptys[0 if side == "a" else 1].slave_name
+
     def stats(self) -> dict[str, dict[str, int]]:
         with self._lock:
             keys = ("carried", "lost", "corrupted", "overflowed", "max_queued")

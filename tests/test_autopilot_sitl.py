@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 from autopilot_rig import MAV_LANDED_STATE_ON_GROUND, Autopilot, Observer, Rig, autopilots
 from bridge_rig import read_tlog, spawn
+from serial_rig import PacedRelay
 
 pytestmark = [pytest.mark.sitl, pytest.mark.e2e]
 __all__ = ["autopilots"]  # the fixture, imported for the tests below
@@ -163,3 +164,24 @@ def test_arducopter_check_fly_and_sigterm_over_tcp(autopilots: Rig, tmp_path: Pa
     code, report = _check(ap, "--flavor", "ardupilot")
     assert code == 0, report
     _sigterm_in_flight(ap, obs, tmp_path / "sigterm")
+
+
+@pytest.mark.parametrize("baud", [57600, 921600])
+def test_arducopter_paper_path_over_a_serial_line(
+    autopilots: Rig, tmp_path: Path, baud: int
+) -> None:
+    """ArduCopter's serial 0 on a pseudo-terminal at ``baud`` (``--serial0 uart:PTY:BAUD``),
+    through the serial rig's relay paced at that speed, the daemon on the other end."""
+    with PacedRelay(tmp_path, baud) as relay:
+        ap = autopilots.start("ardupilot", serial0=f"uart:{relay.device('a')}:{baud}")
+        obs = autopilots.observe(ap)
+        logs = tmp_path / "logs"
+        d = spawn(
+            "run", "--connect", str(relay.b_path), "--baud", str(baud), "--flavor", "ardupilot",
+            "--time-scale", "2", "--log-dir", str(logs),
+        )  # fmt: skip
+        code, out = _finish(d, ap, 300)
+        stats = relay.stats()
+    s = _assert_paper_flight(code, out, logs, obs)
+    assert s["link_budget"]["refusal"] is None
+    assert stats["b->a"]["overflowed"] == 0, stats  # the daemon's uplink never overflowed

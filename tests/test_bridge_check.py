@@ -116,3 +116,31 @@ def test_check_text_report_names_every_section(capsys) -> None:
     for section in ("vehicle:", "run would:", "parameters:", "link:", "budget:", "state:"):
         assert section in out, out
     assert out.strip().endswith("verdict: run would fly")
+
+
+def test_check_and_run_agree_when_timesync_is_unanswered(capsys, tmp_path) -> None:
+    """A vehicle (or a router) that leaves TIMESYNC unanswered: the state's age is only a lower
+    bound. ``check`` says exit 1 for the reason ``run`` would refuse to arm; with
+    ``allow_unsynced_clock`` both fly, and ``check`` notes that the ages are lower bounds."""
+    quiet = SitlConfig(answer_timesync=False)
+    with peer(PX4, quiet) as (p, url):
+        code, r = _check(capsys, "--connect", url, "--timeout", "4")
+        _untouched(p, PX4)
+    assert code == 1, r
+    assert any("state age not bounded" in reason for reason in r["reasons"]), r["reasons"]
+    allowed = tmp_path / "bridge.toml"
+    allowed.write_text("[bridge]\nallow_unsynced_clock = true\n")
+    with peer(PX4, quiet) as (p, url):
+        code, r = _check(capsys, "--connect", url, "--timeout", "4", "--config", str(allowed))
+    assert code == 0, r["reasons"]
+    assert any("lower bounds" in n for n in r["notes"]), r["notes"]
+
+
+@pytest.mark.parametrize("rate", [0.95, 1.05])
+def test_check_of_a_vehicle_clock_at_another_rate_is_ready(capsys, rate: float) -> None:
+    from firmware_bridge.sitl.clock import ClockModel
+
+    with peer(PX4, SitlConfig(vehicle_clock=ClockModel(rate))) as (p, url):
+        code, r = _check(capsys, "--connect", url)
+    assert code == 0, r["reasons"]
+    assert r["state"]["age_source"] == "timesync" and r["state"]["age_ms"] < 50.0, r["state"]

@@ -69,7 +69,7 @@ def test_budget_at_57600_slows_the_state_streams_and_says_what_the_loop_sees() -
 def test_budget_refusals_carry_their_numbers() -> None:
     up = budget.plan(960.0, 0.8, 50.0, 10.0)  # 9,600 baud
     assert up.refusal == (
-        "50 Hz setpoints need 2.60 kB/s, the link carries 0.96 kB/s (0.77 kB/s usable at a "
+        "50 Hz setpoints need 2.68 kB/s, the link carries 0.96 kB/s (0.77 kB/s usable at a "
         "80% margin): lower the rate or raise the baud"
     )
     down = budget.plan(5760.0, 0.8, 50.0, 10.0, vehicle_sends=4100.0)

@@ -1,0 +1,61 @@
+"""The daemon against the SITL peer whose clock is not ours (processes, loopback UDP): a rate
+of 0.95 and 1.05 (PX4 SIH ran 0.988 here), a stall of the vehicle (a lockstep simulation under
+load) in flight, a vehicle that leaves TIMESYNC unanswered. The real SITLs fly the same end to
+end (``tests/test_autopilot_sitl.py``); here each clock behaviour is forced."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from bridge_rig import HOP, finish
+
+pytestmark = pytest.mark.e2e
+
+
+def _fly_hop(rig, *peer_args: str, config: str | None = None) -> tuple[int, str, dict]:
+    peer, daemon, _, tmp = rig
+    (tmp / "hop.csv").write_text(HOP)
+    _, port, _ = peer("px4", *peer_args)
+    extra = ["--trajectory", str(tmp / "hop.csv")]
+    if config is not None:
+        (tmp / "bridge.toml").write_text(config)
+        extra += ["--config", str(tmp / "bridge.toml")]
+    d = daemon("px4", f"udpout:127.0.0.1:{port}", *extra)
+    code, out = finish(d)
+    return code, out, json.loads((tmp / "logs" / "bridge.json").read_text())
+
+
+@pytest.mark.parametrize("rate", ["0.95", "1.05"])
+def test_a_vehicle_clock_at_another_rate_flies_on_true_ages(rig, rate: str) -> None:
+    """Before the rate was estimated, 0.988 alone grounded PX4 SITL 15 s into the path."""
+    code, out, s = _fly_hop(rig, "--clock-rate", rate)
+    assert code == 0, out
+    assert s["outcome"] == "trajectory done" and s["failsafe_reason"] is None
+    st = s["state"]
+    assert st["age_source"] == "timesync" and st["timesync_refused"] == 0
+    assert st["clock_rate"] == pytest.approx(1.0 / float(rate), rel=2e-3)
+    assert st["ages_in_flight"]["p99_ms"] < 60.0, st
+
+
+def test_a_stall_of_the_vehicle_in_flight_is_no_failsafe(rig) -> None:
+    """The vehicle stands still 150 ms, twice in flight, and its clock falls 150 ms behind each
+    time: a burst of TIMESYNC requests finds the new offset; no step is taken for a queue."""
+    code, out, s = _fly_hop(
+        rig, "--clock-rate", "0.97", "--clock-stall", "14", "0.15", "--clock-stall", "17", "0.15"
+    )
+    assert code == 0, out
+    assert s["outcome"] == "trajectory done" and s["failsafe_reason"] is None, s["events"][-6:]
+    st = s["state"]
+    assert st["age_source"] == "timesync" and st["clock_steps"] == 0, st
+    assert st["ages_in_flight"]["max_ms"] < 250.0, st
+
+
+def test_unanswered_timesync_refuses_to_arm_unless_allowed(rig) -> None:
+    code, out, s = _fly_hop(rig, "--no-timesync")
+    assert code == 1, out
+    assert "state age not bounded" in s["outcome"] and s["vehicle_state"] == "never armed", s
+    code, out, s = _fly_hop(rig, "--no-timesync", config="allow_unsynced_clock = true\n")
+    assert code == 0, out
+    assert s["outcome"] == "trajectory done"
+    assert s["state"]["age_source"].startswith("arrival history")

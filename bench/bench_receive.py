@@ -16,8 +16,8 @@ The counters of both are compared: they must be equal. Writes ``bench/results/re
 from __future__ import annotations
 
 import argparse
-import logging
 import json
+import logging
 import socket
 import subprocess
 import sys
@@ -96,8 +96,9 @@ def run(repeat: int) -> dict:
     datagrams = sum(len(t) for t in ticks)
     return {
         "machine": machine(),
-        "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                 text=True, cwd=HERE).stdout.strip(),  # fmt: skip
+        "commit": subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
+        ).stdout.strip(),
         "ticks": len(ticks) * repeat,
         "datagrams_per_tick": round(datagrams / len(ticks), 1),
         "decode_every_frame": a,

@@ -31,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from firmware_bridge import framing, frames
+from firmware_bridge import frames, framing
 from firmware_bridge.link import MavLink, mavlink2
 from firmware_bridge.state_age import RateMeter, VehicleClock
 

@@ -199,33 +199,41 @@ class Observer:
         self.landed_state: int | None = None
         self.altitude: float | None = None  # up, from LOCAL_POSITION_NED [m]
         self.max_altitude = -float("inf")
+        self.lost = False
+        self._last_hb = self._requested = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        last_hb = requested = 0.0
         while not self._stop.is_set():
-            now = time.monotonic()
-            if now - last_hb >= 1.0:
-                self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, 8, 0, 0, 0)
-                last_hb = now
-            if self.ap.kind == "ardupilot" and now - requested >= 5.0:
-                for msg_id, hz in ((245, 2.0), (32, 5.0)):  # ESS, LOCAL_POSITION_NED
-                    self.conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
-                requested = now
-            m = self.conn.recv_match(blocking=True, timeout=0.2)
-            if m is None or m.get_srcComponent() != 1:
-                continue
-            t = m.get_type()
-            if t == "HEARTBEAT" and m.type not in (6, 18):  # not a GCS or onboard computer
-                armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                self.heartbeats.append((now, int(m.custom_mode), armed))
-            elif t == "EXTENDED_SYS_STATE":
-                self.landed_state = int(m.landed_state)
-            elif t == "LOCAL_POSITION_NED":
-                self.altitude = -float(m.z)
-                self.max_altitude = max(self.max_altitude, self.altitude)
+            try:
+                self._step()
+            except OSError:  # the autopilot went away (its end is judged by the test)
+                self.lost = True
+                time.sleep(0.2)
+
+    def _step(self) -> None:
+        now = time.monotonic()
+        if now - self._last_hb >= 1.0:
+            self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, 8, 0, 0, 0)
+            self._last_hb = now
+        if self.ap.kind == "ardupilot" and now - self._requested >= 5.0:
+            for msg_id, hz in ((245, 2.0), (32, 5.0)):  # ESS, LOCAL_POSITION_NED
+                self.conn.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+            self._requested = now
+        m = self.conn.recv_match(blocking=True, timeout=0.2)
+        if m is None or m.get_srcComponent() != 1:
+            return
+        t = m.get_type()
+        if t == "HEARTBEAT" and m.type not in (6, 18):  # not a GCS or onboard computer
+            armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.heartbeats.append((now, int(m.custom_mode), armed))
+        elif t == "EXTENDED_SYS_STATE":
+            self.landed_state = int(m.landed_state)
+        elif t == "LOCAL_POSITION_NED":
+            self.altitude = -float(m.z)
+            self.max_altitude = max(self.max_altitude, self.altitude)
 
     @property
     def armed(self) -> bool | None:
@@ -246,7 +254,10 @@ class Observer:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(2.0)
-        self.conn.close()
+        try:
+            self.conn.close()
+        except (OSError, AttributeError):  # pymavlink: a TCP link that never reconnected
+            pass
 
 
 def observe(ap: Autopilot, timeout: float = 60.0) -> Observer:

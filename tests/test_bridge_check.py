@@ -140,7 +140,7 @@ def test_check_and_run_agree_when_timesync_is_unanswered(capsys, tmp_path) -> No
 def test_check_of_a_vehicle_clock_at_another_rate_is_ready(capsys, rate: float) -> None:
     from firmware_bridge.sitl.clock import ClockModel
 
-    with peer(PX4, SitlConfig(vehicle_clock=ClockModel(rate))) as (p, url):
+    with peer(PX4, SitlConfig(vehicle_clock=ClockModel(rate))) as (_p, url):
         code, r = _check(capsys, "--connect", url)
     assert code == 0, r["reasons"]
     assert r["state"]["age_source"] == "timesync" and r["state"]["age_ms"] < 50.0, r["state"]

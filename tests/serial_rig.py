@@ -16,6 +16,7 @@ import os
 import pty
 import random
 import select
+import socket
 import threading
 import time
 import tty
@@ -205,3 +206,49 @@ class PacedRelay:
                         written = 0  # the other end's input is full or not open: lost
                     d.carried += written
                     d.lost += len(out) - written
+
+
+class ForwardingRouter:
+    """A router that owns the serial port and forwards, as MAVProxy with ``--streamrate=-1``
+    (or mavlink-router) does: every byte from the line goes to a UDP client in one datagram per
+    read, every datagram from it goes down the line; it asks the vehicle for nothing itself.
+    ``client`` is the UDP address the first datagrams go to (a daemon on ``udpin``)."""
+
+    def __init__(self, device: Path, baud: int, client: tuple[str, int]) -> None:
+        import serial
+
+        self.port = serial.Serial(str(device), baud, timeout=0)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.client = client
+        self.carried = {"up": 0, "down": 0}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> ForwardingRouter:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.port.close()
+        self.sock.close()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.port.fileno(), self.sock], [], [], 0.01)
+            if self.port.fileno() in ready:
+                data = self.port.read(4096)
+                if data:
+                    self.sock.sendto(data, self.client)
+                    self.carried["down"] += len(data)
+            if self.sock in ready:
+                try:
+                    data, addr = self.sock.recvfrom(4096)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                self.client = addr
+                self.port.write(data)
+                self.carried["up"] += len(data)

@@ -355,3 +355,42 @@ def test_check_over_the_57600_line_reports_the_budget_run_would_use(tmp_path) ->
     assert r["state"]["rate_hz"] > 12 and r["state"]["age_source"] == "timesync"
     hb = mon.last["HEARTBEAT"]
     assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 0  # STABILIZE
+
+
+@pytest.mark.parametrize("capacity", [None, "5760"])
+def test_behind_a_router_the_line_speed_is_given_by_link_capacity(tmp_path, capacity) -> None:
+    """A router owns the 57,600-baud port (the usual companion set-up) and forwards to the
+    daemon over UDP, asking for nothing itself (MAVProxy's ``--streamrate=-1``). The daemon
+    cannot see the line's speed there: without ``--link-capacity`` it plans 50 Hz state, the
+    line queues and it refuses to arm on the state's age (safe, and says so); with
+    ``--link-capacity 5760`` (57,600 baud / 10) it plans the line and flies."""
+    from serial_rig import ForwardingRouter
+
+    logs = tmp_path / "logs"
+    (tmp_path / "hop.csv").write_text(HOP)
+    with PacedRelay(tmp_path, 57600) as relay:
+        peer = spawn("sitl", "--connect", str(relay.b_path), "--baud", "57600", "--flavor", "px4")
+        assert "SITL peer" in peer.stdout.readline()
+        port = free_port()
+        extra = [] if capacity is None else ["--link-capacity", capacity]
+        daemon = spawn("run", "--connect", f"udpin:127.0.0.1:{port}", "--flavor", "px4",
+                       "--trajectory", str(tmp_path / "hop.csv"), "--log-dir", str(logs),
+                       *extra)  # fmt: skip
+        time.sleep(0.5)
+        try:
+            with ForwardingRouter(relay.a_path, 57600, ("127.0.0.1", port)) as router:
+                code, out = finish(daemon, 120)
+        finally:
+            peer.terminate()
+            peer.wait(10)
+    s = json.loads((logs / "bridge.json").read_text())
+    assert router.carried["down"] > 10_000 and router.carried["up"] > 100
+    if capacity is None:
+        assert code == 1, out[-2000:]
+        assert s["outcome"].startswith("refusing to arm: state") and " old " in s["outcome"], s
+        assert s["vehicle_state"] == "never armed"
+    else:
+        assert code == 0, out[-2000:]
+        assert s["outcome"] == "trajectory done" and s["vehicle_state"] == "landed and disarmed"
+        assert s["link_budget"]["capacity"] == 5760 and s["link_budget"]["refusal"] is None
+        assert s["link_budget"]["state_rate_hz"] < 50.0

@@ -1,0 +1,92 @@
+"""The paper path flown N times in a row against a real autopilot SITL (``../shared/sitl``),
+optionally beside CPU burners: outcome, tracking, state age and the vehicle clock's rate of
+each flight, from the daemon's ``bridge.json`` and ``metrics.json``. One booted autopilot
+serves every flight (as a vehicle flies again after landing). Writes
+``bench/results/sitl_flights_<autopilot>.json``.
+
+    python bench/bench_sitl_flights.py --autopilot px4 --flights 5 [--burners 2]
+    python bench/bench_sitl_flights.py --autopilot ardupilot --flights 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from machine_info import machine
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
+from autopilot_rig import start_arducopter, start_px4  # noqa: E402  (the tests' rig)
+
+RESULTS = HERE / "results"
+BURN = "import time\nwhile True:\n    sum(i * i for i in range(10000))\n"
+
+
+def _flight(url: str, flavor: str, logs: Path, time_scale: str) -> dict:
+    cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", url, "--flavor", flavor,
+           "--time-scale", time_scale, "--log-dir", str(logs)]  # fmt: skip
+    t0 = time.monotonic()
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
+    s = json.loads((logs / "bridge.json").read_text())
+    try:
+        m = json.loads((logs / "metrics.json").read_text())["methods"]["bridge"]
+    except (OSError, KeyError, ValueError):
+        m = {}
+    st, loop = s["state"], s["loop"] or {}
+    return {
+        "exit": p.returncode,
+        "outcome": s["outcome"],
+        "vehicle_state": s["vehicle_state"],
+        "failsafe": s["failsafe_reason"],
+        "rms_m": round(m.get("rms_position_error_norm_m", float("nan")), 3),
+        "max_axis_m": round(max(m.get("max_abs_position_error_m", [float("nan")])), 3),
+        "age_ms": st["ages_in_flight"],
+        "timesync": (st["timesync_replies"], st["timesync_refused"]),
+        "clock_rate": st.get("clock_rate"),
+        "missed_ticks": loop.get("missed"),
+        "compute_p99_us": round((loop.get("compute_us") or {}).get("p99", float("nan")), 1),
+        "wall_s": round(time.monotonic() - t0, 1),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    ap.add_argument("--flights", type=int, default=5)
+    ap.add_argument("--burners", type=int, default=0, help="busy processes beside the flights")
+    ap.add_argument("--time-scale", default="2")
+    args = ap.parse_args()
+    burn = [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(args.burners)]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        start = start_px4 if args.autopilot == "px4" else start_arducopter
+        sitl = start(Path(tmp), instance=7)
+        try:
+            for k in range(args.flights):
+                rows.append(_flight(sitl.daemon_url, sitl.flavor, Path(tmp) / f"f{k}",
+                                    args.time_scale))  # fmt: skip
+                print(json.dumps(rows[-1]), flush=True)
+        finally:
+            sitl.stop()
+            for p in burn:
+                p.terminate()
+                p.wait(10)
+    done = sum(r["outcome"] == "trajectory done" and r["vehicle_state"] == "landed and disarmed"
+               for r in rows)  # fmt: skip
+    print(f"{args.autopilot}, {args.burners} burners: {done} of {len(rows)} flights "
+          "'trajectory done', landed and disarmed")  # fmt: skip
+    RESULTS.mkdir(exist_ok=True)
+    out = {"machine": machine(), "autopilot": args.autopilot, "burners": args.burners,
+           "time_scale": args.time_scale, "done": done, "flights": rows}  # fmt: skip
+    name = f"sitl_flights_{args.autopilot}{'_burners' if args.burners else ''}.json"
+    (RESULTS / name).write_text(json.dumps(out, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

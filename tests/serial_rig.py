@@ -23,6 +23,8 @@ import tty
 from collections import deque
 from pathlib import Path
 
+from firmware_bridge import framing  # the router's parser: it forwards whole frames
+
 
 class _Pty:
     def __init__(self, path: Path) -> None:
@@ -210,9 +212,10 @@ class PacedRelay:
 
 class ForwardingRouter:
     """A router that owns the serial port and forwards, as MAVProxy with ``--streamrate=-1``
-    (or mavlink-router) does: every byte from the line goes to a UDP client in one datagram per
-    read, every datagram from it goes down the line; it asks the vehicle for nothing itself.
-    ``client`` is the UDP address the first datagrams go to (a daemon on ``udpin``)."""
+    (or mavlink-router) does: the frames read from the line go to a UDP client, one frame a
+    datagram (routers parse the stream; a frame split across datagrams would be lost), every
+    datagram from it goes down the line; it asks the vehicle for nothing itself. ``client`` is
+    the UDP address the first datagrams go to (a daemon on ``udpin``)."""
 
     def __init__(self, device: Path, baud: int, client: tuple[str, int]) -> None:
         import serial
@@ -223,6 +226,7 @@ class ForwardingRouter:
         self.sock.setblocking(False)
         self.client = client
         self.carried = {"up": 0, "down": 0}
+        self._stream = bytearray()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -240,10 +244,12 @@ class ForwardingRouter:
         while not self._stop.is_set():
             ready, _, _ = select.select([self.port.fileno(), self.sock], [], [], 0.01)
             if self.port.fileno() in ready:
-                data = self.port.read(4096)
-                if data:
-                    self.sock.sendto(data, self.client)
-                    self.carried["down"] += len(data)
+                self._stream += self.port.read(4096)
+                res = framing.scan(self._stream, final=False)
+                del self._stream[: res.used]
+                for frame in res.frames:
+                    self.sock.sendto(frame.data, self.client)
+                    self.carried["down"] += len(frame.data)
             if self.sock in ready:
                 try:
                     data, addr = self.sock.recvfrom(4096)

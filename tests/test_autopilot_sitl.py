@@ -23,8 +23,10 @@ from pathlib import Path
 
 import pytest
 from autopilot_rig import MAV_LANDED_STATE_ON_GROUND, Autopilot, Observer, Rig, autopilots
-from bridge_rig import read_tlog, spawn
+from bridge_rig import free_port, read_tlog, spawn
 from serial_rig import PacedRelay
+
+from firmware_bridge.link import MavLink
 
 pytestmark = [pytest.mark.sitl, pytest.mark.e2e]
 __all__ = ["autopilots"]  # the fixture, imported for the tests below
@@ -53,6 +55,13 @@ def _finish(d: subprocess.Popen, ap: Autopilot, timeout: float) -> tuple[int, st
 
 def _summary(tmp: Path) -> dict:
     return json.loads((tmp / "bridge.json").read_text())
+
+
+def _stage(tmp: Path) -> str | None:
+    try:
+        return _summary(tmp)["stage"]
+    except (OSError, ValueError, KeyError):  # not written yet, or being rewritten
+        return None
 
 
 def _metrics(tmp: Path) -> dict:
@@ -91,10 +100,7 @@ def _sigterm_in_flight(ap: Autopilot, obs: Observer, logs: Path) -> None:
     stage = None
     end = time.monotonic() + 120
     while time.monotonic() < end and d.poll() is None:
-        try:
-            stage = _summary(logs)["stage"]
-        except (OSError, ValueError, KeyError):
-            stage = None
+        stage = _stage(logs)
         if stage == "flying" and (obs.altitude or 0.0) > 0.3:
             break
         time.sleep(0.1)
@@ -133,7 +139,43 @@ def test_px4_check_fly_and_sigterm_over_udp(autopilots: Rig, tmp_path: Path) -> 
     assert s["counts"]["timesync_answers"] > 20
     rtt = _answer_delays(logs / "bridge.tlog")
     assert sorted(rtt)[len(rtt) // 2] < 0.010, rtt[:20]
+    # PX4 says so for each answer it refuses (seen 5 to 10 a flight while they were late)
+    refused = ap.output().count("RTT too high for timesync")
+    assert refused <= 0.1 * s["counts"]["timesync_answers"], refused
     _sigterm_in_flight(ap, obs, tmp_path / "sigterm")
+    _service_mode_climbs_and_lands(ap, obs, tmp_path / "service")
+
+
+def _service_mode_climbs_and_lands(ap: Autopilot, obs: Observer, logs: Path) -> None:
+    """Service mode: a planner process's acceleration setpoints (SET_POSITION_TARGET_LOCAL_NED,
+    accelerations only) are allocated; 2 s of 1 m/s^2 up, then braking, then the duration ends
+    and the daemon lands."""
+    planner_port = free_port()
+    d = _run(ap, logs, "--setpoints", f"udpin:127.0.0.1:{planner_port}", "--duration", "8")
+    planner = MavLink(f"udpout:127.0.0.1:{planner_port}", 1, 195)
+    start = obs.altitude or 0.0
+    t0 = time.monotonic()
+    since: float | None = None  # when the daemon began flying
+    try:
+        while d.poll() is None and time.monotonic() - t0 < 120:
+            t = time.monotonic()
+            if since is None and _stage(logs) == "flying":
+                since = t
+            up = 0.0  # NED: -1 is 1 m/s^2 up
+            if since is not None:
+                up = -1.0 if t - since < 2.0 else (1.0 if t - since < 3.5 else 0.0)
+            planner.mav.set_position_target_local_ned_send(
+                0, 1, 191, 1, 0xC3F, 0, 0, 0, 0, 0, 0, 0, 0, up, 0, 0
+            )
+            time.sleep(0.05)
+    finally:
+        planner.close()
+    code, out = _finish(d, ap, 60)
+    assert code == 0, out
+    s = _summary(logs)
+    assert s["vehicle_state"] == "landed and disarmed" and s["failsafe_reason"] is None, s
+    assert obs.max_altitude - start > 0.5, (obs.max_altitude, start)
+    _assert_landed_and_disarmed(obs)
 
 
 def _answer_delays(tlog: Path) -> list[float]:
@@ -166,19 +208,20 @@ def test_arducopter_check_fly_and_sigterm_over_tcp(autopilots: Rig, tmp_path: Pa
     _sigterm_in_flight(ap, obs, tmp_path / "sigterm")
 
 
-@pytest.mark.parametrize("baud", [57600, 921600])
+@pytest.mark.parametrize(("baud", "time_scale"), [(57600, "2"), (921600, "5")])
 def test_arducopter_paper_path_over_a_serial_line(
-    autopilots: Rig, tmp_path: Path, baud: int
+    autopilots: Rig, tmp_path: Path, baud: int, time_scale: str
 ) -> None:
     """ArduCopter's serial 0 on a pseudo-terminal at ``baud`` (``--serial0 uart:PTY:BAUD``),
-    through the serial rig's relay paced at that speed, the daemon on the other end."""
+    through the serial rig's relay paced at that speed, the daemon on the other end (the fast
+    line on the paper path at 1/25 size, 5x: the suite's time; the slow one at 2x)."""
     with PacedRelay(tmp_path, baud) as relay:
         ap = autopilots.start("ardupilot", serial0=f"uart:{relay.device('a')}:{baud}")
         obs = autopilots.observe(ap)
         logs = tmp_path / "logs"
         d = spawn(
             "run", "--connect", str(relay.b_path), "--baud", str(baud), "--flavor", "ardupilot",
-            "--time-scale", "2", "--log-dir", str(logs),
+            "--time-scale", time_scale, "--log-dir", str(logs),
         )  # fmt: skip
         code, out = _finish(d, ap, 300)
         stats = relay.stats()

@@ -224,3 +224,53 @@ def test_clock_model() -> None:
     with pytest.raises(ValueError):
         ClockModel(3.0)
     assert not math.isnan(m.vehicle(1e6))
+
+
+def test_a_reboot_through_the_state_filter_resets_once_and_resyncs() -> None:
+    """The vehicle reboots: 2 s of silence, then both streams' time stamps start again from
+    about 0 and TIMESYNC answers come from the new clock. The state filter re-anchors each
+    stream after 3 consistent samples; the clock resets once (not once per stream); until two
+    answers of the new clock are taken the ages are not called bounded (the daemon would not
+    arm, or would fail safe after its grace); then they are right again (StateFilter, Python)."""
+    from firmware_bridge.link import mavlink2 as M
+    from firmware_bridge.vehicle import StateFilter
+
+    now = [0.0]
+    v = StateFilter(lambda: now[0])
+
+    def heard(msg):
+        msg._header = M.MAVLink_header(msg.id, srcSystem=1, srcComponent=1)  # the vehicle's
+        v.digest(msg)
+
+    heard(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, 12, 0, 0, 0, 3))
+    boot = [1000.0]  # host time of the vehicle's boot, minus its first clock reading
+
+    def vehicle_ms(t: float) -> int:
+        return int((t - boot[0]) * 1000)
+
+    def fly(until: float, answer: bool = True) -> None:
+        while now[0] < until:
+            now[0] = round(now[0] + 0.01, 6)
+            t = now[0]
+            ms = vehicle_ms(t - 0.005)  # measured 5 ms ago
+            heard(M.MAVLink_local_position_ned_message(ms, 0, 0, -1, 0, 0, 0))
+            heard(M.MAVLink_attitude_quaternion_message(ms, 1, 0, 0, 0, 0, 0, 0, [0] * 4))
+            if v.clock.due(t):
+                ts1 = v.clock.request(t)
+                if answer:  # answered 2 ms later, received 2 ms after that
+                    now[0] = t + 0.004
+                    heard(M.MAVLink_timesync_message(int((t + 0.002 - boot[0]) * 1e9), ts1))
+                    now[0] = t
+
+    boot[0] = -1000.0  # up for 1000 s already
+    fly(5.0)
+    assert v.clock.synced and abs(v.state_age() - 0.005) < 0.005
+    now[0] += 2.0  # the reboot: silence
+    boot[0] = now[0] - 0.5  # its clock reads 0.5 s when it speaks again
+    fly(now[0] + 0.05, answer=False)  # the streams re-anchor: one reset, not two
+    assert v.clock.counts["clock_resets"] == 1
+    assert not v.clock.synced  # nothing of the new clock answered yet
+    fly(now[0] + 2.0)
+    assert v.clock.counts["clock_resets"] == 1
+    assert v.clock.synced and v.clock.bounded
+    assert abs(v.state_age() - 0.005) < 0.005, v.state_age()

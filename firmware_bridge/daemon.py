@@ -3,15 +3,17 @@
 Sequence (each step's effect is confirmed on the vehicle, see
 :class:`~firmware_bridge.vehicle.Commander`):
 
-1. **connect**: send HEARTBEAT (onboard computer, compid 191) at 1 Hz, wait for the vehicle's;
+1. **connect**: send HEARTBEAT (onboard computer, compid 191) at 1 Hz and TIMESYNC requests
+   (:mod:`firmware_bridge.state_age`), answer the vehicle's own, wait for its heartbeat;
    on ``udpin`` lock the link onto the vehicle's address;
 2. **setup**: request LOCAL_POSITION_NED, ATTITUDE_QUATERNION and EXTENDED_SYS_STATE at the loop
    rate; read the hover throttle (PX4 ``MPC_THR_HOVER``, ArduPilot ``MOT_THST_HOVER``), retried;
    without it, refuse to fly unless ``hover_fraction`` is configured (then say loudly that it is
    assumed); on ArduPilot read ``ATC_ANG_BOOST`` and set GUID_OPTIONS bit 3 (raw thrust), restored
    at the end; wait for a valid position;
-3. **arm**: pre-stream setpoints (PX4 needs them before OFFBOARD), ARM, then the offboard mode,
-   each until acknowledged and shown in the heartbeat;
+3. **arm**: pre-stream setpoints (PX4 needs them before OFFBOARD), ARM, then the offboard mode
+   (ArduPilot: the offboard mode first, since a vehicle left in LAND by an earlier flight
+   refuses to arm), each until acknowledged and shown in the heartbeat;
 4. **spool-up**: the trajectory clock and the integrators start only after the flavor's spool-up
    time (ArduCopter keeps the motors stopped for 2 s after arming);
 5. **fly** the trajectory relative to the start position and heading in a

@@ -212,6 +212,8 @@ class BridgeDaemon:
         self.failsafe_reason: str | None = None
         self.loop_stats: LoopStats | None = None
         self.flightlog = FlightLog(self.log_dir, cfg.log_chunk_period)
+        if self.flightlog.set_aside is not None:
+            self.event(f"an unfinished earlier flight's log moved to {self.flightlog.set_aside}")
         self.allocator: AllocatorBase | None = None
         self._allocator_heading = math.nan
         self.bounds: AllocationBounds | None = None
@@ -867,7 +869,7 @@ class BridgeDaemon:
             if flog.full():  # chunks could not be written for a long while: the row is lost
                 flog.dropped_rows += 1
             rec.record_values(t, state, ref, tau, result, (z[3], math.nan, math.nan, math.nan))
-            flog.maybe_write_chunk(t)
+            flog.tick(t)
             return None
 
         # The first tick at once: the idle stream of the spool-up was sent one period ago.

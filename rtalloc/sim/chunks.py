@@ -175,10 +175,17 @@ def _write_array(f: IO[bytes], array: NDArray) -> None:
     np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
 
 
+def chunk_paths(folder: Path) -> list[Path]:
+    """The chunks of ``folder`` in the order they were written: by number, not by name
+    (``100000.npz``, 28 hours at one a second, comes after ``99999.npz``)."""
+    paths = [p for p in folder.glob("*.npz") if p.stem.isdigit()]
+    return sorted(paths, key=lambda p: int(p.stem))
+
+
 def load_chunks(folder: Path) -> list[Rows]:
     """The complete chunks of ``folder``, in order, each read whole and its file closed."""
     out = []
-    for path in sorted(folder.glob("*.npz")):
+    for path in chunk_paths(folder):
         with np.load(path) as z:
             out.append({k: z[k] for k in z.files})
     return out
@@ -197,7 +204,7 @@ def load_joined(folder: Path, tail: Rows | None = None) -> Rows:
     ValueError
         A chunk that is not an ``.npz`` of equal-length arrays with the first chunk's fields.
     """
-    paths = sorted(folder.glob("*.npz"))
+    paths = chunk_paths(folder)
     layouts = [_chunk_layout(path) for path in paths]
     if tail is not None:
         layouts.append({k: (v.shape, v.dtype) for k, v in tail.items()})

@@ -148,7 +148,7 @@ def _run(args: argparse.Namespace) -> int:
         log_dir=out,
     )
     code = daemon.run(duration=args.duration)
-    stats = daemon.loop_stats.summary() if daemon.loop_stats else {}
+    stats = daemon.flight.loop_stats.summary() if daemon.flight.loop_stats else {}
     print(
         f"outcome: {daemon.outcome}; vehicle: {daemon.vehicle_state}; setpoints sent "
         f"{daemon.counts['setpoints_sent']}, unsafe {daemon.counts['unsafe_setpoints']}; "

@@ -123,7 +123,7 @@ class Preflight:
     # -- steps ----------------------------------------------------------------------------------
     def _identify(self) -> bool:
         d, r = self.daemon, self.report
-        if not d.connect():
+        if not d.setup.connect():
             r.reasons.append(f"no vehicle heartbeat within {self.timeout:g} s")
             return False
         v = d.vehicle
@@ -148,7 +148,7 @@ class Preflight:
         if v.state.armed:
             r.notes.append("the vehicle is ARMED: run would take it over in flight")
         # The flavor decides every later step: the daemon adopts the detected one.
-        d.flavor = d.securer.flavor = flavor
+        d.flavor = flavor
         r.vehicle["mode"] = flavor.mode_name(v.state.custom_mode or 0)
         d.commander.command(
             "request AUTOPILOT_VERSION",
@@ -157,7 +157,9 @@ class Preflight:
             effect=None,
             attempts=2,
         )
-        d.wait_for(lambda: v.firmware_version is not None, d.config.ack_timeout, "its version")
+        d.session.wait_for(
+            lambda: v.firmware_version is not None, d.config.ack_timeout, "its version"
+        )
         r.vehicle["firmware"] = firmware_version(v.firmware_version)
         r.flavor = {
             "name": flavor.name,
@@ -171,8 +173,8 @@ class Preflight:
 
     def _check_link_and_params(self) -> None:
         d, r = self.daemon, self.report
-        planned = d.plan_link(measure=True)
-        b = d.budget
+        planned = d.setup.plan_link(measure=True)
+        b = d.session.budget
         assert b is not None
         r.budget = {**b.to_json(), "summary": b.describe()}
         link = d.link
@@ -233,18 +235,20 @@ class Preflight:
 
     def _check_state(self) -> None:
         d, r = self.daemon, self.report
-        d.request_streams()
+        d.setup.request_streams()
         v = d.vehicle
-        if not d.wait_for(lambda: v.fresh(d.config.state_timeout), self.timeout, "a position"):
+        if not d.session.wait_for(
+            lambda: v.fresh(d.config.state_timeout), self.timeout, "a position"
+        ):
             r.reasons.append(f"no valid position within {self.timeout:g} s")
-        elif not d.wait_state_steady():
+        elif not d.state_check.wait_steady():
             r.reasons.append(d.outcome)
         age = v.state_age()
         r.state = {
             "rate_hz": round(v.state_rate(), 1),
             "age_ms": round(age * 1e3, 1) if math.isfinite(age) else None,
             "age_source": v.clock.source,
-            "planned_rate_hz": d.budget.state_rate_hz if d.budget else None,
+            "planned_rate_hz": d.session.budget.state_rate_hz if d.session.budget else None,
         }
 
     def _radio_status(self) -> dict[str, int] | None:

@@ -132,7 +132,7 @@ def test_px4_flight_quirks_are_handled_and_reported(tmp_path):
     assert f.finish() == 0
     d = f.daemon
     assert d.outcome == "trajectory done" and d.vehicle_state == "landed and disarmed"
-    assert d.hover_fraction == pytest.approx(f.peer.param("MPC_THR_HOVER"))
+    assert d.session.setpoints.hover_fraction == pytest.approx(f.peer.param("MPC_THR_HOVER"))
     by_name = {c.name: c for c in d.commander.history}
     # The OFFBOARD switch is acknowledged at once and seen in the next 1 Hz heartbeat: one send.
     assert by_name["mode OFFBOARD"].attempts == 1 and by_name["mode OFFBOARD"].confirmed
@@ -163,7 +163,7 @@ def test_ardupilot_over_tcp_lands_before_closing_and_restores_guid_options(tmp_p
     d, peer = f.daemon, f.peer
     assert d.vehicle_state == "landed and disarmed" and not peer.armed
     assert peer.param("GUID_OPTIONS") == 0.0  # restored
-    assert d.angle_boost  # ATC_ANG_BOOST = 1: the daemon undid the boost
+    assert d.session.setpoints.angle_boost  # ATC_ANG_BOOST = 1: the daemon undid the boost
     z = read_flight_log(f.log_dir)["position"][:, 2]
     assert z.max() == pytest.approx(0.6, abs=0.1)  # no overshoot from wound-up integrators
 
@@ -173,7 +173,7 @@ def test_heavier_vehicle_flies_with_thrust_bound_relative_to_hover(tmp_path):
     f = Flight(tmp_path, PX4, mass=3.0).start()
     assert f.finish() == 0
     d = f.daemon
-    assert d.bounds is not None and d.bounds.upper[3] > 1.5 * 3.0 * 9.81
+    assert d.flight.bounds is not None and d.flight.bounds.upper[3] > 1.5 * 3.0 * 9.81
     assert d.outcome == "trajectory done"
     assert read_flight_log(f.log_dir)["position"][:, 2].max() > 0.4
 
@@ -228,7 +228,7 @@ def test_tcp_drop_mid_flight_never_blocks_the_loop(tmp_path):
     code = f.finish()
     d = f.daemon
     assert d.link.counters["tcp_disconnect"] >= 1 and d.link.counters["tcp_connect"] >= 2
-    stats = d.loop_stats
+    stats = d.flight.loop_stats
     # pymavlink's own reconnect slept ~5 s; a loaded CI machine may stall the loop a few tens of
     # ms, so the bound sits at 0.25 s, far below the stall it guards against (and below PX4's
     # 1 s offboard timeout).
@@ -269,13 +269,13 @@ def test_a_setpoint_that_is_not_finite_or_out_of_range_is_never_sent(tmp_path):
     gets a unit quaternion and a thrust in [0, 1]; the bad ones become level hover, counted."""
     f = Flight(tmp_path, PX4)
     d = f.daemon
-    prepare = d._prepare_allocator
+    prepare = d.flight.prepare_allocator
 
     def poisoned(heading: float):
-        d.allocator = _Poisoned(prepare(heading))
-        return d.allocator
+        d.flight.allocator = _Poisoned(prepare(heading))
+        return d.flight.allocator
 
-    d._prepare_allocator = poisoned  # type: ignore[method-assign]
+    d.flight.prepare_allocator = poisoned  # type: ignore[method-assign]
     f.start()
     assert f.finish() == 0, d.events
     assert d.counts["unsafe_setpoints"] == len(POISON)

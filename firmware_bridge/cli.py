@@ -97,6 +97,8 @@ def _sitl(args: argparse.Namespace) -> int:
             tuple(map(tuple, args.clock_stall)),
         ),
         answer_timesync=not args.no_timesync,
+        state_latency=args.state_latency,
+        traffic=args.traffic,
     )
     peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
     print(f"SITL peer ({args.flavor}) on {', '.join(args.connect)}; Ctrl-C stops", flush=True)
@@ -298,6 +300,14 @@ def build_parser() -> argparse.ArgumentParser:
         "simulation under load (repeatable)",
     )  # fmt: skip
     s.add_argument("--no-timesync", action="store_true", help="leave TIMESYNC requests unanswered")
+    s.add_argument(
+        "--traffic", choices=["peer", "px4"], default="peer",
+        help="what it streams: its own streams, or PX4's onboard link (about 24 kB/s)",
+    )  # fmt: skip
+    s.add_argument(
+        "--state-latency", type=number(0.0, 1.0), default=0.0, metavar="SECONDS",
+        help="the estimator's latency: the state streamed is this old, and stamped so",
+    )  # fmt: skip
     s.set_defaults(func=_sitl)
     r = sub.add_parser(
         "run",

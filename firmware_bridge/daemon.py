@@ -13,8 +13,9 @@ events, and the house-keeping of steps 1 and 2 that goes on in every stage):
    hover throttle (PX4 ``MPC_THR_HOVER``, ArduPilot ``MOT_THST_HOVER``), retried; without it,
    refuse to fly unless ``hover_fraction`` is configured (then say loudly that it is assumed);
    on ArduPilot read ``ATC_ANG_BOOST`` and set GUID_OPTIONS bit 3 (raw thrust), restored at the
-   end; wait for a valid position and state steady (:mod:`~firmware_bridge.state_check`); then
-   the allocator loaded (:meth:`~firmware_bridge.flight.Flight.prepare`);
+   end; wait for a valid position; load the allocator
+   (:meth:`~firmware_bridge.flight.Flight.prepare`), then wait for the state to be young and
+   frequent without a break (:mod:`~firmware_bridge.state_check`);
 3. **arm** (:mod:`~firmware_bridge.arming`): pre-stream setpoints (PX4 needs them before
    OFFBOARD), ARM, then the offboard mode (ArduPilot: the offboard mode first, since a vehicle
    left in LAND by an earlier flight refuses to arm), each until acknowledged and shown in the
@@ -220,7 +221,12 @@ class BridgeDaemon:
             ok = (
                 self.setup.connect()
                 and self.setup.setup()
+                # Loaded before the steady-state wait: its pause (a compilation, a full
+                # collection: 0.4 s seen on a loaded machine) leaves a backlog on the link
+                # that the wait drains, instead of the pre-stream's first look seeing the
+                # last state read before the pause and refusing to arm on its age.
                 and self.flight.prepare()
+                and self.state_check.wait_steady()
                 and self.arming.await_setpoints()
                 and self.arming.arm_and_switch()
                 and self.arming.spool_up()

@@ -51,7 +51,7 @@ M = mavlink2
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
 #: Time, bytes received and sent, bad frames, and bytes per message id each way.
-LinkSnapshot = tuple[float, int, int, int, dict[int, int], dict[int, int]]
+_LinkSnapshot = tuple[float, int, int, int, dict[int, int], dict[int, int]]
 
 
 class Flight:
@@ -339,13 +339,13 @@ class Flight:
         return True
 
 
-def link_snapshot(link: MavLink, now: float) -> LinkSnapshot:
+def link_snapshot(link: MavLink, now: float) -> _LinkSnapshot:
     c = link.counters
     return (now, c["rx_bytes"], c["tx_bytes"], c["bad_frame"],
             dict(link.rx_bytes_by_id), dict(link.tx_bytes_by_id))  # fmt: skip
 
 
-def link_usage(link: MavLink, before: LinkSnapshot, now: float) -> dict[str, Any]:
+def link_usage(link: MavLink, before: _LinkSnapshot, now: float) -> dict[str, Any]:
     """Bytes per second each way since ``before``, per message, and the share of the link's
     capacity they used (where it is known)."""
     t0, rx0, tx0, bad0, rx_ids, tx_ids = before

@@ -7,7 +7,8 @@
    ``MPC_THR_HOVER``, ArduPilot ``MOT_THST_HOVER``; without it refuse unless ``hover_fraction``
    is configured, and then say loudly that it is assumed), ArduPilot's angle boost
    (``ATC_ANG_BOOST``) and raw thrust (GUID_OPTIONS bit 3, restored at the end), then a valid
-   position and state steady (:class:`~firmware_bridge.state_check.StateCheck`).
+   position. (The daemon then loads the allocator and waits for the state to be steady:
+   :class:`~firmware_bridge.state_check.StateCheck`.)
 
 Every step returns False when it refuses, with the reason in the session's ``outcome``.
 """
@@ -70,8 +71,6 @@ class VehicleSetup:
             lambda: s.vehicle.fresh(cfg.state_timeout), cfg.connect_timeout, "a valid position"
         ):
             s.outcome = "no position"
-            return False
-        if not self.state.wait_steady():
             return False
         return not s.aborting()
 

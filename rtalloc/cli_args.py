@@ -17,7 +17,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from types import FrameType
-from typing import Any
+from typing import Any, NamedTuple
 
 
 def number(
@@ -44,7 +44,29 @@ def number(
         return value
 
     parse.__name__ = "integer" if integer else "number"
+    # The range, for the help and for the tests that fuzz every option against it.
+    parse.range = NumberRange(lo, hi, lo_open, integer)  # type: ignore[attr-defined]
     return parse
+
+
+class NumberRange(NamedTuple):
+    """What :func:`number` accepts: ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``; None: no
+    limit on that side), integers only with ``integer``."""
+
+    lo: float | None
+    hi: float | None
+    lo_open: bool
+    integer: bool
+
+    def __contains__(self, value: object) -> bool:
+        if not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+        if self.integer and not isinstance(value, int):
+            return False
+        lo, hi = self.lo, self.hi
+        if lo is not None and (value < lo or (self.lo_open and value == lo)):
+            return False
+        return hi is None or value <= hi
 
 
 #: Rates [Hz], durations [s] and sample times [s] the tools accept.

@@ -11,11 +11,11 @@ import socket
 import subprocess
 import sys
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import premise
 import pytest
 from pymavlink import mavutil
 
@@ -38,7 +38,7 @@ def spawn(
     preexec_fn: Callable[[], None] | None = None,
     env: dict[str, str] | None = None,
 ) -> subprocess.Popen:
-    return subprocess.Popen(
+    proc = subprocess.Popen(
         [sys.executable, "-m", "firmware_bridge", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -46,6 +46,17 @@ def spawn(
         preexec_fn=preexec_fn,
         env=None if env is None else {**os.environ, **env},
     )
+    sample(proc.pid)
+    return proc
+
+
+def sample(pid: int) -> None:
+    """Count ``pid`` (and this test process, which runs relays and monitors) among the
+    running test's flight processes (:mod:`premise`)."""
+    sampler = premise.current["sampler"]
+    if sampler is not None:
+        sampler.add(os.getpid())
+        sampler.add(pid)
 
 
 class Monitor:
@@ -227,26 +238,16 @@ def check_setpoints(msgs: list, bounds_deg=(14.0, 14.0, 7.0)) -> int:
     return n
 
 
-def overloaded() -> bool:
-    """More runnable than cores over the last minute: the premise of the flights' timing and
-    tracking bounds (the machine gives the flights their CPU) does not hold."""
-    return os.getloadavg()[0] > (os.cpu_count() or 1)
-
-
 def assert_tracking(err, bound: float) -> float:
     """RMS of the position error ``err`` (n, 3) below ``bound`` [m]; returns it.
 
-    The bounds are this machine's figures when it gives the flights their CPU. On an
-    overloaded machine (1-minute load above the core count: the simulated vehicle itself then
-    runs late) a larger error is the premise failing, not the property: only that the path was
-    flown (RMS < 0.5 m) is asserted, with a warning. On a machine that is not overloaded the
-    bound holds like any other assertion."""
+    The bounds are this machine's figures when it gives the flights their CPU. A flight whose
+    own processes were starved (:mod:`premise`: measured on them, not on the machine) may
+    exceed it; then only that the path was flown (RMS < 0.5 m) is asserted, and the check is
+    counted as excused (a run with more than 10 % excused fails)."""
     rms = float(np.sqrt(np.mean(np.sum(np.asarray(err) ** 2, axis=1))))
-    if rms >= bound and overloaded():
-        warnings.warn(
-            f"overloaded machine: tracking RMS {rms:.3f} m against {bound} m", stacklevel=2
-        )
+    if premise.bounded(f"tracking RMS < {bound} m", rms < bound, f"RMS {rms:.3f} m"):
+        assert rms < bound, rms
+    else:
         assert rms < 0.5, rms
-        return rms
-    assert rms < bound, rms
     return rms

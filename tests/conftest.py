@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import premise
 import pytest
 from bridge_rig import rig  # noqa: F401  (the process-level bridge fixture)
 from hypothesis import settings
@@ -57,3 +58,50 @@ def needs_tools(available: bool, what: str) -> pytest.MarkDecorator:
     ``.ci/run`` runs) never: there a missing tool is a failed install step, so the tests run
     and fail instead of hiding it."""
     return pytest.mark.skipif(not available and not os.environ.get("CI"), reason=f"needs {what}")
+
+
+@pytest.fixture(autouse=True)
+def _flight_premise(request: pytest.FixtureRequest):
+    """Each test's flight processes sampled (:mod:`premise`), its bounded checks recorded."""
+    sampler = premise.Sampler()
+    premise.current.update(sampler=sampler, node=request.node)
+    yield
+    sampler.close()
+    premise.current.update(sampler=None, node=None)
+
+
+_checks: list[dict] = []
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    if report.when == "call":
+        _checks.extend({**v, "test": report.nodeid} for k, v in report.user_properties
+                       if k == premise.KEY)  # fmt: skip
+
+
+def _excused_too_often() -> tuple[int, int, bool]:
+    excused = sum(c["excused"] for c in _checks)
+    return len(_checks), excused, excused > premise.MAX_EXCUSED_SHARE * len(_checks)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
+    if not _checks:
+        return
+    total, excused, too_many = _excused_too_often()
+    tr = terminalreporter
+    tr.section("bounded checks of the flights (tests/premise.py)")
+    tr.write_line(f"{total - excused} asserted, {excused} excused (a starved flight) of {total}")
+    for c in _checks:
+        if c["excused"]:
+            tr.write_line(f"  excused: {c['test']}: {c['check']}: {c['detail']}")
+    if too_many:
+        tr.write_line(
+            f"FAILED: more than {premise.MAX_EXCUSED_SHARE:.0%} of the bounded checks excused"
+        )
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    if hasattr(session.config, "workerinput"):
+        return  # an xdist worker: the controller counts
+    if _checks and _excused_too_often()[2] and session.exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

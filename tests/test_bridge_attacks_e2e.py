@@ -41,7 +41,7 @@ def test_a_burst_of_signals_cannot_cut_the_landing_or_the_logs(rig) -> None:
     assert mon.wait_until(lambda m: m.in_mode(PX4.land_mode), 5)
 
 
-def test_sigkill_leaves_readable_logs_up_to_the_kill(rig) -> None:
+def test_sigkill_leaves_readable_logs_up_to_the_kill_and_the_next_flight_its_own(rig) -> None:
     d, mon, tmp = start_hop(rig, "px4")
     expect(mon, d, lambda m: stage_of(tmp) == "flying", tmp)
     time.sleep(3.2)
@@ -55,6 +55,22 @@ def test_sigkill_leaves_readable_logs_up_to_the_kill(rig) -> None:
     msgs = read_tlog(tmp / "logs" / "bridge.tlog")
     last = max(m._timestamp for m in msgs)
     assert killed_at - last < 0.5  # the tlog is flushed every 0.1 s
+    # A service restarted into the same folder (systemd, /var/log/rtalloc): the next flight's
+    # log holds its own rows only, and the killed flight's chunks stay readable.
+    d2, _, _ = start_hop(rig, "px4")
+    code, out = finish(d2, 60)
+    assert code == 0, out
+    second, s = read_flight_log(tmp / "logs"), _summary(tmp)
+    steps = s["loop"]["steps"]
+    assert second["t"].size == steps and np.all(np.diff(second["t"]) > 0)
+    assert second["t"][0] < 0.05  # from this flight's start, not the killed one's
+    aside = tmp / "logs" / "bridge.chunks.1"
+    assert any(str(aside) in e for _, e in s["events"])
+    earlier = read_flight_log(aside)
+    assert earlier["t"].size >= log["t"].size and np.array_equal(
+        earlier["t"][: log["t"].size], log["t"]
+    )
+    assert json.loads((aside / "bridge.json").read_text())["stage"] == "flying"
 
 
 def test_full_disk_degrades_logging_and_the_flight_goes_on(rig) -> None:

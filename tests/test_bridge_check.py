@@ -144,3 +144,24 @@ def test_check_of_a_vehicle_clock_at_another_rate_is_ready(capsys, rate: float) 
         code, r = _check(capsys, "--connect", url)
     assert code == 0, r["reasons"]
     assert r["state"]["age_source"] == "timesync" and r["state"]["age_ms"] < 50.0, r["state"]
+
+
+def test_check_refuses_a_link_too_slow_for_the_flight(capsys) -> None:
+    """1,500 B/s cannot carry 50 Hz setpoints (about 2.6 kB/s): exit 1, the budget's reason."""
+    with peer(PX4) as (p, url):
+        code, r = _check(capsys, "--connect", url, "--link-capacity", "1500")
+        _untouched(p, PX4)
+    assert code == 1 and not r["would_fly"]
+    assert any(x.startswith("link budget: ") for x in r["reasons"]), r["reasons"]
+    assert r["budget"]["refusal"] is not None and r["budget"]["capacity"] == 1500
+
+
+def test_check_refuses_state_older_than_its_bound(capsys) -> None:
+    """An estimator 0.4 s behind: the state is older than max_state_age (0.25 s) however fast
+    it comes; exit 1 with the age measured."""
+    with peer(PX4, SitlConfig(state_latency=0.4)) as (p, url):
+        code, r = _check(capsys, "--connect", url)
+        _untouched(p, PX4)
+    assert code == 1 and not r["would_fly"]
+    assert any("s old (bound 0.25 s; age by timesync)" in x for x in r["reasons"]), r["reasons"]
+    assert 395.0 <= r["state"]["age_ms"] < 460.0, r["state"]

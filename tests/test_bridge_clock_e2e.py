@@ -59,3 +59,14 @@ def test_unanswered_timesync_refuses_to_arm_unless_allowed(rig) -> None:
     assert code == 0, out
     assert s["outcome"] == "trajectory done"
     assert s["state"]["age_source"].startswith("arrival history")
+
+
+def test_an_estimator_latency_shows_in_the_ages_and_is_flown(rig) -> None:
+    """A state 40 ms old when sent, stamped with its own time (as an estimator's output is):
+    the ages the daemon measures include the 40 ms (never less: they are upper bounds), and
+    the flight is flown."""
+    code, out, s = _fly_hop(rig, "--state-latency", "0.04")
+    assert code == 0, out
+    assert s["outcome"] == "trajectory done" and s["failsafe_reason"] is None
+    ages = s["state"]["ages_in_flight"]
+    assert 40.0 <= ages["p50_ms"] < 65.0 and ages["p99_ms"] < 100.0, ages

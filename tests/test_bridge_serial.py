@@ -9,13 +9,13 @@ from __future__ import annotations
 import json
 import threading
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import premise
 import pytest
 from bridge_rig import (
     HOP,
@@ -25,7 +25,6 @@ from bridge_rig import (
     check_setpoints,
     finish,
     free_port,
-    overloaded,
     read_tlog,
     spawn,
     stage_of,
@@ -106,20 +105,15 @@ def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
     """Landed and disarmed; setpoint gaps and state ages within 2 of their periods; the
     budget, the bytes and the utilisation in bridge.json; nothing lost inside the daemon."""
     s = f.summary
-    loop = s["loop"] or {}
-    # The premise of the timing figures: the machine gave the flight its CPU. Starved (an
-    # overloaded machine on which the daemon's own loop missed ticks: seen beside two CPU
-    # burners with three flights at once on 2 cores, 851 ms between two setpoints, and in one
-    # clean-clone CI run, 12 ticks missed, lateness p99 17 ms, state age p99 45 ms against
-    # 40), the vehicle, the relay and the daemon all run late, and gaps and ages measure the
-    # machine, not the link. On a machine that is not overloaded, missed ticks fail below like
-    # any other regression.
-    starved = loop.get("missed", 0) > 0 and overloaded()
-    if f.code == 3 and starved:  # what is left to hold is the safe ending
+    # The timing figures' premise: the flight got its CPU (tests/premise.py, measured on the
+    # flight's processes). Starved, the vehicle, the relay and the daemon all run late (seen:
+    # 851 ms between two setpoints beside two CPU burners); a failsafe on the state's age is
+    # then the premise failing, excused and counted, and the safe ending still asserted.
+    done = f.code == 0 and s["outcome"] == "trajectory done"
+    ending = f"exit {f.code}, {s['outcome']!r}, failsafe {s['failsafe_reason']!r}"
+    if not premise.bounded("budgeted flight done", done, ending):
         assert s["failsafe_reason"].startswith(("state", "vehicle heartbeat")), s
         assert s["vehicle_state"] == "landed and disarmed"
-        warnings.warn(f"starved machine ({loop['missed']} ticks missed): only the safe ending "
-                      "was checked", stacklevel=2)  # fmt: skip
         return
     assert f.code == 0, f.output[-3000:]
     assert s["outcome"] == "trajectory done" and s["vehicle_state"] == "landed and disarmed"
@@ -127,12 +121,14 @@ def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
     assert budget["refusal"] is None and budget["state_rate_hz"] == pytest.approx(state_rate)
     assert s["state"]["age_source"] == "timesync"
     gaps, ages = s["setpoint_gaps_in_flight"]["p99_ms"], s["state"]["ages_in_flight"]["p99_ms"]
-    if not starved:
+    age_bound = 2 * 1e3 / state_rate
+    missed = (s["loop"] or {}).get("missed", 0)
+    if premise.bounded("no tick missed", missed == 0, f"{missed} missed"):
+        assert missed == 0, s["loop"]
+    if premise.bounded("setpoint gap p99 < 40 ms", gaps < 2 * 20.0, f"{gaps} ms"):
         assert gaps < 2 * 20.0
-        assert ages < 2 * 1e3 / state_rate
-    elif gaps >= 2 * 20.0 or ages >= 2 * 1e3 / state_rate:
-        warnings.warn(f"starved machine ({loop['missed']} ticks missed): setpoint gaps p99 "
-                      f"{gaps} ms, state ages p99 {ages} ms not checked", stacklevel=2)  # fmt: skip
+    if premise.bounded(f"state age p99 < {age_bound:.0f} ms", ages < age_bound, f"{ages} ms"):
+        assert ages < age_bound
     used = s["link_in_flight"]
     assert 0.0 < used["rx_utilisation"] <= budget["margin"] * 1.05
     assert 0.0 < used["tx_utilisation"] <= budget["margin"]
@@ -143,18 +139,6 @@ def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
     # vehicle's downlink may have at start-up, before the daemon lowered its streams.
     assert f.relay["a->b"]["overflowed"] == 0 and f.relay["a->b"]["lost"] == 0
     assert "Traceback" not in f.output
-
-
-#: For tests about something else than the age bound: on a loaded 2-core CI machine (three
-#: flights at once, each with its peer, daemon and relay) the processes' own scheduling delays
-#: were seen to make a 57,600-baud state 0.27 s old now and then, against the 0.25 s default.
-LOADED_MACHINE = "[bridge]\nmax_state_age = 0.6\nstate_wait = 10.0\n"
-
-
-def _lenient_config(tmp: Path) -> str:
-    path = tmp / "lenient.toml"
-    path.write_text(LOADED_MACHINE)
-    return str(path)
 
 
 def _tracking_error(logs: Path) -> np.ndarray:
@@ -196,7 +180,11 @@ def test_one_percent_corrupted_bytes_is_refused_before_arming_with_the_numbers(t
     # Corruption alone loses 15-50 % of the frames; the relay's own buffer adds to that only
     # when a starved machine let the peer's output outrun the line (bytes it had to drop).
     loss = s["link_budget"]["frame_loss"]
-    assert 0.15 < loss and (loss < 0.5 or f.relay["b->a"]["overflowed"] > 0), (loss, f.relay)
+    overflowed = f.relay["b->a"]["overflowed"]
+    assert 0.15 < loss, (loss, f.relay)
+    within, what = loss < 0.5 and overflowed == 0, f"{loss:.1%} lost, {overflowed} overflowed"
+    if premise.bounded("1 % corruption loses < 50 % of frames", within, what):
+        assert loss < 0.5 and overflowed == 0, (loss, f.relay)
     assert s["vehicle_state"] == "never armed" and s["counts"]["setpoints_sent"] == 0
     assert s["link"]["bad_frame"] > 20
     assert f.relay["b->a"]["corrupted"] > 0 and "Traceback" not in f.output
@@ -210,7 +198,14 @@ def test_corrupted_bytes_on_a_faster_line_fly_and_every_setpoint_is_in_bounds(tm
     f = _fly(tmp_path, 115200, "ardupilot", "--trajectory", str(tmp_path / "hop.csv"),
              bit_error=0.003)  # fmt: skip
     s = f.summary
-    assert f.code in (0, 3), f.output[-3000:]  # flown, or secured after a failsafe
+    # 12 % of frames lost does not age a 50 Hz state past 0.25 s (that takes 12 in a row):
+    # the flight is flown, unless the flight's processes were starved (counted).
+    done = f.code == 0 and s["outcome"] == "trajectory done"
+    ending = f"exit {f.code}, {s['outcome']!r}, failsafe {s['failsafe_reason']!r}"
+    if premise.bounded("0.3 % corrupted flight done", done, ending):
+        assert f.code == 0, f.output[-3000:]
+    else:
+        assert f.code == 3 and s["failsafe_reason"].startswith("state"), s
     assert s["vehicle_state"] == "landed and disarmed"
     assert s["link"]["bad_frame"] > 10 and s["counts"]["unsafe_setpoints"] == 0
     assert s["counts"].get("bad_state", 0) == 0 and s["counts"].get("bad_content", 0) == 0
@@ -232,12 +227,17 @@ def test_unplugged_for_a_second_in_flight_is_a_lost_link_then_secured(tmp_path) 
         relay.plug()
 
     f = _fly(tmp_path, 57600, "ardupilot", "--trajectory", str(tmp_path / "hop.csv"),
-             "--config", _lenient_config(tmp_path), during=unplug)  # fmt: skip
+             during=unplug)  # fmt: skip
     s = f.summary
+    # Arming on the default bound (0.25 s) needs the flight's processes to get their CPU.
+    if not premise.bounded("57,600 flight armed", f.code != 1, s["outcome"]):
+        assert s["vehicle_state"] == "never armed"
+        return
     assert f.code == 3, f.output[-3000:]
-    # The arrival timeout (0.5 s) or the age bound (0.6 s here), whichever the tick sees first.
+    # The age bound (0.25 s) passes before the arrival timeout (0.5 s): within a tick of it.
     reason = s["failsafe_reason"]
-    assert reason == "state stale or missing" or reason.startswith("state unusable"), reason
+    assert " s old (bound 0.25 s" in reason, reason
+    assert float(reason.split("state ")[2].split(" s old")[0]) < 0.25 + 2 * 0.02, reason
     assert s["vehicle_state"] == "landed and disarmed"
     assert s["link"]["serial_disconnect"] >= 1 and s["link"]["serial_connect"] >= 1
     assert s["loop"]["lateness_us"]["max"] < 50e3
@@ -248,8 +248,8 @@ class Router:
     """A third party on the vehicle's port (a MAVProxy-style router) that keeps asking for the
     state streams at 4 Hz, as the one in the issue did, from its own system id."""
 
-    def __init__(self, relay: PacedRelay, period: float = 0.5) -> None:
-        self.relay, self.period = relay, period
+    def __init__(self, relay: PacedRelay, period: float = 0.5, interval_us: int = 250000) -> None:
+        self.relay, self.period, self.interval_us = relay, period, interval_us
         self.mav = M.MAVLink(None, 255, 190)
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -258,7 +258,7 @@ class Router:
         out = b""
         for msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
             cmd = self.mav.command_long_encode(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                               msg_id, 250000, 0, 0, 0, 0, 0)  # fmt: skip
+                                               msg_id, self.interval_us, 0, 0, 0, 0, 0)  # fmt: skip
             out += bytes(cmd.pack(self.mav))
         return out
 
@@ -297,16 +297,16 @@ def test_a_router_that_lowers_the_streams_is_refused_before_arming(tmp_path) -> 
 
 
 def test_a_router_that_lowers_the_streams_in_flight_fails_safe_at_once(tmp_path) -> None:
-    """In flight, 4 Hz state on a 57,600 line: the failsafe fires the moment the state is
-    older than its bound (within one loop tick of it), long before the tracking error would;
-    the vehicle levels and lands, never climbs away."""
+    """In flight, 2 Hz state on a 57,600 line: the failsafe fires the moment the state is
+    older than its bound (within one loop tick of it), long before the tracking error, or the
+    rate over the last second, would; the vehicle levels and lands, never climbs away."""
     (tmp_path / "hop.csv").write_text(HOP)
     routers: list[Router] = []
 
     def route(relay: PacedRelay, _mon: Monitor, logs: Path) -> None:
         _wait_for_stage(logs, "flying")
         time.sleep(1.5)
-        routers.append(Router(relay, period=0.2))
+        routers.append(Router(relay, period=0.2, interval_us=500000))
         routers[0].start()
 
     try:
@@ -319,9 +319,11 @@ def test_a_router_that_lowers_the_streams_in_flight_fails_safe_at_once(tmp_path)
     assert f.code == 3, f.output[-3000:]
     reason = s["failsafe_reason"]
     assert reason.startswith("state unusable: "), reason
-    if "old" in reason:  # caught by age: it is reported within a tick of passing the bound
-        age = float(reason.split("state ")[2].split(" s old")[0])
-        assert 0.25 < age < 0.25 + 2 * 0.02, reason
+    # Caught by age, reported within a tick of passing the bound (the rate over the last
+    # second is still above 8 Hz then: 0.75 s of 16.7 Hz).
+    assert " s old (bound 0.25 s" in reason, reason
+    age = float(reason.split("state ")[2].split(" s old")[0])
+    assert 0.25 < age < 0.25 + 2 * 0.02, reason
     assert s["vehicle_state"] == "landed and disarmed"
     # Caught while climbing at about 0.5 m/s: the level hover that precedes LAND holds the
     # hover thrust without position feedback (the state is too old to use), so it coasts up
@@ -339,16 +341,19 @@ def test_check_over_the_57600_line_reports_the_budget_run_would_use(tmp_path) ->
         assert "SITL peer" in peer.stdout.readline()
         mon = Monitor(mport)
         try:
-            check = spawn("check", "--connect", str(relay.a_path), "--baud", "57600", "--json",
-                          "--config", _lenient_config(tmp_path))  # fmt: skip
+            check = spawn("check", "--connect", str(relay.a_path), "--baud", "57600", "--json")
             out, err = check.communicate(timeout=90)
             mon.pump(1.5)
         finally:
             mon.close()
             peer.terminate()
             peer.wait(10)
-    assert check.returncode == 0, out + err
     r = json.loads(out)
+    ready = check.returncode == 0
+    if not premise.bounded("check over 57,600 exit 0", ready, "; ".join(r["reasons"])):
+        assert check.returncode == 1 and all("old" in x for x in r["reasons"]), r["reasons"]
+    else:
+        assert check.returncode == 0, out + err
     assert r["flavor"]["name"] == "ardupilot" and r["link"]["kind"] == "serial"
     assert r["link"]["capacity_bytes_per_s"] == 5760.0
     assert r["budget"]["state_rate_hz"] == pytest.approx(50.0 / 3)

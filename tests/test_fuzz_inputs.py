@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import re
 import tomllib
 
 import numpy as np
@@ -30,46 +31,120 @@ number_text = st.one_of(
     st.integers(-(10**20), 10**20).map(str),
 )
 
-RTALLOC_OPTIONS = {
-    "simulate": [
-        "--duration",
-        "--control-rate",
-        "--attitude-rate",
-        "--physics-rate",
-        "--motor-lag",
-    ],
-    "run": ["--rate", "--duration", "--rt-priority", "--cpu"],
-    "codegen": ["--yaw", "--sample-time"],
+#: Arguments each command needs besides the option under test.
+BASE_ARGS = {
+    ("rtalloc", "codegen"): ["--out", "x"],
+    ("rtalloc", "allocate"): ["--tau", "1", "0", "0"],
+    ("rtalloc", "campaign"): ["spec.toml", "--out", "x"],
+    ("rtalloc", "pil"): ["--out", "x"],
+    **{
+        ("firmware-bridge", c): ["--connect", "udpin:127.0.0.1:0"] for c in ("run", "sitl", "check")
+    },
 }
-BRIDGE_OPTIONS = {
-    "run": ["--time-scale", "--rate", "--duration", "--hover-fraction"],
-    "sitl": ["--rate", "--motor-lag", "--duration"],
-}
+
+
+def _numeric_options() -> list[tuple[str, str, str, object, int]]:
+    """(tool, command, option, range) of every option of every command of both tools that has
+    a ``type``: each must be a checked number (a plain ``float`` would take NaN and 1e308)."""
+    import argparse
+
+    out = []
+    for tool, prog in (("rtalloc", rtalloc_cli), ("firmware-bridge", bridge_cli)):
+        parser = prog.build_parser()
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        for command, cp in sub.choices.items():
+            for action in cp._actions:
+                if action.type is None or not action.option_strings:
+                    continue
+                rng = getattr(action.type, "range", None)
+                assert rng is not None, f"{tool} {command} {action.option_strings}: unchecked"
+                n = action.nargs if isinstance(action.nargs, int) else 1
+                out.append((tool, command, action.option_strings[-1], rng, n))
+    return out
+
+
+NUMERIC_OPTIONS = _numeric_options()
+PARSERS = {"rtalloc": rtalloc_cli.build_parser(), "firmware-bridge": bridge_cli.build_parser()}
+
+
+def test_the_fuzzed_options_are_every_numeric_option_of_every_command() -> None:
+    seen = {(tool, command, opt) for tool, command, opt, _, _ in NUMERIC_OPTIONS}
+    bridge = [("run", "--baud"), ("run", "--link-capacity"), ("check", "--link-capacity"),
+              ("run", "--rate"), ("run", "--time-scale"), ("sitl", "--clock-rate")]  # fmt: skip
+    for command, opt in bridge:
+        assert ("firmware-bridge", command, opt) in seen, (command, opt)
+    assert ("rtalloc", "run", "--rate") in seen
+    assert len(seen) >= 30
+
+
+#: What argparse takes for a negative number after an option (argparse's own rule).
+NEGATIVE_NUMBER = re.compile(r"^-\d+$|^-\d*\.\d+$")
+
+
+def _accepts(rng, text: str) -> float | int | None:
+    """The test's own reading of a range: the value the option must take, or None (refused)."""
+    lo, hi, lo_open, integer = rng
+    try:
+        value = int(text) if integer else float(text)
+    except ValueError:
+        return None
+    if not math.isfinite(value):
+        return None
+    if lo is not None and (value < lo or (lo_open and value == lo)):
+        return None
+    if hi is not None and value > hi:
+        return None
+    return value
+
+
+def _near_limits(rng) -> list[str]:
+    """Texts at, just inside and just outside each finite limit of a range."""
+    out = []
+    for limit in (rng[0], rng[1]):
+        if limit is not None:
+            for v in (
+                limit,
+                limit * (1 + 1e-9) + 1e-9,
+                limit * (1 - 1e-9) - 1e-9,
+                limit + 1,
+                limit - 1,
+            ):
+                out.append(str(int(v)) if rng[3] else repr(float(v)))
+    return out
+
+
+@pytest.mark.parametrize(("tool", "command", "option", "rng", "nargs"), NUMERIC_OPTIONS,
+                         ids=[f"{t} {c} {o}" for t, c, o, _, _ in NUMERIC_OPTIONS])  # fmt: skip
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(text=number_text)
+def test_every_numeric_option_takes_its_range_and_refuses_the_rest(
+    tool, command, option, rng, nargs, text
+):
+    parser = PARSERS[tool]
+    dest = option.lstrip("-").replace("-", "_")
+    for t in (text, *_near_limits(rng)):
+        given = [f"{option}={t}"] if nargs == 1 else [option, *[t] * nargs]
+        args = _parse(parser, [command, *BASE_ARGS.get((tool, command), []), *given])
+        want = _accepts(rng, t)
+        if nargs > 1 and t.startswith("-") and not NEGATIVE_NUMBER.match(t):
+            want = None  # argparse reads "-1e-3" after an option as another option: refused
+        if want is None:
+            assert args is None, (option, t, "accepted, but outside its range")
+        else:
+            assert args is not None, (option, t, "refused, but inside its range")
+            got = getattr(args, dest)
+            if isinstance(got, list) and got and isinstance(got[0], list):
+                got = got[-1]  # action="append": the last occurrence
+            assert got == (want if nargs == 1 else [want] * nargs)
 
 
 def _parse(parser, argv: list[str]):
-    try:
-        return parser.parse_args(argv)
-    except SystemExit as exc:
-        assert exc.code == 2
-        return None
-
-
-@FUZZ
-@given(st.data())
-def test_every_numeric_option_is_parsed_finite_or_refused(data) -> None:
-    for prog, options, base in (
-        (rtalloc_cli, RTALLOC_OPTIONS, {"codegen": ["--out", "x"]}),
-        (bridge_cli, BRIDGE_OPTIONS, {"run": ["--connect", "udpin:127.0.0.1:0"],
-                                      "sitl": ["--connect", "udpin:127.0.0.1:0"]}),
-    ):  # fmt: skip
-        for command, opts in options.items():
-            opt = data.draw(st.sampled_from(opts))
-            text = data.draw(number_text)
-            args = _parse(prog.build_parser(), [command, *base.get(command, []), opt, text])
-            if args is not None:
-                value = getattr(args, opt.lstrip("-").replace("-", "_"))
-                assert math.isfinite(value)
+    with contextlib.redirect_stderr(io.StringIO()):
+        try:
+            return parser.parse_args(argv)
+        except SystemExit as exc:
+            assert exc.code == 2
+            return None
 
 
 @FUZZ

@@ -11,6 +11,7 @@ import logging
 import math
 import signal
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
@@ -23,6 +24,7 @@ from firmware_bridge.sitl.hold import PositionHold, climb_rate_thrust
 from firmware_bridge.sitl.parameters import ParameterServer
 from firmware_bridge.sitl.targets import AttitudeTargetInput
 from firmware_bridge.sitl.telemetry import TelemetryScheduler, send_message
+from firmware_bridge.sitl.traffic import MIXES
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp_settings import Engine
 from rtalloc.rt.realtime import FixedRateLoop
@@ -76,6 +78,14 @@ class SitlConfig:
         stalls during which the peer neither reads nor sends: :mod:`firmware_bridge.sitl.clock`).
     answer_timesync : bool
         Answer TIMESYNC requests (an autopilot or a router that does not: False).
+    state_latency : float
+        The estimator's latency [s]: the state streamed (position, velocity, attitude) is
+        the plant's of this long ago, stamped (``time_boot_ms``) with its own time, as an
+        estimator's output is (0: the state of the moment it is sent).
+    traffic : str
+        What the peer streams: ``"peer"``, its own streams (about 2.5 kB/s); ``"px4"``, PX4
+        v1.15's onboard link, message by message (about 24 kB/s in 27 kinds, most of which the
+        daemon does not read: :mod:`firmware_bridge.sitl.traffic`).
     missing_params : tuple of str
         Parameters this autopilot does not show (an older firmware, a different frame): absent
         from PARAM_REQUEST_LIST, unanswered when read or set; the simulation keeps using them.
@@ -101,9 +111,16 @@ class SitlConfig:
     missing_params: tuple[str, ...] = ()
     vehicle_clock: ClockModel = field(default_factory=ClockModel)
     answer_timesync: bool = True
+    state_latency: float = 0.0
+    traffic: str = "peer"
 
     def resolved(self, flavor: Flavor) -> SitlConfig:
-        """The flavor's defaults where a field was left at its marker."""
+        """The flavor's defaults where a field was left at its marker; ValueError for a
+        traffic mix or an estimator latency that does not exist."""
+        if self.traffic not in MIXES:
+            raise ValueError(f"traffic {self.traffic!r}: one of {sorted(MIXES)}")
+        if not 0.0 <= self.state_latency <= 1.0:
+            raise ValueError(f"state_latency {self.state_latency!r} s: 0 to 1 s")
         every = self.unanswered_param_every
         if every is None:
             every = flavor.unanswered_param_every
@@ -157,6 +174,8 @@ class SitlPeer:
         self._wind = None if dist is None else dist.wind_field(self.period)
         self._tick = 0
         self._n_phys = round(self.period / physics_dt)
+        #: (time, state) after each inner-loop step, as long as the estimator's latency asks.
+        self._history: deque[tuple[float, list[float]]] = deque()
         if cfg.initial_yaw:
             x0 = [0.0] * 12
             x0[8] = cfg.initial_yaw
@@ -167,7 +186,7 @@ class SitlPeer:
             cfg.unanswered_param_every or 0,
             hidden=frozenset(cfg.missing_params),
         )
-        self.telemetry = TelemetryScheduler(self.links, self.period)
+        self.telemetry = TelemetryScheduler(self.links, self.period, MIXES[cfg.traffic])
         self.attitude = AttitudeController(default_attitude_gains(), self.params, self.period)
         self.hold = PositionHold(self.params, self.period)
         self.targets = AttitudeTargetInput()
@@ -195,6 +214,18 @@ class SitlPeer:
 
     def time_boot_ms(self) -> int:
         return int(self.vehicle_time() * 1000) & 0xFFFFFFFF
+
+    def estimate(self) -> tuple[int, list[float]]:
+        """The state the estimator reports and its ``time_boot_ms``: the plant's of
+        :attr:`SitlConfig.state_latency` ago (the newest at least that old)."""
+        latency = self.config.state_latency
+        if latency <= 0.0 or not self._history:
+            return self.time_boot_ms(), self.plant.state_values()
+        cut, h = self.now() - latency, self._history
+        while len(h) > 1 and h[1][0] <= cut:
+            h.popleft()
+        t, x = h[0]
+        return int(self.config.vehicle_clock.vehicle(t) * 1000) & 0xFFFFFFFF, x
 
     def param(self, name: str) -> float:
         return self.parameters[name]
@@ -433,6 +464,8 @@ class SitlPeer:
         else:
             for _ in range(self._n_phys):
                 self.plant.step()
+        if self.config.state_latency > 0.0:
+            self._history.append((self.now(), self.plant.state_values()))
         if self.armed:
             self._auto_disarm(now)
 

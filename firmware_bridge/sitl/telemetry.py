@@ -14,6 +14,7 @@ from typing import Any, Protocol
 from firmware_bridge import frames
 from firmware_bridge.flavors import Flavor
 from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.sitl.traffic import PX4_ONBOARD, filler_builder
 
 M = mavlink2
 
@@ -45,6 +46,8 @@ class TelemetrySource(Protocol):
 
     def time_boot_ms(self) -> int: ...
 
+    def estimate(self) -> tuple[int, list[float]]: ...
+
 
 #: Default telemetry intervals [s] per message id.
 DEFAULT_INTERVALS: dict[int, float] = {
@@ -64,25 +67,29 @@ class TelemetryScheduler:
     """Intervals and due times per link: a ground station that slows or stops a stream on its
     link changes nothing on the companion's link."""
 
-    def __init__(self, links: Sequence[MavLink], period: float) -> None:
+    def __init__(
+        self, links: Sequence[MavLink], period: float, defaults: dict[int, float] | None = None
+    ) -> None:
         self.links = list(links)
         self.period = period
-        self.intervals: list[dict[int, float]] = [dict(DEFAULT_INTERVALS) for _ in self.links]
+        #: The default interval of each message streamed (a traffic mix may add others).
+        self.defaults = dict(DEFAULT_INTERVALS if defaults is None else defaults)
+        self.intervals: list[dict[int, float]] = [dict(self.defaults) for _ in self.links]
         self.next_due: list[dict[int, float]] = [
-            dict.fromkeys(DEFAULT_INTERVALS, 0.0) for _ in self.links
+            dict.fromkeys(self.defaults, 0.0) for _ in self.links
         ]
 
     def set_interval(self, link: MavLink, msg_id: int, interval_us: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL: < 0 stops, 0 restores the default, > 0 sets (never
         faster than the loop); False for a message this peer does not stream."""
-        if msg_id not in DEFAULT_INTERVALS or not math.isfinite(interval_us):
+        if msg_id not in self.defaults or not math.isfinite(interval_us):
             return False
         i = self.links.index(link)
         intervals = self.intervals[i]
         if interval_us < 0:
             intervals.pop(msg_id, None)
         elif interval_us == 0:
-            intervals[msg_id] = DEFAULT_INTERVALS[msg_id]
+            intervals[msg_id] = self.defaults[msg_id]
         else:
             intervals[msg_id] = max(interval_us * 1e-6, self.period)
         self.next_due[i][msg_id] = 0.0
@@ -111,6 +118,8 @@ class TelemetryScheduler:
 def send_message(peer: TelemetrySource, msg_id: int, links: Sequence[MavLink]) -> bool:
     """Send message ``msg_id`` on ``links``; False if this peer cannot build it."""
     builder = BUILDERS.get(msg_id)
+    if builder is None and msg_id in PX4_ONBOARD:
+        builder = BUILDERS[msg_id] = filler_builder(msg_id)  # built once
     if builder is None:
         return False
     for link in links:
@@ -126,9 +135,8 @@ def heartbeat(peer: TelemetrySource, mav: Any) -> None:
     mav.heartbeat_send(M.MAV_TYPE_QUADROTOR, peer.flavor.autopilot, base, peer.custom_mode, status)
 
 
-def _ned_state(peer: TelemetrySource) -> tuple[tuple[float, ...], ...]:
-    """Position, velocity, Euler angles (NED) and FRD body rates of the plant."""
-    x = peer.plant.state_values()
+def _ned_state(x: Sequence[float]) -> tuple[tuple[float, ...], ...]:
+    """Position, velocity, Euler angles (NED) and FRD body rates of plant state ``x``."""
     pos = frames.world_to_ned(x[0], x[1], x[2])
     vel = frames.world_to_ned(x[3], x[4], x[5])
     eul = frames.euler_world_to_ned(x[6], x[7], x[8])
@@ -137,19 +145,22 @@ def _ned_state(peer: TelemetrySource) -> tuple[tuple[float, ...], ...]:
 
 
 def attitude(peer: TelemetrySource, mav: Any) -> None:
-    _, _, (r, p, y), (wr, wp, wy) = _ned_state(peer)
-    mav.attitude_send(peer.time_boot_ms(), r, p, y, wr, wp, wy)
+    stamp, x = peer.estimate()
+    _, _, (r, p, y), (wr, wp, wy) = _ned_state(x)
+    mav.attitude_send(stamp, r, p, y, wr, wp, wy)
 
 
 def attitude_quaternion(peer: TelemetrySource, mav: Any) -> None:
-    _, _, eul, (wr, wp, wy) = _ned_state(peer)
+    stamp, x = peer.estimate()
+    _, _, eul, (wr, wp, wy) = _ned_state(x)
     q = frames.quaternion_from_euler(*eul)
-    mav.attitude_quaternion_send(peer.time_boot_ms(), *q, wr, wp, wy, [0.0] * 4)
+    mav.attitude_quaternion_send(stamp, *q, wr, wp, wy, [0.0] * 4)
 
 
 def local_position(peer: TelemetrySource, mav: Any) -> None:
-    pos, vel, _, _ = _ned_state(peer)
-    mav.local_position_ned_send(peer.time_boot_ms(), *pos, *vel)
+    stamp, x = peer.estimate()
+    pos, vel, _, _ = _ned_state(x)
+    mav.local_position_ned_send(stamp, *pos, *vel)
 
 
 def sys_status(peer: TelemetrySource, mav: Any) -> None:

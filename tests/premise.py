@@ -1,0 +1,162 @@
+"""Did a flight get its CPU? Measured on the flight's own processes, not on the machine.
+
+The timing and tracking bounds of the process-level flights (peer, daemon, relay) are this
+machine's figures when the flight's processes run when they are ready to. The kernel counts,
+per thread, the time spent runnable but waiting for a CPU (the second field of
+``/proc/<pid>/task/<tid>/schedstat``). A :class:`Sampler` reads it for every process a test
+spawns (and the test's own, which runs the relays and monitors) while they live; a flight was
+**starved** when one of its processes waited more than :data:`WAIT_SHARE` of the flight's
+length, *and* its processes together used less than :data:`CPU_CEILING` cores: a regression
+that makes them busy makes them wait too, and must fail, not excuse itself.
+
+Every bounded check records whether it was asserted or excused (:func:`record`, into the
+test's ``user_properties``, so the counts survive xdist); ``conftest.py`` prints the counts
+and fails the run when more than :data:`MAX_EXCUSED_SHARE` of them were excused.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+#: A process of the flight waited for a CPU longer than this share of the flight: starved.
+WAIT_SHARE = 0.10
+#: The flight's processes together used less than this many cores (else they were the load).
+CPU_CEILING = 1.2
+#: At most this share of the bounded checks of a run may be excused.
+MAX_EXCUSED_SHARE = 0.10
+#: How often the processes are sampled [s]: the last sample before a process exits is its
+#: figure, so up to this much of its end is not counted.
+PERIOD = 0.2
+#: The ``user_properties`` key of a record.
+KEY = "bounded_check"
+
+
+def _schedstat(pid: int) -> tuple[float, float] | None:
+    """(on-CPU, waiting) seconds of all threads of ``pid``, or None once it is gone."""
+    cpu = wait = 0
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                fields = (task / "schedstat").read_text().split()
+            except OSError:
+                continue  # a thread that ended between the listing and the read
+            cpu += int(fields[0])
+            wait += int(fields[1])
+    except OSError:
+        return None
+    return cpu * 1e-9, wait * 1e-9
+
+
+@dataclass
+class Usage:
+    """One process's figures over the time it was sampled."""
+
+    pid: int
+    seconds: float
+    cpu: float
+    wait: float
+
+
+class Sampler:
+    """Samples the processes added to it every :data:`PERIOD` in a thread of its own."""
+
+    def __init__(self) -> None:
+        self._first: dict[int, tuple[float, float, float]] = {}
+        self._last: dict[int, tuple[float, float, float]] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.started = time.monotonic()
+
+    def add(self, pid: int) -> None:
+        self._sample(pid)
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, daemon=True)
+            self._thread.start()
+
+    def _sample(self, pid: int) -> None:
+        got = _schedstat(pid)
+        if got is None:
+            return
+        row = (time.monotonic(), *got)
+        with self._lock:
+            self._first.setdefault(pid, row)
+            self._last[pid] = row
+
+    def _run(self) -> None:
+        while not self._stop.wait(PERIOD):
+            for pid in list(self._first):
+                self._sample(pid)
+
+    def usage(self) -> list[Usage]:
+        """Every process's figures so far (it keeps sampling)."""
+        for pid in list(self._first):
+            self._sample(pid)
+        with self._lock:
+            return [
+                Usage(pid, last[0] - first[0], last[1] - first[1], last[2] - first[2])
+                for pid, first in self._first.items()
+                if (last := self._last[pid])[0] > first[0]
+            ]
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2)
+
+
+@dataclass
+class Verdict:
+    starved: bool
+    detail: str
+
+
+def judge(sampler: Sampler | None) -> Verdict:
+    """Whether the processes the test spawned (so far) were starved, in words."""
+    if sampler is None:
+        return Verdict(False, "no process sampled")
+    rows = [u for u in sampler.usage() if u.seconds > 0.5]
+    if not rows:
+        return Verdict(False, "no process sampled")
+    span = max(u.seconds for u in rows)
+    worst = max(rows, key=lambda u: u.wait / u.seconds)
+    share = worst.wait / worst.seconds
+    cores = sum(u.cpu for u in rows) / span
+    detail = (
+        f"worst run-queue wait {share:.1%} of {worst.seconds:.1f} s (pid {worst.pid}); "
+        f"the flight's {len(rows)} processes used {cores:.2f} cores"
+    )
+    return Verdict(share > WAIT_SHARE and cores < CPU_CEILING, detail)
+
+
+#: The running test's sampler and node (set by ``conftest.py`` around each test).
+current: dict[str, Any] = {"sampler": None, "node": None}
+
+
+def starved() -> Verdict:
+    return judge(current["sampler"])
+
+
+def record(name: str, excused: bool, detail: str) -> None:
+    """One bounded check of the running test: asserted, or excused (with why)."""
+    node = current["node"]
+    if node is not None:
+        node.user_properties.append((KEY, {"check": name, "excused": excused, "detail": detail}))
+
+
+def bounded(name: str, within: bool, what: str) -> bool:
+    """A bounded check: True when it is to be asserted (it held, or the flight got its CPU),
+    False when excused (it failed on a starved flight; recorded with the measurement)."""
+    if within:
+        record(name, False, what)
+        return True
+    verdict = starved()
+    if not verdict.starved:
+        record(name, False, f"{what}; {verdict.detail}")
+        return True
+    record(name, True, f"{what}; starved: {verdict.detail}")
+    return False

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from bridge_rig import sample
 from pymavlink import mavutil
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -117,6 +118,7 @@ def _spawn(cmd: list[str], workdir: Path, env: dict[str, str] | None = None) -> 
         env=None if env is None else {**os.environ, **env}, start_new_session=True,
     )  # fmt: skip
     out.close()
+    sample(proc.pid, ours=False)  # one of the flight's processes (premise.py), not ours
     return proc, console
 
 

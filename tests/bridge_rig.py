@@ -50,13 +50,13 @@ def spawn(
     return proc
 
 
-def sample(pid: int) -> None:
+def sample(pid: int, ours: bool = True) -> None:
     """Count ``pid`` (and this test process, which runs relays and monitors) among the
-    running test's flight processes (:mod:`premise`)."""
+    running test's flight processes (:mod:`premise`; ``ours``: not a real autopilot)."""
     sampler = premise.current["sampler"]
     if sampler is not None:
         sampler.add(os.getpid())
-        sampler.add(pid)
+        sampler.add(pid, ours)
 
 
 class Monitor:

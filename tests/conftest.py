@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import numpy as np
@@ -62,12 +63,17 @@ def needs_tools(available: bool, what: str) -> pytest.MarkDecorator:
 
 @pytest.fixture(autouse=True)
 def _flight_premise(request: pytest.FixtureRequest):
-    """Each test's flight processes sampled (:mod:`premise`), its bounded checks recorded."""
+    """Each test's flight processes sampled (:mod:`premise`), its bounded checks recorded; a
+    test of the CPU's work runs at a lower priority than the flights beside it."""
     sampler = premise.Sampler()
     premise.current.update(sampler=sampler, node=request.node)
-    yield
-    sampler.close()
-    premise.current.update(sampler=None, node=None)
+    hog = request.node.module.__name__.rsplit(".", 1)[-1] in premise.HOG_MODULES
+    with premise.Niced() if hog else contextlib.nullcontext():
+        try:
+            yield
+        finally:
+            sampler.close()
+            premise.current.update(sampler=None, node=None)
 
 
 _checks: list[dict] = []
@@ -81,7 +87,7 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
 
 def _excused_too_often() -> tuple[int, int, bool]:
     excused = sum(c["excused"] for c in _checks)
-    return len(_checks), excused, excused > premise.MAX_EXCUSED_SHARE * len(_checks)
+    return len(_checks), excused, premise.too_many_excused(_checks)
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:

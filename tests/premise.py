@@ -6,8 +6,9 @@ per thread, the time spent runnable but waiting for a CPU (the second field of
 ``/proc/<pid>/task/<tid>/schedstat``). A :class:`Sampler` reads it for every process a test
 spawns (and the test's own, which runs the relays and monitors) while they live; a flight was
 **starved** when one of its processes waited more than :data:`WAIT_SHARE` of the flight's
-length, *and* its processes together used less than :data:`CPU_CEILING` cores: a regression
-that makes them busy makes them wait too, and must fail, not excuse itself.
+length, *and* the project's own processes among them (not a real autopilot's) together used
+less than :data:`CPU_CEILING` cores: a regression that makes them busy makes them wait too, and
+must fail, not excuse itself.
 
 Every bounded check records whether it was asserted or excused (:func:`record`, into the
 test's ``user_properties``, so the counts survive xdist); ``conftest.py`` prints the counts
@@ -59,6 +60,7 @@ class Usage:
     seconds: float
     cpu: float
     wait: float
+    ours: bool = True
 
 
 class Sampler:
@@ -67,12 +69,17 @@ class Sampler:
     def __init__(self) -> None:
         self._first: dict[int, tuple[float, float, float]] = {}
         self._last: dict[int, tuple[float, float, float]] = {}
+        self._theirs: set[int] = set()
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.started = time.monotonic()
 
-    def add(self, pid: int) -> None:
+    def add(self, pid: int, ours: bool = True) -> None:
+        """Sample ``pid`` from now on; ``ours``: code of this project (a real autopilot is not,
+        and its CPU use is not held against the premise)."""
+        if not ours:
+            self._theirs.add(pid)
         self._sample(pid)
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, daemon=True)
@@ -98,7 +105,13 @@ class Sampler:
             self._sample(pid)
         with self._lock:
             return [
-                Usage(pid, last[0] - first[0], last[1] - first[1], last[2] - first[2])
+                Usage(
+                    pid,
+                    last[0] - first[0],
+                    last[1] - first[1],
+                    last[2] - first[2],
+                    pid not in self._theirs,
+                )
                 for pid, first in self._first.items()
                 if (last := self._last[pid])[0] > first[0]
             ]
@@ -117,18 +130,21 @@ class Verdict:
 
 def judge(sampler: Sampler | None) -> Verdict:
     """Whether the processes the test spawned (so far) were starved, in words."""
-    if sampler is None:
-        return Verdict(False, "no process sampled")
-    rows = [u for u in sampler.usage() if u.seconds > 0.5]
+    return judge_usage([] if sampler is None else sampler.usage())
+
+
+def judge_usage(usage: list[Usage]) -> Verdict:
+    """:func:`judge` of given figures."""
+    rows = [u for u in usage if u.seconds > 0.5]
     if not rows:
         return Verdict(False, "no process sampled")
     span = max(u.seconds for u in rows)
     worst = max(rows, key=lambda u: u.wait / u.seconds)
     share = worst.wait / worst.seconds
-    cores = sum(u.cpu for u in rows) / span
+    cores = sum(u.cpu for u in rows if u.ours) / span
     detail = (
         f"worst run-queue wait {share:.1%} of {worst.seconds:.1f} s (pid {worst.pid}); "
-        f"the flight's {len(rows)} processes used {cores:.2f} cores"
+        f"the project's processes of the flight used {cores:.2f} cores"
     )
     return Verdict(share > WAIT_SHARE and cores < CPU_CEILING, detail)
 
@@ -148,6 +164,11 @@ def record(name: str, excused: bool, detail: str) -> None:
         node.user_properties.append((KEY, {"check": name, "excused": excused, "detail": detail}))
 
 
+def too_many_excused(checks: list[dict[str, Any]]) -> bool:
+    """More than :data:`MAX_EXCUSED_SHARE` of the bounded ``checks`` (records) excused."""
+    return sum(bool(c["excused"]) for c in checks) > MAX_EXCUSED_SHARE * len(checks)
+
+
 def bounded(name: str, within: bool, what: str) -> bool:
     """A bounded check: True when it is to be asserted (it held, or the flight got its CPU),
     False when excused (it failed on a starved flight; recorded with the measurement)."""
@@ -160,3 +181,50 @@ def bounded(name: str, within: bool, what: str) -> bool:
         return True
     record(name, True, f"{what}; starved: {verdict.detail}")
     return False
+
+
+#: Test modules whose work is the machine's CPU (compilers, the docs build, Python loops at full
+#: speed, Dask): run at a lower priority (:data:`HOG_NICE`) beside the flights, which keep
+#: theirs, so that a flight's processes are not the ones that wait. They lose nothing when
+#: the CPU is idle.
+HOG_MODULES = frozenset({
+    "test_docs", "test_c_library", "test_codegen", "test_realtime", "test_campaign",
+    "test_native_loop", "test_native_build", "test_pil", "test_cortexm", "test_envelope",
+    "test_simulation", "test_sqp_convergence", "test_fuzz_inputs",
+})  # fmt: skip
+HOG_NICE = 10
+
+
+def _can_renice() -> bool:
+    """Whether this process may lower its niceness again (CAP_SYS_NICE): only then is a hog
+    test reniced, since a worker left at a lower priority would run later flights there."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("CapEff:"):
+                return bool(int(line.split()[1], 16) & (1 << 23))
+    except (OSError, ValueError):
+        pass
+    return False
+
+
+CAN_RENICE = _can_renice()
+
+
+class Niced:
+    """The calling thread (and what it starts: compilers, Sphinx, Dask workers) at
+    :data:`HOG_NICE` while in the block, back to its niceness after."""
+
+    def __enter__(self) -> bool:
+        import os
+
+        self.before = os.getpriority(os.PRIO_PROCESS, 0)
+        if not CAN_RENICE:
+            return False
+        os.setpriority(os.PRIO_PROCESS, 0, HOG_NICE)
+        return True
+
+    def __exit__(self, *exc: object) -> None:
+        import os
+
+        if CAN_RENICE:
+            os.setpriority(os.PRIO_PROCESS, 0, self.before)

@@ -50,7 +50,9 @@ def test_sigkill_leaves_readable_logs_up_to_the_kill_and_the_next_flight_its_own
     d.wait(5)
     log = read_flight_log(tmp / "logs")  # bridge.npz was never written: the chunks
     assert not (tmp / "logs" / "bridge.npz").exists()
-    assert log["t"].size >= 100 and log["t"][-1] > 2.0  # chunks every second
+    # A chunk a second, written a step per tick (about 22 ticks, 0.44 s at 50 Hz): on disk,
+    # all but the last second and a half.
+    assert log["t"].size >= 80 and log["t"][-1] > 3.2 - 1.5
     assert _summary(tmp)["stage"] == "flying"  # bridge.json says how far it got
     msgs = read_tlog(tmp / "logs" / "bridge.tlog")
     last = max(m._timestamp for m in msgs)

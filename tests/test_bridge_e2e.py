@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import premise
 import pytest
 from bridge_rig import (
     DEG,
@@ -51,7 +52,9 @@ def test_px4_flies_the_time_scaled_paper_trajectory(rig) -> None:
     err = log["position_ref"] - log["position"]
     # Measured here: RMS 0.017 m in x on the 1/25-size path (peak acceleration unchanged).
     assert_tracking(err, 0.06)
-    assert np.max(np.abs(err)) < 0.2
+    worst = float(np.max(np.abs(err)))
+    if premise.bounded("paper path max error < 0.2 m", worst < 0.2, f"{worst:.3f} m"):
+        assert worst < 0.2
     assert np.abs(log["zeta"][:, 1]).max() == pytest.approx(14 * DEG)  # the bound was active
     msgs = read_tlog(tmp / "logs" / "bridge.tlog")
     assert check_setpoints(msgs) > 900

@@ -1,0 +1,59 @@
+"""The flights' premise (tests/premise.py) on figures given to it, and on a process of this
+test's own: what counts as starved, what does not excuse itself, the share rule. Python only."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import premise
+from premise import Sampler, Usage, judge_usage, too_many_excused
+
+
+def test_a_flight_whose_process_waited_is_starved_unless_it_was_the_load() -> None:
+    calm = [Usage(1, 30.0, 3.0, 0.3), Usage(2, 30.0, 6.0, 1.0)]
+    assert not judge_usage(calm).starved  # 3 % wait: asserted
+    starved = [Usage(1, 30.0, 3.0, 0.3), Usage(2, 30.0, 6.0, 9.0)]
+    v = judge_usage(starved)
+    assert v.starved and "30.0%" in v.detail
+    busy = [Usage(1, 30.0, 20.0, 0.3), Usage(2, 30.0, 25.0, 9.0)]  # 1.5 cores of their own
+    assert not judge_usage(busy).starved
+    # A real autopilot's own CPU is not held against the premise.
+    theirs = [Usage(1, 30.0, 3.0, 0.3), Usage(2, 30.0, 6.0, 9.0), Usage(3, 30.0, 40.0, 1.0, False)]
+    assert judge_usage(theirs).starved
+    assert not judge_usage([]).starved
+
+
+def test_one_excused_check_in_ten_is_allowed_two_are_not() -> None:
+    checks = [{"excused": False}] * 9 + [{"excused": True}]
+    assert not too_many_excused(checks)
+    assert too_many_excused([*checks, {"excused": True}])
+    assert not too_many_excused([])
+
+
+def test_the_sampler_sees_a_process_wait_beside_busy_ones() -> None:
+    """A sleeper waits for nothing; beside two busy loops per core, a busy loop does."""
+    burn = "while True: pass\n"
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(4)"])
+    time.sleep(0.7)  # asleep by now
+    sampler = Sampler()
+    sampler.add(sleeper.pid)
+    n = 2 * (os.cpu_count() or 1) + 1
+    burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(n)]
+    sampler.add(burners[0].pid)
+    try:
+        time.sleep(2.0)
+        usage = {u.pid: u for u in sampler.usage()}
+    finally:
+        for b in burners:
+            b.kill()
+            b.wait()
+        sleeper.kill()
+        sleeper.wait()
+        sampler.close()
+    assert usage[sleeper.pid].wait < 0.05 and usage[sleeper.pid].cpu < 0.1
+    busy = usage[burners[0].pid]
+    assert busy.wait > 0.3 * busy.seconds, busy  # more runnable than cores: it waited
+    assert premise.judge_usage([busy]).starved  # one of ours waited; the others were the load

@@ -61,19 +61,25 @@ def needs_tools(available: bool, what: str) -> pytest.MarkDecorator:
     return pytest.mark.skipif(not available and not os.environ.get("CI"), reason=f"needs {what}")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _hog_priority(request: pytest.FixtureRequest):
+    """A module of the CPU's work (its builds in module fixtures too) runs at a lower priority
+    than the flights beside it (:mod:`premise`)."""
+    hog = request.module.__name__.rsplit(".", 1)[-1] in premise.HOG_MODULES
+    with premise.Niced() if hog else contextlib.nullcontext():
+        yield
+
+
 @pytest.fixture(autouse=True)
 def _flight_premise(request: pytest.FixtureRequest):
-    """Each test's flight processes sampled (:mod:`premise`), its bounded checks recorded; a
-    test of the CPU's work runs at a lower priority than the flights beside it."""
+    """Each test's flight processes sampled (:mod:`premise`), its bounded checks recorded."""
     sampler = premise.Sampler()
     premise.current.update(sampler=sampler, node=request.node)
-    hog = request.node.module.__name__.rsplit(".", 1)[-1] in premise.HOG_MODULES
-    with premise.Niced() if hog else contextlib.nullcontext():
-        try:
-            yield
-        finally:
-            sampler.close()
-            premise.current.update(sampler=None, node=None)
+    try:
+        yield
+    finally:
+        sampler.close()
+        premise.current.update(sampler=None, node=None)
 
 
 _checks: list[dict] = []

@@ -36,25 +36,26 @@ PERIOD = 0.2
 KEY = "bounded_check"
 
 
-def _schedstat(pid: int) -> tuple[float, float] | None:
-    """(on-CPU, waiting) seconds of all threads of ``pid``, or None once it is gone."""
-    cpu = wait = 0
+def _schedstat(pid: int) -> dict[int, tuple[float, float]] | None:
+    """(on-CPU, waiting) seconds of each thread of ``pid``, or None once it is gone."""
+    out = {}
     try:
         for task in Path(f"/proc/{pid}/task").iterdir():
             try:
                 fields = (task / "schedstat").read_text().split()
             except OSError:
                 continue  # a thread that ended between the listing and the read
-            cpu += int(fields[0])
-            wait += int(fields[1])
+            out[int(task.name)] = (int(fields[0]) * 1e-9, int(fields[1]) * 1e-9)
     except OSError:
         return None
-    return cpu * 1e-9, wait * 1e-9
+    return out
 
 
 @dataclass
 class Usage:
-    """One process's figures over the time it was sampled."""
+    """One process's figures over the time it was sampled: ``cpu`` of all its threads, ``wait``
+    of the thread that waited most (a thread waits for a CPU, a process of many threads does
+    not wait their sum)."""
 
     pid: int
     seconds: float
@@ -67,8 +68,9 @@ class Sampler:
     """Samples the processes added to it every :data:`PERIOD` in a thread of its own."""
 
     def __init__(self) -> None:
-        self._first: dict[int, tuple[float, float, float]] = {}
-        self._last: dict[int, tuple[float, float, float]] = {}
+        Threads = dict[int, tuple[float, float]]
+        self._first: dict[int, tuple[float, Threads]] = {}
+        self._last: dict[int, tuple[float, Threads]] = {}
         self._theirs: set[int] = set()
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -89,7 +91,7 @@ class Sampler:
         got = _schedstat(pid)
         if got is None:
             return
-        row = (time.monotonic(), *got)
+        row = (time.monotonic(), got)
         with self._lock:
             self._first.setdefault(pid, row)
             self._last[pid] = row
@@ -103,18 +105,17 @@ class Sampler:
         """Every process's figures so far (it keeps sampling)."""
         for pid in list(self._first):
             self._sample(pid)
+        out = []
         with self._lock:
-            return [
-                Usage(
-                    pid,
-                    last[0] - first[0],
-                    last[1] - first[1],
-                    last[2] - first[2],
-                    pid not in self._theirs,
-                )
-                for pid, first in self._first.items()
-                if (last := self._last[pid])[0] > first[0]
-            ]
+            for pid, (t0, first) in self._first.items():
+                t1, last = self._last[pid]
+                if t1 <= t0:
+                    continue
+                before = {tid: first.get(tid, (0.0, 0.0)) for tid in last}
+                cpu = sum(last[tid][0] - before[tid][0] for tid in last)
+                wait = max((last[tid][1] - before[tid][1] for tid in last), default=0.0)
+                out.append(Usage(pid, t1 - t0, cpu, wait, pid not in self._theirs))
+        return out
 
     def close(self) -> None:
         self._stop.set()

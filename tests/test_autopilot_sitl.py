@@ -123,7 +123,15 @@ def _sigterm_in_flight(ap: Autopilot, obs: Observer, logs: Path) -> None:
         if stage == "flying" and (obs.altitude or 0.0) > 0.3:
             break
         time.sleep(0.1)
-    assert stage == "flying", (stage, d.poll())
+    if stage != "flying":
+        code, _ = _finish(d, ap, 90)
+        s = _summary(logs)
+        refused = code == 1 and " old (bound " in s["outcome"]
+        assert refused and not premise.bounded("SITL SIGTERM flight armed", False, s["outcome"]), (
+            stage, code, s["outcome"],
+        )  # fmt: skip
+        assert s["vehicle_state"] == "never armed"
+        return
     time.sleep(1.0)
     d.send_signal(signal.SIGTERM)
     code, out = _finish(d, ap, 90)

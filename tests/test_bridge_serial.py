@@ -282,12 +282,13 @@ class Router:
 
 
 def test_a_router_that_lowers_the_streams_is_refused_before_arming(tmp_path) -> None:
-    """The router's 4 Hz requests win over the daemon's re-requests: the daemon never arms,
-    and says how old and how rare the state was."""
+    """The router's 2 Hz requests win over the daemon's re-requests: the daemon never arms,
+    and says how rare (and how old) the state was."""
     routers: list[Router] = []
 
     def route(relay: PacedRelay, _mon: Monitor, _logs: Path) -> None:
-        routers.append(Router(relay))
+        # 2 Hz, asked for every 0.2 s: the daemon's re-requests never lift the rate for long.
+        routers.append(Router(relay, period=0.2, interval_us=500000))
         routers[0].start()
 
     try:

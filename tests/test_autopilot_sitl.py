@@ -29,7 +29,10 @@ from serial_rig import PacedRelay
 
 from firmware_bridge.link import MavLink
 
-pytestmark = [pytest.mark.sitl, pytest.mark.e2e]
+# One xdist group with the serial flights: a real autopilot's simulation takes most of a core,
+# and beside it the serial flights' processes waited 25-42 % of their flights (tests/premise.py,
+# clean-clone CI runs).
+pytestmark = [pytest.mark.sitl, pytest.mark.e2e, pytest.mark.xdist_group("serial-flights")]
 __all__ = ["autopilots"]  # the fixture, imported for the tests below
 
 #: Tracking bounds [m]: RMS of the position error's norm and the largest error on one axis.
@@ -207,8 +210,11 @@ def _service_mode_climbs_and_lands(ap: Autopilot, obs: Observer, logs: Path) -> 
     finally:
         planner.close()
     code, out = _finish(d, ap, 60)
-    assert code == 0, out
     s = _summary(logs)
+    if not premise.bounded("SITL service flight armed", code != 1, s["outcome"]):
+        assert " old (bound " in s["outcome"] and s["vehicle_state"] == "never armed", s
+        return
+    assert code == 0, out
     assert s["vehicle_state"] == "landed and disarmed" and s["failsafe_reason"] is None, s
     assert obs.max_altitude - start > 0.5, (obs.max_altitude, start)
     _assert_landed_and_disarmed(obs)

@@ -81,6 +81,6 @@ def test_an_estimator_latency_shows_in_the_ages_and_is_flown(rig) -> None:
     assert s["outcome"] == "trajectory done" and s["failsafe_reason"] is None
     ages = s["state"]["ages_in_flight"]
     assert ages["p50_ms"] >= 40.0, ages  # upper bounds: never below the latency
-    within = ages["p50_ms"] < 65.0 and ages["p99_ms"] < 100.0
+    within = ages["p50_ms"] < 80.0 and ages["p99_ms"] < 120.0  # 40 ms, the link, a tick
     if premise.bounded("ages with a 40 ms latency", within, f"{ages}"):
         assert within, ages

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
+from pathlib import Path
 
 import numpy as np
 import premise
 import pytest
+from _pytest.fixtures import pytest_fixture_setup as _pytest_fixture_setup
 from bridge_rig import rig  # noqa: F401  (the process-level bridge fixture)
 from hypothesis import settings
 
@@ -61,13 +62,28 @@ def needs_tools(available: bool, what: str) -> pytest.MarkDecorator:
     return pytest.mark.skipif(not available and not os.environ.get("CI"), reason=f"needs {what}")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _hog_priority(request: pytest.FixtureRequest):
-    """A module of the CPU's work (its builds in module fixtures too) runs at a lower priority
-    than the flights beside it (:mod:`premise`)."""
-    hog = request.module.__name__.rsplit(".", 1)[-1] in premise.HOG_MODULES
-    with premise.Niced() if hog else contextlib.nullcontext():
-        yield
+def _hog(nodeid: str) -> bool:
+    return Path(nodeid.split("::")[0]).stem in premise.HOG_MODULES
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_fixture_setup(fixturedef: pytest.FixtureDef, request: pytest.FixtureRequest):
+    """A fixture of a module of the CPU's work (its builds) is set up at a lower priority than
+    the flights beside it (:func:`premise.run_niced`); pytest's own set-up, in that thread."""
+    if premise.in_niced_thread() or not _hog(request.node.nodeid):
+        return None
+    return premise.run_niced(_pytest_fixture_setup, fixturedef, request)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem: pytest.Function):
+    """A test of a module of the CPU's work runs at a lower priority than the flights beside
+    it (:func:`premise.run_niced`)."""
+    if not _hog(pyfuncitem.nodeid):
+        return None
+    names = pyfuncitem._fixtureinfo.argnames
+    premise.run_niced(pyfuncitem.obj, **{a: pyfuncitem.funcargs[a] for a in names})
+    return True
 
 
 @pytest.fixture(autouse=True)
@@ -103,6 +119,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
     tr = terminalreporter
     tr.section("bounded checks of the flights (tests/premise.py)")
     tr.write_line(f"{total - excused} asserted, {excused} excused (a starved flight) of {total}")
+    tr.write_line(premise.machine_facts())
     for c in _checks:
         if c["excused"]:
             tr.write_line(f"  excused: {c['test']}: {c['check']}: {c['detail']}")

@@ -17,6 +17,7 @@ and fails the run when more than :data:`MAX_EXCUSED_SHARE` of them were excused.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass
@@ -64,6 +65,44 @@ class Usage:
     ours: bool = True
 
 
+_TICK = 100.0  # USER_HZ: the clock ticks of /proc/<pid>/stat and /proc/stat per second
+
+
+def machine() -> dict[str, Any]:
+    """What the CPUs did so far: the ticks of every process this test can see, by pid (with
+    its name, its own and its reaped children's time), and of the whole machine (busy, steal)."""
+    procs = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        name, rest = stat[stat.index("(") + 1 : stat.rindex(")")], stat[stat.rindex(")") + 2 :]
+        f = rest.split()  # fields from the third on: utime is f[11], cstime f[14]
+        procs[int(d.name)] = (name, sum(int(x) for x in f[11:15]))
+    cpu = [int(x) for x in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+    idle = cpu[3] + cpu[4]
+    return {"procs": procs, "busy": sum(cpu[:8]) - idle, "steal": cpu[7], "at": time.monotonic()}
+
+
+def where_the_cpu_went(before: dict[str, Any], after: dict[str, Any], top: int = 4) -> str:
+    """The machine's busy cores between two :func:`machine` snapshots, and the process names
+    that used most of them (a process that started in between counts in full)."""
+    span = max(after["at"] - before["at"], 1e-9)
+    by_name: dict[str, float] = {}
+    for pid, (name, ticks) in after["procs"].items():
+        old = before["procs"].get(pid)
+        used = ticks - (old[1] if old is not None and old[0] == name else 0)
+        by_name[name] = by_name.get(name, 0.0) + used / _TICK / span
+    seen = sorted(by_name.items(), key=lambda kv: -kv[1])[:top]
+    busy = (after["busy"] - before["busy"]) / _TICK / span
+    steal = (after["steal"] - before["steal"]) / _TICK / span
+    names = ", ".join(f"{n} {c:.2f}" for n, c in seen if c >= 0.01)
+    return f"machine busy {busy:.2f} cores (steal {steal:.2f}); seen: {names}"
+
+
 class Sampler:
     """Samples the processes added to it every :data:`PERIOD` in a thread of its own."""
 
@@ -76,10 +115,15 @@ class Sampler:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.started = time.monotonic()
+        #: The machine's figures when the first process was added (:func:`machine`), for a
+        #: verdict to say where the CPU went.
+        self.machine_before: dict[str, Any] | None = None
 
     def add(self, pid: int, ours: bool = True) -> None:
         """Sample ``pid`` from now on; ``ours``: code of this project (a real autopilot is not,
         and its CPU use is not held against the premise)."""
+        if self.machine_before is None:
+            self.machine_before = machine()
         if not ours:
             self._theirs.add(pid)
         self._sample(pid)
@@ -130,8 +174,12 @@ class Verdict:
 
 
 def judge(sampler: Sampler | None) -> Verdict:
-    """Whether the processes the test spawned (so far) were starved, in words."""
-    return judge_usage([] if sampler is None else sampler.usage())
+    """Whether the processes the test spawned (so far) were starved, in words (with where the
+    machine's CPU went, when the sampler looked at it first)."""
+    verdict = judge_usage([] if sampler is None else sampler.usage())
+    if sampler is not None and sampler.machine_before is not None:
+        verdict.detail += "; " + where_the_cpu_went(sampler.machine_before, machine())
+    return verdict
 
 
 def judge_usage(usage: list[Usage]) -> Verdict:
@@ -185,47 +233,63 @@ def bounded(name: str, within: bool, what: str) -> bool:
 
 
 #: Test modules whose work is the machine's CPU (compilers, the docs build, Python loops at full
-#: speed, Dask): run at a lower priority (:data:`HOG_NICE`) beside the flights, which keep
-#: theirs, so that a flight's processes are not the ones that wait. They lose nothing when
-#: the CPU is idle.
+#: speed, Dask): their fixtures and tests run at a lower priority (:data:`HOG_NICE`) beside the
+#: flights, which keep theirs, so that a flight's processes are not the ones that wait. They
+#: lose nothing when the CPU is idle.
 HOG_MODULES = frozenset({
     "test_docs", "test_c_library", "test_codegen", "test_realtime", "test_campaign",
     "test_native_loop", "test_native_build", "test_pil", "test_cortexm", "test_envelope",
     "test_simulation", "test_sqp_convergence", "test_fuzz_inputs",
 })  # fmt: skip
 HOG_NICE = 10
+_NICED_THREAD = "rtalloc-tests-niced"
 
 
-def _can_renice() -> bool:
-    """Whether this process may lower its niceness again (CAP_SYS_NICE): only then is a hog
-    test reniced, since a worker left at a lower priority would run later flights there."""
+def in_niced_thread() -> bool:
+    """Whether the caller runs in a thread of :func:`run_niced`."""
+    return threading.current_thread().name == _NICED_THREAD
+
+
+def run_niced(fn: Any, *args: Any, **kwargs: Any) -> Any:
+    """``fn(*args, **kwargs)`` in a thread of its own at niceness :data:`HOG_NICE`; its result,
+    or its exception raised here.
+
+    Linux keeps a niceness per thread, and what a thread starts (a compiler, Sphinx, a Dask
+    worker) inherits it. Raising a thread's niceness needs no privilege, and lowering it again
+    would (CAP_SYS_NICE, which a container often lacks); the thread ends with the call, so
+    nothing is ever lowered and the worker's own thread keeps its priority for the flights
+    that follow."""
+    import os
+
+    out: dict[str, Any] = {}
+
+    def body() -> None:
+        with contextlib.suppress(OSError):  # refused (seccomp): run anyway; the summary says
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), HOG_NICE)
+        try:
+            out["value"] = fn(*args, **kwargs)
+        except BaseException as e:  # handed to the caller as is
+            out["error"] = e
+
+    t = threading.Thread(target=body, name=_NICED_THREAD)
+    t.start()
+    t.join()
+    if "error" in out:
+        raise out["error"]
+    return out.get("value")
+
+
+def machine_facts() -> str:
+    """The facts of this machine that decide how the flights get their CPU, in one line."""
+    import os
+
     try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("CapEff:"):
-                return bool(int(line.split()[1], 16) & (1 << 23))
-    except (OSError, ValueError):
-        pass
-    return False
-
-
-CAN_RENICE = _can_renice()
-
-
-class Niced:
-    """The calling thread (and what it starts: compilers, Sphinx, Dask workers) at
-    :data:`HOG_NICE` while in the block, back to its niceness after."""
-
-    def __enter__(self) -> bool:
-        import os
-
-        self.before = os.getpriority(os.PRIO_PROCESS, 0)
-        if not CAN_RENICE:
-            return False
-        os.setpriority(os.PRIO_PROCESS, 0, HOG_NICE)
-        return True
-
-    def __exit__(self, *exc: object) -> None:
-        import os
-
-        if CAN_RENICE:
-            os.setpriority(os.PRIO_PROCESS, 0, self.before)
+        quota = Path("/sys/fs/cgroup/cpu.max").read_text().strip()
+    except OSError:
+        quota = "none"
+    niced = run_niced(lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+    return (
+        f"machine: {os.cpu_count()} CPUs, {len(os.sched_getaffinity(0))} usable, cgroup cpu.max "
+        f"{quota}; CPU-bound test modules run in threads of their own at niceness {niced} "
+        f"(the flights at {os.getpriority(os.PRIO_PROCESS, 0)})"
+    )

@@ -107,9 +107,18 @@ def _assert_paper_flight(code: int, out: str, logs: Path, obs: Observer) -> dict
         assert worst < MAX_BOUND, m["max_abs_position_error_m"]
     assert m["samples_outside_bounds"] == 0
     st = s["state"]
-    assert st["age_source"] == "timesync" and st["clock_steps"] == 0
-    # ArduCopter SITL: 1 of 178 replies refused once (its clock advances in simulation steps)
-    assert st["timesync_refused"] <= 0.02 * st["timesync_replies"], st
+    assert st["age_source"] == "timesync"
+    # A lockstep simulation starved of its CPU stalls its clock, then runs ahead to catch up
+    # (ArduPilot's SITL makes up to 0.1 s of lag): a step to the estimator, and replies that
+    # contradict the samples. With its CPU: no step, and at most 1 of 178 replies refused
+    # (ArduCopter's clock advances in simulation steps).
+    steps = st["clock_steps"]
+    if premise.bounded("SITL clock without a step", steps == 0, f"{steps} steps"):
+        assert steps == 0, st
+    refused, taken = st["timesync_refused"], st["timesync_replies"]
+    few = refused <= 0.02 * taken
+    if premise.bounded("SITL TIMESYNC refused <= 2 %", few, f"{refused} of {taken} refused"):
+        assert few, st
     p99, bound = st["ages_in_flight"]["p99_ms"], _age_bound(s)
     if premise.bounded(f"SITL state age p99 < {bound:.0f} ms", p99 < bound, f"{p99} ms"):
         assert p99 < bound, st

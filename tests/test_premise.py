@@ -7,8 +7,10 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import premise
+import pytest
 from premise import Sampler, Usage, judge_usage, too_many_excused
 
 
@@ -57,3 +59,60 @@ def test_the_sampler_sees_a_process_wait_beside_busy_ones() -> None:
     busy = usage[burners[0].pid]
     assert busy.wait > 0.3 * busy.seconds, busy  # more runnable than cores: it waited
     assert premise.judge_usage([busy]).starved  # one of ours waited; the others were the load
+
+
+def test_cpu_bound_work_runs_niced_in_a_thread_and_the_caller_keeps_its_priority() -> None:
+    """What :func:`premise.run_niced` runs, and what that starts, runs at ``HOG_NICE``; the
+    calling thread's niceness is untouched (no privilege is needed to get it back); an
+    exception comes through."""
+    import threading
+
+    here = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    def inside() -> tuple[int, int]:
+        child = subprocess.run(
+            [sys.executable, "-c", "import os; print(os.getpriority(os.PRIO_PROCESS, 0))"],
+            capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id()), int(child.stdout)
+
+    assert premise.run_niced(inside) == (premise.HOG_NICE, premise.HOG_NICE)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == here
+    with pytest.raises(ZeroDivisionError):
+        premise.run_niced(lambda: 1 / 0)
+
+
+def test_every_cpu_bound_module_named_exists() -> None:
+    """A renamed module would run at the flights' priority unnoticed."""
+    tests = Path(__file__).parent
+    assert {m for m in premise.HOG_MODULES if not (tests / f"{m}.py").exists()} == set()
+
+
+def test_the_hooks_run_a_cpu_bound_modules_tests_and_fixtures_niced(monkeypatch) -> None:
+    """``conftest.py``'s hooks on stand-ins for pytest's objects: a test or fixture of a module
+    in ``HOG_MODULES`` runs niced, one of another module is left to pytest (None)."""
+    import threading
+    from types import SimpleNamespace
+
+    import conftest
+
+    def niceness() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    got = []
+    item = SimpleNamespace(
+        nodeid="tests/test_docs.py::test_x",
+        obj=lambda: got.append(niceness()),
+        funcargs={},
+        _fixtureinfo=SimpleNamespace(argnames=()),
+    )
+    assert conftest.pytest_pyfunc_call(item) is True and got == [premise.HOG_NICE]
+    item.nodeid = "tests/test_cli.py::test_x"
+    assert conftest.pytest_pyfunc_call(item) is None and got == [premise.HOG_NICE]
+    monkeypatch.setattr(conftest, "_pytest_fixture_setup", lambda fixturedef, request: niceness())
+    module = SimpleNamespace(node=SimpleNamespace(nodeid="tests/test_c_library.py"))
+    assert conftest.pytest_fixture_setup(None, module) == premise.HOG_NICE
+    assert (
+        conftest.pytest_fixture_setup(None, SimpleNamespace(node=SimpleNamespace(nodeid="")))
+        is None
+    )

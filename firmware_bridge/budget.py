@@ -16,9 +16,17 @@ A link of known capacity ``C`` (bytes per second each way: a serial line's baud 
 * **loss**: with a share ``p`` of the vehicle's frames lost (measured from sequence numbers),
   a state sample (position *and* attitude) is missing with ``q = 1 - (1 - p)^2``; the state grows
   older than ``max_state_age`` when ``n = floor(max_state_age * r) - 1`` samples in a row are
-  missing (one period is left for the link's latency). A rate is kept only if ``q^n`` is at most
-  :data:`LOSS_RISK` per sample; otherwise the flight would fail safe on old state within
-  minutes, and is refused with that expectation.
+  missing (one period is left for the link's latency). Losses come in **runs** (a radio fade, a
+  burst of noise on a wire spans several frames), so one missing sample makes the next likely
+  to be missing too: the frames' loss is fitted with a two-state chain (lost after lost with
+  ``a = 1 - 1/L``, ``L`` the mean run of lost frames measured from the same sequence gaps;
+  lost after received with ``b = p (1 - a) / (1 - p)``), whose chance that a frame ``m`` frames
+  after a lost one is lost too is ``c = p + (1 - p) (a - b)^m``; ``m`` is how many of the
+  vehicle's frames one state period spans. A sample after a missing one is then missing with
+  ``c_s = 1 - (1 - c)^2``, and the state is older than its bound with ``q c_s^(n-1)`` per sample
+  (independent loss, ``L = 1 / (1 - p)``, gives ``a = b = p``, ``c = p`` and ``q^n``). A rate
+  is kept only if that is at most :data:`LOSS_RISK`; otherwise the flight would fail safe on
+  old state within minutes, and is refused with that expectation.
 
 Sizes are the largest MAVLink 2 frames of each message (pymavlink's payload length with its
 extensions, header and CRC, and the signature when signing): MAVLink 2 drops trailing zero
@@ -37,6 +45,7 @@ from firmware_bridge.state_age import REQUEST_PERIOD
 __all__ = [
     "LinkBudget",
     "command_attempts",
+    "loss_correlation",
     "old_state_risk",
     "plan",
     "state_need",
@@ -84,6 +93,8 @@ class LinkBudget:
     downlink_need: float
     vehicle_sends: float
     frame_loss: float = 0.0
+    #: Mean run of lost frames (1 / (1 - frame_loss) when losses are independent).
+    loss_run: float = 1.0
     refusal: str | None = None
 
     @property
@@ -150,13 +161,37 @@ def command_attempts(frame_loss: float, configured: int) -> int:
     return max(configured, min(need, MAX_COMMAND_ATTEMPTS))
 
 
-def old_state_risk(state_rate: float, frame_loss: float, max_state_age: float) -> float:
-    """Chance per sample that loss makes the state older than ``max_state_age``."""
+def loss_correlation(frame_loss: float, loss_run: float, frames_apart: float) -> float:
+    """Chance that a frame ``frames_apart`` frames after a lost one is lost too, in the
+    two-state chain fitted to the share of frames lost and their mean run (module docstring).
+    A run shorter than independent loss would give is taken as independent."""
+    p = min(max(frame_loss, 0.0), 0.99)
+    if p == 0.0:
+        return 0.0
+    a = max(1.0 - 1.0 / max(loss_run, 1.0), p)
+    b = p * (1.0 - a) / (1.0 - p)
+    return p + (1.0 - p) * (a - b) ** max(frames_apart, 1.0)
+
+
+def old_state_risk(
+    state_rate: float,
+    frame_loss: float,
+    max_state_age: float,
+    loss_run: float = 1.0,
+    frame_rate: float = 0.0,
+) -> float:
+    """Chance per sample that loss makes the state older than ``max_state_age``: the vehicle
+    loses ``frame_loss`` of its frames in runs of ``loss_run`` on average and sends
+    ``frame_rate`` frames a second (0: unknown, taken as one frame per sample, the most
+    correlated)."""
     if not math.isfinite(max_state_age):
         return 0.0
     q = 1.0 - (1.0 - frame_loss) ** 2
     n = math.floor(max_state_age * state_rate) - 1
-    return 1.0 if n < 1 else q**n
+    if n < 1:
+        return 1.0
+    c = loss_correlation(frame_loss, loss_run, frame_rate / state_rate)
+    return q * (1.0 - (1.0 - c) ** 2) ** (n - 1)
 
 
 def plan(
@@ -168,22 +203,32 @@ def plan(
     signed: bool = False,
     frame_loss: float = 0.0,
     max_state_age: float = math.inf,
+    loss_run: float = 1.0,
+    frame_rate: float = 0.0,
 ) -> LinkBudget:
     """The stream rates for a loop at ``rate`` [Hz] on a link of ``capacity`` [B/s] (None:
-    unknown: state at the loop rate), losing ``frame_loss`` of the vehicle's frames, or the
-    refusal with its numbers (see the module docstring)."""
+    unknown: state at the loop rate), losing ``frame_loss`` of the vehicle's frames in runs of
+    ``loss_run`` frames on average (of ``frame_rate`` frames a second), or the refusal with its
+    numbers (see the module docstring)."""
     up = uplink_need(rate, signed)
     sends, loss = vehicle_sends, frame_loss
+
+    def risk(r: float) -> float:
+        return old_state_risk(r, loss, max_state_age, loss_run, frame_rate)
+
+    def budget(state: float, down: float, refusal: str | None = None) -> LinkBudget:
+        return LinkBudget(capacity, margin, rate, state, up, down, sends, loss, loss_run, refusal)
+
     if rate < min_state_rate:
         refusal = f"the loop rate {rate:g} Hz is below min_state_rate {min_state_rate:g} Hz"
-        return LinkBudget(capacity, margin, rate, 0.0, up, 0.0, sends, loss, refusal)
+        return budget(0.0, 0.0, refusal)
     usable = math.inf if capacity is None else margin * capacity
     if up > usable:
         refusal = (
             f"{rate:g} Hz setpoints need {_kb(up)}, the link carries {_kb(usable / margin)} "
             f"({_kb(usable)} usable at a {margin:.0%} margin): lower the rate or raise the baud"
         )
-        return LinkBudget(capacity, margin, rate, 0.0, up, 0.0, sends, loss, refusal)
+        return budget(0.0, 0.0, refusal)
     k = 1
     fitting = None
     while rate / k >= min_state_rate:
@@ -191,23 +236,24 @@ def plan(
         down = sends + state_need(r, signed)
         if down <= usable:
             fitting = fitting or r
-            if old_state_risk(r, loss, max_state_age) <= LOSS_RISK:
-                return LinkBudget(capacity, margin, rate, r, up, down, sends, loss)
+            if risk(r) <= LOSS_RISK:
+                return budget(r, down)
         if capacity is None:
             break  # no budget: only the loop rate is asked for
         k += 1
     if fitting is not None:
-        risk = old_state_risk(fitting, loss, max_state_age)
+        chance = risk(fitting)
         refusal = (
-            f"the link loses {loss:.1%} of the vehicle's frames: at {fitting:.3g} Hz, the "
-            f"fastest state rate that fits, the state would be older than {max_state_age:g} s "
-            f"about every {1.0 / (fitting * risk):.3g} s (a {risk:.1%} chance per sample)"
+            f"the link loses {loss:.1%} of the vehicle's frames (in runs of {loss_run:.2g} on "
+            f"average): at {fitting:.3g} Hz, the fastest state rate that fits, the state would "
+            f"be older than {max_state_age:g} s about every {1.0 / (fitting * chance):.3g} s "
+            f"(a {chance:.1%} chance per sample)"
         )
-        return LinkBudget(capacity, margin, rate, 0.0, up, 0.0, sends, loss, refusal)
+        return budget(0.0, 0.0, refusal)
     need = state_need(min_state_rate, signed)
     refusal = (
         f"position and attitude at {min_state_rate:g} Hz (the slowest the loop flies on) need "
         f"{_kb(need)}, the link carries {_kb(usable / margin)} ({_kb(usable)} usable at a "
         f"{margin:.0%} margin) and the vehicle already sends {_kb(vehicle_sends)}"
     )
-    return LinkBudget(capacity, margin, rate, 0.0, up, sends + need, sends, loss, refusal)
+    return budget(0.0, sends + need, refusal)

@@ -28,7 +28,8 @@ component), ``other_source`` (a locked link heard another address), and ``receiv
 bytes each way are ``rx_bytes`` (everything read, garbage included: what used the line) and
 ``tx_bytes``, and per message id in :attr:`MavLink.rx_bytes_by_id` and
 :attr:`MavLink.tx_bytes_by_id`; per sender, the frames received and those missing from its
-sequence numbers (:attr:`MavLink.frames_from`, :attr:`MavLink.lost_from`). Frames whose
+sequence numbers and the gaps they come in (:attr:`MavLink.frames_from`, :attr:`MavLink.lost_from`,
+:attr:`MavLink.loss_runs_from`). Frames whose
 sequence number is behind the sender's newest are counted as ``reordered`` but delivered: sequence
 numbers are not authenticated, so dropping on them would let one spoofed frame silence a genuine
 stream; stale *state* is rejected by the consumer from the message's own timestamps.
@@ -208,6 +209,9 @@ class MavLink:
         #: sequence numbers (the link's loss, ``frame_loss``).
         self.frames_from: Counter[tuple[int, int]] = Counter()
         self.lost_from: Counter[tuple[int, int]] = Counter()
+        #: Per sender: the gaps in its sequence numbers (runs of lost frames; the mean run is
+        #: ``lost_from / loss_runs_from``).
+        self.loss_runs_from: Counter[tuple[int, int]] = Counter()
         self._stream = bytearray()
         #: Source address of the last datagram parsed (UDP), for :meth:`lock_peer`.
         self.last_source: tuple[str, int] | None = None
@@ -405,13 +409,16 @@ class MavLink:
                 # Frames skipped since that sender's previous one: lost on the way (or garbled).
                 # One gap counts at most MAX_COUNTED_GAP, so one spoofed sequence number cannot
                 # fake a lossy link.
-                self.lost_from[key] += min((frame.seq - last[0] - 1) % 256, MAX_COUNTED_GAP)
+                gap = min((frame.seq - last[0] - 1) % 256, MAX_COUNTED_GAP)
+                self.lost_from[key] += gap
+                self.loss_runs_from[key] += gap > 0
         self.frames_from[key] += 1
         if len(self._last_seq) > 1024:
             # Spoofed sender ids cannot grow these without bound.
             self._last_seq.clear()
             self.frames_from.clear()
             self.lost_from.clear()
+            self.loss_runs_from.clear()
         ts = getattr(msg, "target_system", None)
         if ts is not None and ts not in (0, self.source_system):
             self.counters["other_target"] += 1

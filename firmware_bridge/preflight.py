@@ -183,6 +183,7 @@ class Preflight:
             "capacity_bytes_per_s": link.capacity,
             "vehicle_sends_bytes_per_s": round(b.vehicle_sends, 1),
             "frame_loss": round(b.frame_loss, 4),
+            "loss_run_frames": round(b.loss_run, 2),
         }
         if not planned:
             r.reasons.append(f"link budget: {b.refusal}")
@@ -283,7 +284,9 @@ def format_report(r: Report) -> str:
             f"  link:       {k['kind']}, "
             + ("capacity unknown" if cap is None else f"{cap / 1e3:.2f} kB/s each way")
             + f"; the vehicle sends {k['vehicle_sends_bytes_per_s'] / 1e3:.2f} kB/s on its own"
-            f"; {k['frame_loss']:.1%} of its frames lost; TIMESYNC round trip "
+            f"; {k['frame_loss']:.1%} of its frames lost"
+            + (f" (in runs of {k['loss_run_frames']:g})" if k["frame_loss"] else "")
+            + "; TIMESYNC round trip "
             f"{k.get('timesync_round_trip_ms')} ms; RADIO_STATUS {k.get('radio_status')}"
         )
     if r.budget:

@@ -26,8 +26,11 @@ from firmware_bridge.state_check import StateCheck
 log = logging.getLogger(__name__)
 M = mavlink2
 
-#: How long the vehicle's own traffic is measured for the link budget [s].
-VEHICLE_SENDS_WINDOW = 2.0
+#: How long the vehicle's own traffic is measured for the link budget [s]; on a link that loses
+#: frames, longer, until :data:`LOSS_RUNS_WANTED` gaps were seen (losses come in runs, and the
+#: mean run is what the budget needs: a few gaps tell little), at most
+#: :data:`LOSS_WINDOW_MAX`.
+VEHICLE_SENDS_WINDOW, LOSS_WINDOW_MAX, LOSS_RUNS_WANTED = 2.0, 10.0, 10
 
 
 class VehicleSetup:
@@ -83,28 +86,33 @@ class VehicleSetup:
         s = self.session
         cfg, link = s.config, s.link
         key = s.vehicle.vehicle or (0, 0)
-        before = dict(link.rx_bytes_by_id), link.frames_from[key], link.lost_from[key]
-        sends = 0.0
+        counts = (link.frames_from, link.lost_from, link.loss_runs_from)
+        before = dict(link.rx_bytes_by_id), [c[key] for c in counts]
+        sends = frame_rate = 0.0
+        got, lost, runs = (c[key] for c in counts)
         if link.capacity is not None or measure:
             start = s.now()
-            s.wait_for(
-                lambda: s.now() - start >= VEHICLE_SENDS_WINDOW,
-                VEHICLE_SENDS_WINDOW + 1.0,
-                "the vehicle's own traffic to be measured",
-            )
+
+            def measured() -> bool:
+                span, gaps = s.now() - start, link.loss_runs_from[key] - before[1][2]
+                enough = gaps == 0 or gaps >= LOSS_RUNS_WANTED or span >= LOSS_WINDOW_MAX
+                return span >= VEHICLE_SENDS_WINDOW and enough
+
+            s.wait_for(measured, LOSS_WINDOW_MAX + 1.0, "the vehicle's own traffic to be measured")
             sent = sum(
                 n - before[0].get(i, 0)
                 for i, n in link.rx_bytes_by_id.items()
                 if i not in budget.ANSWERS
             )
-            sends = sent / max(s.now() - start, 1e-3)
-            got, lost = link.frames_from[key] - before[1], link.lost_from[key] - before[2]
-        else:
-            got, lost = link.frames_from[key], link.lost_from[key]
+            span = max(s.now() - start, 1e-3)
+            sends = sent / span
+            got, lost, runs = (c[key] - b for c, b in zip(counts, before[1], strict=True))
+            frame_rate = (got + lost) / span
         loss = lost / (got + lost) if got + lost else 0.0
+        run = lost / runs if runs else 1.0
         s.budget = b = budget.plan(
             link.capacity, cfg.link_margin, cfg.rate, cfg.min_state_rate, sends, s.signed,
-            loss, cfg.max_state_age,
+            loss, cfg.max_state_age, run, frame_rate,
         )  # fmt: skip
         s.event(b.describe())
         attempts = budget.command_attempts(loss, cfg.command_attempts)

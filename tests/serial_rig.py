@@ -3,7 +3,9 @@ bytes each way at a baud rate (10 bits a byte, 8N1), the way a UART or a telemet
 
 ``a_path`` and ``b_path`` are stable paths (symlinks to the pseudo-terminals' slave ends) that
 the daemon and the SITL peer open as serial devices. Options: byte loss and bit errors (each
-byte independently), a bounded buffer per direction (default 4 KiB, a flight controller's
+byte independently, or in bursts of a mean length: :class:`ByteErrors`), a radio's air rate
+below the UART's (``air_rate``: the line carries that many bytes a second, whatever baud the
+two ends were told), a bounded buffer per direction (default 4 KiB, a flight controller's
 serial buffer: 0.7 s at 57,600 baud; bytes beyond it are lost, as a UART or a radio drops them),
 bytes injected into one direction (a router sharing the port), and :meth:`unplug` /
 :meth:`replug` (the master ends close, the paths vanish, then come back on new pseudo-terminals).
@@ -83,6 +85,51 @@ class _Direction:
         return bytes(out)
 
 
+class ByteErrors:
+    """Which bytes a line loses or flips: ``loss`` and ``bit_error`` are the shares of bytes
+    (in the long run); with ``burst_bytes`` (mean length) they come in spells, as a radio fade
+    or a noise burst on a wire makes them: a two-state chain per byte, every byte of a spell
+    hit (lost or flipped in the same proportion). Without it, each byte independently."""
+
+    def __init__(
+        self, loss: float, bit_error: float, rng: random.Random, burst_bytes: float | None = None
+    ) -> None:
+        self.loss, self.bit_error, self.rng = loss, bit_error, rng
+        share = loss + bit_error
+        if burst_bytes is not None and not (burst_bytes >= 1.0 and 0.0 <= share < 1.0):
+            raise ValueError(f"burst_bytes {burst_bytes} needs >= 1 and a share below 1")
+        self.burst = burst_bytes
+        # Into a spell after a good byte, out of it after a bad one: the spells' mean length
+        # is burst_bytes and the share of bytes in them is loss + bit_error.
+        self._leave = 1.0 / burst_bytes if burst_bytes else 1.0
+        self._enter = share * self._leave / (1.0 - share) if burst_bytes else 0.0
+        self._bad = False
+
+    @property
+    def active(self) -> bool:
+        return bool(self.loss or self.bit_error)
+
+    def garble(self, data: bytes) -> tuple[bytes, int, int]:
+        """``data`` as it arrives, and how many of its bytes were lost and flipped."""
+        out, lost, flipped = bytearray(), 0, 0
+        rng, share = self.rng, self.loss + self.bit_error
+        for byte in data:
+            if self.burst is None:
+                r = rng.random()
+                hit = r < share
+            else:
+                self._bad = rng.random() >= self._leave if self._bad else rng.random() < self._enter
+                hit, r = self._bad, rng.random() * share
+            if hit and r < self.loss:
+                lost += 1
+                continue
+            if hit:
+                byte ^= 1 << rng.randrange(8)
+                flipped += 1
+            out.append(byte)
+        return bytes(out), lost, flipped
+
+
 class PacedRelay:
     """See the module docstring. Use as a context manager; :meth:`stats` tells what crossed."""
 
@@ -94,11 +141,15 @@ class PacedRelay:
         bit_error: float = 0.0,
         buffer_bytes: int = 4096,
         seed: int = 0,
+        burst_bytes: float | None = None,
+        air_rate: float | None = None,
     ) -> None:
         self.folder = folder
-        self.rate = baud / 10.0
-        self.loss, self.bit_error = loss, bit_error
+        self.rate = baud / 10.0 if air_rate is None else min(baud / 10.0, air_rate)
         self.rng = random.Random(seed)
+        self.errors = {
+            key: ByteErrors(loss, bit_error, self.rng, burst_bytes) for key in ("a->b", "b->a")
+        }
         self.a_path, self.b_path = folder / "ttyA", folder / "ttyB"
         self.dirs = {"a->b": _Direction(buffer_bytes), "b->a": _Direction(buffer_bytes)}
         self._lock = threading.Lock()
@@ -149,20 +200,14 @@ class PacedRelay:
             keys = ("carried", "lost", "corrupted", "overflowed", "max_queued")
             return {k: {key: getattr(d, key) for key in keys} for k, d in self.dirs.items()}
 
-    def _garble(self, data: bytes, d: _Direction) -> bytes:
-        if not (self.loss or self.bit_error):
+    def _garble(self, data: bytes, key: str) -> bytes:
+        errors, d = self.errors[key], self.dirs[key]
+        if not errors.active:
             return data
-        out = bytearray()
-        for byte in data:
-            r = self.rng.random()
-            if r < self.loss:
-                d.lost += 1
-                continue
-            if r < self.loss + self.bit_error:
-                byte ^= 1 << self.rng.randrange(8)
-                d.corrupted += 1
-            out.append(byte)
-        return bytes(out)
+        out, lost, flipped = errors.garble(data)
+        d.lost += lost
+        d.corrupted += flipped
+        return out
 
     def _run(self) -> None:
         last = time.monotonic()
@@ -201,7 +246,7 @@ class PacedRelay:
                         continue
                     chunk = d.take(n)
                     d.credit -= len(chunk)
-                    out = self._garble(chunk, d)
+                    out = self._garble(chunk, key)
                     try:
                         written = os.write(dst.master, out) if out else 0
                     except OSError:

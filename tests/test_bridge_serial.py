@@ -31,6 +31,8 @@ from bridge_rig import (
 )
 from serial_rig import PacedRelay
 
+from firmware_bridge import budget
+
 # One xdist group: each flight here is three busy processes (peer, daemon, and the relay in
 # this one) whose bounds are this machine's figures when it gives them their CPU; two at once
 # on a 2-core machine starve each other's relay (seen: 25 % of its time in gaps over 5 ms,
@@ -340,35 +342,79 @@ def test_a_router_that_lowers_the_streams_in_flight_fails_safe_at_once(tmp_path)
     assert f.max_altitude < 2.0
 
 
-def test_check_over_the_57600_line_reports_the_budget_run_would_use(tmp_path) -> None:
-    """``check`` as a process over the paced line: the ArduPilot peer identified, the state
-    streams planned at 50/3 Hz and measured, exit 0; nothing armed, no mode changed."""
-    with PacedRelay(tmp_path, 57600) as relay:
+def _check_over(tmp: Path, baud: int, *args: str, **line: Any) -> tuple[int, dict, Monitor]:
+    """``check`` as a process against the ArduPilot peer over the paced line (``line``: the
+    relay's options); its exit code, its JSON report and the monitor that watched the peer."""
+    with PacedRelay(tmp, baud, seed=7, **line) as relay:
         mport = free_port()
-        peer = spawn("sitl", "--connect", str(relay.b_path), "--baud", "57600",
+        peer = spawn("sitl", "--connect", str(relay.b_path), "--baud", str(baud),
                      "--connect", f"udpin:127.0.0.1:{mport}", "--flavor", "ardupilot")  # fmt: skip
         assert "SITL peer" in peer.stdout.readline()
         mon = Monitor(mport)
         try:
-            check = spawn("check", "--connect", str(relay.a_path), "--baud", "57600", "--json")
+            check = spawn("check", "--connect", str(relay.a_path), "--baud", str(baud), "--json",
+                          *args)  # fmt: skip
             out, err = check.communicate(timeout=90)
             mon.pump(1.5)
         finally:
             mon.close()
             peer.terminate()
             peer.wait(10)
-    r = json.loads(out)
-    ready = check.returncode == 0
-    if not premise.bounded("check over 57,600 exit 0", ready, "; ".join(r["reasons"])):
-        assert check.returncode == 1 and all("old" in x for x in r["reasons"]), r["reasons"]
+    assert out, err
+    return check.returncode, json.loads(out), mon
+
+
+def _untouched(mon: Monitor) -> None:
+    hb = mon.last["HEARTBEAT"]
+    assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 0  # STABILIZE
+
+
+@pytest.mark.parametrize("radio", [False, True], ids=["uart", "radio"])
+def test_check_over_the_57600_line_reports_the_budget_run_would_use(tmp_path, radio) -> None:
+    """``check`` as a process over the paced line: the ArduPilot peer identified, the state
+    streams planned at 50/3 Hz and measured, exit 0; nothing armed, no mode changed. The same
+    behind a radio whose air link carries 5,760 B/s on a 115,200-baud UART, once
+    ``--link-capacity`` says so."""
+    baud, args = (115200, ("--link-capacity", "5760")) if radio else (57600, ())
+    code, r, mon = _check_over(tmp_path, baud, *args, air_rate=5760.0)
+    if not premise.bounded("check over 57,600 exit 0", code == 0, "; ".join(r["reasons"])):
+        assert code == 1 and all("old" in x for x in r["reasons"]), r["reasons"]
     else:
-        assert check.returncode == 0, out + err
+        assert code == 0, r["reasons"]
     assert r["flavor"]["name"] == "ardupilot" and r["link"]["kind"] == "serial"
     assert r["link"]["capacity_bytes_per_s"] == 5760.0
     assert r["budget"]["state_rate_hz"] == pytest.approx(50.0 / 3)
     assert r["state"]["rate_hz"] > 12 and r["state"]["age_source"] == "timesync"
-    hb = mon.last["HEARTBEAT"]
-    assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 0  # STABILIZE
+    _untouched(mon)
+
+
+def test_a_radio_slower_than_its_uart_is_refused_on_the_states_age(tmp_path) -> None:
+    """The same radio (5,760 B/s in the air) without ``--link-capacity``: the daemon sees a
+    115,200-baud UART and plans 50 Hz state, which the air link cannot carry; the radio's
+    buffer fills and every state sample arrives later than the one before, so ``check``
+    refuses on the state's age (exit 1, the age measured by TIMESYNC), and touches nothing."""
+    code, r, mon = _check_over(tmp_path, 115200, air_rate=5760.0)
+    assert code == 1, r
+    assert r["link"]["capacity_bytes_per_s"] == 11520.0 and r["budget"]["state_rate_hz"] == 50.0
+    assert any(" s old (bound 0.25 s; age by timesync)" in x for x in r["reasons"]), r["reasons"]
+    _untouched(mon)
+
+
+def test_a_line_whose_errors_come_in_bursts_is_refused_with_their_runs(tmp_path) -> None:
+    """1 % of the bytes flipped at 115,200 baud, in bursts of about 250 bytes (a frame is
+    about 50): about 1 % of the frames lost, which as independent loss would fly at 50 Hz;
+    in runs of several frames the state would be older than 0.25 s within a minute, and the
+    budget refuses with the runs measured (tests/test_bridge_serial_units.py checks the
+    budget's chance against a line's)."""
+    code, r, mon = _check_over(tmp_path, 115200, bit_error=0.01, burst_bytes=250.0)
+    assert code == 1, r
+    loss, run = r["link"]["frame_loss"], r["link"]["loss_run_frames"]
+    assert 0.002 < loss < 0.1 and run > 2.0, r["link"]
+    independent = budget.plan(11520.0, 0.8, 50.0, 10.0, r["link"]["vehicle_sends_bytes_per_s"],
+                              frame_loss=loss, max_state_age=0.25)  # fmt: skip
+    assert independent.refusal is None  # the same share, independent: it would fly
+    assert any(x.startswith("link budget: ") and "in runs of" in x for x in r["reasons"]), r
+    _untouched(mon)
 
 
 @pytest.mark.parametrize("capacity", [None, "5760"])

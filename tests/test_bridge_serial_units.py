@@ -12,6 +12,7 @@ import time
 import tty
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from firmware_bridge import budget
@@ -95,6 +96,118 @@ def test_budget_weighs_frame_loss_against_the_age_bound() -> None:
     udp = budget.plan(None, 0.8, 50.0, 10.0, frame_loss=0.0, max_state_age=0.25)
     assert udp.state_rate_hz == 50.0 and udp.capacity is None
     assert budget.plan(None, 0.8, 50.0, 10.0, frame_loss=0.6, max_state_age=0.25).refusal
+
+
+class _Bytes:
+    """A byte stream already received (the transport interface, in memory)."""
+
+    is_stream, capacity = True, None
+
+    def __init__(self, data: bytes) -> None:
+        self.data, self.at = data, 0
+
+    def receive(self) -> tuple[bytes, None] | None:
+        if self.at >= len(self.data):
+            return None
+        self.at += 4096
+        return self.data[self.at - 4096 : self.at], None
+
+    def write(self, data: bytes) -> bool:
+        return True
+
+    def close(self) -> None:
+        pass
+
+
+def _through_a_bursty_line(periods: int, burst_bytes: float | None, share: float):
+    """A vehicle's frames over ``periods`` state periods (position, attitude and two more per
+    period, the period's number in each state sample) through a line that flips ``share`` of
+    its bytes (tests/serial_rig.py, in bursts of ``burst_bytes`` on average), read by a
+    :class:`MavLink`: the link, the periods whose sample arrived whole, the frames per period."""
+    from serial_rig import ByteErrors
+
+    mav = M.MAVLink(None, 1, 1)
+    frames = []
+
+    def pack(msg) -> bytes:
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256  # as send() does
+        return frame
+
+    for k in range(periods):
+        frames += [
+            pack(M.MAVLink_local_position_ned_message(k, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3)),
+            pack(M.MAVLink_attitude_quaternion_message(k, 1.0, 0.0, 0.0, 0.0, 0.1, 0.1, 0.1)),
+            pack(M.MAVLink_sys_status_message(1, 1, 1, 500, 12000, 0, 80, 0, 0, 0, 0, 0, 0)),
+            pack(M.MAVLink_vfr_hud_message(1.0, 1.0, 90, 50, 3.0, 0.1)),
+        ]
+    line, _, _ = ByteErrors(0.0, share, random.Random(5), burst_bytes).garble(b"".join(frames))
+    link = MavLink("udpin:127.0.0.1:0", 255, 190)
+    link.transport.close()
+    link.transport = _Bytes(line)
+    seen: dict[str, set[int]] = {"LOCAL_POSITION_NED": set(), "ATTITUDE_QUATERNION": set()}
+    while link.transport.at < len(line):
+        for msg in link.poll(1.0):
+            if msg.get_type() in seen:
+                seen[msg.get_type()].add(msg.time_boot_ms)
+    whole = seen["LOCAL_POSITION_NED"] & seen["ATTITUDE_QUATERNION"]
+    return link, np.array([k in whole for k in range(periods)]), 4
+
+
+def _runs_of_missing(arrived: np.ndarray, n: int) -> float:
+    """Share of periods that start ``n`` periods in a row without a sample."""
+    missing = (~arrived).astype(int)
+    in_a_row = np.convolve(missing, np.ones(n, dtype=int), mode="valid")
+    return float(np.mean(in_a_row == n))
+
+
+def test_the_budget_weighs_losses_that_come_in_bursts() -> None:
+    """The same share of bad bytes, in bursts of about 250 bytes (a fade; a frame is about 50),
+    loses fewer frames but in runs: five state periods in a row without a sample (the state
+    past 0.25 s at 25 Hz) then happen about every hundred periods, which independent loss of
+    the same share of frames would make a once-in-millions event. The link measures the runs
+    from the sequence gaps, and the budget's chance is then at least half what the line did
+    (the budget must not promise what does not get through) and at most ten times it
+    (measured: 1.1e-2 against 3.5e-3; the chain's runs are memoryless in frames, a burst's
+    are not, so it errs on the safe side); with independent byte errors the runs are single
+    frames and the chance is the independent one."""
+    rate, age, n = 25.0, 0.25, 5  # n = floor(0.25 * 25) - 1 periods in a row
+    link, arrived, per_period = _through_a_bursty_line(20000, 250.0, 0.02)
+    key = (1, 1)
+    got, lost, runs = link.frames_from[key], link.lost_from[key], link.loss_runs_from[key]
+    p, run = lost / (got + lost), lost / runs
+    assert 0.01 < p < 0.05 and run > 3.0, (p, run)  # bursts: several frames per gap
+    line = _runs_of_missing(arrived, n)
+    predicted = budget.old_state_risk(rate, p, age, run, per_period * rate)
+    independent = budget.old_state_risk(rate, p, age)
+    assert line > 1e-3, line  # about once in a thousand periods or more: a real risk
+    assert line / 2 <= predicted <= 10 * line, (predicted, line)
+    assert independent < line / 100, (independent, line)  # the old formula's blind spot
+    # The budget refuses what independent loss would have let fly (at 25 Hz on this line).
+    lossy = budget.plan(5760.0, 0.8, 25.0, 10.0, 1700.0, frame_loss=p, max_state_age=age)
+    assert lossy.refusal is None
+    bursty = budget.plan(5760.0, 0.8, 25.0, 10.0, 1700.0, frame_loss=p, max_state_age=age,
+                         loss_run=run, frame_rate=per_period * rate)  # fmt: skip
+    assert bursty.refusal is not None and f"in runs of {run:.2g}" in bursty.refusal
+
+    link, arrived, per_period = _through_a_bursty_line(20000, None, 0.002)
+    got, lost, runs = link.frames_from[key], link.lost_from[key], link.loss_runs_from[key]
+    p, run = lost / (got + lost), lost / runs
+    assert run < 1.2, run  # independent errors: single frames
+    assert budget.old_state_risk(rate, p, age, run, per_period * rate) == pytest.approx(
+        budget.old_state_risk(rate, p, age), rel=0.05
+    )
+
+
+def test_loss_correlation_is_the_share_for_independent_loss_and_grows_with_the_run() -> None:
+    p = 0.1
+    assert budget.loss_correlation(p, 1.0 / (1.0 - p), 5.0) == pytest.approx(p)
+    assert budget.loss_correlation(p, 1.0, 5.0) == pytest.approx(p)  # shorter: independent
+    assert budget.loss_correlation(0.0, 10.0, 1.0) == 0.0
+    runs = [budget.loss_correlation(p, r, 4.0) for r in (2.0, 5.0, 10.0, 50.0)]
+    assert runs == sorted(runs) and runs[-1] < 1.0
+    apart = [budget.loss_correlation(p, 10.0, m) for m in (1.0, 4.0, 16.0, 64.0)]
+    assert apart == sorted(apart, reverse=True) and apart[-1] == pytest.approx(p, abs=0.01)
 
 
 def test_command_attempts_grow_with_loss_within_bounds() -> None:

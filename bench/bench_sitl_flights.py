@@ -6,6 +6,11 @@ serves every flight (as a vehicle flies again after landing). Writes
 
     python bench/bench_sitl_flights.py --autopilot px4 --flights 5 [--burners 2]
     python bench/bench_sitl_flights.py --autopilot ardupilot --flights 3
+    python bench/bench_sitl_flights.py --autopilot px4 --flights 3 --rt-priority 50
+
+``--rt-priority`` flies every other flight with the daemon at that SCHED_FIFO priority (and
+its memory locked), the others at normal priority, interleaved on the same booted autopilot so
+that both see the same machine; the rows say which.
 """
 
 from __future__ import annotations
@@ -28,9 +33,11 @@ RESULTS = HERE / "results"
 BURN = "import time\nwhile True:\n    sum(i * i for i in range(10000))\n"
 
 
-def _flight(url: str, flavor: str, logs: Path, time_scale: str) -> dict:
+def _flight(url: str, flavor: str, logs: Path, time_scale: str, rt_priority: int = 0) -> dict:
     cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", url, "--flavor", flavor,
            "--time-scale", time_scale, "--log-dir", str(logs)]  # fmt: skip
+    if rt_priority:
+        cmd += ["--rt-priority", str(rt_priority), "--lock-memory"]
     t0 = time.monotonic()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     s = json.loads((logs / "bridge.json").read_text())
@@ -40,6 +47,7 @@ def _flight(url: str, flavor: str, logs: Path, time_scale: str) -> dict:
         m = {}
     st, loop = s["state"], s["loop"] or {}
     return {
+        "rt_priority": rt_priority,
         "exit": p.returncode,
         "outcome": s["outcome"],
         "vehicle_state": s["vehicle_state"],
@@ -61,6 +69,8 @@ def main() -> None:
     ap.add_argument("--flights", type=int, default=5)
     ap.add_argument("--burners", type=int, default=0, help="busy processes beside the flights")
     ap.add_argument("--time-scale", default="2")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="every other flight at this SCHED_FIFO priority (0: none)")  # fmt: skip
     args = ap.parse_args()
     burn = [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(args.burners)]
     rows = []
@@ -69,8 +79,9 @@ def main() -> None:
         sitl = start(Path(tmp), instance=7)
         try:
             for k in range(args.flights):
+                rt = args.rt_priority if k % 2 else 0
                 rows.append(_flight(sitl.daemon_url, sitl.flavor, Path(tmp) / f"f{k}",
-                                    args.time_scale))  # fmt: skip
+                                    args.time_scale, rt))  # fmt: skip
                 print(json.dumps(rows[-1]), flush=True)
         finally:
             sitl.stop()
@@ -83,8 +94,10 @@ def main() -> None:
           "'trajectory done', landed and disarmed")  # fmt: skip
     RESULTS.mkdir(exist_ok=True)
     out = {"machine": machine(), "autopilot": args.autopilot, "burners": args.burners,
-           "time_scale": args.time_scale, "done": done, "flights": rows}  # fmt: skip
-    name = f"sitl_flights_{args.autopilot}{'_burners' if args.burners else ''}.json"
+           "time_scale": args.time_scale, "rt_priority": args.rt_priority, "done": done,
+           "flights": rows}  # fmt: skip
+    name = (f"sitl_flights_{args.autopilot}{'_burners' if args.burners else ''}"
+            f"{'_rt' if args.rt_priority else ''}.json")  # fmt: skip
     (RESULTS / name).write_text(json.dumps(out, indent=2) + "\n")
 
 

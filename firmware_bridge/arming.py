@@ -7,7 +7,9 @@ giving thrust. Each command until acknowledged *and* its effect shown in the hea
 3. **arm** and switch to the offboard mode (ArduPilot: the mode first, since a vehicle left in
    LAND by an earlier flight refuses to arm);
 4. **spool-up**: idle until the flavor's spool-up time has passed (ArduCopter keeps the motors
-   stopped for 2 s after arming); the trajectory clock starts after it.
+   stopped for 2 s after arming); the trajectory clock starts after it;
+5. (position targets, ArduCopter) **take-off** by the autopilot to the trajectory's first
+   height; the trajectory starts there.
 
 Every step returns False when it refuses or fails, with the reason in the session's
 ``outcome``.
@@ -16,10 +18,15 @@ Every step returns False when it refuses or fails, with the reason in the sessio
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 from firmware_bridge.link import mavlink2
 from firmware_bridge.session import SETPOINT_FRESH, Session
 from firmware_bridge.state_check import StateCheck
+from rtalloc.sim.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from firmware_bridge.flight import Flight
 
 M = mavlink2
 
@@ -96,16 +103,18 @@ class Arming:
         return not s.aborting()
 
     def _switch_to_offboard(self) -> bool:
-        """The flavor's offboard mode, until acknowledged and shown in the heartbeat."""
+        """The flavor's offboard mode (for position targets, its ``position_mode``), until
+        acknowledged and shown in the heartbeat."""
         s = self.session
         f = s.flavor
         s.set_stage("mode switch")
-        mode = f.mode_name(f.offboard_mode)
+        target = f.position_mode if s.config.control == "position" else f.offboard_mode
+        mode = f.mode_name(target)
         switch = s.commander.command(
             f"mode {mode}",
             M.MAV_CMD_DO_SET_MODE,
-            f.set_mode_params(f.offboard_mode),
-            effect=self.in_offboard,
+            f.set_mode_params(target),
+            effect=lambda: s.vehicle.state.custom_mode == target,
         )
         if not switch.ok:
             s.outcome = f"mode {mode} refused ({switch.describe()})"
@@ -126,3 +135,62 @@ class Arming:
             s.outcome = "vehicle left the offboard mode before take-off"
             return False
         return not s.aborting()
+
+    def take_off(self, flight: Flight) -> bool:
+        """Position targets on an autopilot that follows them only in the air (the flavor's
+        ``position_takeoff``: ArduCopter): MAV_CMD_NAV_TAKEOFF to the height the trajectory
+        reaches at the end of its first climb, until the vehicle is there (within
+        :data:`TAKEOFF_REACHED`); the trajectory then starts at that time, relative to where
+        the vehicle stood. Elsewhere nothing to do."""
+        s = self.session
+        traj = flight.trajectory
+        if not (s.config.control == "position" and s.flavor.position_takeoff and traj):
+            return True
+        st = s.vehicle.state
+        ground = st.position
+        assert ground is not None
+        t_top = climb_end(traj)
+        height = traj.sample(t_top)[2] - traj.sample(0.0)[2]
+        flight.ground, flight.trajectory_from = ground, t_top
+        s.set_stage("take-off")
+        nan = math.nan
+        out = s.commander.command(
+            "take-off", M.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, nan, 0.0, 0.0, height), effect=None
+        )
+        if not out.ok:
+            s.outcome = f"take-off refused ({out.describe()})"
+            return False
+        s.event(f"taking off to {height:.2f} m (the trajectory's height at {t_top:.2f} s)")
+
+        def there() -> bool:
+            pos = st.position
+            up = pos is not None and pos[2] - ground[2] >= height - TAKEOFF_REACHED
+            return up or not (self.in_offboard() and st.armed)
+
+        if not s.wait(there, TAKEOFF_TIME + height / TAKEOFF_SPEED) or not there():
+            s.outcome = "take-off not completed"
+            return False
+        if not (self.in_offboard() and st.armed):
+            s.outcome = "vehicle left the offboard mode during take-off"
+            return False
+        return not s.aborting()
+
+
+#: A take-off is done this close to its height [m]; it may take TAKEOFF_TIME plus the height at
+#: TAKEOFF_SPEED (ArduCopter climbs at WPNAV_SPEED_UP, 2.5 m/s by default) [s, m/s].
+TAKEOFF_REACHED, TAKEOFF_TIME, TAKEOFF_SPEED = 0.15, 10.0, 0.5
+
+
+def climb_end(traj: Trajectory, step: float = 0.02) -> float:
+    """The trajectory time at which its first climb ends: the reference rose, then stopped
+    rising (the duration if it never does)."""
+    rose = False
+    t = 0.0
+    while t < traj.duration:
+        vz = traj.sample(t)[5]
+        if vz > 1e-3:
+            rose = True
+        elif rose:
+            return t
+        t += step
+    return traj.duration

@@ -125,6 +125,7 @@ def _run(args: argparse.Namespace) -> int:
         "hover_fraction": args.hover_fraction,
         "engine": args.engine,
         "allocator": args.allocator,
+        "control": args.control,
         "rt_priority": args.rt_priority,
         "cpu": args.cpu,
         "lock_memory": args.lock_memory or None,
@@ -343,6 +344,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the SQP (default) or a baseline with yaw held: tilt-limited (PX4-style), "
         "analytic-saturated",
+    )
+    r.add_argument(
+        "--control",
+        choices=("attitude", "position"),
+        default=None,
+        help="attitude (default): rtalloc's position loop and allocation; position, for "
+        "comparison: the trajectory as position, velocity and acceleration targets to the "
+        "autopilot's own position controller",
     )
     r.add_argument(
         "--setpoints",

@@ -105,6 +105,14 @@ class BridgeConfig:
         doc="'sqp' (the paper's allocator), or a baseline with yaw held: 'tilt-limited' "
         "(PX4-style tilt limit) or 'analytic-saturated' (closed form clipped per axis)",
     )
+    control: str = option(
+        "attitude",
+        choices=("attitude", "position"),
+        doc="'attitude': rtalloc's position loop and allocation, SET_ATTITUDE_TARGET; "
+        "'position', for comparison: the trajectory as position, velocity and acceleration "
+        "targets (SET_POSITION_TARGET_LOCAL_NED) to the autopilot's own position controller "
+        "(ArduCopter first takes off to the path's first height by itself)",
+    )
     engine: str = option(
         "auto",
         choices=[e.value for e in Engine],

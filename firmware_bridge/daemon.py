@@ -49,6 +49,11 @@ pilot's hands; 4 the vehicle could not be confirmed secured (see ``vehicle_state
 Logs (:mod:`firmware_bridge.flightlog`, :mod:`firmware_bridge.report`): ``bridge.tlog``,
 ``bridge.npz`` (with chunks readable after a kill), ``bridge.json`` (rewritten at every stage).
 
+For comparison, ``control = "position"`` flies the trajectory through the autopilot's own
+position controller instead (steps 5: SET_POSITION_TARGET_LOCAL_NED with position, velocity and
+acceleration, the heading held; in PX4's OFFBOARD, in ArduCopter's GUIDED after a take-off of
+its own to the trajectory's first height), with the same set-up, checks and ending.
+
 Service mode: with ``setpoints_url``, SET_POSITION_TARGET_LOCAL_NED messages with only the
 acceleration fields enabled (type_mask 0xC3F, or 0x3F with yaw fields set) replace the
 built-in position loop; their NED accelerations are allocated directly.
@@ -126,6 +131,8 @@ class BridgeDaemon:
             raise ValueError("give a trajectory or a setpoints URL (service mode)")
         cfg = config or BridgeConfig()
         validate(cfg)  # also after changes made to the object since it was built
+        if cfg.control == "position" and setpoints_url is not None:
+            raise ValueError("control 'position' flies a trajectory, not a planner's setpoints")
         self.log_dir = Path(log_dir) if log_dir is not None else None
         tlog = self._prepare_log_dir()
         self.session = s = Session(url, flavor, cfg, setpoints_url, signing_key, tlog)
@@ -230,6 +237,7 @@ class BridgeDaemon:
                 and self.arming.await_setpoints()
                 and self.arming.arm_and_switch()
                 and self.arming.spool_up()
+                and self.arming.take_off(self.flight)
             )
             if ok:
                 self.flight.fly(duration)

@@ -101,6 +101,12 @@ class Flavor:
     mode_before_arm: bool
     #: custom_modes in which arming is refused (the SITL peer models it).
     unarmable_modes: tuple[int, ...]
+    #: ``control = "position"``: the mode that follows SET_POSITION_TARGET_LOCAL_NED (PX4
+    #: OFFBOARD; ArduCopter GUIDED, where GUIDED_NOGPS follows attitude targets only), and
+    #: whether the vehicle must take off by itself first (MAV_CMD_NAV_TAKEOFF: ArduCopter's
+    #: GUIDED holds a landed vehicle on the ground whatever position it is sent).
+    position_mode: int
+    position_takeoff: bool
     #: SITL peer: leave one PARAM_REQUEST_READ in this many unanswered (0: answer all).
     unanswered_param_every: int
     #: SITL peer over ``tcpin``: hold received bytes this long and lose them on a disconnect.
@@ -277,6 +283,8 @@ PX4 = PX4Flavor(
     angle_boost_param=None,
     mode_before_arm=False,
     unarmable_modes=(),
+    position_mode=px4_custom_mode(PX4_OFFBOARD),
+    position_takeoff=False,
     unanswered_param_every=5,  # PX4 SITL left one request in five unanswered
     tcp_parse_delay=None,
 )
@@ -300,6 +308,8 @@ ARDUPILOT = ArduPilotFlavor(
     angle_boost_param="ATC_ANG_BOOST",
     mode_before_arm=True,
     unarmable_modes=(APM_LAND,),
+    position_mode=APM_GUIDED,
+    position_takeoff=True,
     unanswered_param_every=0,
     tcp_parse_delay=0.02,  # ArduCopter SITL drops unparsed bytes when the client disconnects
 )

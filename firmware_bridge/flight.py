@@ -34,6 +34,7 @@ from rtalloc.core.allocator_base import AllocatorBase
 from rtalloc.core.analytic import SaturatedClosedFormAllocator
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.native import NativeUnavailableError
+from rtalloc.core.result import AllocationResult, AllocationStatus
 from rtalloc.core.sqp import SQPAllocator, SQPSettings
 from rtalloc.core.tilt_limited import TiltLimitedAllocator
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats, lock_memory
@@ -50,6 +51,10 @@ M = mavlink2
 
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
+#: The row of a tick flown by the autopilot's own controller: no allocation.
+_NO_ALLOCATION = AllocationResult(
+    np.full(4, math.nan), AllocationStatus.CONVERGED, 0, 0, 0, math.nan, math.nan, 0.0
+)
 #: Time, bytes received and sent, bad frames, and bytes per message id each way.
 _LinkSnapshot = tuple[float, int, int, int, dict[int, int], dict[int, int]]
 
@@ -93,6 +98,18 @@ class Flight:
         #: In flight: the age of the state each tick flew on.
         self.state_ages = Histogram()
         self.link_in_flight: dict[str, Any] | None = None
+        #: ``control = "position"``: position targets to the autopilot's own controller.
+        self.autopilot_control = session.config.control == "position"
+        #: Where the trajectory is relative to, when the vehicle took off by itself before it
+        #: (:meth:`~firmware_bridge.arming.Arming.take_off`), and the trajectory time it then
+        #: starts at [s]; None and 0: the position and the time at which the loop starts.
+        self.ground: tuple[float, float, float] | None = None
+        self.trajectory_from = 0.0
+        #: The flight's clock on the vehicle's (``time_boot_ms``, mapped by TIMESYNC) and on
+        #: the trajectory's, at the first and the last tick, and the trajectory's origin
+        #: (world frame): what aligns a recording of the vehicle's own positions with the
+        #: reference (``bridge.json``'s ``trajectory_clock``).
+        self.trajectory_clock: dict[str, Any] | None = None
 
     # -- before arming --------------------------------------------------------------------------
     def prepare(self) -> bool:
@@ -100,11 +117,16 @@ class Flight:
         the arming command and the first setpoint (PX4 leaves offboard after 1 s without one);
         then the garbage collector frozen and the memory locked (if configured)."""
         s = self.session
-        try:
-            self.prepare_allocator(s.vehicle.state.attitude[2])
-        except (NativeUnavailableError, ValueError) as exc:
-            s.outcome = f"allocator unavailable: {exc}"
-            return False
+        heading = s.vehicle.state.attitude[2]
+        if self.autopilot_control:
+            self.bounds = s.setpoints.bounds = self.flight_bounds(heading)  # the idle stream's
+            s.event("flying the autopilot's own position controller (position targets)")
+        else:
+            try:
+                self.prepare_allocator(heading)
+            except (NativeUnavailableError, ValueError) as exc:
+                s.outcome = f"allocator unavailable: {exc}"
+                return False
         # The flight loop freezes the garbage collector after a full collection; collected and
         # frozen now, that collection costs microseconds at take-off instead of tens of ms.
         gc.collect()
@@ -168,11 +190,11 @@ class Flight:
         st = s.vehicle.state
         assert st.position is not None
         cfg = s.config
-        self._start = st.position
-        heading = st.attitude[2]
+        self._start = self.ground or st.position
+        self._heading = heading = st.attitude[2]
         self.start_height = self._start[2]
         allocator = self.allocator
-        if allocator is None or heading != self._allocator_heading:
+        if not self.autopilot_control and (allocator is None or heading != self._allocator_heading):
             # The heading moved since setup (estimator drift on the ground): the same engine,
             # already loaded, for the new yaw box (tens of microseconds, no compilation).
             allocator = self.prepare_allocator(heading)
@@ -197,7 +219,7 @@ class Flight:
         self._max_height = 0.0
         self._error_since = math.inf
         self.position_controller.reset()  # integrators start with the trajectory
-        self._t_start = s.now()
+        self._t_start = s.now() - self.trajectory_from
         self._budget = cfg.allocation_fraction * s.period
         self._ref0 = traj.sample(0.0) if traj else (0.0,) * 9
         s.set_stage("flying")
@@ -207,11 +229,29 @@ class Flight:
             realtime_priority=cfg.rt_priority, cpu=cfg.cpu,
         )  # fmt: skip
         before = link_snapshot(s.link, s.now())
-        stats = loop.run(duration=T)
+        self._note_clock("start")
+        stats = loop.run(duration=T - self.trajectory_from)
+        self._note_clock("end")
         stats.realtime["memory_locked"] = self.memory_locked
         self.loop_stats = stats
         self.link_in_flight = link_usage(s.link, before, s.now())
         return stats
+
+    def _note_clock(self, when: str) -> None:
+        s = self.session
+        now = s.now()
+        clock = s.vehicle.clock
+        offset = clock.offset_low()
+        vehicle = (now - offset) / clock.rate if math.isfinite(offset) else math.nan
+        tc = self.trajectory_clock = self.trajectory_clock or {
+            "origin_world_m": list(self._start),
+            "reference_origin_m": list(self._ref0[:3]),
+            "heading_rad": self._heading,
+        }
+        tc[when] = {
+            "trajectory_s": now - self._t_start,
+            "vehicle_s": vehicle if math.isfinite(vehicle) else None,
+        }
 
     def _tick(self, k: int, deadline: float) -> bool | None:
         """One tick of the loop: False ends the flight."""
@@ -226,7 +266,7 @@ class Flight:
         if self._failsafe_since is not None:
             # Level hover first, then hand over to the autopilot (LAND, in securing).
             if now - self._failsafe_since < s.config.failsafe_level_time:
-                s.setpoints.send_level()
+                self._hold()
                 return None
             s.stop_reason = "failsafe"
             return False
@@ -254,6 +294,17 @@ class Flight:
         self._allocate_and_send(t, tau, ref, pos)
         return None
 
+    def _hold(self) -> None:
+        """The failsafe's first step: level hover (attitude), or a hold where the vehicle is
+        (position targets)."""
+        s = self.session
+        if self.autopilot_control:
+            st = s.vehicle.state
+            pos = st.position or self._start
+            s.setpoints.send_position(pos, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), self._heading)
+        else:
+            s.setpoints.send_level()
+
     def _allocate_and_send(
         self,
         t: float,
@@ -262,22 +313,28 @@ class Flight:
         pos: tuple[float, float, float],
     ) -> None:
         s = self.session
-        result = self._allocator.allocate(
-            tau, self._zeta_prev, deadline=self._clock() + self._budget
-        )
-        z = result.zeta.tolist()
-        s.setpoints.send_attitude(z[0], z[1], z[2], z[3])
-        self._zeta_prev = result.zeta
-        self._saturated = result.residual > self._sat_tol
-        if self._back_calculation:
-            self._unmet = unmet_acceleration(tau, z, s.params)
+        if self.autopilot_control:  # the autopilot's own controller: the reference as is
+            s.setpoints.send_position(ref[0:3], ref[3:6], ref[6:9], self._heading)
+            result = _NO_ALLOCATION
+        else:
+            assert self._allocator is not None
+            result = self._allocator.allocate(
+                tau, self._zeta_prev, deadline=self._clock() + self._budget
+            )
+            z = result.zeta.tolist()
+            s.setpoints.send_attitude(z[0], z[1], z[2], z[3])
+            self._zeta_prev = result.zeta
+            self._saturated = result.residual > self._sat_tol
+            if self._back_calculation:
+                self._unmet = unmet_acceleration(tau, z, s.params)
         self.state_ages.add(s.vehicle.state_age())
         st = s.vehicle.state
         state = (*pos, *st.velocity, *st.attitude, *st.body_rates)
         flog = self.flightlog
         if flog.full():  # chunks could not be written for a long while: the row is lost
             flog.dropped_rows += 1
-        self._rec.record_values(t, state, ref, tau, result, (z[3], math.nan, math.nan, math.nan))
+        u1 = float(result.zeta[3])
+        self._rec.record_values(t, state, ref, tau, result, (u1, math.nan, math.nan, math.nan))
         flog.tick(t)
 
     def _check_failsafes(self, now: float) -> bool:

@@ -51,6 +51,11 @@ def euler_world_to_ned(phi: float, theta: float, psi: float) -> tuple[float, flo
     return phi, -theta, -psi
 
 
+def yaw_world_to_ned(psi: float) -> float:
+    """The paper's heading ``psi`` (about z up) as a NED yaw (about z down)."""
+    return -psi
+
+
 def quaternion_from_euler(
     roll: float, pitch: float, yaw: float
 ) -> tuple[float, float, float, float]:

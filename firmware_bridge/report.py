@@ -41,6 +41,7 @@ def summary(s: Session, flight: Flight, vehicle_state: str) -> dict[str, Any]:
         "setpoint_gaps_in_flight": sp.gaps_in_flight.summary_ms(),
         "link_budget": None if s.budget is None else s.budget.to_json(),
         "link_in_flight": flight.link_in_flight,
+        "trajectory_clock": flight.trajectory_clock,
         "state": _state_summary(s, flight),
         "notifications": [n.__dict__ for n in s.vehicle.notifications],
         "events": s.events,

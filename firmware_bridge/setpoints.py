@@ -1,4 +1,5 @@
-"""SET_ATTITUDE_TARGET from paper-frame references, and nothing unsafe ever sent.
+"""SET_ATTITUDE_TARGET (or, for comparison, SET_POSITION_TARGET_LOCAL_NED) from paper-frame
+references, and nothing unsafe ever sent.
 
 :meth:`SetpointSender.send_attitude` checks every setpoint before it leaves (finite, below
 90 deg of tilt, inside the flight's bounds, a unit quaternion, thrust in [0, 1]) and sends level
@@ -13,10 +14,16 @@ from collections.abc import Callable
 
 from firmware_bridge import frames
 from firmware_bridge.link import MavLink
+from firmware_bridge.link import mavlink2 as M
 from firmware_bridge.state_age import Histogram
 from firmware_bridge.vehicle import Commander, StateFilter
 from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
+
+#: SET_POSITION_TARGET_LOCAL_NED's type_mask for position, velocity, acceleration and yaw (the
+#: yaw rate ignored).
+POSITION_VELOCITY_ACCELERATION = M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+_ZERO = (0.0, 0.0, 0.0)
 
 
 class SetpointSender:
@@ -69,6 +76,9 @@ class SetpointSender:
         #: In flight: the gaps between setpoints.
         self.gaps_in_flight = Histogram()
         self._last_at: float | None = None
+        #: Position targets (:meth:`send_position`): the largest distance from the origin [m],
+        #: speed [m/s] and acceleration [m/s^2] sent as asked.
+        self.max_distance, self.max_speed, self.max_acceleration = 1.0e4, 50.0, 2.0 * 9.81
 
     def use_hover(self, hover: float) -> None:
         """The hover throttle, and the thrust model built from it once (not per setpoint)."""
@@ -117,6 +127,42 @@ class SetpointSender:
         self.link.mav.set_attitude_target_send(
             int(self.now() * 1000) & 0xFFFFFFFF, ts, tc, frames.IGNORE_BODY_RATES, list(q),
             0.0, 0.0, 0.0, thrust,
+        )  # fmt: skip
+        self.counts["setpoints_sent"] += 1
+        self._note_gap()
+        return ok
+
+    def send_position(
+        self,
+        position: tuple[float, ...],
+        velocity: tuple[float, ...],
+        acceleration: tuple[float, ...],
+        yaw: float,
+    ) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED for paper-frame (z up) position, velocity and
+        acceleration at heading ``yaw`` (the autopilot's own position controller flies it);
+        refuses (and sends a hold at the vehicle's position instead) anything not finite, a
+        position farther than :attr:`max_distance` from the origin, a speed above
+        :attr:`max_speed` or an acceleration above :attr:`max_acceleration`. Returns True if
+        sent as asked."""
+        vals = (*position, *velocity, *acceleration, yaw)
+        ok = len(vals) == 10 and all(map(math.isfinite, vals))
+        if ok:
+            ok = (
+                math.hypot(*position) <= self.max_distance
+                and math.hypot(*velocity) <= self.max_speed
+                and math.hypot(*acceleration) <= self.max_acceleration
+            )
+        if not ok:
+            self.counts["unsafe_setpoints"] += 1
+            st = self.vehicle.state
+            position, velocity, acceleration = st.position or (0.0, 0.0, 0.0), _ZERO, _ZERO
+            yaw = st.attitude[2]
+        p, v, a = (frames.world_to_ned(*x) for x in (position, velocity, acceleration))
+        ts, tc = self.commander.target()
+        self.link.mav.set_position_target_local_ned_send(
+            int(self.now() * 1000) & 0xFFFFFFFF, ts, tc, M.MAV_FRAME_LOCAL_NED,
+            POSITION_VELOCITY_ACCELERATION, *p, *v, *a, frames.yaw_world_to_ned(yaw), 0.0,
         )  # fmt: skip
         self.counts["setpoints_sent"] += 1
         self._note_gap()

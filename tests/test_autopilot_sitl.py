@@ -24,10 +24,12 @@ from pathlib import Path
 import premise
 import pytest
 from autopilot_rig import MAV_LANDED_STATE_ON_GROUND, Autopilot, Observer, Rig, autopilots
-from bridge_rig import free_port, read_tlog, spawn
+from bridge_rig import HOP, free_port, read_tlog, spawn
 from serial_rig import PacedRelay
 
+from firmware_bridge.arming import climb_end
 from firmware_bridge.link import MavLink
+from rtalloc.sim.trajectory import load_waypoints
 
 # One xdist group with the serial flights: a real autopilot's simulation takes most of a core,
 # and beside it the serial flights' processes waited 25-42 % of their flights (tests/premise.py,
@@ -192,6 +194,55 @@ def test_px4_check_fly_and_sigterm_over_udp(autopilots: Rig, tmp_path: Path) -> 
     assert refused <= 0.1 * s["counts"]["timesync_answers"], refused
     _sigterm_in_flight(ap, obs, tmp_path / "sigterm")
     _service_mode_climbs_and_lands(ap, obs, tmp_path / "service")
+    _position_targets_fly_the_hop(ap, obs, tmp_path / "position")
+
+
+#: The autopilot's own position controller on the HOP path (1 m up, 1 m across, down, 8 s):
+#: RMS bound [m] (the daemon's log, take-off included; measured 0.53 m on PX4 SIH, 0.29 m on
+#: ArduCopter from the top of its own take-off).
+POSITION_RMS_BOUND = 0.8
+
+
+def _position_targets_fly_the_hop(ap: Autopilot, obs: Observer, logs: Path) -> None:
+    """``--control position``: the HOP path as position, velocity and acceleration targets to
+    the autopilot's own controller (PX4 OFFBOARD; ArduCopter GUIDED after its own take-off to
+    the top of the path's climb), landed and disarmed as the autopilot reports it, every
+    tick's target a SET_POSITION_TARGET_LOCAL_NED, and the flight's clock on the vehicle's
+    recorded for the comparison benchmark (``bench/bench_vs_autopilot.py``)."""
+    logs.mkdir(parents=True)
+    hop = logs / "hop.csv"
+    hop.write_text(HOP)
+    code, out = _finish(_run(ap, logs, "--control", "position", "--trajectory", str(hop)), ap, 180)
+    s = _summary(logs)
+    done = code == 0 and s["outcome"] == "trajectory done"
+    ending = f"exit {code}, {s['outcome']!r}, failsafe {s['failsafe_reason']!r}"
+    if not premise.bounded("SITL position-target flight done", done, ending):
+        assert str(s["failsafe_reason"]).startswith("state"), s
+        assert s["vehicle_state"] in ("landed and disarmed", "never armed")
+        return
+    assert code == 0, out
+    assert s["vehicle_state"] == "landed and disarmed" and s["counts"]["unsafe_setpoints"] == 0
+    _assert_landed_and_disarmed(obs)
+    events = [e[1] for e in s["events"]]
+    assert any("autopilot's own position controller" in e for e in events), events
+    sent = [m for m in read_tlog(logs / "bridge.tlog") if m.get_srcComponent() == 191]
+    targets = [m for m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    ticks = s["loop"]["steps"]
+    assert len(targets) >= ticks and all(m.type_mask == 2048 for m in targets), len(targets)
+    clock = s["trajectory_clock"]
+    start, end = clock["start"], clock["end"]
+    if ap.flavor == "ardupilot":  # its own take-off first, to the top of the path's climb
+        top = climb_end(load_waypoints(hop))  # 3.38 s, 1.34 m: the spline rises past 1 m
+        assert any(e.startswith("taking off to ") for e in events), events
+        assert start["trajectory_s"] == pytest.approx(top, abs=0.05)
+    else:
+        assert start["trajectory_s"] == pytest.approx(0.0, abs=0.05)
+    span = end["trajectory_s"] - start["trajectory_s"]
+    assert end["vehicle_s"] - start["vehicle_s"] == pytest.approx(span, rel=0.05)
+    rms = _metrics(logs)["rms_position_error_norm_m"]
+    within = rms < POSITION_RMS_BOUND
+    if premise.bounded(f"SITL position targets RMS < {POSITION_RMS_BOUND} m", within, f"{rms}"):
+        assert within, rms
 
 
 def _service_mode_climbs_and_lands(ap: Autopilot, obs: Observer, logs: Path) -> None:
@@ -257,6 +308,7 @@ def test_arducopter_check_fly_and_sigterm_over_tcp(autopilots: Rig, tmp_path: Pa
     code, report = _check(ap, "--flavor", "ardupilot")
     _assert_ready(code, report)
     _sigterm_in_flight(ap, obs, tmp_path / "sigterm")
+    _position_targets_fly_the_hop(ap, obs, tmp_path / "position")
 
 
 @pytest.mark.parametrize(("baud", "time_scale"), [(57600, "2"), (921600, "5")])

@@ -19,14 +19,19 @@ from rtalloc import AllocationBounds, QuadParams
 class _Mav:
     def __init__(self) -> None:
         self.sent: list[tuple] = []
+        self.positions: list[tuple] = []
 
     def set_attitude_target_send(self, *args) -> None:
         self.sent.append(args)
 
+    def set_position_target_local_ned_send(self, *args) -> None:
+        self.positions.append(args)
+
 
 def _sender(clock: list[float]) -> tuple[SetpointSender, _Mav]:
     mav = _Mav()
-    vehicle = SimpleNamespace(state=SimpleNamespace(attitude=(0.0, 0.0, 0.3)))
+    state = SimpleNamespace(attitude=(0.0, 0.0, 0.3), position=(1.0, 2.0, 3.0))
+    vehicle = SimpleNamespace(state=state)
     commander = SimpleNamespace(target=lambda: (1, 1))
     counts = {"setpoints_sent": 0, "unsafe_setpoints": 0}
     s = SetpointSender(SimpleNamespace(mav=mav), vehicle, commander, QuadParams(), counts,
@@ -122,3 +127,60 @@ def test_the_state_must_be_usable_without_a_break_before_it_counts_as_steady() -
     assert not c.steady(STATE_STEADY_TIME)
     now[0] = 4.5
     assert c.steady(STATE_STEADY_TIME)
+
+
+def test_a_position_target_goes_out_in_ned_with_the_yaw_held() -> None:
+    """The reference (paper frame, z up) as SET_POSITION_TARGET_LOCAL_NED: NED axes, the
+    position, velocity and acceleration used, the yaw rate ignored, the heading as NED yaw."""
+    from firmware_bridge.link import mavlink2 as M
+
+    s, mav = _sender([2.5])
+    assert s.send_position((1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (0.5, -0.5, 1.0), 0.3)
+    (args,) = mav.positions
+    ms, _ts, _tc, frame, mask = args[:5]
+    assert ms == 2500 and frame == M.MAV_FRAME_LOCAL_NED
+    assert mask == M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    assert args[5:14] == (1.0, -2.0, -3.0, 0.1, -0.2, -0.3, 0.5, 0.5, -1.0)
+    assert args[14] == pytest.approx(-0.3) and args[15] == 0.0
+    assert s.counts == {"setpoints_sent": 1, "unsafe_setpoints": 0}
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        ((math.nan, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0),
+        ((0.0, 0.0, 1.0), (0.0, math.inf, 0.0), (0.0, 0.0, 0.0), 0.0),
+        ((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), math.nan),
+        ((2.0e4, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0),
+        ((0.0, 0.0, 1.0), (60.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0),
+        ((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 25.0), 0.0),
+    ],
+    ids=["nan position", "inf velocity", "nan yaw", "far", "fast", "hard acceleration"],
+)
+def test_an_unsafe_position_target_is_a_hold_where_the_vehicle_is(bad) -> None:
+    s, mav = _sender([1.0])
+    assert not s.send_position(*bad)
+    (args,) = mav.positions
+    assert args[5:14] == (1.0, -2.0, -3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # where it is, still
+    assert args[14] == pytest.approx(-0.3)  # its own heading
+    assert s.counts["unsafe_setpoints"] == 1
+
+
+def test_the_first_climb_ends_where_the_reference_stops_rising() -> None:
+    """ArduCopter's take-off (position targets) goes to the path's height at that time."""
+    from firmware_bridge.arming import climb_end
+    from rtalloc.sim.trajectory import ScaledTrajectory, paper_trajectory
+
+    assert climb_end(paper_trajectory()) == pytest.approx(12.0, abs=0.05)  # 2 s down, 10 up
+    scaled = ScaledTrajectory(paper_trajectory(), 2.0, 0.25)
+    assert climb_end(scaled) == pytest.approx(6.0, abs=0.05)
+    assert scaled.sample(climb_end(scaled))[2] == pytest.approx(1.25, abs=1e-3)
+
+
+def test_position_control_refuses_service_mode() -> None:
+    from firmware_bridge.daemon import BridgeDaemon
+    from firmware_bridge.flavors import PX4
+
+    with pytest.raises(ValueError, match="control 'position'"):
+        BridgeDaemon("udpin:127.0.0.1:0", PX4, None, BridgeConfig(control="position"),
+                     setpoints_url="udpin:127.0.0.1:0")  # fmt: skip

@@ -20,7 +20,8 @@ per flight: RMS and max position error over the window and per segment, the tilt
 autopilot was asked for (its own ATTITUDE_TARGET), whether the targets went out on time (the
 daemon's setpoint gaps, missed ticks) and whether the positions came in full (samples against
 the stream's rate, the largest gap). Per cell: the mean and the range over its flights.
-Writes ``bench/results/vs_autopilot.json``.
+Writes ``bench/results/vs_autopilot.json``, and each flight's row as it lands to
+``bench/results/vs_autopilot.jsonl`` (appended).
 
     python bench/bench_vs_autopilot.py                       # the whole table, 3 flights a cell
     python bench/bench_vs_autopilot.py --flights 1 --autopilots px4 --time-scales 2
@@ -32,6 +33,7 @@ import argparse
 import json
 import math
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -67,36 +69,72 @@ def _daemon_args(way: str) -> list[str]:
     return ["--control", "position"] if way == "autopilot" else ["--allocator", way]
 
 
-def fly(autopilot: str, time_scale: float, way: str, wind: float, instance: int) -> dict:
-    """One flight in a fresh SITL: the daemon's summary and the recorder's samples, analysed."""
+def _listening(url: str, timeout: float) -> bool:
+    """A TCP URL's port listens (ArduCopter's serial 1 does only once serial 0 has a client:
+    it boots then); a UDP one is taken as there."""
+    if not url.startswith("tcp:"):
+        return True
+    port = int(url.rsplit(":", 1)[1])
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.2)
+    return False
+
+
+def fly(
+    autopilot: str, time_scale: float, way: str, wind: float, instance: int, keep: Path | None
+) -> dict:
+    """One flight in a fresh SITL: the daemon's summary and the recorder's samples, analysed
+    (and both kept in ``keep``, when given, for a later look). The recorder starts once the
+    daemon has connected (ArduCopter boots only then) and well before take-off (the set-up
+    takes seconds), and sets the wind parameters before the flight."""
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         start = start_px4 if autopilot == "px4" else start_arducopter
         sitl = start(root, instance=instance)
-        rec_out = root / "recorded.npz"
-        params = [] if wind == 0 else [f"SIM_WIND_SPD={wind}", "SIM_WIND_TURB=1"]
-        rec = subprocess.Popen(
-            [sys.executable, str(HERE / "position_recorder.py"), sitl.observer_url, str(rec_out),
-             *params],
-            stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        logs = root / "logs"
+        rec_out, logs = root / "recorded.npz", root / "logs"
+        params = [] if wind == 0 else [f"SIM_WIND_SPD={wind:g}", "SIM_WIND_TURB=1"]
+        cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", sitl.daemon_url,
+               "--flavor", sitl.flavor, "--time-scale", f"{time_scale:g}", "--log-dir",
+               str(logs), *_daemon_args(way)]  # fmt: skip
+        t0 = time.monotonic()
+        d = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        rec, err = None, ""
         try:
-            assert rec.stdout is not None and "recording" in rec.stdout.readline()
-            cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", sitl.daemon_url,
-                   "--flavor", sitl.flavor, "--time-scale", f"{time_scale:g}", "--log-dir",
-                   str(logs), *_daemon_args(way)]  # fmt: skip
-            t0 = time.monotonic()
-            d = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+            if not _listening(sitl.observer_url, 60.0):
+                return {"error": f"{sitl.observer_url} not listening", "exit": None}
+            rec = subprocess.Popen(
+                [sys.executable, str(HERE / "position_recorder.py"), sitl.observer_url,
+                 str(rec_out), *params],
+                stdout=subprocess.PIPE, text=True,
+            )  # fmt: skip
+            assert rec.stdout is not None
+            started = "recording" in rec.stdout.readline()
+            _, err = d.communicate(timeout=600)
             wall = time.monotonic() - t0
         finally:
-            rec.send_signal(signal.SIGTERM)
-            rec.wait(30)
+            if d.poll() is None:
+                d.send_signal(signal.SIGINT)
+                d.wait(120)
+            if rec is not None:
+                rec.send_signal(signal.SIGTERM)
+                rec.wait(30)
             sitl.stop()
+        if not started or not rec_out.exists():
+            return {"error": "the recorder did not record", "exit": d.returncode}
         summary = json.loads((logs / "bridge.json").read_text())
         recorded = dict(np.load(rec_out))
+        if keep is not None:
+            keep.mkdir(parents=True, exist_ok=True)
+            (keep / "bridge.json").write_text(json.dumps(summary))
+            np.savez(keep / "recorded.npz", **recorded)
     row = analyse(summary, recorded, time_scale)
     row.update(exit=d.returncode, wall_s=round(wall, 1))
+    if d.returncode != 0:
+        row["stderr_tail"] = err[-600:]
     return row
 
 
@@ -125,13 +163,19 @@ def analyse(summary: dict, recorded: dict[str, np.ndarray], time_scale: float) -
     world = np.column_stack([pos[:, 1], -pos[:, 2], -pos[:, 3]])  # NED -> the paper's NWU
     origin, ref0 = np.array(clock["origin_world_m"]), np.array(clock["reference_origin_m"])
     lo, hi = (w / time_scale for w in WINDOW)
+    hi = min(hi, clock["end"]["trajectory_s"])  # a flight ended early: what it flew
     inside = (t >= lo) & (t <= hi)
     if inside.sum() < 10:
         return {**out, "error": f"{int(inside.sum())} recorded samples in the window"}
     ref = np.array([traj.sample(float(v))[:3] for v in t[inside]]) - ref0 + origin
-    err = np.linalg.norm(world[inside] - ref, axis=1)
+    diff = world[inside] - ref
+    err = np.linalg.norm(diff, axis=1)
     out["rms_m"] = round(float(np.sqrt(np.mean(err**2))), 3)
     out["max_m"] = round(float(err.max()), 3)
+    # Split: a height estimate that drifts (PX4 SIH) shows in the vertical part, a lag on the
+    # path in the horizontal one.
+    out["rms_horizontal_m"] = round(float(np.sqrt(np.mean(np.sum(diff[:, :2] ** 2, axis=1)))), 3)
+    out["rms_vertical_m"] = round(float(np.sqrt(np.mean(diff[:, 2] ** 2))), 3)
     ts_in = t[inside]
     out["segments"] = {}
     for name, (a, b) in SEGMENTS.items():
@@ -187,12 +231,13 @@ def _cells(args: argparse.Namespace) -> list[tuple[str, float, str, float]]:
     return cells
 
 
-def _spread(rows: list[dict], key: str) -> str:
+def _spread(rows: list[dict], key: str, digits: int = 3) -> str:
+    """The mean over the rows, and the range where there are several."""
     vals = [r[key] for r in rows if isinstance(r.get(key), float)]
     if not vals:
         return "-"
-    mean = sum(vals) / len(vals)
-    return f"{mean:.3f}" if len(vals) == 1 else f"{mean:.3f} ({min(vals):.3f}-{max(vals):.3f})"
+    mean, f = sum(vals) / len(vals), f".{digits}f"
+    return f"{mean:{f}}" if len(vals) == 1 else f"{mean:{f}} ({min(vals):{f}}-{max(vals):{f}})"
 
 
 def table(results: list[dict]) -> str:
@@ -202,8 +247,10 @@ def table(results: list[dict]) -> str:
         "|---|---:|---:|---|---:|---|---|---|---|---|---|",
     ]
     for cell in results:
-        rows = cell["flights"]
-        done = sum(r["outcome"] == "trajectory done" for r in rows)
+        # The figures are the flights flown to the end (a failsafe's landing is not tracking).
+        every = cell["flights"]
+        rows = [r for r in every if r.get("outcome") == "trajectory done"]
+        done = len(rows)
 
         def seg(name: str, rows: list[dict] = rows) -> str:
             seg_rows = [r["segments"][name] for r in rows if name in r.get("segments", {})]
@@ -211,11 +258,22 @@ def table(results: list[dict]) -> str:
 
         lines.append(
             f"| {cell['autopilot']} | {cell['time_scale']:g} | {cell['wind']:g} | {cell['way']} "
-            f"| {done}/{len(rows)} | {_spread(rows, 'rms_m')} | {_spread(rows, 'max_m')} "
-            f"| {seg('straight 1')} | {seg('circle')} | {_spread(rows, 'tilt_max_deg')} "
+            f"| {done}/{len(every)} | {_spread(rows, 'rms_m')} | {_spread(rows, 'max_m')} "
+            f"| {seg('straight 1')} | {seg('circle')} | {_spread(rows, 'tilt_max_deg', 1)} "
             f"| {_spread(rows, 'thrust_max')} |"
         )
     return "\n".join(lines)
+
+
+def cells_of(rows: list[dict]) -> list[dict]:
+    """Rows (of ``vs_autopilot.jsonl``) grouped into cells, in the order they first appear."""
+    cells: dict[tuple, dict] = {}
+    for r in rows:
+        key = (r["autopilot"], r["time_scale"], r["way"], r["wind"])
+        cell = cells.setdefault(key, dict(zip(("autopilot", "time_scale", "way", "wind"), key,
+                                              strict=True), flights=[]))  # fmt: skip
+        cell["flights"].append(r)
+    return list(cells.values())
 
 
 def main() -> None:
@@ -227,7 +285,23 @@ def main() -> None:
     ap.add_argument("--ways", type=lambda s: s.split(","), default=list(WAYS))
     ap.add_argument("--wind", type=lambda s: [float(v) for v in s.split(",") if v],
                     default=[3.0, 6.0], help="ArduCopter, time scale 1 ('': none)")  # fmt: skip
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="keep each flight's bridge.json and recording here")  # fmt: skip
+    ap.add_argument(
+        "--table-from",
+        type=Path,
+        default=None,
+        metavar="JSONL",
+        help="print the table of the rows in JSONL (vs_autopilot.jsonl) and exit",
+    )
     args = ap.parse_args()
+    if args.table_from is not None:
+        rows = [json.loads(x) for x in args.table_from.read_text().splitlines() if x.strip()]
+        print(table(cells_of(rows)))
+        return
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True, cwd=HERE).stdout.strip()  # fmt: skip
+    RESULTS.mkdir(exist_ok=True)
     results = []
     flown = 0
     for autopilot, ts, way, wind in _cells(args):
@@ -237,15 +311,17 @@ def main() -> None:
             # PX4 SITL's onboard port is 14540 + its instance up to instance 9 only; two
             # instances in turn keep a port that was just closed out of the next flight's way.
             flown += 1
-            row = fly(autopilot, ts, way, wind, 5 + flown % 2)
+            keep = None
+            if args.keep is not None:
+                keep = args.keep / f"{autopilot}-{ts:g}-{way}-{wind:g}-{flown}"
+            row = fly(autopilot, ts, way, wind, 5 + flown % 2, keep)
             cell["flights"].append(row)
-            print(json.dumps({k: cell[k] for k in ("autopilot", "time_scale", "way", "wind")}
-                             | row), flush=True)  # fmt: skip
+            line = {k: cell[k] for k in ("autopilot", "time_scale", "way", "wind")} | row
+            print(json.dumps(line), flush=True)
+            with (RESULTS / "vs_autopilot.jsonl").open("a") as f:  # kept whatever comes next
+                f.write(json.dumps({"commit": commit, **line}) + "\n")
         results.append(cell)
     print(table(results))
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True, cwd=HERE).stdout.strip()  # fmt: skip
-    RESULTS.mkdir(exist_ok=True)
     out = {"machine": machine(), "commit": commit, "window_paper_s": WINDOW, "cells": results}
     (RESULTS / "vs_autopilot.json").write_text(json.dumps(out, indent=2, default=float) + "\n")
     if any(math.isnan(r.get("rms_m", math.nan)) for c in results for r in c["flights"]):

@@ -141,7 +141,8 @@ class SetpointSender:
     ) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED for paper-frame (z up) position, velocity and
         acceleration at heading ``yaw`` (the autopilot's own position controller flies it);
-        refuses (and sends a hold at the vehicle's position instead) anything not finite, a
+        refuses (and sends a hold at the vehicle's position instead, or nothing while that is
+        unknown) anything not finite, a
         position farther than :attr:`max_distance` from the origin, a speed above
         :attr:`max_speed` or an acceleration above :attr:`max_acceleration`. Returns True if
         sent as asked."""
@@ -156,8 +157,9 @@ class SetpointSender:
         if not ok:
             self.counts["unsafe_setpoints"] += 1
             st = self.vehicle.state
-            position, velocity, acceleration = st.position or (0.0, 0.0, 0.0), _ZERO, _ZERO
-            yaw = st.attitude[2]
+            if st.position is None:  # no position to hold at: nothing (never the origin)
+                return False
+            position, velocity, acceleration, yaw = st.position, _ZERO, _ZERO, st.attitude[2]
         p, v, a = (frames.world_to_ned(*x) for x in (position, velocity, acceleration))
         ts, tc = self.commander.target()
         self.link.mav.set_position_target_local_ned_send(

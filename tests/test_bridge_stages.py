@@ -166,6 +166,13 @@ def test_an_unsafe_position_target_is_a_hold_where_the_vehicle_is(bad) -> None:
     assert s.counts["unsafe_setpoints"] == 1
 
 
+def test_an_unsafe_position_target_without_a_position_to_hold_at_sends_nothing() -> None:
+    s, mav = _sender([1.0])
+    s.vehicle.state.position = None
+    assert not s.send_position((math.nan, 0.0, 1.0), (0.0,) * 3, (0.0,) * 3, 0.0)
+    assert mav.positions == [] and s.counts["unsafe_setpoints"] == 1
+
+
 def test_the_first_climb_ends_where_the_reference_stops_rising() -> None:
     """ArduCopter's take-off (position targets) goes to the path's height at that time."""
     from firmware_bridge.arming import climb_end

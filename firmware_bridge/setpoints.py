@@ -142,10 +142,9 @@ class SetpointSender:
         """SET_POSITION_TARGET_LOCAL_NED for paper-frame (z up) position, velocity and
         acceleration at heading ``yaw`` (the autopilot's own position controller flies it);
         refuses (and sends a hold at the vehicle's position instead, or nothing while that is
-        unknown) anything not finite, a
-        position farther than :attr:`max_distance` from the origin, a speed above
-        :attr:`max_speed` or an acceleration above :attr:`max_acceleration`. Returns True if
-        sent as asked."""
+        unknown) anything not finite, a position farther than :attr:`max_distance` from the
+        origin, a speed above :attr:`max_speed` or an acceleration above
+        :attr:`max_acceleration`. Returns True if sent as asked."""
         vals = (*position, *velocity, *acceleration, yaw)
         ok = len(vals) == 10 and all(map(math.isfinite, vals))
         if ok:

@@ -194,6 +194,14 @@ def test_px4_check_fly_and_sigterm_over_udp(autopilots: Rig, tmp_path: Path) -> 
     assert refused <= 0.1 * s["counts"]["timesync_answers"], refused
     _sigterm_in_flight(ap, obs, tmp_path / "sigterm")
     _service_mode_climbs_and_lands(ap, obs, tmp_path / "service")
+
+
+def test_px4_flies_position_targets_through_its_own_controller(autopilots: Rig, tmp_path: Path):
+    """``--control position`` on a PX4 booted for it: SIH's battery drains with the time since
+    boot, and as the fifth flight on one PX4 (in a clean-clone run) PX4's own low-battery
+    failsafe ended it ("Failsafe activated", "Disarmed by lockdown")."""
+    ap = autopilots.start("px4")
+    obs = autopilots.observe(ap)
     _position_targets_fly_the_hop(ap, obs, tmp_path / "position")
 
 

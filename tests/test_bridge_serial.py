@@ -401,12 +401,14 @@ def test_a_radio_slower_than_its_uart_is_refused_on_the_states_age(tmp_path) -> 
 
 
 def test_a_line_whose_errors_come_in_bursts_is_refused_with_their_runs(tmp_path) -> None:
-    """1 % of the bytes flipped at 115,200 baud, in bursts of about 250 bytes (a frame is
-    about 50): about 1 % of the frames lost, which as independent loss would fly at 50 Hz;
-    in runs of several frames the state would be older than 0.25 s within a minute, and the
-    budget refuses with the runs measured (tests/test_bridge_serial_units.py checks the
-    budget's chance against a line's)."""
-    code, r, mon = _check_over(tmp_path, 115200, bit_error=0.01, burst_bytes=250.0)
+    """2 % of the bytes flipped at 115,200 baud, in bursts of about 500 bytes (a frame is
+    about 50): about 1.1 % of the frames lost, which as independent loss would fly at 50 Hz;
+    in runs of 5 to 6 frames (measured) the state would be older than 0.25 s every few
+    seconds, and the budget refuses with the runs measured
+    (tests/test_bridge_serial_units.py checks the budget's chance against a line's). With
+    1 % in bursts of 250 bytes the runs measured 4.3 here and fewer on the CI machine, where
+    the flight was then planned: too close to the line for a test."""
+    code, r, mon = _check_over(tmp_path, 115200, bit_error=0.02, burst_bytes=500.0)
     assert code == 1, r
     loss, run = r["link"]["frame_loss"], r["link"]["loss_run_frames"]
     assert 0.002 < loss < 0.1 and run > 2.0, r["link"]

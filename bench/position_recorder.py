@@ -7,9 +7,10 @@ not there; this one only reads. It asks its own link for LOCAL_POSITION_NED and 
 at 50 Hz (SET_MESSAGE_INTERVAL, every 5 s), keeps each sample with the vehicle's own
 ``time_boot_ms``, and on SIGTERM or SIGINT writes them to ``OUT`` (npz: ``position`` rows of
 ``time_boot_ms, x, y, z`` in NED [ms, m]; ``attitude_target`` rows of ``time_boot_ms, w, x, y,
-z, thrust``) and exits 0.
+z, thrust``) and exits 0. Parameters given as ``NAME=VALUE`` after ``OUT`` (ArduCopter's
+``SIM_WIND_*``) are set first, each until the autopilot echoes its value.
 
-    python bench/position_recorder.py URL OUT.npz
+    python bench/position_recorder.py URL OUT.npz [NAME=VALUE ...]
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pymavlink import mavutil
 M = mavutil.mavlink
 #: The messages asked for, and their rate [Hz].
 STREAMS = ((M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0), (M.MAVLINK_MSG_ID_ATTITUDE_TARGET, 50.0))
-#: Parameters set before the flight, given as NAME=VALUE after OUT (ArduCopter's SIM_WIND_*).
+#: How often the streams are asked for again [s] (a reboot or another client may change them).
 ASK_EVERY = 5.0
 
 

@@ -79,8 +79,9 @@ class VehicleSetup:
 
     def plan_link(self, measure: bool = False) -> bool:
         """The link budget (:mod:`firmware_bridge.budget`). Where the capacity is known (or
-        ``measure``), what the vehicle sends on its own and the share of its frames lost are
-        measured for :data:`VEHICLE_SENDS_WINDOW` (elsewhere the loss since connecting is
+        ``measure``), what the vehicle sends on its own, the share of its frames lost and the
+        mean run they are lost in are measured for :data:`VEHICLE_SENDS_WINDOW`, longer on a
+        lossy link (up to :data:`LOSS_WINDOW_MAX`; elsewhere the loss since connecting is
         used); commands are then retried enough for the loss. False: refused (the outcome says
         why)."""
         s = self.session

@@ -128,13 +128,18 @@ def _assert_paper_flight(code: int, out: str, logs: Path, obs: Observer) -> dict
 
 
 def _sigterm_in_flight(ap: Autopilot, obs: Observer, logs: Path) -> None:
-    """SIGTERM once the vehicle is airborne: LAND confirmed, then disarmed on the ground."""
+    """SIGTERM once the vehicle is airborne: LAND confirmed, then disarmed on the ground.
+
+    Airborne is 0.3 m above where it stood: the estimator's height on the ground is not 0
+    (PX4 SIH read -0.7 m after boot, and it wanders between flights; the path at time scale 2
+    climbs 1.25 m)."""
+    ground = obs.altitude or 0.0
     d = _run(ap, logs, "--time-scale", "2")
     stage = None
     end = time.monotonic() + 120
     while time.monotonic() < end and d.poll() is None:
         stage = _stage(logs)
-        if stage == "flying" and (obs.altitude or 0.0) > 0.3:
+        if stage == "flying" and (obs.altitude or ground) - ground > 0.3:
             break
         time.sleep(0.1)
     if stage != "flying":
@@ -142,7 +147,7 @@ def _sigterm_in_flight(ap: Autopilot, obs: Observer, logs: Path) -> None:
         s = _summary(logs)
         refused = code == 1 and " old (bound " in s["outcome"]
         assert refused and not premise.bounded("SITL SIGTERM flight armed", False, s["outcome"]), (
-            stage, code, s["outcome"],
+            stage, code, s["outcome"], f"ground {ground:.2f} m, highest {obs.max_altitude:.2f} m",
         )  # fmt: skip
         assert s["vehicle_state"] == "never armed"
         return

@@ -90,10 +90,11 @@ native = Extension(
             "rtalloc_qp.c",
             "rtalloc_timing.c",
             "rtalloc_flight.c",
+            "rtalloc_rtloop.c",
             "rtalloc_pyext.c",
         )
     ],
-    libraries=["m"] if os.name == "posix" else [],
+    libraries=["m", "pthread"] if os.name == "posix" else [],
     optional=True,
 )
 

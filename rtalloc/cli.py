@@ -42,12 +42,15 @@ from rtalloc.core.sqp_settings import (
     REALTIME_MAX_ITERATIONS,
     Engine,
 )
+from rtalloc.rt.realtime_sim import LOOPS
 from rtalloc.sim.control import AntiWindup
 from rtalloc.sim.methods import METHODS, SCENARIOS, SQPOptions
 
 if TYPE_CHECKING:
     from rtalloc.rt.realtime import LoopStats
+    from rtalloc.rt.realtime_sim import RealTimeRun
     from rtalloc.sim.metrics import RunMetrics
+    from rtalloc.sim.trajectory import Trajectory
 
 
 def add_sqp_options(p: argparse.ArgumentParser) -> None:
@@ -255,8 +258,31 @@ def _live_line(stats: LoopStats) -> None:
     sys.stderr.flush()
 
 
-def _run(args: argparse.Namespace) -> int:
+def _fly_realtime(
+    args: argparse.Namespace, method: str, out: Path, trajectory: Trajectory | None, live: bool
+) -> RealTimeRun:
+    """``rtalloc run``'s flight, as its options say."""
     from rtalloc.rt.realtime_sim import run_realtime
+
+    return run_realtime(
+        method,
+        args.rate,
+        args.duration,
+        out,
+        trajectory=trajectory,
+        realtime_priority=args.rt_priority,
+        cpu=args.cpu,
+        figures=not args.no_figures,
+        on_tick=_live_line if live else None,
+        options=sqp_options(args),
+        time_scale=args.time_scale,
+        loop=args.loop,
+        memory_lock=args.lock_memory,
+    )
+
+
+def _run(args: argparse.Namespace) -> int:
+    from rtalloc.rt.realtime_sim import LoopChoiceError
     from rtalloc.sim.trajectory import load_waypoints
 
     method = args.method or next(m for m in SCENARIOS[args.scenario] if m.startswith("sqp"))
@@ -274,19 +300,11 @@ def _run(args: argparse.Namespace) -> int:
         f"flying {method} {pace} at {args.rate:g} Hz for {args.duration:g} s "
         "(Ctrl-C or SIGTERM stops and still writes the outputs)"
     )
-    run = run_realtime(
-        method,
-        args.rate,
-        args.duration,
-        out,
-        trajectory=trajectory,
-        realtime_priority=args.rt_priority,
-        cpu=args.cpu,
-        figures=not args.no_figures,
-        on_tick=_live_line if live else None,
-        options=sqp_options(args),
-        time_scale=args.time_scale,
-    )
+    try:
+        run = _fly_realtime(args, method, out, trajectory, live)
+    except LoopChoiceError as exc:  # --loop native-* for a method the compiled loop cannot fly
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if live:
         sys.stderr.write("\n")
     s = run.stats.summary()
@@ -298,7 +316,8 @@ def _run(args: argparse.Namespace) -> int:
         f"lateness p50/p99/max {lat['p50']:.1f} / {lat['p99']:.1f} / {lat['max']:.1f} us; "
         f"compute p50/p99/max {comp['p50']:.1f} / {comp['p99']:.1f} / {comp['max']:.1f} us\n"
         f"scheduler {s['realtime']['scheduler']}, affinity {s['realtime']['affinity']}, "
-        f"allocator engine {run.engine}"
+        f"allocator engine {run.engine}, loop {run.log.loop}"
+        + (f"; {s['starved']} ticks starved of their reference" if s["starved"] else "")
     )
     print(summary_table({method: run}))
     if run.lost_rows:
@@ -647,6 +666,19 @@ def _add_run(sub: _Commands) -> None:
         type=number(0, 4095, integer=True),
         default=None,
         help="pin to this CPU (warns if refused)",
+    )
+    r.add_argument(
+        "--lock-memory",
+        action="store_true",
+        help="lock the process's memory (mlockall) so no page fault stalls a tick (warns if "
+        "refused)",
+    )
+    r.add_argument(
+        "--loop",
+        choices=["auto", *LOOPS],
+        default="auto",
+        help="what ticks: the loop in a native thread (auto, wherever the compiled loop flies "
+        "the method), the Python loop calling the compiled step, or the Python loop and step",
     )
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--quiet", action="store_true", help="no live statistics")

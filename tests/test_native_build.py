@@ -30,6 +30,7 @@ from rtalloc.core.result import AllocationStatus
 from rtalloc.core.small_linalg import cholesky4, cholesky4_solve, solve_spd
 from rtalloc.core.sqp_settings import Hessian
 from rtalloc.core.valley import GOLDEN_STEPS, GRID_INTERVALS
+from rtalloc.rt import native_thread
 from rtalloc.sim import native_loop
 from rtalloc.sim.control import AntiWindup
 
@@ -74,6 +75,8 @@ MIRRORS = {
     native_loop.Flight: "rtalloc_flight",
     native_loop.FlightLog: "rtalloc_flight_log",
     native_loop.FlightState: "rtalloc_flight_state",
+    native_thread.LoopConfig: "rtalloc_rtloop_config",
+    native_thread.ThreadStats: "rtalloc_rtloop_stats",
 }
 
 

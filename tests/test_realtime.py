@@ -263,11 +263,12 @@ def test_closed_loop_allocates_nothing_per_step(engine: str) -> None:
 
 
 @pytest.mark.e2e  # wall clock: 2 s of real time at 250 Hz
-@pytest.mark.parametrize("loop", ["native", "python"])
+@pytest.mark.parametrize("loop", ["native-thread", "native-step", "python"])
 def test_real_time_smoke_run(tmp_path: Path, loop: str) -> None:
+    engine = "python" if loop == "python" else "native"
     run = run_realtime(rate=250.0, duration=2.0, out_dir=tmp_path, figures=False,
-                       options=SQPOptions(engine=loop))  # fmt: skip
-    assert run.log.loop == loop and run.engine == loop
+                       options=SQPOptions(engine=engine), loop=loop)  # fmt: skip
+    assert run.log.loop == {"native-step": "native"}.get(loop, loop) and run.engine == engine
     s = run.stats.summary()
     assert 490 <= s["steps"] + s["skipped"] <= 502  # every tick ran or was skipped
     assert s["wall_time_s"] == pytest.approx(2.0, abs=0.1)

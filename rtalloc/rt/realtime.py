@@ -70,6 +70,10 @@ class LoopStats:
         What was requested and granted: ``{"scheduler": ..., "affinity": ...}``.
     interrupted : bool
         True when the loop ended on KeyboardInterrupt.
+    held, starved : int
+        The native thread's (:mod:`rtalloc.rt.native_thread`; 0 elsewhere): samples flown on
+        the held reference (skipped deadlines and starved ticks), and ticks whose reference
+        row its caller had not refilled in time (a flagged fallback).
     """
 
     rate: float
@@ -84,6 +88,8 @@ class LoopStats:
     wall_time: float = 0.0
     realtime: dict[str, Any] = field(default_factory=dict)
     interrupted: bool = False
+    held: int = 0
+    starved: int = 0
 
     @property
     def miss_rate(self) -> float:
@@ -108,6 +114,8 @@ class LoopStats:
             "wall_time_s": self.wall_time,
             "realtime": self.realtime,
             "interrupted": self.interrupted,
+            "held": self.held,
+            "starved": self.starved,
         }
 
 

@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +30,7 @@ from rtalloc.core.bounds import AllocationBounds
 from rtalloc.core.params import QuadParams
 from rtalloc.core.sqp import SQPSettings
 from rtalloc.core.sqp_settings import Engine
+from rtalloc.rt.native_thread import BUFFER_SECONDS, NativeThreadLoop
 from rtalloc.rt.realtime import FixedRateLoop, LoopStats
 from rtalloc.sim.chunks import ChunkedRows, ChunkWriter
 from rtalloc.sim.methods import SQPOptions, engine_of
@@ -101,8 +103,10 @@ class RealTimeStep:
     def __call__(self, k: int, deadline: float) -> bool | None:
         closed = self.closed
         behind = k - self.offset - closed.k
-        if behind > 0:
-            closed.hold(behind)  # ticks skipped after an overrun
+        if behind > 0:  # ticks skipped after an overrun; never past the flight's end
+            closed.hold(min(behind, max(self.samples - closed.k, 0)))
+        if closed.k >= self.samples:
+            return False
         x_before = list(closed.plant.state_values())
         t = closed.time
         # A tick that starts late still gives the allocator a small budget from now: with a
@@ -146,8 +150,10 @@ class NativeRealTimeStep:
         recorder: LogRecorder | None = None,
         chunks: ChunkedRows | None = None,
         reference: Callable[[int], tuple[float, ...]] | None = None,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.flight = flight
+        self.clock = clock  # the loop's clock (injectable for tests)
         self.ring = flight.ring
         if self.ring and reference is None:
             raise ValueError("a flight with rolling buffers needs its reference function")
@@ -170,14 +176,14 @@ class NativeRealTimeStep:
     def __call__(self, k: int, deadline: float) -> bool | None:
         flight, state = self.flight, self.flight.state
         behind = k - self.offset - state.k
-        if behind > 0:
-            flight.hold(behind)  # ticks skipped after an overrun
+        if behind > 0:  # ticks skipped after an overrun; never past the flight's end
+            flight.hold(min(behind, self.samples - state.k))
         if state.k >= self.samples:
             return False
         sample = state.k
         if self.count and self.ring and sample - self.rows[0] >= self.ring:
             self._drain()  # the ring is about to come round to rows not yet in a chunk
-        now = time.perf_counter()
+        now = self.clock()
         budget = max(deadline - self.period + self.budget, now + self.floor) - now
         flown, end = flight.run(sample + 1, budget)
         if flown:
@@ -243,6 +249,61 @@ class RealTimeRun:
     log_errors: int = 0
 
 
+#: How ``rtalloc run`` flies: the fixed-rate loop in a native thread
+#: (:mod:`~rtalloc.rt.native_thread`), the Python loop calling the compiled step once per tick,
+#: or the Python loop and step.
+LOOPS = ("native-thread", "native-step", "python")
+
+
+class LoopChoiceError(ValueError):
+    """A loop that does not exist, or a compiled loop asked for a method it cannot fly."""
+
+
+def loop_kind(loop: str, engine: Engine | str, allocator: AllocatorBase) -> str:
+    """The loop that flies: ``loop`` if the compiled loop can fly ``allocator``
+    (:class:`LoopChoiceError` otherwise); for ``auto`` the native thread where ``engine``
+    lets the compiled loop fly it, else Python."""
+    if loop not in ("auto", *LOOPS):
+        raise LoopChoiceError(f"loop must be auto or one of {LOOPS}, got {loop!r}")
+    if loop == "python":
+        return loop
+    try:
+        native = loop_for(Engine.NATIVE if loop != "auto" else engine, allocator)
+    except ValueError as exc:
+        raise LoopChoiceError(f"--loop {loop}: {exc}") from None
+    if loop == "auto":
+        return "native-thread" if native is Engine.NATIVE else "python"
+    return loop
+
+
+def _native_flight(
+    allocator: AllocatorBase,
+    trajectory: Trajectory,
+    params: QuadParams,
+    config: SimulationConfig,
+    samples: int,
+    rows: int,
+) -> tuple[NativeFlight, Callable[[int], tuple[float, ...]]]:
+    """The compiled flight of ``samples`` samples with ``rows`` reference and log rows
+    (rolling when fewer than the samples), and its reference function."""
+    period = config.control_period
+    _, plant_cfg, x0 = plant_setup(trajectory, params, config, None)
+    sample = trajectory.sample
+    ref = np.array([sample(k * period) for k in range(rows)], dtype=np.float64)
+    periods = (period, config.attitude_period)
+    flight = NativeFlight(allocator, (params, plant_cfg), config.controller, periods, x0, ref,
+                          samples=samples)  # fmt: skip
+    return flight, lambda k: sample(k * period)
+
+
+def _chunks(config: SimulationConfig, chunk_dir: Path | None) -> ChunkedRows:
+    writer = None
+    if chunk_dir is not None:
+        shutil.rmtree(chunk_dir, ignore_errors=True)  # an earlier run's leftovers
+        writer = ChunkWriter(chunk_dir)
+    return ChunkedRows(writer, max(1, round(CHUNK_SECONDS / config.control_period)))
+
+
 def real_time_step(
     allocator: AllocatorBase,
     trajectory: Trajectory,
@@ -259,33 +320,44 @@ def real_time_step(
     in chunks and the step's buffers hold a few chunks' rows whatever the flight's length;
     without, the whole log is kept in memory."""
     LogRecorder.check_capacity(samples)  # the outputs hold the whole log at the end
-    period = config.control_period
-    chunk_rows = max(1, round(CHUNK_SECONDS / period))
+    chunks = _chunks(config, chunk_dir)
     # A chunk's rows, plus the ticks a chunk takes to write (one field each) and a margin.
-    rows = samples if chunk_dir is None else min(samples, 4 * chunk_rows + 64)
-    writer = None
-    if chunk_dir is not None:
-        shutil.rmtree(chunk_dir, ignore_errors=True)  # an earlier run's leftovers
-        writer = ChunkWriter(chunk_dir)
-    chunks = ChunkedRows(writer, chunk_rows)
+    rows = samples if chunk_dir is None else min(samples, 4 * chunks.rows_per_chunk + 64)
     if loop_for(engine, allocator) is Engine.NATIVE:
-        _, plant_cfg, x0 = plant_setup(trajectory, params, config, None)
-        sample = trajectory.sample
-        ref = np.array([sample(k * period) for k in range(rows)], dtype=np.float64)
-        periods = (period, config.attitude_period)
-        flight = NativeFlight(allocator, (params, plant_cfg), config.controller, periods, x0, ref,
-                              samples=samples)  # fmt: skip
+        flight, reference = _native_flight(allocator, trajectory, params, config, samples, rows)
         return NativeRealTimeStep(
             flight,
             samples,
-            period / time_scale,
+            config.control_period / time_scale,
             allocation_fraction,
             chunks=chunks,
-            reference=lambda k: sample(k * period),
+            reference=reference,
         )
     closed = ClosedLoop(allocator, trajectory, params, config)
     return RealTimeStep(closed, LogRecorder(rows), allocation_fraction, chunks=chunks,
                         samples=samples, time_scale=time_scale)  # fmt: skip
+
+
+def native_thread_loop(
+    allocator: AllocatorBase,
+    trajectory: Trajectory,
+    params: QuadParams,
+    config: SimulationConfig,
+    samples: int,
+    rate: float,
+    chunk_dir: Path | None = None,
+    **loop: Any,
+) -> NativeThreadLoop:
+    """A real-time flight of ``samples`` control samples in a native thread ticking at
+    ``rate`` (wall time), with rolling buffers of :data:`~rtalloc.rt.native_thread.BUFFER_SECONDS`
+    of flight; ``loop``: :class:`~rtalloc.rt.native_thread.NativeThreadLoop`'s options."""
+    LogRecorder.check_capacity(samples)
+    chunks = _chunks(config, chunk_dir)
+    buffer = max(round(BUFFER_SECONDS / config.control_period), 4 * chunks.rows_per_chunk)
+    rows = min(samples, buffer)
+    flight, reference = _native_flight(allocator, trajectory, params, config, samples, rows)
+    return NativeThreadLoop(flight, reference, rate, samples, chunks=chunks,
+                            min_budget_fraction=MIN_BUDGET_FRACTION, **loop)  # fmt: skip
 
 
 def run_realtime(
@@ -304,6 +376,8 @@ def run_realtime(
     spin_threshold: float = 200e-6,
     options: SQPOptions | None = None,
     time_scale: float = 1.0,
+    loop: str = "auto",
+    memory_lock: bool = False,
 ) -> RealTimeRun:
     """Fly ``method`` on the internal plant at ``rate`` Hz for ``duration`` seconds of flight.
 
@@ -313,6 +387,9 @@ def run_realtime(
     loop ticks at ``rate * time_scale``; deadlines and loop statistics are in wall time): a soak
     test of hours in minutes. With ``out_dir`` the log is written as it flies (see the module
     docstring). KeyboardInterrupt ends the run early and the outputs are still written.
+    ``loop`` (:data:`LOOPS`; ``auto``: the native thread wherever the compiled loop flies the
+    method) says what ticks; ``realtime_priority``, ``cpu`` and ``memory_lock`` are requests
+    for the ticking thread (warned about when refused).
     """
     if not 0.0 < allocation_fraction <= 1.0:
         raise ValueError(f"allocation_fraction must be in (0, 1], got {allocation_fraction!r}")
@@ -329,19 +406,39 @@ def run_realtime(
     samples = int(duration * rate) + 2
     chunk_dir = None if out_dir is None else Path(out_dir) / f"{method}.chunks"
     engine = (options or SQPOptions()).engine
-    step = real_time_step(allocator, trajectory, params, config, samples, allocation_fraction,
-                          time_scale, chunk_dir, engine)  # fmt: skip
-    writer = step.chunks.writer
-    loop = FixedRateLoop(
-        rate * time_scale,
-        step,
-        spin_threshold=spin_threshold,
-        realtime_priority=realtime_priority,
-        cpu=cpu,
-        on_tick=on_tick,
-    )
-    stats = loop.run(duration=duration / time_scale)
-    log = step.log(method)
+    kind = loop_kind(loop, engine, allocator)
+    requests = dict(spin_threshold=spin_threshold, realtime_priority=realtime_priority, cpu=cpu,
+                    on_tick=on_tick, memory_lock=memory_lock)  # fmt: skip
+    ticking: FixedRateLoop | NativeThreadLoop
+    if kind == "native-thread":
+        ticking = native_thread_loop(
+            allocator,
+            trajectory,
+            params,
+            config,
+            samples,
+            rate * time_scale,
+            chunk_dir,
+            allocation_fraction=allocation_fraction,
+            **requests,
+        )
+        stepper: RealTimeStep | NativeRealTimeStep | NativeThreadLoop = ticking
+    else:
+        stepper = real_time_step(
+            allocator,
+            trajectory,
+            params,
+            config,
+            samples,
+            allocation_fraction,
+            time_scale,
+            chunk_dir,
+            Engine.NATIVE if kind == "native-step" else Engine.PYTHON,
+        )
+        ticking = FixedRateLoop(rate * time_scale, stepper, **requests)  # type: ignore[arg-type]
+    writer = stepper.chunks.writer
+    stats = ticking.run(duration=duration / time_scale)
+    log = stepper.log(method)
     metrics = compute_metrics(
         log,
         bounds,
@@ -352,6 +449,8 @@ def run_realtime(
     run = RealTimeRun(method, log, stats, metrics, engine_of(allocator))
     if writer is not None:
         run.lost_rows, run.log_errors = writer.lost_rows, writer.errors
+    if isinstance(stepper, NativeThreadLoop):
+        run.lost_rows += stepper.lost_rows
     if out_dir is not None:
         name = "paper" if is_paper else type(trajectory).__name__
         write_outputs(run, Path(out_dir), bounds, params, config, figures, name)

@@ -16,6 +16,7 @@
 
 #include "rtalloc_embedded.h"
 #include "rtalloc_flight.h"
+#include "rtalloc_rtloop.h"
 
 #ifndef RTALLOC_SOURCE_DIGEST
 #define RTALLOC_SOURCE_DIGEST "unknown"
@@ -273,7 +274,46 @@ static PyObject *layout(PyObject *self, PyObject *unused) {
       FIELD(rtalloc_flight_state, line_head),
       FIELD(rtalloc_flight_state, k),
   };
-  PyObject *items[7], *result;
+  PyObject *rtloop_config_fields[] = {
+      FIELD(rtalloc_rtloop_config, flight),
+      FIELD(rtalloc_rtloop_config, state),
+      FIELD(rtalloc_rtloop_config, log),
+      FIELD(rtalloc_rtloop_config, row_sample),
+      FIELD(rtalloc_rtloop_config, period),
+      FIELD(rtalloc_rtloop_config, start_delay),
+      FIELD(rtalloc_rtloop_config, duration),
+      FIELD(rtalloc_rtloop_config, max_steps),
+      FIELD(rtalloc_rtloop_config, budget),
+      FIELD(rtalloc_rtloop_config, floor),
+      FIELD(rtalloc_rtloop_config, spin),
+      FIELD(rtalloc_rtloop_config, samples),
+      FIELD(rtalloc_rtloop_config, lateness),
+      FIELD(rtalloc_rtloop_config, compute),
+      FIELD(rtalloc_rtloop_config, capacity),
+      FIELD(rtalloc_rtloop_config, priority),
+      FIELD(rtalloc_rtloop_config, cpu),
+      FIELD(rtalloc_rtloop_config, costs),
+      FIELD(rtalloc_rtloop_config, n_costs),
+  };
+  PyObject *rtloop_stats_fields[] = {
+      FIELD(rtalloc_rtloop_stats, steps),
+      FIELD(rtalloc_rtloop_stats, missed),
+      FIELD(rtalloc_rtloop_stats, skipped),
+      FIELD(rtalloc_rtloop_stats, held),
+      FIELD(rtalloc_rtloop_stats, starved),
+      FIELD(rtalloc_rtloop_stats, overwritten),
+      FIELD(rtalloc_rtloop_stats, lateness_max),
+      FIELD(rtalloc_rtloop_stats, compute_max),
+      FIELD(rtalloc_rtloop_stats, wall_time),
+      FIELD(rtalloc_rtloop_stats, k),
+      FIELD(rtalloc_rtloop_stats, running),
+      FIELD(rtalloc_rtloop_stats, end),
+      FIELD(rtalloc_rtloop_stats, priority),
+      FIELD(rtalloc_rtloop_stats, cpu),
+      FIELD(rtalloc_rtloop_stats, priority_error),
+      FIELD(rtalloc_rtloop_stats, cpu_error),
+  };
+  PyObject *items[9], *result;
   int k;
   (void)self;
   (void)unused;
@@ -285,16 +325,18 @@ static PyObject *layout(PyObject *self, PyObject *unused) {
   LAYOUT(4, rtalloc_flight, flight_fields);
   LAYOUT(5, rtalloc_flight_log, flight_log_fields);
   LAYOUT(6, rtalloc_flight_state, flight_state_fields);
+  LAYOUT(7, rtalloc_rtloop_config, rtloop_config_fields);
+  LAYOUT(8, rtalloc_rtloop_stats, rtloop_stats_fields);
 #undef LAYOUT
   result = PyDict_New();
-  for (k = 0; k < 7; ++k) {
+  for (k = 0; k < 9; ++k) {
     if (!result || !items[k] ||
         PyDict_SetItem(result, PyTuple_GET_ITEM(items[k], 0), PyTuple_GET_ITEM(items[k], 1)) < 0) {
       Py_XDECREF(result);
       result = NULL;
     }
   }
-  for (k = 0; k < 7; ++k) Py_XDECREF(items[k]);
+  for (k = 0; k < 9; ++k) Py_XDECREF(items[k]);
   return result;
 }
 

@@ -21,6 +21,8 @@ EXTENSION_SOURCES = (
     "rtalloc_timing.c",
     "rtalloc_flight.h",
     "rtalloc_flight.c",
+    "rtalloc_rtloop.h",
+    "rtalloc_rtloop.c",
     "rtalloc_pyext.c",
 )
 

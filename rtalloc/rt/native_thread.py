@@ -1,7 +1,7 @@
 """The real-time flight in a native thread: ``csrc/rtalloc_rtloop.c``.
 
 :class:`NativeThreadLoop` is :class:`~rtalloc.rt.realtime.FixedRateLoop` running the step of
-:class:`~rtalloc.rt.realtime_sim.NativeRealTimeStep`, both in C, in a thread that never holds
+``rtalloc.rt.realtime_sim.NativeRealTimeStep``, both in C, in a thread that never holds
 the GIL: absolute deadlines (``clock_nanosleep`` with ``TIMER_ABSTIME``, then a spin), the
 compiled closed loop (plant, controllers, allocation) inside the tick, the same overrun policy
 (skip ahead; the skipped samples flown on the held reference) and the same statistics.
@@ -143,7 +143,7 @@ class NativeThreadLoop:
     ----------
     flight : NativeFlight
         Started, with its reference rows filled from sample 0 (rolling buffers when it has a
-        ring; see :func:`~rtalloc.rt.realtime_sim.real_time_step`).
+        ring; see ``rtalloc.rt.realtime_sim.native_thread_loop``).
     reference : callable
         ``reference(k)``: sample k's reference row (9 values), for the refills.
     rate : float
@@ -152,7 +152,7 @@ class NativeThreadLoop:
         The flight's control samples.
     allocation_fraction : float
         The allocation's deadline, as a share of the period after the tick's deadline; at least
-        :data:`~rtalloc.rt.realtime_sim.MIN_BUDGET_FRACTION` of the period from its call.
+        ``rtalloc.rt.realtime_sim.MIN_BUDGET_FRACTION`` of the period from its call.
     chunks : ChunkedRows, optional
         Where the drained rows go (every ``rows_per_chunk`` rows, a chunk written whole); with
         no writer every row is kept in memory.
@@ -160,6 +160,8 @@ class NativeThreadLoop:
         As :class:`~rtalloc.rt.realtime.FixedRateLoop`'s; priority and CPU are the thread's.
     costs : sequence of float, optional
         A virtual clock (tests).
+    min_budget_fraction : float
+        The allocation's least budget from its call, as a share of the period.
     """
 
     def __init__(

@@ -144,7 +144,7 @@ static void request_realtime(rtalloc_rtloop *l) {
     cpu_set_t set;
     int err;
     CPU_ZERO(&set);
-    if (l->c.cpu < CPU_SETSIZE) CPU_SET(l->c.cpu, &set);
+    if (l->c.cpu < CPU_SETSIZE) CPU_SET((size_t)l->c.cpu, &set);
     err = l->c.cpu < CPU_SETSIZE ? pthread_setaffinity_np(pthread_self(), sizeof set, &set) : EINVAL;
     if (err == 0)
       l->own.cpu = l->c.cpu;
@@ -250,23 +250,25 @@ int rtalloc_rtloop_join(rtalloc_rtloop *l) {
 
 /* One log row, field by field (the widths of rtalloc_flight_log's arrays). */
 static void copy_row(const rtalloc_flight_log *src, int r, const rtalloc_flight_log *dst, int m) {
-#define COPY(field, w) memcpy(dst->field + (size_t)(w) * m, src->field + (size_t)(w) * r, (w) * sizeof *src->field)
-  COPY(t, 1);
-  COPY(position, 3);
-  COPY(velocity, 3);
-  COPY(position_ref, 3);
-  COPY(velocity_ref, 3);
-  COPY(attitude, 3);
-  COPY(body_rates, 3);
-  COPY(zeta, 4);
-  COPY(tau, 3);
-  COPY(controls, 4);
-  COPY(rotor_speeds, 4);
-  COPY(residual, 1);
-  COPY(solve_time, 1);
-  COPY(iterations, 1);
-  COPY(qp_iterations, 1);
-  COPY(status, 1);
+  const size_t to = (size_t)m, from = (size_t)r;
+#define COPY(field, w) \
+  memcpy(dst->field + (w) * to, src->field + (w) * from, (w) * sizeof *src->field)
+  COPY(t, 1u);
+  COPY(position, 3u);
+  COPY(velocity, 3u);
+  COPY(position_ref, 3u);
+  COPY(velocity_ref, 3u);
+  COPY(attitude, 3u);
+  COPY(body_rates, 3u);
+  COPY(zeta, 4u);
+  COPY(tau, 3u);
+  COPY(controls, 4u);
+  COPY(rotor_speeds, 4u);
+  COPY(residual, 1u);
+  COPY(solve_time, 1u);
+  COPY(iterations, 1u);
+  COPY(qp_iterations, 1u);
+  COPY(status, 1u);
 #undef COPY
 }
 

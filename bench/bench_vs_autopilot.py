@@ -25,6 +25,8 @@ Writes ``bench/results/vs_autopilot.json``, and each flight's row as it lands to
 
     python bench/bench_vs_autopilot.py                       # the whole table, 3 flights a cell
     python bench/bench_vs_autopilot.py --flights 1 --autopilots px4 --time-scales 2
+    python bench/bench_vs_autopilot.py --autopilots ardupilot --time-scales 1 --ways sqp \
+        --wind '' --tilt-max 21       # the SQP with the autopilot's tilt instead of Table II's
 """
 
 from __future__ import annotations
@@ -65,8 +67,21 @@ WINDOW = (15.0, 85.0)
 STREAM_HZ = 50.0
 
 
-def _daemon_args(way: str) -> list[str]:
-    return ["--control", "position"] if way == "autopilot" else ["--allocator", way]
+def _daemon_args(way: str, root: Path, tilt_max: float | None) -> list[str]:
+    """The daemon's options for ``way``; a roll/pitch bound other than Table II's goes in a
+    config file (``tilt_max``)."""
+    if way == "autopilot":
+        return ["--control", "position"]
+    if tilt_max is None:
+        return ["--allocator", way]
+    config = root / "bridge.toml"
+    config.write_text(f"[bridge]\ntilt_max = {tilt_max!r}\n")
+    return ["--allocator", way, "--config", str(config)]
+
+
+def way_label(way: str, tilt_max: float | None) -> str:
+    """The table's name of a way: the daemon's with its tilt bound when not Table II's."""
+    return way if tilt_max is None or way == "autopilot" else f"{way} (tilt {tilt_max:g} deg)"
 
 
 def _listening(url: str, timeout: float) -> bool:
@@ -85,7 +100,13 @@ def _listening(url: str, timeout: float) -> bool:
 
 
 def fly(
-    autopilot: str, time_scale: float, way: str, wind: float, instance: int, keep: Path | None
+    autopilot: str,
+    time_scale: float,
+    way: str,
+    wind: float,
+    instance: int,
+    keep: Path | None,
+    tilt_max: float | None = None,
 ) -> dict:
     """One flight in a fresh SITL: the daemon's summary and the recorder's samples, analysed
     (and both kept in ``keep``, when given, for a later look). The recorder starts once the
@@ -99,7 +120,7 @@ def fly(
         params = [] if wind == 0 else [f"SIM_WIND_SPD={wind:g}", "SIM_WIND_TURB=1"]
         cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", sitl.daemon_url,
                "--flavor", sitl.flavor, "--time-scale", f"{time_scale:g}", "--log-dir",
-               str(logs), *_daemon_args(way)]  # fmt: skip
+               str(logs), *_daemon_args(way, root, tilt_max)]  # fmt: skip
         t0 = time.monotonic()
         d = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         rec, err = None, ""
@@ -285,6 +306,8 @@ def main() -> None:
     ap.add_argument("--ways", type=lambda s: s.split(","), default=list(WAYS))
     ap.add_argument("--wind", type=lambda s: [float(v) for v in s.split(",") if v],
                     default=[3.0, 6.0], help="ArduCopter, time scale 1 ('': none)")  # fmt: skip
+    ap.add_argument("--tilt-max", type=float, default=None,
+                    help="the daemon's roll/pitch bound [deg] (default Table II's 14)")  # fmt: skip
     ap.add_argument("--keep", type=Path, default=None,
                     help="keep each flight's bridge.json and recording here")  # fmt: skip
     ap.add_argument(
@@ -305,7 +328,8 @@ def main() -> None:
     results = []
     flown = 0
     for autopilot, ts, way, wind in _cells(args):
-        cell: dict[str, Any] = {"autopilot": autopilot, "time_scale": ts, "way": way,
+        label = way_label(way, args.tilt_max)
+        cell: dict[str, Any] = {"autopilot": autopilot, "time_scale": ts, "way": label,
                                 "wind": wind, "flights": []}  # fmt: skip
         for _ in range(args.flights):
             # PX4 SITL's onboard port is 14540 + its instance up to instance 9 only; two
@@ -314,7 +338,7 @@ def main() -> None:
             keep = None
             if args.keep is not None:
                 keep = args.keep / f"{autopilot}-{ts:g}-{way}-{wind:g}-{flown}"
-            row = fly(autopilot, ts, way, wind, 5 + flown % 2, keep)
+            row = fly(autopilot, ts, way, wind, 5 + flown % 2, keep, args.tilt_max)
             cell["flights"].append(row)
             line = {k: cell[k] for k in ("autopilot", "time_scale", "way", "wind")} | row
             print(json.dumps(line), flush=True)

@@ -25,6 +25,9 @@ from rtalloc.core.sqp_settings import YAW_RETURN_WEIGHT, Engine
 PAPER_THRUST_RATIO = 20.0 / (QuadParams().mass * QuadParams().g)
 
 
+#: Table II's roll and pitch bound [deg].
+TABLE_II_TILT_DEG = 14.0
+
 #: The allocators the daemon can fly: the SQP and the two baselines of rtalloc.sim.methods.
 BRIDGE_ALLOCATORS = ("sqp", "tilt-limited", "analytic-saturated")
 
@@ -92,6 +95,13 @@ class BridgeConfig:
     )
     thrust_max_ratio: float = option(
         PAPER_THRUST_RATIO, 1.05, 10.0, doc="U1 upper bound as a multiple of the hover thrust"
+    )
+    tilt_max: float = option(
+        TABLE_II_TILT_DEG,
+        1.0,
+        60.0,
+        doc="roll and pitch bound of the references [deg] (Table II: 14); the rate limits "
+        "stay Table II's",
     )
     yaw_mode: str = option(
         "hold",

@@ -139,8 +139,9 @@ class Flight:
         return not s.aborting()
 
     def flight_bounds(self, heading: float) -> AllocationBounds:
-        """Table II at the loop period, yaw around ``heading``, U1 relative to hover thrust and
-        never above what normalises to full thrust."""
+        """Table II at the loop period, yaw around ``heading``, roll and pitch within the
+        configured tilt (Table II's 14 deg by default), U1 relative to hover thrust and never
+        above what normalises to full thrust."""
         s = self.session
         hover_fraction = s.setpoints.hover_fraction
         assert hover_fraction is not None
@@ -150,6 +151,8 @@ class Flight:
         shift = np.array([0.0, 0.0, heading, 0.0])
         lower = paper.lower + shift
         upper = paper.upper + shift
+        tilt = math.radians(s.config.tilt_max)
+        lower[:2], upper[:2] = -tilt, tilt
         upper[3] = u1_max
         return AllocationBounds(lower, upper, paper.rate, paper.sample_time)
 

@@ -191,3 +191,29 @@ def test_position_control_refuses_service_mode() -> None:
     with pytest.raises(ValueError, match="control 'position'"):
         BridgeDaemon("udpin:127.0.0.1:0", PX4, None, BridgeConfig(control="position"),
                      setpoints_url="udpin:127.0.0.1:0")  # fmt: skip
+
+
+@pytest.mark.parametrize("tilt", [14.0, 21.0])
+def test_the_flight_bounds_hold_roll_and_pitch_to_the_configured_tilt(tilt: float) -> None:
+    """Table II's 14 deg by default, or the configured ``tilt_max``; the yaw box stays Table
+    II's around the heading, the rate limits Table II's at the loop period, U1 at most what
+    normalises to full thrust."""
+    from firmware_bridge.flight import Flight
+
+    params = QuadParams()
+    session = SimpleNamespace(
+        setpoints=SimpleNamespace(hover_fraction=0.5), period=0.02, params=params,
+        config=BridgeConfig(tilt_max=tilt),
+    )  # fmt: skip
+    b = Flight.flight_bounds(SimpleNamespace(session=session), 0.3)  # type: ignore[arg-type]
+    paper = AllocationBounds.paper().rescaled(0.02)
+    assert b.upper[:2] == pytest.approx([math.radians(tilt)] * 2)
+    assert b.lower[:2] == pytest.approx([-math.radians(tilt)] * 2)
+    assert b.lower[2] == pytest.approx(0.3 + paper.lower[2])
+    assert b.upper[2] == pytest.approx(0.3 + paper.upper[2])
+    assert b.upper[3] == pytest.approx(
+        min(BridgeConfig().thrust_max_ratio, 2.0) * params.hover_thrust
+    )
+    assert list(b.rate) == list(paper.rate)
+    with pytest.raises(ValueError, match="tilt_max"):
+        BridgeConfig(tilt_max=75.0)

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rtalloc.core.native.engine import load_library
-from rtalloc.rt.realtime import LoopStats, StepFunction, lock_memory
+from rtalloc.rt.realtime import LoopStats, StepFunction, check_loop_arguments, lock_memory
 from rtalloc.sim.chunks import ChunkedRows
 from rtalloc.sim.native_loop import (
     _FALLBACK_CODES,
@@ -182,12 +182,7 @@ class NativeThreadLoop:
         costs: Sequence[float] | None = None,
         min_budget_fraction: float = 0.05,
     ) -> None:
-        if not (math.isfinite(rate) and rate > 0.0):
-            raise ValueError(f"rate must be finite and > 0, got {rate!r}")
-        if not (spin_threshold >= 0.0 and math.isfinite(spin_threshold)):
-            raise ValueError(f"spin_threshold must be finite and >= 0, got {spin_threshold!r}")
-        if capacity < 1:
-            raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+        check_loop_arguments(rate, spin_threshold, capacity)
         if not 0 <= samples <= flight.flight.n:
             raise ValueError(f"samples must be in [0, {flight.flight.n}], got {samples!r}")
         if costs is not None and (len(costs) == 0 or not all(c >= 0 for c in costs)):

@@ -171,6 +171,16 @@ def request_realtime(
     return granted
 
 
+def check_loop_arguments(rate: float, spin_threshold: float, capacity: int) -> None:
+    """ValueError for a loop's rate, spin threshold or statistics capacity out of range."""
+    if not (math.isfinite(rate) and rate > 0.0):
+        raise ValueError(f"rate must be finite and > 0, got {rate!r}")
+    if not (spin_threshold >= 0.0 and math.isfinite(spin_threshold)):
+        raise ValueError(f"spin_threshold must be finite and >= 0, got {spin_threshold!r}")
+    if capacity < 1:
+        raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+
+
 class FixedRateLoop:
     """Run ``step(k, deadline)`` at a fixed rate with absolute deadlines.
 
@@ -223,12 +233,7 @@ class FixedRateLoop:
         start_delay: float | None = None,
         memory_lock: bool = False,
     ) -> None:
-        if not (math.isfinite(rate) and rate > 0.0):
-            raise ValueError(f"rate must be finite and > 0, got {rate!r}")
-        if not (spin_threshold >= 0.0 and math.isfinite(spin_threshold)):
-            raise ValueError(f"spin_threshold must be finite and >= 0, got {spin_threshold!r}")
-        if capacity < 1:
-            raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+        check_loop_arguments(rate, spin_threshold, capacity)
         if gc_mode not in ("freeze", "off"):
             raise ValueError(f"gc_mode must be 'freeze' or 'off', got {gc_mode!r}")
         self.rate = float(rate)

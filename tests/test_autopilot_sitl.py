@@ -179,7 +179,7 @@ def _check(ap: Autopilot, *extra: str, timeout: float = 90) -> tuple[int, dict]:
 
 def test_px4_check_fly_and_sigterm_over_udp(autopilots: Rig, tmp_path: Path) -> None:
     """PX4 SITL: check with the wrong and the right flavor, the paper path at time scale 2,
-    then a flight stopped by SIGTERM, on one booted autopilot."""
+    then a flight stopped by SIGTERM, on one booted autopilot (service mode: its own below)."""
     ap = autopilots.start("px4")
     obs = autopilots.observe(ap)
     code, report = _check(ap, "--flavor", "ardupilot")
@@ -198,6 +198,13 @@ def test_px4_check_fly_and_sigterm_over_udp(autopilots: Rig, tmp_path: Path) -> 
     refused = ap.output().count("RTT too high for timesync")
     assert refused <= 0.1 * s["counts"]["timesync_answers"], refused
     _sigterm_in_flight(ap, obs, tmp_path / "sigterm")
+
+
+def test_px4_service_mode_climbs_and_lands(autopilots: Rig, tmp_path: Path) -> None:
+    """Service mode on a PX4 booted for it: as the fourth flight on one PX4, SIH reported no
+    valid baro and compass data and refused LAND (a clean-clone CI run)."""
+    ap = autopilots.start("px4")
+    obs = autopilots.observe(ap)
     _service_mode_climbs_and_lands(ap, obs, tmp_path / "service")
 
 

@@ -274,15 +274,17 @@ class NativeThreadLoop:
         self.on_tick(stats)
 
     # -- the run ------------------------------------------------------------------------------
-    def _config(self, duration: float | None, max_steps: int | None, lateness, compute):
+    def _config(
+        self, duration: float | None, max_steps: int | None
+    ) -> tuple[LoopConfig, NDArray, NDArray]:
+        """The thread's configuration and its lateness and compute buffers (written now)."""
         f = self.flight
         n_cap = self.capacity
         if max_steps is not None:
             n_cap = min(n_cap, max(int(max_steps), 1))
         elif duration is not None:
             n_cap = min(n_cap, max(int(duration * self.rate) + 2, 1))
-        lateness.append(np.full(n_cap, 0.0))
-        compute.append(np.full(n_cap, 0.0))
+        lateness, compute = np.full(n_cap, 0.0), np.full(n_cap, 0.0)
         c = LoopConfig()
         c.flight = ctypes.addressof(f.flight)
         c.state = ctypes.addressof(f.state)
@@ -294,13 +296,13 @@ class NativeThreadLoop:
         c.max_steps = 0 if max_steps is None else max(int(max_steps), 1)
         c.budget, c.floor, c.spin = self.budget, self.floor, self.spin_threshold
         c.samples = self.samples
-        c.lateness, c.compute = lateness[0].ctypes.data_as(_pd), compute[0].ctypes.data_as(_pd)
+        c.lateness, c.compute = lateness.ctypes.data_as(_pd), compute.ctypes.data_as(_pd)
         c.capacity = n_cap
         c.priority = 0 if self.realtime_priority is None else int(self.realtime_priority)
         c.cpu = -1 if self.cpu is None else int(self.cpu)
         if self.costs is not None:
             c.costs, c.n_costs = self.costs.ctypes.data_as(_pd), len(self.costs)
-        return c
+        return c, lateness, compute
 
     def _ring_log(self) -> dict[str, NDArray]:
         """The thread's log rows (the flight's ring rows; the statuses are filled on drain)."""
@@ -318,19 +320,16 @@ class NativeThreadLoop:
                           "loop": "native-thread"}  # fmt: skip
         if self.memory_lock:
             stats.realtime["memory_locked"] = lock_memory()
-        lateness: list[NDArray] = []
-        compute: list[NDArray] = []
-        config = self._config(duration, max_steps, lateness, compute)
-        self.handle = self.lib.rtalloc_rtloop_new(ctypes.byref(config))
-        if not self.handle:
+        config, lateness, compute = self._config(duration, max_steps)
+        self.handle = self.lib.rtalloc_rtloop_new(ctypes.byref(config))  # copied; the arrays
+        if not self.handle:  # stay alive here for the run
             raise ValueError("the native loop refused this configuration")
-        self._config_ref = config  # the thread reads it (copied) and its arrays (kept here)
         try:
             self.lib.rtalloc_rtloop_publish(self.handle, self.filled)
             err = self.lib.rtalloc_rtloop_start(self.handle)
             if err:
                 raise OSError(err, f"the loop's thread did not start: {os.strerror(err)}")
-            self._fly(stats, lateness[0], compute[0])
+            self._fly(stats, lateness, compute)
         finally:
             self.lib.rtalloc_rtloop_stop(self.handle)
             self.lib.rtalloc_rtloop_join(self.handle)
@@ -339,7 +338,7 @@ class NativeThreadLoop:
             self.lib.rtalloc_rtloop_free(self.handle)
             self.handle = None
         self._granted(stats, s)
-        self._fill(stats, s, lateness[0], compute[0])
+        self._fill(stats, s, lateness, compute)
         if s.end != DONE:
             self.crash = f"the flight ended at sample {s.k} (code {s.end})"
         return stats

@@ -159,6 +159,9 @@ class BridgeConfig:
     )
     tracking_error_time: float = option(1.0, 0.0, 60.0, doc="see max_position_error [s]")
     landing_timeout: float = option(30.0, 0.0, 600.0, doc="wait for disarm after LAND [s]")
+    own_descent_speed: float = option(
+        0.5, 0.0, 3.0, doc="the daemon's own descent when LAND is refused [m/s]; 0: none"
+    )
     max_distance: float = option(1.0e4, 1.0, 1.0e6, doc="plausible |position| [m]")
     max_speed: float = option(50.0, 1.0, 1000.0, doc="plausible speed [m/s]")
     log_chunk_period: float = option(1.0, 0.05, 60.0, doc="flight log written every [s]")

@@ -69,6 +69,7 @@ from typing import Any
 from firmware_bridge import report
 from firmware_bridge.arming import Arming
 from firmware_bridge.config import BridgeConfig, validate
+from firmware_bridge.descent import OwnDescent
 from firmware_bridge.flavors import Flavor
 from firmware_bridge.flight import Flight
 from firmware_bridge.flightlog import FlightLog
@@ -145,6 +146,9 @@ class BridgeDaemon:
         self.flight = Flight(s, self.state_check, trajectory, self.flightlog)
         self.securer = Securer(
             s.vehicle, s.commander, flavor, cfg, s.wait, s.event, lambda: s.signals
+        )
+        self.securer.descent = OwnDescent(
+            s, self.state_check, self.flight, on_ground=self.securer.on_ground
         )
         self.vehicle_state = "never armed"
         s.on_stage = lambda _stage: self.flightlog.write_summary(self.summary())

@@ -39,6 +39,9 @@ GUID_OPTIONS_RAW_THRUST = 8
 SIM_POS_BLOCK = "SIM_POS_BLOCK"
 #: Fault injection (ArduPilot SITL's name): the motors give this share of the commanded thrust.
 SIM_ENGINE_MUL = "SIM_ENGINE_MUL"
+#: Fault injection (the peer's own): 1 answers LAND with TEMPORARILY_REJECTED, as PX4 SITL did
+#: in flight with "No valid data from Baro/Compass".
+SIM_LAND_REFUSE = "SIM_LAND_REFUSE"
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -192,6 +195,7 @@ class PX4Flavor(Flavor):
             "MC_YAWRATE_MAX": Param(200.0, REAL32, 0.0, 1800.0),
             SIM_POS_BLOCK: Param(0.0, INT32, 0.0, 1.0),
             SIM_ENGINE_MUL: Param(1.0, REAL32, 0.0, 1.0),
+            SIM_LAND_REFUSE: Param(0.0, INT32, 0.0, 1.0),
         }
 
     def tilt_limit(self, param: ParamReader) -> float:
@@ -244,6 +248,7 @@ class ArduPilotFlavor(Flavor):
             "ATC_RATE_Y_MAX": Param(360.0, REAL32, 0.0, 1080.0),
             SIM_POS_BLOCK: Param(0.0, INT32, 0.0, 1.0),
             SIM_ENGINE_MUL: Param(1.0, REAL32, 0.0, 1.0),
+            SIM_LAND_REFUSE: Param(0.0, INT32, 0.0, 1.0),
         }
 
     def tilt_limit(self, param: ParamReader) -> float:

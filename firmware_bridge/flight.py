@@ -110,6 +110,10 @@ class Flight:
         #: (world frame): what aligns a recording of the vehicle's own positions with the
         #: reference (``bridge.json``'s ``trajectory_clock``).
         self.trajectory_clock: dict[str, Any] | None = None
+        #: The loop's state is set up (:meth:`fly` began): :meth:`steer` can fly the vehicle.
+        self.steerable = False
+        self._heading = math.nan
+        self._zeta_prev: np.ndarray | None = None
 
     # -- before arming --------------------------------------------------------------------------
     def prepare(self) -> bool:
@@ -225,6 +229,7 @@ class Flight:
         self._t_start = s.now() - self.trajectory_from
         self._budget = cfg.allocation_fraction * s.period
         self._ref0 = traj.sample(0.0) if traj else (0.0,) * 9
+        self.steerable = True
         s.set_stage("flying")
         # The first tick at once: the idle stream of the spool-up was sent one period ago.
         loop = FixedRateLoop(
@@ -316,20 +321,7 @@ class Flight:
         pos: tuple[float, float, float],
     ) -> None:
         s = self.session
-        if self.autopilot_control:  # the autopilot's own controller: the reference as is
-            s.setpoints.send_position(ref[0:3], ref[3:6], ref[6:9], self._heading)
-            result = _NO_ALLOCATION
-        else:
-            assert self._allocator is not None
-            result = self._allocator.allocate(
-                tau, self._zeta_prev, deadline=self._clock() + self._budget
-            )
-            z = result.zeta.tolist()
-            s.setpoints.send_attitude(z[0], z[1], z[2], z[3])
-            self._zeta_prev = result.zeta
-            self._saturated = result.residual > self._sat_tol
-            if self._back_calculation:
-                self._unmet = unmet_acceleration(tau, z, s.params)
+        result = self.command(tau, ref)
         self.state_ages.add(s.vehicle.state_age())
         st = s.vehicle.state
         state = (*pos, *st.velocity, *st.attitude, *st.body_rates)
@@ -339,6 +331,55 @@ class Flight:
         u1 = float(result.zeta[3])
         self._rec.record_values(t, state, ref, tau, result, (u1, math.nan, math.nan, math.nan))
         flog.tick(t)
+
+    def command(
+        self,
+        tau: tuple[float, float, float],
+        ref: tuple[float, ...],
+        thrust_cap: float = math.inf,
+    ) -> AllocationResult:
+        """One setpoint: ``tau`` allocated and sent as an attitude target (U1 at most
+        ``thrust_cap``, which then counts as saturated for the anti-windup), or (the autopilot's
+        own controller) the reference sample ``ref`` sent as a position target."""
+        s = self.session
+        if self.autopilot_control:  # the autopilot's own controller: the reference as is
+            s.setpoints.send_position(ref[0:3], ref[3:6], ref[6:9], self._heading)
+            return _NO_ALLOCATION
+        assert self._allocator is not None
+        result = self._allocator.allocate(
+            tau, self._zeta_prev, deadline=self._clock() + self._budget
+        )
+        z = result.zeta.tolist()
+        capped = z[3] > thrust_cap
+        if capped:
+            z[3] = thrust_cap
+        s.setpoints.send_attitude(z[0], z[1], z[2], z[3])
+        self._zeta_prev = np.array(z) if capped else result.zeta  # what was sent: the rate bound's
+        self._saturated = capped or result.residual > self._sat_tol
+        if self._back_calculation:
+            self._unmet = unmet_acceleration(tau, z, s.params)
+        return result
+
+    @property
+    def heading(self) -> float:
+        """The heading the flight holds (its start's) [rad]."""
+        return self._heading
+
+    def last_thrust(self) -> float:
+        """U1 of the last allocation [N] (hover thrust before the first)."""
+        zeta = self._zeta_prev
+        return float(zeta[3]) if zeta is not None else self.session.params.hover_thrust
+
+    def steer(self, ref: tuple[float, ...], thrust_cap: float = math.inf) -> None:
+        """One setpoint toward the reference sample ``ref`` (9 floats, world frame) from the
+        state now, without a log row: the position loop (eq 21) and :meth:`command`. The tick of
+        the daemon's own descent (:mod:`firmware_bridge.descent`)."""
+        st = self.session.vehicle.state
+        assert st.position is not None
+        tau = self.position_controller.update(
+            ref, st.position, st.velocity, self._saturated, self._unmet
+        )
+        self.command(tau, ref, thrust_cap)
 
     def _check_failsafes(self, now: float) -> bool:
         """False: stop commanding now; a failsafe starts the level hover (``_failsafe_since``)."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from firmware_bridge.config import BridgeConfig
+from firmware_bridge.descent import DISARMED, ON_GROUND, OwnDescent
 from firmware_bridge.flavors import Flavor
 from firmware_bridge.link import mavlink2
 from firmware_bridge.vehicle import Commander, StateFilter
@@ -23,6 +24,7 @@ SECURE_ATTEMPTS = 10
 #: Vehicle states that count as secured (the daemon's exit status 0, 1 or 3).
 SECURED = (
     "landed and disarmed",
+    LANDED_BY_DAEMON := "landed by the daemon (LAND refused) and disarmed",
     "disarmed on the ground",
     "disarmed",
     "never armed",
@@ -66,6 +68,8 @@ class Securer:
         self.signals = signals
         self.start_height = 0.0
         self.vehicle_state = "never armed"
+        #: Flies the vehicle down when the autopilot refuses LAND (None: no own descent).
+        self.descent: OwnDescent | None = None
 
     def on_ground(self) -> bool:
         st = self.vehicle.state
@@ -115,7 +119,7 @@ class Securer:
         self.vehicle_state = state
         return state
 
-    def _disarm_on_ground(self) -> None:
+    def _disarm_on_ground(self, land_if_refused: bool = True) -> None:
         st = self.vehicle.state
         out = self.commander.command(
             "disarm",
@@ -127,20 +131,28 @@ class Securer:
         if out.ok:
             self._say("disarmed on the ground")
             return
-        self.event(f"{out.describe()}: asking for LAND instead")
-        self._land()
+        if land_if_refused:
+            self.event(f"{out.describe()}: asking for LAND instead")
+            self._land()
 
     def _land(self) -> bool:
         """LAND until the mode shows it, then wait for the disarm; False if not confirmed."""
         st, f = self.vehicle.state, self.flavor
-        out = self.commander.command(
-            "land",
-            M.MAV_CMD_NAV_LAND,
-            (),
-            effect=lambda: st.custom_mode == f.land_mode or not st.armed,
-            attempts=max(self.config.command_attempts, SECURE_ATTEMPTS),
-        )
+        holding = self.descent is not None and self.descent.hold()
+        try:
+            out = self.commander.command(
+                "land",
+                M.MAV_CMD_NAV_LAND,
+                (),
+                effect=lambda: st.custom_mode == f.land_mode or not st.armed,
+                attempts=max(self.config.command_attempts, SECURE_ATTEMPTS),
+            )
+        finally:
+            if holding and self.descent is not None:
+                self.descent.release()
         if not out.ok:
+            if self._descend_instead(out.describe()):
+                return True
             self._say(f"ARMED, LAND not confirmed ({out.describe()})")
             return False
         self.event("LAND confirmed")
@@ -148,6 +160,28 @@ class Securer:
         if self._wait_or_two_signals(lambda: not st.armed, self.config.landing_timeout):
             self._say("landed and disarmed")
         return True
+
+    def _descend_instead(self, refusal: str) -> bool:
+        """LAND was not confirmed: the daemon's own descent (:mod:`firmware_bridge.descent`)
+        where it can fly one, then DISARM; True once the vehicle is down and disarmed."""
+        d = self.descent
+        if d is None or not self.vehicle.state.armed or self.on_ground():
+            return False
+        why = d.possible()
+        if why is not None:
+            self.event(f"{refusal}; no own descent: {why}")
+            return False
+        self.event(f"{refusal}: the daemon flies the vehicle down itself")
+        result = d.fly()
+        try:
+            if result == ON_GROUND:
+                self._disarm_on_ground(land_if_refused=False)
+            if not self.vehicle.state.armed and result in (ON_GROUND, DISARMED):
+                self._say(LANDED_BY_DAEMON)
+                return True
+            return False
+        finally:
+            d.release()
 
     def _wait_or_two_signals(self, predicate: Callable[[], bool], timeout: float) -> bool:
         """Wait for ``predicate``; two more stop signals end the wait (returns predicate())."""

@@ -111,7 +111,9 @@ class Session:
         self.signals = 0
         self.securing = False
         #: "idle" or "level": the setpoints streamed while waiting; None: none.
-        self.stream: str | None = None
+        #: What :meth:`wait` streams: ``"idle"`` or ``"level"`` attitude, a function that sends
+        #: one setpoint (the own descent's hold), or None (nothing).
+        self.stream: str | Callable[[], None] | None = None
         #: The link budget (:mod:`firmware_bridge.budget`), once planned.
         self.budget: budget.LinkBudget | None = None
         self.streams_requested_at: float | None = None
@@ -240,7 +242,7 @@ class Session:
 
     # -- waiting --------------------------------------------------------------------------------
     def wait(self, predicate: Callable[[], bool], timeout: float) -> bool:
-        """Poll (heartbeat; a level setpoint stream while :attr:`stream` is set) until
+        """Poll (heartbeat; the setpoint stream :attr:`stream` while it is set) until
         ``predicate()`` or ``timeout``; returns early when a stop is requested."""
         end = self.now() + timeout
         while True:
@@ -251,7 +253,10 @@ class Session:
             if self.now() >= end or self.aborting():
                 return predicate()
             if self.stream is not None:
-                self.setpoints.send_level(idle=self.stream == "idle")
+                if callable(self.stream):
+                    self.stream()
+                else:
+                    self.setpoints.send_level(idle=self.stream == "idle")
                 time.sleep(self.period)
             else:
                 time.sleep(0.01)

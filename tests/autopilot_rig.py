@@ -21,7 +21,9 @@ symlinks in the working directory.
 from __future__ import annotations
 
 import os
+import select
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -31,6 +33,8 @@ from pathlib import Path
 import pytest
 from bridge_rig import sample
 from pymavlink import mavutil
+
+from firmware_bridge.link import mavlink2 as M
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The kit: ``RTALLOC_SITL_DIR`` or ``shared/sitl`` beside the project's folder.
@@ -302,3 +306,67 @@ def autopilots(tmp_path: Path):
         obs.close()
     for ap in rig.started:
         ap.stop()
+
+
+class LandRefusingRelay:
+    """A UDP relay between a PX4 SITL's onboard link and the daemon that answers every LAND
+    command itself with TEMPORARILY_REJECTED and keeps it from the autopilot: a PX4 that
+    refuses LAND (as SIH did, with "No valid data from Baro/Compass"), every other message
+    carried both ways untouched. It takes PX4's port (bind before the daemon would); the
+    daemon connects with :attr:`daemon_url`."""
+
+    def __init__(self, ap: Autopilot) -> None:
+        self.vehicle_port = int(ap.daemon_url.rsplit(":", 1)[1])
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", self.vehicle_port))
+        self.sock.setblocking(False)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind(("127.0.0.1", 0))
+            self.daemon_port = probe.getsockname()[1]
+        self.daemon_url = f"udpin:127.0.0.1:{self.daemon_port}"
+        self.refused = 0
+        self._vehicle: tuple[str, int] | None = None
+        self._mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        self._parser = M.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> LandRefusingRelay:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.sock.close()
+
+    def _run(self) -> None:
+        daemon = ("127.0.0.1", self.daemon_port)
+        while not self._stop.is_set():
+            if not select.select([self.sock], [], [], 0.01)[0]:
+                continue
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                continue
+            if addr[1] != self.daemon_port:
+                self._vehicle = addr
+                self.sock.sendto(data, daemon)
+            elif not self._refuse_land(data, daemon) and self._vehicle is not None:
+                self.sock.sendto(data, self._vehicle)
+
+    def _refuse_land(self, data: bytes, daemon: tuple[str, int]) -> bool:
+        """True (and the refusal sent) when the datagram holds a LAND command."""
+        msgs = self._parser.parse_buffer(data) or []
+        land = [
+            m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == M.MAV_CMD_NAV_LAND
+        ]
+        for m in land:
+            ack = M.MAVLink_command_ack_message(
+                M.MAV_CMD_NAV_LAND, M.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0,
+                m.get_srcSystem(), m.get_srcComponent(),
+            )  # fmt: skip
+            self.sock.sendto(ack.pack(self._mav), daemon)
+            self.refused += 1
+        return bool(land)

@@ -23,11 +23,19 @@ from pathlib import Path
 
 import premise
 import pytest
-from autopilot_rig import MAV_LANDED_STATE_ON_GROUND, Autopilot, Observer, Rig, autopilots
+from autopilot_rig import (
+    MAV_LANDED_STATE_ON_GROUND,
+    Autopilot,
+    LandRefusingRelay,
+    Observer,
+    Rig,
+    autopilots,
+)
 from bridge_rig import HOP, free_port, read_tlog, spawn
 from serial_rig import PacedRelay
 
 from firmware_bridge.arming import climb_end
+from firmware_bridge.flavors import PX4
 from firmware_bridge.link import MavLink
 from rtalloc.sim.trajectory import load_waypoints
 
@@ -77,6 +85,15 @@ def _stage(tmp: Path) -> str | None:
 
 def _metrics(tmp: Path) -> dict:
     return json.loads((tmp / "metrics.json").read_text())["methods"]["bridge"]
+
+
+def _armed(code: int, s: dict, check: str) -> bool:
+    """Whether the daemon armed; a starved flight may refuse on the state's age alone (an
+    excused check, counted), never anything else."""
+    if premise.bounded(check, code != 1, s["outcome"]):
+        return True
+    assert " old (bound " in s["outcome"] and s["vehicle_state"] == "never armed", s
+    return False
 
 
 def _assert_landed_and_disarmed(obs: Observer) -> None:
@@ -217,6 +234,39 @@ def test_px4_flies_position_targets_through_its_own_controller(autopilots: Rig, 
     _position_targets_fly_the_hop(ap, obs, tmp_path / "position")
 
 
+#: Up to 1.5 m and held there: the path ends in the air, for LAND.
+HIGH_END = "t,x,y,z\n0,0,0,0\n3,0,0,1.5\n6,0,0,1.5\n"
+
+
+def test_px4_refusing_land_is_flown_down_by_the_daemon(autopilots: Rig, tmp_path: Path) -> None:
+    """A PX4 that answers LAND with TEMPORARILY_REJECTED (a relay answers for it,
+    :class:`autopilot_rig.LandRefusingRelay`): the daemon flies it down itself and disarms it,
+    and PX4 itself reports it disarmed on the ground, never having left OFFBOARD."""
+    ap = autopilots.start("px4")
+    obs = autopilots.observe(ap)
+    logs = tmp_path / "refused"
+    logs.mkdir()
+    path = logs / "high.csv"
+    path.write_text(HIGH_END)
+    with LandRefusingRelay(ap) as relay:
+        d = spawn("run", "--connect", relay.daemon_url, "--flavor", "px4", "--log-dir",
+                  str(logs), "--trajectory", str(path))  # fmt: skip
+        code, out = _finish(d, ap, 180)
+    s = _summary(logs)
+    if not _armed(code, s, "SITL LAND-refused flight armed"):
+        return
+    assert code == 0, out
+    assert s["vehicle_state"] == "landed by the daemon (LAND refused) and disarmed", s["events"]
+    assert relay.refused >= 1 and s["counts"]["own_descents"] == 1
+    assert s["counts"]["unsafe_setpoints"] == 0
+    _assert_landed_and_disarmed(obs)
+    assert obs.max_altitude - (obs.altitude or 0.0) > 1.0  # it did climb, and came down
+    # From the switch to OFFBOARD until the disarm, PX4 stayed in OFFBOARD: LAND never entered.
+    armed = [m for _, m, a in obs.heartbeats if a]
+    after = armed[armed.index(PX4.offboard_mode) :]
+    assert set(after) == {PX4.offboard_mode}, {PX4.mode_name(m) for m in after}
+
+
 #: The autopilot's own position controller on the HOP path (1 m up, 1 m across, down, 8 s):
 #: RMS bound [m] (the daemon's log, take-off included; measured 0.53 m on PX4 SIH, 0.29 m on
 #: ArduCopter from the top of its own take-off).
@@ -291,8 +341,7 @@ def _service_mode_climbs_and_lands(ap: Autopilot, obs: Observer, logs: Path) -> 
         planner.close()
     code, out = _finish(d, ap, 60)
     s = _summary(logs)
-    if not premise.bounded("SITL service flight armed", code != 1, s["outcome"]):
-        assert " old (bound " in s["outcome"] and s["vehicle_state"] == "never armed", s
+    if not _armed(code, s, "SITL service flight armed"):
         return
     assert code == 0, out
     assert s["vehicle_state"] == "landed and disarmed" and s["failsafe_reason"] is None, s

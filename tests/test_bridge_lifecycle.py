@@ -349,3 +349,82 @@ def test_a_pilot_taking_over_stops_the_commands_and_leaves_the_vehicle_to_them(t
     assert f.peer.armed  # not disarmed, not landed by the daemon
     assert d.counts["setpoints_sent"] - sent < 0.5 * d.config.rate  # stopped within a tick or so
     assert not any(c.name == "land" for c in d.commander.history)
+
+
+#: Ends 0.8 m up: the trajectory leaves the vehicle in the air for LAND.
+HIGH_END = "t,x,y,z\n0,0,0,0\n1.5,0,0,0.8\n3,0.2,0,0.8\n"
+
+
+def _refuse_land(f: Flight) -> None:
+    values = f.peer.param_values
+    values["SIM_LAND_REFUSE"] = values["SIM_LAND_REFUSE"].with_value(1.0)
+
+
+def _sample_plant(f: Flight, out: list[list[float]]) -> threading.Thread:
+    """The peer's true state every 10 ms until its thread ends (the descent's speed)."""
+
+    def run() -> None:
+        while f._peer_thread.is_alive():
+            out.append(f.peer.plant.state_values())
+            time.sleep(0.01)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+@pytest.mark.parametrize("flavor", [PX4, ARDUPILOT], ids=["px4", "ardupilot"])
+def test_land_refused_in_the_air_the_daemon_flies_down_and_disarms(tmp_path, flavor):
+    """The autopilot answers every LAND with TEMPORARILY_REJECTED (PX4 SITL did, with no valid
+    baro): the daemon descends on its own loop at own_descent_speed, and disarms on the ground.
+    Without the own descent this flight exits 4 with the vehicle armed in the air."""
+    f = Flight(tmp_path, flavor, path=HIGH_END, landing_timeout=10.0)
+    _refuse_land(f)
+    f.start()
+    states: list[list[float]] = []
+    sampler = _sample_plant(f, states)
+    code = f.finish(timeout=90.0)
+    sampler.join(2)
+    d = f.daemon
+    assert code == 0, d.events
+    assert d.vehicle_state == "landed by the daemon (LAND refused) and disarmed", d.events
+    assert not f.peer.armed and f.peer.plant.on_ground
+    assert d.counts["own_descents"] == 1 and d.counts["unsafe_setpoints"] == 0
+    assert f.peer.custom_mode in flavor.offboard_modes  # LAND was never entered
+    lands = [c for c in d.commander.history if c.name == "land"]
+    assert lands and not lands[0].ok and lands[0].result == M.MAV_RESULT_TEMPORARILY_REJECTED
+    x = np.array(states)
+    down = -x[:, 5].min()  # the fastest descent [m/s], z up
+    # At most own_descent_speed (0.5) and the touchdown's, never a fall: 0.49 m/s measured.
+    assert 0.3 < down < 0.7, down
+    events = [e for _, e in d.events]
+    assert any("the daemon flies the vehicle down itself" in e for e in events)
+    assert "own descent ended: on the ground" in events
+
+
+def test_land_refused_with_the_state_unusable_is_left_armed_and_said(tmp_path):
+    """No own descent on stale state (flying blind is worse than the autopilot's failsafe): the
+    daemon says the vehicle is armed and exits 4."""
+    f = Flight(tmp_path, PX4, path="t,x,y,z\n0,0,0,0\n1.5,0,0,0.8\n8,0,0,0.8\n")
+    _refuse_land(f)
+    f.start()
+    _in_flight(f, 2.5)
+    values = f.peer.param_values
+    values["SIM_POS_BLOCK"] = values["SIM_POS_BLOCK"].with_value(1.0)
+    code = f.finish(timeout=90.0)
+    d = f.daemon
+    # Blocked positions: the age bound (0.25 s) or the timeout (0.5 s), whichever comes first.
+    assert d.failsafe_reason is not None and d.failsafe_reason.startswith("state "), d.events
+    assert code == 4 and d.vehicle_state.startswith("ARMED, LAND not confirmed"), d.vehicle_state
+    assert "own_descents" not in d.counts
+    assert any("no own descent: state " in e for _, e in d.events), d.events
+
+
+def test_land_refused_without_own_descent_is_left_armed_and_said(tmp_path):
+    f = Flight(tmp_path, PX4, path=HIGH_END, own_descent_speed=0.0)
+    _refuse_land(f)
+    f.start()
+    code = f.finish(timeout=90.0)
+    d = f.daemon
+    assert code == 4 and d.vehicle_state.startswith("ARMED, LAND not confirmed"), d.vehicle_state
+    assert any("no own descent: own_descent_speed is 0" in e for _, e in d.events), d.events

@@ -17,7 +17,13 @@ from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 from firmware_bridge import frames
-from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST, SIM_ENGINE_MUL, SIM_POS_BLOCK, Flavor
+from firmware_bridge.flavors import (
+    GUID_OPTIONS_RAW_THRUST,
+    SIM_ENGINE_MUL,
+    SIM_LAND_REFUSE,
+    SIM_POS_BLOCK,
+    Flavor,
+)
 from firmware_bridge.link import MavLink, mavlink2
 from firmware_bridge.sitl.clock import ClockModel
 from firmware_bridge.sitl.hold import PositionHold, climb_rate_thrust
@@ -269,6 +275,8 @@ class SitlPeer:
         f = self.flavor
         if mode not in f.known_modes():
             return UNSUPPORTED
+        if mode == f.land_mode and mode != self.custom_mode and self.param(SIM_LAND_REFUSE):
+            return TEMPORARILY_REJECTED
         stale = self.now() - self.targets.time > 0.5
         if f.needs_prestream and mode in f.offboard_modes and stale:
             return DENIED  # PX4: no OFFBOARD without a setpoint stream

@@ -234,7 +234,7 @@ class Flight:
         # The first tick at once: the idle stream of the spool-up was sent one period ago.
         loop = FixedRateLoop(
             cfg.rate, self._tick, spin_threshold=100e-6, start_delay=0.0,
-            realtime_priority=cfg.rt_priority, cpu=cfg.cpu,
+            realtime_priority=cfg.rt_priority, cpu=cfg.cpu, measure_waits=True,
         )  # fmt: skip
         before = link_snapshot(s.link, s.now())
         self._note_clock("start")

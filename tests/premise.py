@@ -171,6 +171,8 @@ class Sampler:
 class Verdict:
     starved: bool
     detail: str
+    #: Cores the project's own processes of the flight used (0 where none was sampled).
+    cores: float = 0.0
 
 
 def judge(sampler: Sampler | None) -> Verdict:
@@ -195,7 +197,7 @@ def judge_usage(usage: list[Usage]) -> Verdict:
         f"worst run-queue wait {share:.1%} of {worst.seconds:.1f} s (pid {worst.pid}); "
         f"the project's processes of the flight used {cores:.2f} cores"
     )
-    return Verdict(share > WAIT_SHARE and cores < CPU_CEILING, detail)
+    return Verdict(share > WAIT_SHARE and cores < CPU_CEILING, detail, cores)
 
 
 #: The running test's sampler and node (set by ``conftest.py`` around each test).
@@ -230,6 +232,26 @@ def bounded(name: str, within: bool, what: str) -> bool:
         return True
     record(name, True, f"{what}; starved: {verdict.detail}")
     return False
+
+
+def ticks_missed(name: str, missed: int, waiting: int | None) -> bool:
+    """The loop's missed ticks, judged tick by tick: True when "none missed" is to be asserted,
+    False when excused because the loop thread's own wait for a CPU explains every miss
+    (``LoopStats.missed_waiting``: runnable, not running, for at least the tick's overrun)
+    and the project's processes of the flight were not the load (under
+    :data:`CPU_CEILING` cores). A miss the wait does not explain is the code's own, never
+    excused; a flight that was starved as a whole is excused as :func:`bounded` would."""
+    what = f"{missed} missed, {waiting} of them explained by the loop's run-queue wait"
+    if missed == 0:
+        record(name, False, what)
+        return True
+    verdict = starved()
+    explained = waiting is not None and waiting == missed
+    if verdict.starved or (explained and verdict.cores < CPU_CEILING):
+        record(name, True, f"{what}; {verdict.detail}")
+        return False
+    record(name, False, f"{what}; {verdict.detail}")
+    return True
 
 
 #: Test modules whose work is the machine's CPU (compilers, the docs build, Python loops at full

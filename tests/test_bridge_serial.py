@@ -124,9 +124,12 @@ def _assert_budgeted_flight(f: Flight, state_rate: float) -> None:
     assert s["state"]["age_source"] == "timesync"
     gaps, ages = s["setpoint_gaps_in_flight"]["p99_ms"], s["state"]["ages_in_flight"]["p99_ms"]
     age_bound = 2 * 1e3 / state_rate
-    missed = (s["loop"] or {}).get("missed", 0)
-    if premise.bounded("no tick missed", missed == 0, f"{missed} missed"):
-        assert missed == 0, s["loop"]
+    loop = s["loop"] or {}
+    missed, waiting = loop.get("missed", 0), loop.get("missed_waiting")
+    # Judged tick by tick: a miss the daemon's own wait for a CPU does not explain is its own
+    # (a clean-clone run missed 6 of 994 ticks, 20 ms stalls, on a flight that got its CPU).
+    if premise.ticks_missed("no tick missed", missed, waiting):
+        assert missed == 0, loop
     if premise.bounded("setpoint gap p99 < 40 ms", gaps < 2 * 20.0, f"{gaps} ms"):
         assert gaps < 2 * 20.0
     if premise.bounded(f"state age p99 < {age_bound:.0f} ms", ages < age_bound, f"{ages} ms"):

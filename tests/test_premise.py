@@ -28,6 +28,24 @@ def test_a_flight_whose_process_waited_is_starved_unless_it_was_the_load() -> No
     assert not judge_usage([]).starved
 
 
+def test_missed_ticks_are_excused_only_when_the_run_queue_wait_explains_each(monkeypatch):
+    """Per tick: every miss explained by the loop's wait for a CPU, on a flight whose own
+    processes were not the load, is excused; one unexplained miss, or the flight's processes
+    as the load, is asserted (and fails the check)."""
+    got_its_cpu = premise.Verdict(False, "calm", cores=0.6)
+    monkeypatch.setattr(premise, "starved", lambda: got_its_cpu)
+    assert premise.ticks_missed("ticks", 0, 0)  # none missed: asserted (and holds)
+    assert not premise.ticks_missed("ticks", 6, 6)  # all six explained: excused
+    assert premise.ticks_missed("ticks", 6, 5)  # one is the code's own: asserted
+    assert premise.ticks_missed("ticks", 6, None)  # not measured: asserted
+    busy = premise.Verdict(False, "busy", cores=1.5)  # the flight's own processes, the load
+    monkeypatch.setattr(premise, "starved", lambda: busy)
+    assert premise.ticks_missed("ticks", 6, 6)
+    starved = premise.Verdict(True, "starved", cores=0.4)
+    monkeypatch.setattr(premise, "starved", lambda: starved)
+    assert not premise.ticks_missed("ticks", 6, 0)  # a starved flight, as bounded() excuses
+
+
 def test_one_excused_check_in_ten_is_allowed_two_are_not() -> None:
     checks = [{"excused": False}] * 9 + [{"excused": True}]
     assert not too_many_excused(checks)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import sys
 import tracemalloc
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import pytest
 from rtalloc import AllocationBounds, QuadParams, SQPAllocator, SQPSettings
 from rtalloc.cli import main
 from rtalloc.core.qp import OSQPBoxSolver
-from rtalloc.rt.realtime import FixedRateLoop, request_realtime
+from rtalloc.rt.realtime import FixedRateLoop, RunQueueWait, request_realtime
 from rtalloc.rt.realtime_sim import loop_config, run_realtime
 from rtalloc.sim.methods import SQPOptions
 from rtalloc.sim.scenarios import make_allocator
@@ -75,6 +76,51 @@ def test_overrun_is_counted_and_skips_ahead_without_burst() -> None:
     assert stats.missed == 1 and stats.skipped == 2
     assert starts[4] - starts[0] == pytest.approx(0.06, abs=1e-9)
     assert min(np.diff(starts)) > 0.009  # never two steps back to back
+
+
+def test_misses_are_told_apart_by_the_run_queue_wait() -> None:
+    """The Python loop, on a fake clock and a scripted run-queue wait: a step that overran
+    because it waited for a CPU at least its overrun is counted in ``missed_waiting``; one that
+    overran on its own work, or waited less than its overrun, is not."""
+    clock = FakeClock()
+    waited = [0.0]
+
+    def step(k: int, deadline: float) -> None:
+        work = {2: 0.015, 5: 0.015, 8: 0.015}.get(k, 0.001)  # 5 ms overruns
+        queue = {2: 0.006, 5: 0.0, 8: 0.004}.get(k, 0.0)  # 2: explained; 5, 8: not
+        clock.now += work
+        waited[0] += queue
+
+    stats = make_loop(clock, step, measure_waits=lambda: waited[0]).run(max_steps=10)
+    assert stats.missed == 3 and stats.missed_waiting == 1
+    assert stats.summary()["missed_waiting"] == 1
+    # A wait before the deadline (the wake-up was on time: lateness 0) explains nothing.
+    clock, waited[0] = FakeClock(oversleep=0.0), 0.0
+
+    def early_wait(k: int, deadline: float) -> None:
+        clock.now += 0.015 if k == 1 else 0.001
+
+    def reader() -> float:
+        waited[0] += 0.003  # 3 ms at every read, but the lateness is 0: none counts
+        return waited[0]
+
+    stats = make_loop(clock, early_wait, measure_waits=reader).run(max_steps=4)
+    assert stats.missed == 1 and stats.missed_waiting == 0  # 3 ms in the step < 5 ms overrun
+    stats_off = make_loop(FakeClock(), step).run(max_steps=3)
+    assert stats_off.missed_waiting is None  # not measured
+
+
+def test_the_thread_run_queue_wait_is_read_where_linux_says() -> None:
+    """The real reader: a count that never goes down, and the loop's count within its misses."""
+    w = RunQueueWait()
+    if sys.platform.startswith("linux"):
+        assert w.available
+        a = w.read()
+        sum(range(200_000))
+        assert w.read() >= a
+    w.close()
+    stats = FixedRateLoop(200.0, lambda k, d: None, measure_waits=True).run(max_steps=20)
+    assert stats.missed_waiting is not None and 0 <= stats.missed_waiting <= stats.missed
 
 
 def test_statistics_from_a_late_waking_sleep() -> None:

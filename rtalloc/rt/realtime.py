@@ -70,6 +70,12 @@ class LoopStats:
         What was requested and granted: ``{"scheduler": ..., "affinity": ...}``.
     interrupted : bool
         True when the loop ended on KeyboardInterrupt.
+    missed_waiting : int or None
+        Missed steps that the loop thread's own wait for a CPU explains (``measure_waits``):
+        the time it was runnable but not running, from the deadline to the step's end, was at
+        least the step's overrun, so with the CPU when it was ready the step would have ended
+        in time. A miss it does not explain is the step's own doing (too much work, a blocking
+        call). None where not measured.
     held, starved : int
         The native thread's (:mod:`rtalloc.rt.native_thread`; 0 elsewhere): samples flown on
         the held reference (skipped deadlines and starved ticks), and ticks whose reference
@@ -90,6 +96,7 @@ class LoopStats:
     interrupted: bool = False
     held: int = 0
     starved: int = 0
+    missed_waiting: int | None = None
 
     @property
     def miss_rate(self) -> float:
@@ -116,6 +123,7 @@ class LoopStats:
             "interrupted": self.interrupted,
             "held": self.held,
             "starved": self.starved,
+            "missed_waiting": self.missed_waiting,
         }
 
 
@@ -171,6 +179,32 @@ def request_realtime(
     return granted
 
 
+class RunQueueWait:
+    """The calling thread's time runnable but waiting for a CPU so far [s]: the second field of
+    ``/proc/thread-self/schedstat`` (Linux, schedstats on), read with one ``pread`` (about 3 us).
+    Opened in the thread it measures; :attr:`available` False where the file is not there."""
+
+    def __init__(self) -> None:
+        try:
+            self._fd: int | None = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            self.read()
+        except (OSError, ValueError, IndexError):
+            self.close()
+
+    @property
+    def available(self) -> bool:
+        return self._fd is not None
+
+    def read(self) -> float:
+        assert self._fd is not None
+        return int(os.pread(self._fd, 64, 0).split()[1]) * 1e-9
+
+    def close(self) -> None:
+        if getattr(self, "_fd", None) is not None:
+            os.close(self._fd)  # type: ignore[arg-type]
+        self._fd = None
+
+
 def check_loop_arguments(rate: float, spin_threshold: float, capacity: int) -> None:
     """ValueError for a loop's rate, spin threshold or statistics capacity out of range."""
     if not (math.isfinite(rate) and rate > 0.0):
@@ -215,6 +249,11 @@ class FixedRateLoop:
         Time from :meth:`run` to the first tick [s]; default one period (time to settle). A
         loop that takes over a stream already running (the bridge's idle setpoints) starts at
         once (0), so the stream has no gap.
+    measure_waits : bool or callable
+        Read the loop thread's run-queue wait (:class:`~rtalloc.rt.realtime.RunQueueWait`) at each wake-up and step
+        end, and count the misses it explains (:attr:`~rtalloc.rt.realtime.LoopStats.missed_waiting`); two reads
+        of about 3 us per step. Off by default, and off where the kernel does not say. A
+        callable is read instead (seconds waited so far: a virtual clock's, in tests).
     """
 
     def __init__(
@@ -232,6 +271,7 @@ class FixedRateLoop:
         on_tick: Callable[[LoopStats], None] | None = None,
         start_delay: float | None = None,
         memory_lock: bool = False,
+        measure_waits: bool | Callable[[], float] = False,
     ) -> None:
         check_loop_arguments(rate, spin_threshold, capacity)
         if gc_mode not in ("freeze", "off"):
@@ -248,6 +288,7 @@ class FixedRateLoop:
         self.realtime_priority = realtime_priority
         self.cpu = cpu
         self.memory_lock = memory_lock
+        self.measure_waits = measure_waits
         self.on_tick = on_tick
         if start_delay is not None and not (math.isfinite(start_delay) and start_delay >= 0.0):
             raise ValueError(f"start_delay must be finite and >= 0, got {start_delay!r}")
@@ -293,15 +334,26 @@ class FixedRateLoop:
         n = 0
         last_gc = last_tick = t_start
         lat_max = comp_max = 0.0
+        waits, own = self._wait_reader()
+        if waits is not None:
+            stats.missed_waiting = 0
+            w_done = waits()
         try:
             while n < limit:
                 target = t0 + k * period
                 if target >= end:
                     break
                 wake = self._wait_until(target)
+                if waits is not None:
+                    w_wake = waits()
                 next_deadline = target + period
                 result = step(k, next_deadline)
                 done = clock()
+                if waits is not None:
+                    # Waited from the deadline on: at most the lateness of the wake-up's wait,
+                    # and all of the step's.
+                    w_prev, w_done = w_done, waits()
+                    waited = min(wake - target, w_wake - w_prev) + (w_done - w_wake)
                 late = wake - target
                 used = done - wake
                 i = n % n_cap
@@ -316,6 +368,8 @@ class FixedRateLoop:
                     break
                 if done > next_deadline:
                     stats.missed += 1
+                    if waits is not None and waited >= done - next_deadline:
+                        stats.missed_waiting += 1  # type: ignore[operator]
                     # Skip ahead to the first deadline still in the future; never burst.
                     k_next = math.ceil((done - t0) / period)
                     stats.skipped += k_next - (k + 1)
@@ -338,6 +392,8 @@ class FixedRateLoop:
         except KeyboardInterrupt:
             stats.interrupted = True
         finally:
+            if own is not None:
+                own.close()
             if self.gc_mode == "freeze":
                 gc.unfreeze()
                 if gc_was_enabled:
@@ -345,6 +401,16 @@ class FixedRateLoop:
         stats.wall_time = clock() - t_start
         self._fill(stats, lateness, compute, n, n_cap, lat_max, comp_max)
         return stats
+
+    def _wait_reader(self) -> tuple[Callable[[], float] | None, RunQueueWait | None]:
+        """The run-queue wait reader of ``measure_waits`` (None: off or unavailable), and the
+        file to close after the run (None: nothing opened)."""
+        if callable(self.measure_waits):
+            return self.measure_waits, None
+        if not self.measure_waits:
+            return None, None
+        own = RunQueueWait()
+        return (own.read, own) if own.available else (None, None)
 
     @staticmethod
     def _fill(

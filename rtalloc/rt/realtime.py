@@ -250,10 +250,11 @@ class FixedRateLoop:
         loop that takes over a stream already running (the bridge's idle setpoints) starts at
         once (0), so the stream has no gap.
     measure_waits : bool or callable
-        Read the loop thread's run-queue wait (:class:`~rtalloc.rt.realtime.RunQueueWait`) at each wake-up and step
-        end, and count the misses it explains (:attr:`~rtalloc.rt.realtime.LoopStats.missed_waiting`); two reads
-        of about 3 us per step. Off by default, and off where the kernel does not say. A
-        callable is read instead (seconds waited so far: a virtual clock's, in tests).
+        Read the loop thread's run-queue wait (:class:`~rtalloc.rt.realtime.RunQueueWait`)
+        at each wake-up and step end, and count the misses it explains
+        (:attr:`~rtalloc.rt.realtime.LoopStats.missed_waiting`); two reads of about 3 us per
+        step. Off by default, and off where the kernel does not say. A callable is read
+        instead (seconds waited so far: a virtual clock's, in tests).
     """
 
     def __init__(

@@ -32,6 +32,7 @@ def test_missed_ticks_are_excused_only_when_the_run_queue_wait_explains_each(mon
     """Per tick: every miss explained by the loop's wait for a CPU, on a flight whose own
     processes were not the load, is excused; one unexplained miss, or the flight's processes
     as the load, is asserted (and fails the check)."""
+    monkeypatch.setitem(premise.current, "node", None)  # not this run's own checks
     got_its_cpu = premise.Verdict(False, "calm", cores=0.6)
     monkeypatch.setattr(premise, "starved", lambda: got_its_cpu)
     assert premise.ticks_missed("ticks", 0, 0)  # none missed: asserted (and holds)

@@ -246,9 +246,11 @@ def _cells(args: argparse.Namespace) -> list[tuple[str, float, str, float]]:
     cells = [
         (ap, ts, way, 0.0) for ap in args.autopilots for ts in args.time_scales for way in args.ways
     ]
+    if args.wind_only:
+        cells = []
     if "ardupilot" in args.autopilots and 1.0 in args.time_scales:
         for wind in args.wind:
-            cells += [("ardupilot", 1.0, way, wind) for way in ("sqp", "autopilot")]
+            cells += [("ardupilot", 1.0, w, wind) for w in ("sqp", "autopilot") if w in args.ways]
     return cells
 
 
@@ -306,6 +308,8 @@ def main() -> None:
     ap.add_argument("--ways", type=lambda s: s.split(","), default=list(WAYS))
     ap.add_argument("--wind", type=lambda s: [float(v) for v in s.split(",") if v],
                     default=[3.0, 6.0], help="ArduCopter, time scale 1 ('': none)")  # fmt: skip
+    ap.add_argument("--wind-only", action="store_true",
+                    help="only the wind cells (of --ways among sqp and autopilot)")  # fmt: skip
     ap.add_argument("--tilt-max", type=float, default=None,
                     help="the daemon's roll/pitch bound [deg] (default Table II's 14)")  # fmt: skip
     ap.add_argument("--keep", type=Path, default=None,

@@ -51,6 +51,11 @@ M = mavlink2
 
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
+#: Before each tick, this long [s]: the flight log's chunk step and the receive queue drained
+#: (:meth:`Flight._prepare`), so that the tick (its own poll takes what came since) finds the
+#: state digested and its caches warm: on PX4's onboard link (about 24 kB/s) the receive path
+#: was most of a tick's compute, cold after the sleep, and a chunk step its p99.
+PREPARE_LEAD = 2.0e-3
 #: The row of a tick flown by the autopilot's own controller: no allocation.
 _NO_ALLOCATION = AllocationResult(
     np.full(4, math.nan), AllocationStatus.CONVERGED, 0, 0, 0, math.nan, math.nan, 0.0
@@ -229,16 +234,20 @@ class Flight:
         self._t_start = s.now() - self.trajectory_from
         self._budget = cfg.allocation_fraction * s.period
         self._ref0 = traj.sample(0.0) if traj else (0.0,) * 9
+        self._row: tuple[Any, ...] | None = None  # the last tick's, until _prepare logs it
+        self._tau = np.zeros(3)  # the allocator's input, refilled each tick
         self.steerable = True
         s.set_stage("flying")
         # The first tick at once: the idle stream of the spool-up was sent one period ago.
         loop = FixedRateLoop(
             cfg.rate, self._tick, spin_threshold=100e-6, start_delay=0.0,
             realtime_priority=cfg.rt_priority, cpu=cfg.cpu, measure_waits=True,
+            prepare=self._prepare, prepare_lead=PREPARE_LEAD,
         )  # fmt: skip
         before = link_snapshot(s.link, s.now())
         self._note_clock("start")
         stats = loop.run(duration=T - self.trajectory_from)
+        self._log_row()  # the last tick's
         self._note_clock("end")
         stats.realtime["memory_locked"] = self.memory_locked
         self.loop_stats = stats
@@ -261,11 +270,17 @@ class Flight:
             "vehicle_s": vehicle if math.isfinite(vehicle) else None,
         }
 
+    def _prepare(self) -> None:
+        """Work before a tick's deadline that need not be in it: the log, the receive queue,
+        and our heartbeat and TIMESYNC requests."""
+        self._log_row()
+        self.session.poll()
+        self.session.heartbeat()
+
     def _tick(self, k: int, deadline: float) -> bool | None:
         """One tick of the loop: False ends the flight."""
         s = self.session
         s.poll()
-        s.heartbeat()
         now = s.now()
         if s.stop_reason:
             return False
@@ -322,9 +337,19 @@ class Flight:
     ) -> None:
         s = self.session
         result = self.command(tau, ref)
-        self.state_ages.add(s.vehicle.state_age())
         st = s.vehicle.state
         state = (*pos, *st.velocity, *st.attitude, *st.body_rates)
+        # Its log row, the state's age and the chunk writer's step go in before the next tick
+        # (_prepare): the setpoint is out, nothing in the row changes by waiting.
+        self._row = (t, state, ref, tau, result, s.vehicle.state_age())
+
+    def _log_row(self) -> None:
+        """The last tick's row (:meth:`_allocate_and_send`), and the chunk writer's step."""
+        row, self._row = self._row, None
+        if row is None:
+            return
+        t, state, ref, tau, result, age = row
+        self.state_ages.add(age)
         flog = self.flightlog
         if flog.full():  # chunks could not be written for a long while: the row is lost
             flog.dropped_rows += 1
@@ -346,8 +371,12 @@ class Flight:
             s.setpoints.send_position(ref[0:3], ref[3:6], ref[6:9], self._heading)
             return _NO_ALLOCATION
         assert self._allocator is not None
+        # A float64 vector: the compiled engine takes it as is (a tuple is converted, checked,
+        # on a slower path: p50 66 us a tick against 25 us, against the peer's PX4 traffic).
+        tau_v = self._tau
+        tau_v[0], tau_v[1], tau_v[2] = tau
         result = self._allocator.allocate(
-            tau, self._zeta_prev, deadline=self._clock() + self._budget
+            tau_v, self._zeta_prev, deadline=self._clock() + self._budget
         )
         z = result.zeta.tolist()
         capped = z[3] > thrust_cap

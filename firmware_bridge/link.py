@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.generator.mavcrc import x25crc
 
 from firmware_bridge import framing
 from firmware_bridge.transports import (
@@ -97,6 +98,10 @@ TLOG_FLUSH_PERIOD = 0.1
 _MAX_STREAM_BUFFER = 4 * framing.MAX_FRAME
 #: Epoch of MAVLink 2 signing timestamps (1 Jan 2015), in UNIX seconds.
 _SIGNING_EPOCH = 1420070400
+#: SET_ATTITUDE_TARGET's payload in wire order, and a MAVLink 2 header (msgid in 3 bytes).
+_ATTITUDE_TARGET = mavlink2.MAVLink_set_attitude_target_message
+_ATTITUDE_PAYLOAD = struct.Struct("<I4fffffBBB")
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
 
 
 def load_signing_key(path: str | Path) -> bytes:
@@ -257,6 +262,55 @@ class MavLink:
     def send(self, msg: Any) -> None:
         """Pack (sign) and send a pymavlink message object."""
         self.mav.send(msg)
+
+    def send_attitude_target(
+        self,
+        time_boot_ms: int,
+        target_system: int,
+        target_component: int,
+        type_mask: int,
+        q: tuple[float, ...] | list[float],
+        rates: tuple[float, float, float],
+        thrust: float,
+    ) -> None:
+        """SET_ATTITUDE_TARGET, the flight loop's one message a tick, packed here: the same
+        bytes as pymavlink's ``set_attitude_target_send`` (MAVLink 2, trailing zeros trimmed,
+        the link's sequence), at about a third of its cost. A signed link (or one with a send
+        callback) goes through pymavlink."""
+        mav = self.mav
+        if mav.signing.sign_outgoing or mav.send_callback is not None:
+            mav.set_attitude_target_send(
+                time_boot_ms, target_system, target_component, type_mask, q, *rates, thrust
+            )
+            return
+        payload = _ATTITUDE_PAYLOAD.pack(
+            time_boot_ms, q[0], q[1], q[2], q[3], rates[0], rates[1], rates[2], thrust,
+            target_system, target_component, type_mask,
+        )  # fmt: skip
+        n = len(payload)
+        while n > 1 and payload[n - 1] == 0:
+            n -= 1
+        msg_id = _ATTITUDE_TARGET.id
+        buf = (
+            _HEADER_V2.pack(
+                253,
+                n,
+                0,
+                0,
+                mav.seq,
+                mav.srcSystem,
+                mav.srcComponent,
+                msg_id & 0xFFFF,
+                msg_id >> 16,
+            )
+            + payload[:n]
+        )
+        crc = x25crc(buf[1:] + bytes((_ATTITUDE_TARGET.crc_extra,))).crc
+        buf += struct.pack("<H", crc)
+        self.write(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
 
     def close(self) -> None:
         self.transport.close()

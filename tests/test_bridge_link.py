@@ -282,3 +282,34 @@ def test_an_extra_message_with_extension_bytes_decodes() -> None:
     longer = bytes(range(1, d.length + 1)) + b"\x07\x08"
     fields = d.unpack(longer)
     assert fields == d.unpack(longer[: d.length])
+
+
+def test_the_attitude_target_packer_sends_pymavlink_s_bytes() -> None:
+    """``MavLink.send_attitude_target`` (the flight loop's own packer) against pymavlink's
+    ``set_attitude_target_send``: the same bytes for random fields, all-zero payloads
+    (trimmed to one byte) and trailing zeros, and the same sequence numbers with pymavlink's
+    own sends interleaved. A signed link goes through pymavlink (its frames carry the flag)."""
+    ours, theirs = MavLink("udpout:127.0.0.1:9", 1, 191), MavLink("udpout:127.0.0.1:9", 1, 191)
+    got: dict[str, list[bytes]] = {"ours": [], "theirs": []}
+    ours.write = got["ours"].append  # type: ignore[method-assign]
+    theirs.write = got["theirs"].append  # type: ignore[method-assign]
+    rng = np.random.default_rng(7)
+    for i in range(600):
+        q = tuple(float(v) for v in rng.normal(size=4)) if i % 5 else (0.0,) * 4
+        rates = tuple(float(v) for v in rng.normal(size=3)) if i % 2 else (0.0, 0.0, 0.0)
+        thrust = float(rng.random()) if i % 3 else 0.0
+        ids = [int(v) for v in rng.integers(0, 256, size=3)] if i % 7 else [0, 0, 0]
+        t_ms = int(rng.integers(0, 2**32)) if i % 11 else 0
+        ours.send_attitude_target(t_ms, ids[0], ids[1], ids[2], q, rates, thrust)  # type: ignore[arg-type]
+        theirs.mav.set_attitude_target_send(t_ms, ids[0], ids[1], ids[2], list(q), *rates, thrust)
+        if i % 13 == 0:
+            for link in (ours, theirs):
+                link.mav.heartbeat_send(18, 8, 0, 0, 4)
+    assert got["ours"] == got["theirs"]
+    assert min(len(b) for b in got["ours"]) == 10 + 1 + 2  # an all-zero payload: one byte
+    assert ours.mav.seq == theirs.mav.seq
+    signed = MavLink("udpout:127.0.0.1:9", 1, 191, signing_key=b"k" * 32)
+    frames_sent: list[bytes] = []
+    signed.write = frames_sent.append  # type: ignore[method-assign]
+    signed.send_attitude_target(5, 1, 1, 7, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.5)
+    assert frames_sent[0][2] & mavlink2.MAVLINK_IFLAG_SIGNED and len(frames_sent[0]) > 13 + 13

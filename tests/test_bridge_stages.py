@@ -24,6 +24,10 @@ class _Mav:
     def set_attitude_target_send(self, *args) -> None:
         self.sent.append(args)
 
+    def send_attitude_target(self, t_ms, ts, tc, mask, q, rates, thrust) -> None:
+        """``MavLink.send_attitude_target``, recorded in pymavlink's argument order."""
+        self.sent.append((t_ms, ts, tc, mask, list(q), *rates, thrust))
+
     def set_position_target_local_ned_send(self, *args) -> None:
         self.positions.append(args)
 
@@ -34,7 +38,8 @@ def _sender(clock: list[float]) -> tuple[SetpointSender, _Mav]:
     vehicle = SimpleNamespace(state=state)
     commander = SimpleNamespace(target=lambda: (1, 1))
     counts = {"setpoints_sent": 0, "unsafe_setpoints": 0}
-    s = SetpointSender(SimpleNamespace(mav=mav), vehicle, commander, QuadParams(), counts,
+    link = SimpleNamespace(mav=mav, send_attitude_target=mav.send_attitude_target)
+    s = SetpointSender(link, vehicle, commander, QuadParams(), counts,
                        lambda: clock[0])  # fmt: skip
     s.use_hover(0.5)
     s.bounds = AllocationBounds.paper()

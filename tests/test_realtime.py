@@ -110,6 +110,37 @@ def test_misses_are_told_apart_by_the_run_queue_wait() -> None:
     assert stats_off.missed_waiting is None  # not measured
 
 
+def test_prepare_runs_its_lead_before_each_deadline_and_is_measured_apart() -> None:
+    """The Python loop on a fake clock: ``prepare`` at 2 ms before each tick, 1 ms of work,
+    measured in ``prepare`` and not in the step's compute; the steps still start on their
+    deadlines. A prepare that runs 1 ms past the deadline makes that step 1 ms late."""
+    clock = FakeClock()
+    calls: list[tuple[str, float]] = []
+
+    def prepare() -> None:
+        calls.append(("prepare", clock.now))
+        clock.now += 0.003 if len(calls) == 9 else 0.001  # the fifth prepare overruns 1 ms
+
+    def step(k: int, deadline: float) -> None:
+        calls.append(("step", clock.now))
+        clock.now += 0.002
+
+    stats = make_loop(clock, step, prepare=prepare, prepare_lead=0.002).run(max_steps=6)
+    steps = [t for what, t in calls if what == "step"]
+    preps = [t for what, t in calls if what == "prepare"]
+    assert [w for w, _ in calls] == ["prepare", "step"] * 6
+    np.testing.assert_allclose(np.array(steps[:4]) - np.array(preps[:4]), 0.002, atol=1e-12)
+    np.testing.assert_allclose(stats.compute, 0.002, atol=1e-12)  # the step's own work only
+    np.testing.assert_allclose(stats.prepare, [0.001] * 4 + [0.003, 0.001], atol=1e-12)
+    assert stats.prepare_max == pytest.approx(0.003)
+    np.testing.assert_allclose(stats.lateness, [0, 0, 0, 0, 0.001, 0], atol=1e-12)
+    assert stats.missed == 0 and stats.summary()["prepare_us"]["max"] == pytest.approx(3000)
+    assert make_loop(FakeClock(), step).run(max_steps=2).summary()["prepare_us"] is None
+    for lead in (-1e-3, 0.01, math.nan):
+        with pytest.raises(ValueError, match="prepare_lead"):
+            FixedRateLoop(100.0, step, prepare=prepare, prepare_lead=lead)
+
+
 def test_the_thread_run_queue_wait_is_read_where_linux_says() -> None:
     """The real reader: a count that never goes down, and the loop's count within its misses."""
     w = RunQueueWait()

@@ -76,6 +76,9 @@ class LoopStats:
         least the step's overrun, so with the CPU when it was ready the step would have ended
         in time. A miss it does not explain is the step's own doing (too much work, a blocking
         call). None where not measured.
+    prepare : ndarray
+        Per step, the time the ``prepare`` call before its deadline took [s] (empty without
+        one); ``prepare_max`` its exact maximum.
     held, starved : int
         The native thread's (:mod:`rtalloc.rt.native_thread`; 0 elsewhere): samples flown on
         the held reference (skipped deadlines and starved ticks), and ticks whose reference
@@ -97,6 +100,8 @@ class LoopStats:
     held: int = 0
     starved: int = 0
     missed_waiting: int | None = None
+    prepare: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+    prepare_max: float = 0.0
 
     @property
     def miss_rate(self) -> float:
@@ -124,7 +129,15 @@ class LoopStats:
             "held": self.held,
             "starved": self.starved,
             "missed_waiting": self.missed_waiting,
+            "prepare_us": self._prepare_summary(),
         }
+
+    def _prepare_summary(self) -> dict[str, float] | None:
+        if not self.prepare.size:
+            return None
+        prep = percentile_summary(self.prepare)
+        prep["max"] = self.prepare_max
+        return {k: v * 1e6 for k, v in prep.items()}
 
 
 #: mlockall(2) flags: the pages mapped now and those mapped later.
@@ -249,6 +262,13 @@ class FixedRateLoop:
         Time from :meth:`run` to the first tick [s]; default one period (time to settle). A
         loop that takes over a stream already running (the bridge's idle setpoints) starts at
         once (0), so the stream has no gap.
+    prepare : callable, optional
+        Called as ``prepare()`` ``prepare_lead`` seconds before each step's start, its time
+        measured apart (:attr:`LoopStats.prepare`): work that has to be done before the step
+        but not at its deadline (the bridge drains its receive queue there, so that the step
+        finds the state digested and its caches warm).
+    prepare_lead : float
+        See ``prepare`` [s], 0 <= lead < one period.
     measure_waits : bool or callable
         Read the loop thread's run-queue wait (:class:`~rtalloc.rt.realtime.RunQueueWait`)
         at each wake-up and step end, and count the misses it explains
@@ -273,8 +293,12 @@ class FixedRateLoop:
         start_delay: float | None = None,
         memory_lock: bool = False,
         measure_waits: bool | Callable[[], float] = False,
+        prepare: Callable[[], None] | None = None,
+        prepare_lead: float = 0.0,
     ) -> None:
         check_loop_arguments(rate, spin_threshold, capacity)
+        if not (math.isfinite(prepare_lead) and 0.0 <= prepare_lead < 1.0 / rate):
+            raise ValueError(f"prepare_lead must be in [0, one period), got {prepare_lead!r}")
         if gc_mode not in ("freeze", "off"):
             raise ValueError(f"gc_mode must be 'freeze' or 'off', got {gc_mode!r}")
         self.rate = float(rate)
@@ -290,6 +314,8 @@ class FixedRateLoop:
         self.cpu = cpu
         self.memory_lock = memory_lock
         self.measure_waits = measure_waits
+        self.prepare = prepare
+        self.prepare_lead = float(prepare_lead)
         self.on_tick = on_tick
         if start_delay is not None and not (math.isfinite(start_delay) and start_delay >= 0.0):
             raise ValueError(f"start_delay must be finite and >= 0, got {start_delay!r}")
@@ -321,6 +347,9 @@ class FixedRateLoop:
         # through the run as the buffers fill (measured: +9.6 MB over 10 min at 1 kHz).
         lateness = np.full(n_cap, 0.0)
         compute = np.full(n_cap, 0.0)
+        prepare, lead = self.prepare, self.prepare_lead
+        prepared = np.full(n_cap if prepare is not None else 0, 0.0)
+        prep_max = 0.0
         gc_was_enabled = gc.isenabled()
         if self.gc_mode == "freeze":
             gc.collect()
@@ -344,6 +373,13 @@ class FixedRateLoop:
                 target = t0 + k * period
                 if target >= end:
                     break
+                if prepare is not None:
+                    p0 = self._wait_until(target - lead)
+                    prepare()
+                    p = clock() - p0
+                    prepared[n % n_cap] = p
+                    if p > prep_max:
+                        prep_max = p
                 wake = self._wait_until(target)
                 if waits is not None:
                     w_wake = waits()
@@ -401,6 +437,8 @@ class FixedRateLoop:
                     gc.enable()
         stats.wall_time = clock() - t_start
         self._fill(stats, lateness, compute, n, n_cap, lat_max, comp_max)
+        if prepare is not None:
+            stats.prepare, stats.prepare_max = prepared[: min(n, n_cap)].copy(), prep_max
         return stats
 
     def _wait_reader(self) -> tuple[Callable[[], float] | None, RunQueueWait | None]:

@@ -59,6 +59,10 @@ def _flight(url: str, flavor: str, logs: Path, time_scale: str, rt_priority: int
         "clock_rate": st.get("clock_rate"),
         "missed_ticks": loop.get("missed"),
         "compute_p99_us": round((loop.get("compute_us") or {}).get("p99", float("nan")), 1),
+        "compute_p50_us": round((loop.get("compute_us") or {}).get("p50", float("nan")), 1),
+        "lateness_p99_us": round((loop.get("lateness_us") or {}).get("p99", float("nan")), 1),
+        # The work before each deadline (the receive queue, the log row): not in the tick.
+        "prepare_p99_us": round((loop.get("prepare_us") or {}).get("p99", float("nan")), 1),
         "wall_s": round(time.monotonic() - t0, 1),
     }
 

@@ -52,7 +52,7 @@ M = mavlink2
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
 #: Before each tick, this long [s]: the flight log's chunk step and the receive queue drained
-#: (:meth:`Flight._prepare`), so that the tick (its own poll takes what came since) finds the
+#: (``Flight._prepare``), so that the tick (its own poll takes what came since) finds the
 #: state digested and its caches warm: on PX4's onboard link (about 24 kB/s) the receive path
 #: was most of a tick's compute, cold after the sleep, and a chunk step its p99.
 PREPARE_LEAD = 2.0e-3

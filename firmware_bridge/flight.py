@@ -4,9 +4,12 @@ to the start position and heading.
 Each tick: receive, then the failsafes (below), then the position PID (eq 21) on the trajectory
 sample (or, in service mode, the planner's acceleration), the allocation (the SQP, eqs 11-17,
 or a closed form) within ``allocation_fraction`` of the period, one SET_ATTITUDE_TARGET
-(:class:`~firmware_bridge.setpoints.SetpointSender`), one row of the flight log and one step of
-its chunk writer. Yaw is held at the start heading (``yaw_mode = "hold"``) or allocated within
-Table II's +-7 deg around it (``"free"``); U1 is bounded relative to the hover thrust.
+(:class:`~firmware_bridge.setpoints.SetpointSender`). What need not be at the deadline goes
+:data:`PREPARE_LEAD` before the next one: the tick's row of the flight log and a step of its
+chunk writer, the receive queue drained (the tick's own poll then takes only what came since),
+our heartbeat and TIMESYNC requests. Yaw is held at the start heading (``yaw_mode = "hold"``)
+or allocated within Table II's +-7 deg around it (``"free"``); U1 is bounded relative to the
+hover thrust.
 
 Failsafes (level hover for ``failsafe_level_time``, then the flight ends and the vehicle is
 secured): vehicle heartbeat lost, state stale or unusable

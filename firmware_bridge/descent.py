@@ -92,17 +92,7 @@ class OwnDescent:
             return "the flight loop never started"
         if v.state.custom_mode not in s.flavor.offboard_modes:
             return f"the vehicle is in {s.flavor.mode_name(v.state.custom_mode or 0)}"
-        return self._unusable()
-
-    def _unusable(self) -> str | None:
-        s = self.session
-        cfg, v = s.config, s.vehicle
-        if not v.heard_within(cfg.heartbeat_timeout):
-            return "vehicle heartbeat lost"
-        if not v.fresh(cfg.state_timeout):
-            return "state stale or missing"
-        problem = self.state.problem()
-        return None if problem is None else f"state unusable: {problem}"
+        return self.state.flight_problem()
 
     def fly(self) -> str:
         """Fly down until on the ground (:data:`ON_GROUND`), disarmed by the autopilot
@@ -183,7 +173,7 @@ class OwnDescent:
         here = (x, y, z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
         def steer_here() -> None:
-            if self._unusable() is None:
+            if self.state.flight_problem() is None:
                 self.flight.steer(here)
             else:  # blind: stop commanding, as without the hold
                 s.stream = None
@@ -207,4 +197,4 @@ class OwnDescent:
             return "stopped by two more signals"
         if elapsed > timeout:
             return f"not on the ground after {timeout:.1f} s"
-        return self._unusable() or ""
+        return self.state.flight_problem() or ""

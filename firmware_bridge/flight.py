@@ -436,12 +436,7 @@ class Flight:
             s.stop_reason = "pilot took over" if st.armed else "vehicle disarmed"
             s.event(f"{s.stop_reason}: stop commanding")
             return "stop"
-        if not v.fresh(cfg.state_timeout):
-            return "state stale or missing"
-        problem = self.state.problem()
-        if problem is not None:
-            return f"state unusable: {problem}"
-        return None
+        return self.state.flight_problem()
 
     def _tracking_ok(
         self, t: float, now: float, ref: tuple[float, ...], pos: tuple[float, float, float]

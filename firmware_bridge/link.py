@@ -291,20 +291,10 @@ class MavLink:
         while n > 1 and payload[n - 1] == 0:
             n -= 1
         msg_id = _ATTITUDE_TARGET.id
-        buf = (
-            _HEADER_V2.pack(
-                253,
-                n,
-                0,
-                0,
-                mav.seq,
-                mav.srcSystem,
-                mav.srcComponent,
-                msg_id & 0xFFFF,
-                msg_id >> 16,
-            )
-            + payload[:n]
-        )
+        header = _HEADER_V2.pack(
+            253, n, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16
+        )  # fmt: skip
+        buf = header + payload[:n]
         crc = x25crc(buf[1:] + bytes((_ATTITUDE_TARGET.crc_extra,))).crc
         buf += struct.pack("<H", crc)
         self.write(buf)

@@ -138,7 +138,8 @@ class Securer:
     def _land(self) -> bool:
         """LAND until the mode shows it, then wait for the disarm; False if not confirmed."""
         st, f = self.vehicle.state, self.flavor
-        holding = self.descent is not None and self.descent.hold()
+        d = self.descent
+        holding = d is not None and d.hold()
         try:
             out = self.commander.command(
                 "land",
@@ -148,8 +149,8 @@ class Securer:
                 attempts=max(self.config.command_attempts, SECURE_ATTEMPTS),
             )
         finally:
-            if holding and self.descent is not None:
-                self.descent.release()
+            if holding and d is not None:
+                d.release()
         if not out.ok:
             if self._descend_instead(out.describe()):
                 return True

@@ -110,7 +110,6 @@ class Session:
         self.stop_reason: str | None = None
         self.signals = 0
         self.securing = False
-        #: "idle" or "level": the setpoints streamed while waiting; None: none.
         #: What :meth:`wait` streams: ``"idle"`` or ``"level"`` attitude, a function that sends
         #: one setpoint (the own descent's hold), or None (nothing).
         self.stream: str | Callable[[], None] | None = None

@@ -23,7 +23,6 @@ from rtalloc.core.params import QuadParams
 #: SET_POSITION_TARGET_LOCAL_NED's type_mask for position, velocity, acceleration and yaw (the
 #: yaw rate ignored).
 POSITION_VELOCITY_ACCELERATION = M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-_NO_RATES = (0.0, 0.0, 0.0)
 _ZERO = (0.0, 0.0, 0.0)
 
 
@@ -127,7 +126,7 @@ class SetpointSender:
         ts, tc = self.commander.target()
         self.link.send_attitude_target(
             int(self.now() * 1000) & 0xFFFFFFFF, ts, tc, frames.IGNORE_BODY_RATES, q,
-            _NO_RATES, thrust,
+            _ZERO, thrust,
         )  # fmt: skip
         self.counts["setpoints_sent"] += 1
         self._note_gap()

@@ -53,6 +53,17 @@ class StateCheck:
             )
         return "; ".join(problems) or None
 
+    def flight_problem(self) -> str | None:
+        """Why the state cannot be flown on now, in the failsafes' words (the heartbeat lost,
+        the state stale, or :meth:`problem`), or None."""
+        v, cfg = self.session.vehicle, self.session.config
+        if not v.heard_within(cfg.heartbeat_timeout):
+            return "vehicle heartbeat lost"
+        if not v.fresh(cfg.state_timeout):
+            return "state stale or missing"
+        problem = self.problem()
+        return None if problem is None else f"state unusable: {problem}"
+
     def steady(self, hold: float) -> bool:
         """True once the state has been usable (:meth:`problem`) for ``hold`` seconds without
         a break; a problem restarts the count and is kept for the refusal."""

@@ -198,8 +198,9 @@ class RunQueueWait:
     Opened in the thread it measures; :attr:`available` False where the file is not there."""
 
     def __init__(self) -> None:
+        self._fd: int | None = None
         try:
-            self._fd: int | None = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            self._fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
             self.read()
         except (OSError, ValueError, IndexError):
             self.close()
@@ -213,8 +214,8 @@ class RunQueueWait:
         return int(os.pread(self._fd, 64, 0).split()[1]) * 1e-9
 
     def close(self) -> None:
-        if getattr(self, "_fd", None) is not None:
-            os.close(self._fd)  # type: ignore[arg-type]
+        if self._fd is not None:
+            os.close(self._fd)
         self._fd = None
 
 

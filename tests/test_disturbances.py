@@ -64,7 +64,7 @@ def test_drag_opposes_the_airspeed_and_scales_as_stated() -> None:
     p = QuadParams()
     plant = QuadrotorPlant(p, PlantConfig(drag_linear=0.2, drag_quadratic=0.05, ground=False))
     plant.wind = (1.0, -2.0, 0.0)
-    x = [0.0] * 16
+    x = list(plant.integration_state())  # level, rotors stopped
     x[2], x[3] = 10.0, 3.0  # flying at 3 m/s along x, the air moving at (1, -2, 0)
     d = plant.derivative(x)
     v_rel = np.array([2.0, 2.0, 0.0])

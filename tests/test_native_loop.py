@@ -180,21 +180,25 @@ class Jump:
 
 @pytest.mark.parametrize("case", ["non-finite state", "command beyond"])
 def test_a_lost_flight_ends_both_loops_as_the_same_recorded_crash(case: str) -> None:
-    """A plant whose roll inertia is 1e-4 of the controllers' (the attitude loop goes unstable
-    and the state overflows to inf and NaN after 4.8 s), or a reference that jumps 1e7 m (a
-    command no allocator takes): both loops stop at the same sample, keep the finite part and
-    say why; no exception, no hang, no NaN in the log."""
+    """A gust growing from t = 2 s to 1e100 m/s, with quadratic drag (the drag overflows the
+    velocity to inf and NaN 0.64 s into it), or a reference that jumps 1e7 m (a command no
+    allocator takes): both loops stop at the same sample, keep the finite part and say why; no
+    exception, no hang, no NaN in the log."""
     kwargs: dict = {"duration": 10.0}
     if case == "non-finite state":
-        tiny = dataclasses.replace(P, Ixx=P.Ixx * 1e-4)
         airborne = (0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0)
-        kwargs["disturbances"] = Disturbances(plant_params=tiny, initial_offset=airborne)
+        gust = Gust(2.0, 1.0, (1e100, 0.0, 0.0))
+        kwargs["disturbances"] = Disturbances(
+            gusts=(gust,), drag_quadratic=0.05, initial_offset=airborne
+        )
     else:
         kwargs["trajectory"] = Jump()
     py = fly("analytic-saturated", "python", **dict(kwargs))
     na = fly("analytic-saturated", "native", **dict(kwargs))
     assert py.crash is not None and py.crash == na.crash and case in py.crash
     assert 0 < py.n == na.n < 1001
+    if case == "non-finite state":
+        assert py.n == 264  # the sample at 2.64 s
     for name in LOG_FIELDS:
         assert np.all(np.isfinite(na[name][: na.n])), name
     assert worst_difference(py, na)[0] <= 1e-9
@@ -254,3 +258,34 @@ def test_native_plant_is_the_python_plant() -> None:
     assert isinstance(make_plant(P, cfg, "python"), QuadrotorPlant)
     with pytest.raises(ValueError, match="below the ground"):
         na.reset([0.0, 0.0, -1.0] + [0.0] * 9)
+
+
+@pytest.mark.parametrize(
+    "rates", [(0.0, 2.0, 0.0), (0.3, 0.2, 4.0)], ids=["through 90 deg of pitch", "yaw turns"]
+)
+def test_native_plant_tumbles_as_the_python_plant(rates: tuple[float, float, float]) -> None:
+    """The compiled plant against QuadrotorPlant, airborne and spinning: about the pitch axis
+    through +-90 deg (where the derived Euler angles are degenerate), or mostly in yaw over
+    several turns (where the derived yaw takes whole turns): the same bits, read after every
+    step and after ten steps in one call (as the SITL peer steps it)."""
+    from rtalloc.sim.native_loop import NativePlant
+    from rtalloc.sim.plant import PlantConfig, QuadrotorPlant
+
+    cfg = PlantConfig(ground=False)
+    start = [0.0, 0.0, 50.0, 0.0, 0.0, 0.0, 0.0, 0.2, 3.0, *rates]
+    for stride in (1, 10):
+        py, na = QuadrotorPlant(P, cfg, start), NativePlant(P, cfg)
+        na.reset(start)
+        for plant in (py, na):  # torque-free: the spin stays about its axis
+            plant.set_command(0.0, 0.0, 0.0, 0.0)
+        pitch = []
+        for k in range(4000 // stride):
+            for _ in range(stride):
+                py.step()
+            na.steps(stride)
+            assert py.state_values() == na.state_values(), (stride, k)
+            pitch.append(py.state_values()[7])
+        if rates[1] > 1.0:
+            assert max(pitch) > 1.55 and min(pitch) < -1.55  # within 1.2 deg of +-90, both ways
+        else:
+            assert py.state_values()[8] > 3.0 + 4 * math.pi  # two turns and more

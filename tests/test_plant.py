@@ -77,11 +77,11 @@ def test_gyroscopic_term_couples_roll_rate_into_pitch(params: QuadParams) -> Non
     w1, w2, w3, w4 = plant.state[12:]
     w_sum = -w1 + w2 - w3 + w4
     assert w_sum > 0
-    d = plant.derivative(plant.state_values())
-    assert d[10] == pytest.approx(params.rotor_inertia * 1.0 * w_sum / params.Iyy, rel=1e-12)
+    d = plant.derivative(plant.integration_state())
+    assert d[11] == pytest.approx(params.rotor_inertia * 1.0 * w_sum / params.Iyy, rel=1e-12)
     no_gyro = airborne(QuadParams(rotor_inertia=0.0), z=10.0, p=1.0)
     no_gyro.set_command(params.hover_thrust, 0.0, 0.0, 0.01)
-    assert no_gyro.derivative(no_gyro.state_values())[10] == 0.0
+    assert no_gyro.derivative(no_gyro.integration_state())[11] == 0.0
 
 
 def test_rotor_command_inverts_eq2_and_saturates(params: QuadParams) -> None:

@@ -111,6 +111,8 @@ class FlightState(ctypes.Structure):
 
     _fields_ = [
         ("x", _d * 16),
+        ("xi", _d * 17),
+        ("stale", _i),
         ("cmd", _v4),
         ("wind", _v3),
         ("rotors_saturated", _i),

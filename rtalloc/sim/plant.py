@@ -20,9 +20,14 @@ rotors [rad/s]. The equations:
 * eq 2 maps rotor speeds to ``U1..U4``; :meth:`QuadrotorPlant.rotor_command` inverts it and
   saturates each rotor to the motor limits (the wrench actually applied is recomputed from the
   saturated speeds);
-* eq 3 maps body rates to Euler rates, not linearised:
-  ``phi' = p + sin(phi) tan(theta) q + cos(phi) tan(theta) r``,
-  ``theta' = cos(phi) q - sin(phi) r``, ``psi' = (sin(phi) q + cos(phi) r) / cos(theta)``;
+* eq 3 maps body rates to Euler rates. The plant integrates the attitude as the unit
+  quaternion ``q = (qw, qx, qy, qz)`` of the same rotation instead, ``q' = q (0, p, q, r) / 2``
+  (the Hamilton product), and derives the Euler angles only where they are read: eq 3 is the
+  same kinematics in other coordinates, without its trigonometry in every RK4 stage and without
+  its singularity at ``theta = +-90 deg``. ``R e3 = (2 (qx qz + qw qy), 2 (qy qz - qw qx),
+  qw^2 - qx^2 - qy^2 + qz^2)``. The quaternion is normalised after each step. ``psi`` is
+  reported continuous (not wrapped), as eq 3 integrates it: the derived yaw takes the whole
+  number of turns that puts it nearest the last one;
 * optional first-order motor lag ``w_i' = (w_cmd_i - w_i) / T_m`` (``motor_time_constant``).
 
 Ground contact: the vehicle starts landed at ``z = 0`` and cannot sink below it. While the thrust
@@ -30,7 +35,13 @@ cannot lift it (vertical thrust below the weight) it rests on its legs: level, w
 velocity and zero roll and pitch rate; yaw may still turn. A touchdown is inelastic.
 
 The hot path works on plain floats: for a 16-state system this is several times faster here than
-numpy calls, and the plant is advanced at a kilohertz in the simulations.
+numpy calls, and the plant is advanced at a kilohertz in the simulations. The compiled plant
+(``rtalloc_flight.c``) follows this code operation for operation.
+
+The integration state (:meth:`QuadrotorPlant.integration_state`, ``INTEGRATION_SIZE``
+entries)::
+
+    x, y, z, vx, vy, vz, qw, qx, qy, qz, p, q, r, w1, w2, w3, w4
 """
 
 from __future__ import annotations
@@ -52,6 +63,41 @@ VELOCITY = slice(3, 6)
 ATTITUDE = slice(6, 9)
 BODY_RATES = slice(9, 12)
 ROTOR_SPEEDS = slice(12, 16)
+#: Entries of the integration state: the state with the quaternion in place of the angles.
+INTEGRATION_SIZE = 17
+#: The quaternion's and the body rates' slots in the integration state.
+QUATERNION = slice(6, 10)
+_TWO_PI = 2.0 * math.pi
+
+
+def quaternion_from_euler(
+    phi: float, theta: float, psi: float
+) -> tuple[float, float, float, float]:
+    """The unit quaternion ``(qw, qx, qy, qz)`` of ``R = Rz(psi) Ry(theta) Rx(phi)``."""
+    cf, sf = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cp, sp = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    return (
+        cf * ct * cp + sf * st * sp,
+        sf * ct * cp - cf * st * sp,
+        cf * st * cp + sf * ct * sp,
+        cf * ct * sp - sf * st * cp,
+    )
+
+
+def euler_from_quaternion(
+    qw: float, qx: float, qy: float, qz: float, psi_near: float = 0.0
+) -> tuple[float, float, float]:
+    """``(phi, theta, psi)`` of the unit quaternion, ``theta`` in [-pi/2, pi/2] and ``psi`` the
+    one of its values ``2 pi k`` apart nearest ``psi_near`` (a NaN quaternion gives NaNs)."""
+    phi = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    s = 2.0 * (qw * qy - qz * qx)
+    s = 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)  # rounding past +-1; NaN passes
+    theta = math.asin(s)
+    raw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    turns = (psi_near - raw) / _TWO_PI
+    psi = raw + _TWO_PI * round(turns) if math.isfinite(turns) else math.nan
+    return phi, theta, psi
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,6 +190,9 @@ class QuadrotorPlant:
         self._lb = p.arm_length * p.thrust_factor
         self._d = p.drag_factor
         self._Ixx, self._Iyy, self._Izz = p.Ixx, p.Iyy, p.Izz
+        # Reciprocals: the step multiplies (a division in each of the four stages costs more
+        # than the rest of eq 1's rotation rows; the compiled plant does the same).
+        self._inv_I = (1.0 / p.Ixx, 1.0 / p.Iyy, 1.0 / p.Izz)
         self._Jr = p.rotor_inertia
         self._w2_min = p.rotor_speed_min**2
         self._w2_max = p.rotor_speed_max**2
@@ -157,7 +206,10 @@ class QuadrotorPlant:
         #: Wind velocity [m/s, world xyz], held until changed (drag acts on v - wind).
         self.wind: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.time = 0.0
-        self._x: list[float] = [0.0] * STATE_SIZE
+        self._x: list[float] = [0.0] * STATE_SIZE  # the reported state (Euler angles)
+        self._s: list[float] = [0.0] * INTEGRATION_SIZE  # the integrated one (quaternion)
+        self._s[6] = 1.0
+        self._stale = False  # _x's angles lag _s's quaternion
         if state is not None:
             self.reset(state)
         self._update_contact()
@@ -177,17 +229,29 @@ class QuadrotorPlant:
             if self.config.ground and values[2] < 0.0:
                 raise ValueError(f"initial z = {values[2]} m is below the ground")
         self._x = values
+        self._s = values[0:6] + list(quaternion_from_euler(*values[6:9])) + values[9:16]
+        self._stale = False
         self.time = float(time)
         self._update_contact()
 
     @property
     def state(self) -> NDArray[np.float64]:
         """A copy of the 16-entry state."""
-        return np.array(self._x)
+        return np.array(self.state_values())
 
     def state_values(self) -> list[float]:
-        """The state as a plain list (live; do not modify)."""
+        """The 16-entry state as a plain list (do not modify; a new list after a step)."""
+        if self._stale:
+            s = self._s
+            angles = euler_from_quaternion(s[6], s[7], s[8], s[9], self._x[8])
+            self._x = [*s[0:6], *angles, *s[10:17]]
+            self._stale = False
         return self._x
+
+    def integration_state(self) -> list[float]:
+        """The integrated state (``INTEGRATION_SIZE`` entries, the quaternion in place of
+        the angles; live, do not modify)."""
+        return self._s
 
     @property
     def on_ground(self) -> bool:
@@ -239,51 +303,49 @@ class QuadrotorPlant:
         self._cmd = [w1, w2, w3, w4]
         self._saturated = sat > 0.0
         if self._inv_tm == 0.0:
-            x = self._x
-            x[12], x[13], x[14], x[15] = w1, w2, w3, w4
+            self._s[13:17] = self._cmd
+            self._x[12:16] = self._cmd
         self._update_contact()
 
     def applied_wrench(self) -> tuple[float, float, float, float]:
         """``U1..U4`` from the current rotor speeds."""
-        x = self._x
-        return self.wrench(x[12], x[13], x[14], x[15])
+        s = self._s
+        return self.wrench(s[13], s[14], s[15], s[16])
 
     # -- dynamics (eqs 1-3) ---------------------------------------------------------------------
     def _rigid_body(
-        self, x: list[float], f: float, t2: float, t3: float, t4: float, w_sum: float
+        self, s: list[float], f: float, t2: float, t3: float, t4: float, w_sum: float
     ) -> list[float]:
-        """Derivative of the first 12 states for specific thrust ``f = U1/m``, torques
-        ``t2..t4 = U2..U4`` and rotor speed sum ``w_sum`` held over the stage."""
-        phi, theta, psi, p, q, r = x[6], x[7], x[8], x[9], x[10], x[11]
-        sf, cf = math.sin(phi), math.cos(phi)
-        st, ct = math.sin(theta), math.cos(theta)
-        sp, cp = math.sin(psi), math.cos(psi)
+        """Derivative of the first 13 integration states for specific thrust ``f = U1/m``,
+        torques ``t2..t4 = U2..U4`` and rotor speed sum ``w_sum`` held over the stage."""
+        qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
         Ixx, Iyy, Izz, Jr = self._Ixx, self._Iyy, self._Izz, self._Jr
-        e = sf * q + cf * r
+        iIxx, iIyy, iIzz = self._inv_I
         ax = ay = az = 0.0
         if self._drag:
             w = self.wind
-            vx, vy, vz = x[3] - w[0], x[4] - w[1], x[5] - w[2]
+            vx, vy, vz = s[3] - w[0], s[4] - w[1], s[5] - w[2]
             k = -(self._c1 + self._c2 * math.sqrt(vx * vx + vy * vy + vz * vz))
             ax, ay, az = k * vx, k * vy, k * vz
         return [
-            x[3],
-            x[4],
-            x[5],
-            (sp * sf + cp * st * cf) * f + ax,  # eq 1, row 1 (+ drag)
-            (-cp * sf + sp * st * cf) * f + ay,  # eq 1, row 2
-            ct * cf * f - self._g + az,  # eq 1, row 3
-            p + e * st / ct,  # eq 3
-            cf * q - sf * r,
-            e / ct,
-            ((Iyy - Izz) * q * r - Jr * q * w_sum + t2) / Ixx,  # eq 1, rows 4-6 (standard form)
-            ((Izz - Ixx) * p * r + Jr * p * w_sum + t3) / Iyy,
-            ((Ixx - Iyy) * p * q + t4) / Izz,
+            s[3],
+            s[4],
+            s[5],
+            2.0 * (qx * qz + qw * qy) * f + ax,  # eq 1, row 1: (R e3)_x U1/m (+ drag)
+            2.0 * (qy * qz - qw * qx) * f + ay,  # eq 1, row 2
+            (qw * qw - qx * qx - qy * qy + qz * qz) * f - self._g + az,  # eq 1, row 3
+            0.5 * (-qx * p - qy * q - qz * r),  # q' = q (0, p, q, r) / 2: eq 3's kinematics
+            0.5 * (qw * p + qy * r - qz * q),
+            0.5 * (qw * q + qz * p - qx * r),
+            0.5 * (qw * r + qx * q - qy * p),
+            ((Iyy - Izz) * q * r - Jr * q * w_sum + t2) * iIxx,  # eq 1, rows 4-6 (standard form)
+            ((Izz - Ixx) * p * r + Jr * p * w_sum + t3) * iIyy,
+            ((Ixx - Iyy) * p * q + t4) * iIzz,
         ]
 
-    def _rotor_terms(self, x: list[float]) -> tuple[float, float, float, float, float]:
-        """``U1/m, U2, U3, U4`` (eq 2) and the rotor speed sum from the rotor speeds in ``x``."""
-        w1, w2, w3, w4 = x[12], x[13], x[14], x[15]
+    def _rotor_terms(self, s: list[float]) -> tuple[float, float, float, float, float]:
+        """``U1/m, U2, U3, U4`` (eq 2) and the rotor speed sum from the rotor speeds in ``s``."""
+        w1, w2, w3, w4 = s[13], s[14], s[15], s[16]
         a1, a2, a3, a4 = w1 * w1, w2 * w2, w3 * w3, w4 * w4
         return (
             self._b * (a1 + a2 + a3 + a4) / self._m,
@@ -293,14 +355,15 @@ class QuadrotorPlant:
             w2 + w4 - w1 - w3,
         )
 
-    def derivative(self, x: list[float]) -> list[float]:
-        """Time derivative of the 16-entry state ``x`` (airborne; ground is handled by ``step``)."""
-        d = self._rigid_body(x, *self._rotor_terms(x))
+    def derivative(self, s: list[float]) -> list[float]:
+        """Time derivative of the integration state ``s`` (:meth:`integration_state`'s layout;
+        airborne, ground is handled by ``step``)."""
+        d = self._rigid_body(s, *self._rotor_terms(s))
         if self._inv_tm == 0.0:
             d += [0.0, 0.0, 0.0, 0.0]
         else:
             k, c = self._inv_tm, self._cmd
-            d += [(c[i] - x[12 + i]) * k for i in range(4)]
+            d += [(c[i] - s[13 + i]) * k for i in range(4)]
         return d
 
     def step(self) -> None:
@@ -309,17 +372,18 @@ class QuadrotorPlant:
         if self._landed:
             self._rest_step(h)
             return
-        x = self._x
-        try:
-            if self._inv_tm == 0.0:
-                # Rotor speeds are constant over the step: the wrench is evaluated once and
-                # only the 12 rigid-body states are integrated.
-                new = _rk4(self._rigid_body, x, h, *self._rotor_terms(x))
-            else:
-                new = _rk4(self.derivative, x, h)
-        except ValueError:  # math.sin of an infinite angle: the state blew up in this step
-            new = [math.nan] * STATE_SIZE
-        self._x = new
+        s = self._s
+        if self._inv_tm == 0.0:
+            # Rotor speeds are constant over the step: the wrench is evaluated once and only the
+            # 13 rigid-body states are integrated.
+            new = _rk4(self._rigid_body, s, h, *self._rotor_terms(s))
+        else:
+            new = _rk4(self.derivative, s, h)
+        qw, qx, qy, qz = new[6], new[7], new[8], new[9]
+        n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        new[6], new[7], new[8], new[9] = qw * n, qx * n, qy * n, qz * n
+        self._s = new
+        self._stale = True
         self.time += h
         if self.config.ground and new[2] <= 0.0:
             self._touch_down()
@@ -331,40 +395,54 @@ class QuadrotorPlant:
 
     # -- ground contact -------------------------------------------------------------------------
     def _lift_exceeds_weight(self) -> bool:
-        x = self._x
-        u1 = self.wrench(x[12], x[13], x[14], x[15])[0]
-        return u1 * math.cos(x[6]) * math.cos(x[7]) > self._m * self._g
+        s = self._s
+        u1 = self.wrench(s[13], s[14], s[15], s[16])[0]
+        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+        return u1 * (qw * qw - qx * qx - qy * qy + qz * qz) > self._m * self._g
 
     def _update_contact(self) -> None:
-        x = self._x
+        s = self._s
         self._landed = (
-            self.config.ground and x[2] <= 0.0 and x[5] <= 0.0 and not self._lift_exceeds_weight()
+            self.config.ground and s[2] <= 0.0 and s[5] <= 0.0 and not self._lift_exceeds_weight()
         )
 
     def _touch_down(self) -> None:
-        x = self._x
-        x[2] = 0.0
-        if x[5] < 0.0:
-            x[5] = 0.0  # inelastic impact
+        s = self._s
+        s[2] = 0.0
+        if s[5] < 0.0:
+            s[5] = 0.0  # inelastic impact
         self._update_contact()
         if self._landed:
             self._settle()
 
     def _settle(self) -> None:
+        """Rest on the legs: level at the current yaw, no velocity, no roll or pitch rate."""
+        x = self.state_values()
+        self._level(x[8])
+        s = self._s
+        s[3] = s[4] = s[5] = 0.0
+        s[10] = s[11] = 0.0
+        x[0:6] = s[0:6]
+        x[9], x[10] = 0.0, 0.0
+
+    def _level(self, psi: float) -> None:
+        """Set the attitude level at yaw ``psi`` (on the ground the yaw angle is integrated
+        itself, eq 3 with ``phi = theta = 0``, and the quaternion follows it)."""
+        self._s[6:10] = quaternion_from_euler(0.0, 0.0, psi)
         x = self._x
-        x[3] = x[4] = x[5] = 0.0
-        x[6] = x[7] = 0.0
-        x[9] = x[10] = 0.0
+        x[6], x[7], x[8] = 0.0, 0.0, psi
 
     def _rest_step(self, h: float) -> None:
         """On the ground: only yaw (about the contact normal) and the motors evolve."""
-        x = self._x
         self._settle()
-        d = self.derivative(x)
+        s, x = self._s, self._x
+        d = self.derivative(s)
         # Yaw: r' from eq 1 with p = q = 0, Euler rate psi' = r when level (eq 3).
-        x[11] += h * d[11]
-        x[8] += h * x[11]
-        for i in range(12, 16):
-            x[i] += h * d[i]
+        s[12] += h * d[12]
+        x[11] = s[12]
+        self._level(x[8] + h * s[12])
+        for i in range(13, 17):
+            s[i] += h * d[i]
+            x[i - 1] = s[i]
         self.time += h
         self._update_contact()

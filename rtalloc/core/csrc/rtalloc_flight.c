@@ -16,10 +16,71 @@ double rtalloc_monotonic(void); /* rtalloc_timing.c */
 #define MAX_ACCEL 1.0e6 /* rtalloc.core.inputs.MAX_ACCELERATION */
 
 /* ---- the plant (rtalloc/sim/plant.py, QuadrotorPlant) ---------------------------------- */
+/* s->xi is the integrated state (x, v, the quaternion qw qx qy qz, body rates, rotor speeds);
+ * s->x the reported one, its Euler angles derived from xi where they are read (s->stale). */
 typedef struct {
   const rtalloc_flight *f;
   rtalloc_flight_state *s;
+  double inv_I[3]; /* 1 / Ixx, 1 / Iyy, 1 / Izz (QuadrotorPlant._inv_I) */
 } plant_t;
+
+static plant_t plant_of(const rtalloc_flight *f, rtalloc_flight_state *s) {
+  plant_t pl;
+  pl.f = f;
+  pl.s = s;
+  pl.inv_I[0] = 1.0 / f->Ixx;
+  pl.inv_I[1] = 1.0 / f->Iyy;
+  pl.inv_I[2] = 1.0 / f->Izz;
+  return pl;
+}
+
+#define TWO_PI (2.0 * M_PI)
+
+/* plant.quaternion_from_euler. */
+static void quaternion_from_euler(double phi, double theta, double psi, double *q) {
+  double cf = cos(0.5 * phi), sf = sin(0.5 * phi);
+  double ct = cos(0.5 * theta), st = sin(0.5 * theta);
+  double cp = cos(0.5 * psi), sp = sin(0.5 * psi);
+  q[0] = cf * ct * cp + sf * st * sp;
+  q[1] = sf * ct * cp - cf * st * sp;
+  q[2] = cf * st * cp + sf * ct * sp;
+  q[3] = cf * ct * sp - sf * st * cp;
+}
+
+/* plant.euler_from_quaternion: phi, theta, and the psi nearest psi_near. */
+static void euler_from_quaternion(const double *q, double psi_near, double *angles) {
+  double qw = q[0], qx = q[1], qy = q[2], qz = q[3], s, raw, turns;
+  angles[0] = atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy));
+  s = 2.0 * (qw * qy - qz * qx);
+  s = s > 1.0 ? 1.0 : (s < -1.0 ? -1.0 : s);
+  angles[1] = asin(s);
+  raw = atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz));
+  turns = (psi_near - raw) / TWO_PI;
+  angles[2] = isfinite(turns) ? raw + TWO_PI * nearbyint(turns) : NAN;
+}
+
+/* QuadrotorPlant.state_values: the reported state brought up to date. */
+static void sync_state(rtalloc_flight_state *s) {
+  const double *xi = s->xi;
+  double angles[3];
+  int i;
+  if (!s->stale) return;
+  euler_from_quaternion(xi + 6, s->x[8], angles);
+  for (i = 0; i < 6; ++i) s->x[i] = xi[i];
+  for (i = 0; i < 3; ++i) s->x[6 + i] = angles[i];
+  for (i = 9; i < 16; ++i) s->x[i] = xi[i + 1];
+  s->stale = 0;
+}
+
+/* QuadrotorPlant.reset: both states from a reported one. */
+static void set_state(rtalloc_flight_state *s, const double x[16]) {
+  int i;
+  memcpy(s->x, x, sizeof s->x);
+  for (i = 0; i < 6; ++i) s->xi[i] = x[i];
+  quaternion_from_euler(x[6], x[7], x[8], s->xi + 6);
+  for (i = 9; i < 16; ++i) s->xi[i + 1] = x[i];
+  s->stale = 0;
+}
 
 /* QuadrotorPlant.wrench: U1..U4 from rotor speeds (eq 2). */
 static void wrench(const rtalloc_flight *f, const double *w, double u[4]) {
@@ -33,11 +94,12 @@ static void wrench(const rtalloc_flight *f, const double *w, double u[4]) {
 /* QuadrotorPlant._update_contact (and _lift_exceeds_weight). */
 static void update_contact(plant_t *pl) {
   const rtalloc_flight *f = pl->f;
-  double *x = pl->s->x, u[4];
+  const double *xi = pl->s->xi, *q = xi + 6;
+  double u[4];
   int lifts;
-  wrench(f, x + 12, u);
-  lifts = u[0] * cos(x[6]) * cos(x[7]) > f->mass * f->g;
-  pl->s->landed = f->ground && x[2] <= 0.0 && x[5] <= 0.0 && !lifts;
+  wrench(f, xi + 13, u);
+  lifts = u[0] * (q[0] * q[0] - q[1] * q[1] - q[2] * q[2] + q[3] * q[3]) > f->mass * f->g;
+  pl->s->landed = f->ground && xi[2] <= 0.0 && xi[5] <= 0.0 && !lifts;
 }
 
 /* QuadrotorPlant.set_command: rotor speeds for U1..U4 (eq 2 inverted), saturated. */
@@ -66,13 +128,13 @@ static void set_command(plant_t *pl, double u1, double u2, double u3, double u4)
     pl->s->cmd[i] = sqrt(v);
   }
   if (f->inv_tm == 0.0)
-    for (i = 0; i < 4; ++i) pl->s->x[12 + i] = pl->s->cmd[i];
+    for (i = 0; i < 4; ++i) pl->s->xi[13 + i] = pl->s->x[12 + i] = pl->s->cmd[i];
   update_contact(pl);
 }
 
 /* QuadrotorPlant._rotor_terms: U1/m, U2, U3, U4 and the rotor speed sum. */
-static void rotor_terms(const rtalloc_flight *f, const double *x, double out[5]) {
-  double w1 = x[12], w2 = x[13], w3 = x[14], w4 = x[15];
+static void rotor_terms(const rtalloc_flight *f, const double *xi, double out[5]) {
+  double w1 = xi[13], w2 = xi[14], w3 = xi[15], w4 = xi[16];
   double a1 = w1 * w1, a2 = w2 * w2, a3 = w3 * w3, a4 = w4 * w4;
   out[0] = f->thrust_factor * (a1 + a2 + a3 + a4) / f->mass;
   out[1] = f->lb * (a4 - a2);
@@ -81,55 +143,54 @@ static void rotor_terms(const rtalloc_flight *f, const double *x, double out[5])
   out[4] = w2 + w4 - w1 - w3;
 }
 
-/* QuadrotorPlant._rigid_body: the derivative of the first 12 states (eqs 1 and 3). */
-static void rigid_body(const plant_t *pl, const double *x, const double rt[5], double d[12]) {
+/* QuadrotorPlant._rigid_body: the derivative of the first 13 integrated states (eq 1, and
+ * eq 3's kinematics as q' = q (0, p, q, r) / 2). */
+static void rigid_body(const plant_t *pl, const double *xi, const double rt[5], double d[13]) {
   const rtalloc_flight *f = pl->f;
-  double phi = x[6], theta = x[7], psi = x[8], p = x[9], q = x[10], r = x[11];
-  double sf = sin(phi), cf = cos(phi), st = sin(theta), ct = cos(theta);
-  double sp = sin(psi), cp = cos(psi);
+  double qw = xi[6], qx = xi[7], qy = xi[8], qz = xi[9], p = xi[10], q = xi[11], r = xi[12];
   double Ixx = f->Ixx, Iyy = f->Iyy, Izz = f->Izz, Jr = f->rotor_inertia;
   double fs = rt[0], t2 = rt[1], t3 = rt[2], t4 = rt[3], w_sum = rt[4];
-  double e = sf * q + cf * r;
   double ax = 0.0, ay = 0.0, az = 0.0;
   if (f->c1 > 0.0 || f->c2 > 0.0) {
     const double *w = pl->s->wind;
-    double vx = x[3] - w[0], vy = x[4] - w[1], vz = x[5] - w[2];
+    double vx = xi[3] - w[0], vy = xi[4] - w[1], vz = xi[5] - w[2];
     double k = -(f->c1 + f->c2 * sqrt(vx * vx + vy * vy + vz * vz));
     ax = k * vx;
     ay = k * vy;
     az = k * vz;
   }
-  d[0] = x[3];
-  d[1] = x[4];
-  d[2] = x[5];
-  d[3] = (sp * sf + cp * st * cf) * fs + ax;
-  d[4] = (-cp * sf + sp * st * cf) * fs + ay;
-  d[5] = ct * cf * fs - f->g + az;
-  d[6] = p + e * st / ct;
-  d[7] = cf * q - sf * r;
-  d[8] = e / ct;
-  d[9] = ((Iyy - Izz) * q * r - Jr * q * w_sum + t2) / Ixx;
-  d[10] = ((Izz - Ixx) * p * r + Jr * p * w_sum + t3) / Iyy;
-  d[11] = ((Ixx - Iyy) * p * q + t4) / Izz;
+  d[0] = xi[3];
+  d[1] = xi[4];
+  d[2] = xi[5];
+  d[3] = 2.0 * (qx * qz + qw * qy) * fs + ax;
+  d[4] = 2.0 * (qy * qz - qw * qx) * fs + ay;
+  d[5] = (qw * qw - qx * qx - qy * qy + qz * qz) * fs - f->g + az;
+  d[6] = 0.5 * (-qx * p - qy * q - qz * r);
+  d[7] = 0.5 * (qw * p + qy * r - qz * q);
+  d[8] = 0.5 * (qw * q + qz * p - qx * r);
+  d[9] = 0.5 * (qw * r + qx * q - qy * p);
+  d[10] = ((Iyy - Izz) * q * r - Jr * q * w_sum + t2) * pl->inv_I[0];
+  d[11] = ((Izz - Ixx) * p * r + Jr * p * w_sum + t3) * pl->inv_I[1];
+  d[12] = ((Ixx - Iyy) * p * q + t4) * pl->inv_I[2];
 }
 
-/* QuadrotorPlant.derivative: all 16 states (the rotor terms from x itself). */
-static void derivative(const plant_t *pl, const double *x, double d[16]) {
+/* QuadrotorPlant.derivative: all 17 integrated states (the rotor terms from xi itself). */
+static void derivative(const plant_t *pl, const double *xi, double d[17]) {
   double rt[5];
   int i;
-  rotor_terms(pl->f, x, rt);
-  rigid_body(pl, x, rt, d);
+  rotor_terms(pl->f, xi, rt);
+  rigid_body(pl, xi, rt, d);
   for (i = 0; i < 4; ++i)
-    d[12 + i] = pl->f->inv_tm == 0.0 ? 0.0 : (pl->s->cmd[i] - x[12 + i]) * pl->f->inv_tm;
+    d[13 + i] = pl->f->inv_tm == 0.0 ? 0.0 : (pl->s->cmd[i] - xi[13 + i]) * pl->f->inv_tm;
 }
 
-/* _rk4 over the first m states (12: the rotor terms held; 16: with the motor lag). */
+/* _rk4 over the first m states (13: the rotor terms held; 17: with the motor lag). */
 static void rk4(plant_t *pl, int m, const double rt[5]) {
   double h = pl->f->physics_dt, hh = 0.5 * h, h6 = h / 6.0;
-  double k1[16], k2[16], k3[16], k4[16], y[16];
-  double *x = pl->s->x;
+  double k1[17], k2[17], k3[17], k4[17], y[17];
+  double *x = pl->s->xi;
   int i;
-#define DERIV(xx, kk) (m == 12 ? rigid_body(pl, xx, rt, kk) : derivative(pl, xx, kk))
+#define DERIV(xx, kk) (m == 13 ? rigid_body(pl, xx, rt, kk) : derivative(pl, xx, kk))
   memcpy(y, x, sizeof y);
   DERIV(x, k1);
   for (i = 0; i < m; ++i) y[i] = x[i] + hh * k1[i];
@@ -142,40 +203,69 @@ static void rk4(plant_t *pl, int m, const double rt[5]) {
   for (i = 0; i < m; ++i) x[i] = x[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]);
 }
 
-/* QuadrotorPlant._settle. */
-static void settle(double *x) {
-  x[3] = x[4] = x[5] = 0.0;
-  x[6] = x[7] = 0.0;
-  x[9] = x[10] = 0.0;
+/* QuadrotorPlant._level: level at yaw psi (the yaw angle is the truth on the ground). */
+static void level(rtalloc_flight_state *s, double psi) {
+  quaternion_from_euler(0.0, 0.0, psi, s->xi + 6);
+  s->x[6] = 0.0;
+  s->x[7] = 0.0;
+  s->x[8] = psi;
 }
 
-/* QuadrotorPlant.step (with _rest_step and _touch_down). */
+/* QuadrotorPlant._settle. */
+static void settle(rtalloc_flight_state *s) {
+  double *xi = s->xi;
+  int i;
+  sync_state(s);
+  level(s, s->x[8]);
+  xi[3] = xi[4] = xi[5] = 0.0;
+  xi[10] = xi[11] = 0.0;
+  for (i = 0; i < 6; ++i) s->x[i] = xi[i];
+  s->x[9] = s->x[10] = 0.0;
+}
+
+/* QuadrotorPlant._rest_step: on the ground only yaw and the motors evolve. */
+static void rest_step(plant_t *pl) {
+  rtalloc_flight_state *s = pl->s;
+  double *xi = s->xi, h = pl->f->physics_dt, d[17];
+  int i;
+  settle(s);
+  derivative(pl, xi, d);
+  xi[12] += h * d[12];
+  s->x[11] = xi[12];
+  level(s, s->x[8] + h * xi[12]);
+  for (i = 13; i < 17; ++i) {
+    xi[i] += h * d[i];
+    s->x[i - 1] = xi[i];
+  }
+  update_contact(pl);
+}
+
+/* QuadrotorPlant.step (with _touch_down). */
 static void plant_step(plant_t *pl) {
   const rtalloc_flight *f = pl->f;
-  double *x = pl->s->x, h = f->physics_dt;
+  double *xi = pl->s->xi, *q = xi + 6, n;
   if (pl->s->landed) {
-    double d[16];
-    int i;
-    settle(x);
-    derivative(pl, x, d);
-    x[11] += h * d[11];
-    x[8] += h * x[11];
-    for (i = 12; i < 16; ++i) x[i] += h * d[i];
-    update_contact(pl);
+    rest_step(pl);
     return;
   }
   if (f->inv_tm == 0.0) {
     double rt[5];
-    rotor_terms(f, x, rt);
-    rk4(pl, 12, rt);
+    rotor_terms(f, xi, rt);
+    rk4(pl, 13, rt);
   } else {
-    rk4(pl, 16, 0);
+    rk4(pl, 17, 0);
   }
-  if (f->ground && x[2] <= 0.0) {
-    x[2] = 0.0;
-    if (x[5] < 0.0) x[5] = 0.0; /* inelastic impact */
+  n = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+  q[0] = q[0] * n;
+  q[1] = q[1] * n;
+  q[2] = q[2] * n;
+  q[3] = q[3] * n;
+  pl->s->stale = 1;
+  if (f->ground && xi[2] <= 0.0) {
+    xi[2] = 0.0;
+    if (xi[5] < 0.0) xi[5] = 0.0; /* inelastic impact */
     update_contact(pl);
-    if (pl->s->landed) settle(x);
+    if (pl->s->landed) settle(pl->s);
   }
 }
 
@@ -341,16 +431,14 @@ static int finite_vector(const double *v, int n) {
 }
 
 int rtalloc_flight_start(const rtalloc_flight *f, rtalloc_flight_state *s) {
-  plant_t pl;
+  plant_t pl = plant_of(f, s);
   memset(s, 0, sizeof *s);
   if (f->n < 0 || f->ring < 0 || !f->ref || f->n_att < 1 || f->n_phys < 1 ||
       f->delay_samples < 0 || f->delay_samples > RTALLOC_FLIGHT_MAX_DELAY ||
       (f->allocator == RTALLOC_FLIGHT_SQP && (!f->problem || !f->settings || !f->state)))
     return RTALLOC_FLIGHT_BAD_INPUT;
-  memcpy(s->x, f->x0, sizeof s->x);
+  set_state(s, f->x0);
   memcpy(s->zeta, f->zeta0, sizeof s->zeta);
-  pl.f = f;
-  pl.s = s;
   update_contact(&pl);
   return 0;
 }
@@ -420,11 +508,9 @@ static void allocate(const rtalloc_flight *f, rtalloc_flight_state *s, const dou
 
 /* ClosedLoop.hold(1): the attitude loop (eq 28) and the plant over one control period. */
 static void hold(const rtalloc_flight *f, rtalloc_flight_state *s, const double *noise) {
-  plant_t pl;
+  plant_t pl = plant_of(f, s);
   const double *zeta = s->zeta, *x = s->x;
   int a, i, st;
-  pl.f = f;
-  pl.s = s;
   for (a = 0; a < f->n_att; ++a) {
     double att[3], rates[3], u[3], e[3], er[3], sf, cf, ct, ee;
     if (noise) { /* Sensors.attitude_rates */
@@ -456,6 +542,7 @@ static void hold(const rtalloc_flight *f, rtalloc_flight_state *s, const double 
              (f->att_kp[i] * e[i] - f->att_kd[i] * er[i] + f->att_ki[i] * s->att_int[i]);
     set_command(&pl, zeta[3], u[0], u[1], u[2]);
     for (st = 0; st < f->n_phys; ++st) plant_step(&pl);
+    sync_state(s); /* the next sample reads the angles */
   }
 }
 
@@ -563,25 +650,20 @@ void rtalloc_shaping_filter(int begin, int end, int m, const double *Phi, const 
 
 /* ---- the plant alone (rtalloc.sim.native_loop.NativePlant: the SITL peer's plant) ------- */
 void rtalloc_plant_reset(const rtalloc_flight *f, rtalloc_flight_state *s, const double x[16]) {
-  plant_t pl;
-  pl.f = f;
-  pl.s = s;
-  memcpy(s->x, x, sizeof s->x);
+  plant_t pl = plant_of(f, s);
+  set_state(s, x);
   update_contact(&pl);
 }
 
 void rtalloc_plant_command(const rtalloc_flight *f, rtalloc_flight_state *s, double u1, double u2,
                            double u3, double u4) {
-  plant_t pl;
-  pl.f = f;
-  pl.s = s;
+  plant_t pl = plant_of(f, s);
   set_command(&pl, u1, u2, u3, u4);
 }
 
 void rtalloc_plant_steps(const rtalloc_flight *f, rtalloc_flight_state *s, int steps) {
-  plant_t pl;
+  plant_t pl = plant_of(f, s);
   int i;
-  pl.f = f;
-  pl.s = s;
   for (i = 0; i < steps; ++i) plant_step(&pl);
+  sync_state(s);
 }

@@ -97,7 +97,9 @@ typedef struct {
 
 /* What the loop carries from one sample to the next (ClosedLoop's attributes). */
 typedef struct {
-  double x[16];      /* the plant's state (QuadrotorPlant._x) */
+  double x[16];      /* the plant's reported state (QuadrotorPlant.state_values) */
+  double xi[17];     /* its integrated state, the quaternion for the angles (integration_state) */
+  int stale;         /* x's angles lag xi's quaternion */
   double cmd[4];     /* commanded rotor speeds */
   double wind[3];    /* the wind the plant is in */
   int rotors_saturated, landed;

@@ -260,6 +260,8 @@ static PyObject *layout(PyObject *self, PyObject *unused) {
   };
   PyObject *flight_state_fields[] = {
       FIELD(rtalloc_flight_state, x),
+      FIELD(rtalloc_flight_state, xi),
+      FIELD(rtalloc_flight_state, stale),
       FIELD(rtalloc_flight_state, cmd),
       FIELD(rtalloc_flight_state, wind),
       FIELD(rtalloc_flight_state, rotors_saturated),

@@ -99,6 +99,17 @@ def test_spin_about_a_principal_axis_is_the_closed_form_rotation(axis: int) -> N
     assert math.fsum(v * v for v in q) == pytest.approx(1.0, abs=1e-15)
 
 
+def test_quaternion_stays_unit_in_a_fast_tumble() -> None:
+    """40-60 rad/s about every axis for 10 s (RK4 shrinks |q| by about 1e-12 a step there):
+    the normalisation after each step keeps |q| = 1 to rounding."""
+    plant = free(z=1000.0, p=30.0, q=-20.0, r=40.0)
+    plant.set_command(0.0, 0.0, 0.0, 0.0)
+    for _ in range(10):
+        plant.advance(1.0)
+        q = plant.integration_state()[6:10]
+        assert abs(math.fsum(v * v for v in q) - 1.0) <= 1e-15
+
+
 def test_yaw_is_continuous_over_several_turns() -> None:
     plant = free(z=10.0, r=3.0)
     plant.set_command(0.0, 0.0, 0.0, 0.0)

@@ -145,7 +145,7 @@ def _every_kind_of_trajectory():
 def test_vectorised_sampling_is_bit_identical_to_sample(name, traj) -> None:
     """The compiled loop reads the reference from ``sample_many`` (one vectorised call); the
     Python loop calls ``sample(t)`` at every step. Both must see the same bits: on the control
-    grid, at every segment junction, before the start and after the end."""
+    grid, at every segment junction, before the start and after the end, in any order."""
     dt = 0.01
     grid = np.arange(int(traj.duration / dt) + 50) * dt
     junctions = np.asarray(getattr(traj, "_t0", []), dtype=float)
@@ -153,10 +153,13 @@ def test_vectorised_sampling_is_bit_identical_to_sample(name, traj) -> None:
     edges = np.concatenate([junctions, np.nextafter(junctions, -1), np.nextafter(junctions, 1)])
     odd = np.array([-1.0, -1e-300, 0.0, 5e-324, traj.duration, traj.duration + 3.0])
     times = np.concatenate([grid, edges, odd, rng.uniform(-1.0, traj.duration + 1.0, 2000)])
-    fast = sample_many(traj, times)
-    slow = np.array([traj.sample(float(t)) for t in times])
-    assert fast.shape == (times.size, 9)
-    assert np.array_equal(fast, slow), name  # every bit, not approximately
+    for order in ("unsorted", "sorted"):  # a flight's times are sorted: sliced, not masked
+        if order == "sorted":
+            times = np.sort(times)
+        fast = sample_many(traj, times)
+        slow = np.array([traj.sample(float(t)) for t in times])
+        assert fast.shape == (times.size, 9)
+        assert np.array_equal(fast, slow), (name, order)  # every bit, not approximately
 
 
 def test_a_trajectory_without_sample_array_is_sampled_one_time_at_a_time() -> None:

@@ -380,8 +380,11 @@ class QuadrotorPlant:
         else:
             new = _rk4(self.derivative, s, h)
         qw, qx, qy, qz = new[6], new[7], new[8], new[9]
-        n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        new[6], new[7], new[8], new[9] = qw * n, qx * n, qy * n, qz * n
+        # Back to unit norm: RK4 leaves |q|^2 = 1 + e with e of the order of the rounding, so
+        # one Newton step for 1/sqrt (1.5 - |q|^2/2, error e^2) is the normalisation, exact to
+        # rounding, without the square root and the division.
+        k = 1.5 - 0.5 * (qw * qw + qx * qx + qy * qy + qz * qz)
+        new[6], new[7], new[8], new[9] = qw * k, qx * k, qy * k, qz * k
         self._s = new
         self._stale = True
         self.time += h

@@ -329,12 +329,20 @@ class PiecewiseTrajectory:
         return self.segments[i].sample(t - self._t0[i])
 
     def sample_array(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
-        index = np.maximum(np.searchsorted(self._t0, t, side="right") - 1, 0)
         out = np.empty((t.size, 9))
-        for i, seg in enumerate(self.segments):
-            mask = index == i
-            if mask.any():
-                out[mask] = seg.sample_array(t[mask] - self._t0[i])
+        if t.size > 1 and not np.all(t[1:] >= t[:-1]):  # unsorted (or NaN): segment by segment
+            index = np.maximum(np.searchsorted(self._t0, t, side="right") - 1, 0)
+            for i, seg in enumerate(self.segments):
+                mask = index == i
+                if mask.any():
+                    out[mask] = seg.sample_array(t[mask] - self._t0[i])
+            return out
+        # Sorted times (a flight's): each segment's samples are one slice, the same split as
+        # the masks' (segment i takes t0[i] <= t < t0[i + 1], the first also what is before).
+        cuts = np.searchsorted(t, self._t0[1:], side="left").tolist()
+        for i, (a, b) in enumerate(zip([0, *cuts], [*cuts, t.size], strict=True)):
+            if b > a:
+                out[a:b] = self.segments[i].sample_array(t[a:b] - self._t0[i])
         return out
 
 

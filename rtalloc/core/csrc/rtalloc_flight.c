@@ -255,7 +255,8 @@ static void plant_step(plant_t *pl) {
   } else {
     rk4(pl, 17, 0);
   }
-  n = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+  /* Unit norm again: one Newton step for 1/sqrt (QuadrotorPlant.step). */
+  n = 1.5 - 0.5 * (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
   q[0] = q[0] * n;
   q[1] = q[1] * n;
   q[2] = q[2] * n;

@@ -80,7 +80,8 @@ def fly(spec: CampaignSpec, case: dict[str, Any], method: str, log: bool = False
         )  # fmt: skip
         m = compute_metrics(flight, bounds, fixed_yaw=is_fixed_yaw(method))
         err = flight["position_ref"] - flight["position"]
-        norm = np.linalg.norm(err, axis=1)
+        # By columns: np.linalg.norm(err, axis=1) is 8x slower on an (n, 3) array.
+        norm = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2 + err[:, 2] ** 2)
         z_ref, z = flight["position_ref"][:, 2], flight["position"][:, 2]
         # Back on the ground after having flown, while the reference is well above it.
         flown = np.maximum.accumulate(z) > 0.3

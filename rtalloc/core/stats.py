@@ -13,8 +13,5 @@ def percentile_summary(values: NDArray[np.float64]) -> dict[str, float]:
     report here uses."""
     if values.size == 0:
         return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {
-        "p50": float(np.percentile(values, 50)),
-        "p99": float(np.percentile(values, 99)),
-        "max": float(values.max()),
-    }
+    p50, p99 = np.percentile(values, [50, 99])  # one partial sort for both
+    return {"p50": float(p50), "p99": float(p99), "max": float(values.max())}

@@ -21,6 +21,39 @@ from rtalloc.sim.simulation import SimulationLog
 #: Slack for "outside the bounds" checks: floating-point rounding of a value clipped to a bound.
 BOUND_SLACK = 1e-9
 
+# The log's arrays are (n, 3) or (n, 4), rows contiguous. numpy reduces such an array over
+# either axis an order of magnitude slower than over its columns one at a time (measured: max
+# over axis 0 of (10,001, 3) 377 us, over three strided columns about 30 us), and a campaign
+# computes these for every flight: the helpers below go column by column.
+
+
+def _column_max(x: NDArray[np.float64]) -> list[float]:
+    return [float(x[:, j].max()) for j in range(x.shape[1])]
+
+
+def _column_sum(x: NDArray[np.float64]) -> list[float]:
+    return [float(x[:, j].sum()) for j in range(x.shape[1])]
+
+
+def _rows_any(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    out = mask[:, 0].copy()
+    for j in range(1, mask.shape[1]):
+        out |= mask[:, j]
+    return out
+
+
+def status_counts(status: NDArray[np.str_]) -> dict[str, int]:
+    """How many samples had each status, in sorted order (as ``np.unique``): counted over runs
+    of equal statuses (a log's status changes rarely; sorting 10,000 strings took 1.7 ms)."""
+    if status.size == 0:
+        return {}
+    starts = np.concatenate(([0], np.flatnonzero(status[1:] != status[:-1]) + 1))
+    lengths = np.diff(np.concatenate((starts, [status.size])))
+    counts: dict[str, int] = {}
+    for value, length in zip(status[starts].tolist(), lengths.tolist(), strict=True):
+        counts[value] = counts.get(value, 0) + length
+    return dict(sorted(counts.items()))
+
 
 def bound_violations(
     zeta: NDArray[np.float64], bounds: AllocationBounds, fixed_yaw: bool = False
@@ -35,7 +68,7 @@ def bound_violations(
     steps = np.abs(np.diff(zeta, axis=0)) > bounds.rate + BOUND_SLACK
     if fixed_yaw:
         steps[:, 2] = False
-    return int(np.count_nonzero(outside.any(axis=1))), int(np.count_nonzero(steps.any(axis=1)))
+    return int(np.count_nonzero(_rows_any(outside))), int(np.count_nonzero(_rows_any(steps)))
 
 
 def window_mask(t: NDArray[np.float64], windows: Sequence[tuple[float, float]]) -> NDArray:
@@ -59,10 +92,7 @@ def smoothness(
     if d.shape[0] == 0:
         zero = [0.0] * angles.shape[1]
         return {"total_variation_deg": zero, "max_step_deg": zero}
-    return {
-        "total_variation_deg": d.sum(axis=0).tolist(),
-        "max_step_deg": d.max(axis=0).tolist(),
-    }
+    return {"total_variation_deg": _column_sum(d), "max_step_deg": _column_max(d)}
 
 
 @dataclass(frozen=True)
@@ -145,30 +175,30 @@ def compute_metrics(
         Wall time of the run [s], to report the speed against real time.
     """
     t = log["t"]
-    err = log["position_ref"] - log["position"]
+    pos, ref = log["position"], log["position_ref"]
+    errors = [ref[:, j] - pos[:, j] for j in range(3)]  # the position error per axis
+    squares = [e * e for e in errors]
     zeta = log["zeta"]
     angles = zeta[:, :3]
     dt = float(t[1] - t[0]) if t.size > 1 else math.nan
     steps = np.abs(np.diff(zeta, axis=0))
     outside, over_rate = bound_violations(zeta, bounds, fixed_yaw)
     iters = log["iterations"]
-    status, counts = np.unique(log["status"], return_counts=True)
-    final = log["position"][-1]
-    final_ref = log["position_ref"][-1]
+    final = pos[-1]
+    final_ref = ref[-1]
+    rate = np.rad2deg(_column_max(steps[:, :3])) if steps.size else np.zeros(3)
     out: dict[str, Any] = {
         "samples": int(t.size),
         "duration_s": float(t[-1]) if t.size else 0.0,
-        "rms_position_error_m": np.sqrt(np.mean(err**2, axis=0)).tolist(),
-        "max_abs_position_error_m": np.max(np.abs(err), axis=0).tolist(),
-        "rms_position_error_norm_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
+        "rms_position_error_m": [math.sqrt(float(np.mean(s))) for s in squares],
+        "max_abs_position_error_m": [float(np.abs(e).max()) for e in errors],
+        "rms_position_error_norm_m": math.sqrt(
+            float(np.mean(squares[0] + squares[1] + squares[2]))
+        ),
         "landing_error_m": float(np.linalg.norm(final - final_ref)),
-        "max_abs_reference_angle_deg": np.rad2deg(np.max(np.abs(angles), axis=0)).tolist(),
-        "max_abs_reference_rate_deg_per_sample": np.rad2deg(steps[:, :3].max(axis=0)).tolist()
-        if steps.size
-        else [0.0, 0.0, 0.0],
-        "max_abs_reference_rate_deg_per_s": (np.rad2deg(steps[:, :3].max(axis=0)) / dt).tolist()
-        if steps.size
-        else [0.0, 0.0, 0.0],
+        "max_abs_reference_angle_deg": np.rad2deg(_column_max(np.abs(angles))).tolist(),
+        "max_abs_reference_rate_deg_per_sample": rate.tolist(),
+        "max_abs_reference_rate_deg_per_s": (rate / dt).tolist() if steps.size else rate.tolist(),
         "max_abs_thrust_rate_N_per_sample": float(steps[:, 3].max()) if steps.size else 0.0,
         "thrust_range_N": [float(zeta[:, 3].min()), float(zeta[:, 3].max())],
         "samples_outside_bounds": outside,
@@ -189,7 +219,7 @@ def compute_metrics(
             k: v * 1e6 for k, v in percentile_summary(log["solve_time"]).items()
         },
         "sqp_iterations": {"p50": float(np.median(iters)), "max": int(iters.max())},
-        "status_counts": {str(s): int(c) for s, c in zip(status, counts, strict=True)},
+        "status_counts": status_counts(log["status"]),
         "fallback_samples": int(np.count_nonzero(log["fallback"])),
         # Unknown (None) where the log has no rotor speeds (the bridge flies a real autopilot).
         "max_rotor_speed_rad_s": float(np.nanmax(log["rotor_speeds"]))

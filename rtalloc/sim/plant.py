@@ -193,6 +193,7 @@ class QuadrotorPlant:
         # Reciprocals: the step multiplies (a division in each of the four stages costs more
         # than the rest of eq 1's rotation rows; the compiled plant does the same).
         self._inv_I = (1.0 / p.Ixx, 1.0 / p.Iyy, 1.0 / p.Izz)
+        self._inv_m = 1.0 / p.mass
         self._Jr = p.rotor_inertia
         self._w2_min = p.rotor_speed_min**2
         self._w2_max = p.rotor_speed_max**2
@@ -348,7 +349,7 @@ class QuadrotorPlant:
         w1, w2, w3, w4 = s[13], s[14], s[15], s[16]
         a1, a2, a3, a4 = w1 * w1, w2 * w2, w3 * w3, w4 * w4
         return (
-            self._b * (a1 + a2 + a3 + a4) / self._m,
+            self._b * (a1 + a2 + a3 + a4) * self._inv_m,
             self._lb * (a4 - a2),
             self._lb * (a3 - a1),
             self._d * (a2 + a4 - a1 - a3),

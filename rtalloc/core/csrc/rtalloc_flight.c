@@ -22,6 +22,7 @@ typedef struct {
   const rtalloc_flight *f;
   rtalloc_flight_state *s;
   double inv_I[3]; /* 1 / Ixx, 1 / Iyy, 1 / Izz (QuadrotorPlant._inv_I) */
+  double inv_m;    /* 1 / mass */
 } plant_t;
 
 static plant_t plant_of(const rtalloc_flight *f, rtalloc_flight_state *s) {
@@ -31,6 +32,7 @@ static plant_t plant_of(const rtalloc_flight *f, rtalloc_flight_state *s) {
   pl.inv_I[0] = 1.0 / f->Ixx;
   pl.inv_I[1] = 1.0 / f->Iyy;
   pl.inv_I[2] = 1.0 / f->Izz;
+  pl.inv_m = 1.0 / f->mass;
   return pl;
 }
 
@@ -133,10 +135,11 @@ static void set_command(plant_t *pl, double u1, double u2, double u3, double u4)
 }
 
 /* QuadrotorPlant._rotor_terms: U1/m, U2, U3, U4 and the rotor speed sum. */
-static void rotor_terms(const rtalloc_flight *f, const double *xi, double out[5]) {
+static void rotor_terms(const plant_t *pl, const double *xi, double out[5]) {
+  const rtalloc_flight *f = pl->f;
   double w1 = xi[13], w2 = xi[14], w3 = xi[15], w4 = xi[16];
   double a1 = w1 * w1, a2 = w2 * w2, a3 = w3 * w3, a4 = w4 * w4;
-  out[0] = f->thrust_factor * (a1 + a2 + a3 + a4) / f->mass;
+  out[0] = f->thrust_factor * (a1 + a2 + a3 + a4) * pl->inv_m;
   out[1] = f->lb * (a4 - a2);
   out[2] = f->lb * (a3 - a1);
   out[3] = f->drag_factor * (a2 + a4 - a1 - a3);
@@ -178,7 +181,7 @@ static void rigid_body(const plant_t *pl, const double *xi, const double rt[5], 
 static void derivative(const plant_t *pl, const double *xi, double d[17]) {
   double rt[5];
   int i;
-  rotor_terms(pl->f, xi, rt);
+  rotor_terms(pl, xi, rt);
   rigid_body(pl, xi, rt, d);
   for (i = 0; i < 4; ++i)
     d[13 + i] = pl->f->inv_tm == 0.0 ? 0.0 : (pl->s->cmd[i] - xi[13 + i]) * pl->f->inv_tm;
@@ -250,7 +253,7 @@ static void plant_step(plant_t *pl) {
   }
   if (f->inv_tm == 0.0) {
     double rt[5];
-    rotor_terms(f, xi, rt);
+    rotor_terms(pl, xi, rt);
     rk4(pl, 13, rt);
   } else {
     rk4(pl, 17, 0);

@@ -11,7 +11,8 @@ non-finite answer, counts) and paints the stack; ``-fstack-usage`` gives each fu
 (:attr:`rtalloc.embedded.cortexm.TargetBuild.stack_frames`).
 
 Sequences: ``random`` 10,000 commands (normal, 5 m/s^2 per axis, a tenth of them 30 m/s^2),
-each from the previous answer; ``steps`` +-9 m/s^2 steps every 0.1 s (the rate limits bind);
+each from the previous answer, and ``random-2`` another draw of the same (a cap chosen on one
+draw is checked on the other); ``steps`` +-9 m/s^2 steps every 0.1 s (the rate limits bind);
 ``saturated-circle`` the 500-sample circle of ``rtalloc codegen --target`` (the tilt bound
 binds). Writes ``bench/results/wcet.json``.
 
@@ -43,7 +44,7 @@ STATUS_NAMES = [s.value for s in STATUSES]
 CONFIGS = (
     ("cortex-m4f", True, "table-i"),
     ("cortex-m4f", True, "realtime"),
-    ("cortex-m4f", True, "caps-3-9"),
+    ("cortex-m4f", True, "caps-5-12"),
     ("cortex-m7", True, "table-i"),
     ("cortex-m7", True, "realtime"),
     ("cortex-m7", False, "table-i"),
@@ -51,26 +52,31 @@ CONFIGS = (
 )
 _TABLE_I = SQPSettings()
 #: The limits of each profile: (max_iterations, max_function_evaluations): Table I's (400,
-#: 100), the real-time profile's (SQPSettings.realtime: 10, 30), and 3 and 9, the largest that
-#: keep the M4F float build within 100 us at 168 MHz (measured: 4 iterations and 9-12
-#: evaluations take up to 110 us).
+#: 100), the real-time profile's (SQPSettings.realtime: 10, 30), and 5 and 12, which converge
+#: at least 99.9 % of both random draws and keep the M4F float build within 100 us at 168 MHz
+#: (measured 2026-12-23: 4 / 12 converges 99.90-99.91 %, 5 / 15 reaches 104 us on random-2).
 LIMITS = {
     "table-i": (_TABLE_I.max_iterations, _TABLE_I.max_function_evaluations),
     "realtime": (REALTIME_MAX_ITERATIONS, REALTIME_MAX_FUNCTION_EVALUATIONS),
-    "caps-3-9": (3, 9),
+    "caps-5-12": (5, 12),
 }
 
 
-def sequences(n: int) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(7)
+def random_commands(n: int, seed: int) -> np.ndarray:
+    """n commands, normal with 5 m/s^2 per axis, a tenth of them 30 m/s^2."""
+    rng = np.random.default_rng(seed)
     scale = np.where(rng.uniform(size=n) < 0.1, 30.0, 5.0)[:, None]
-    random = rng.normal(size=(n, 3)) * scale
+    return rng.normal(size=(n, 3)) * scale
+
+
+def sequences(n: int) -> dict[str, np.ndarray]:
     k = np.arange(600)
     steps = np.column_stack([np.where(k % 20 < 10, 9.0, -9.0), np.where(k % 40 < 20, 6.0, -6.0),
                              np.where(k % 30 < 15, 4.0, -4.0)])  # fmt: skip
     t = np.arange(500) * 0.01
     circle = np.column_stack([-4.3 * np.cos(1.2 * t), -4.3 * np.sin(1.2 * t), np.sin(0.5 * t)])
-    return {"random": random, "steps": steps, "saturated-circle": circle}
+    return {"random": random_commands(n, 7), "random-2": random_commands(n, 11), "steps": steps,
+            "saturated-circle": circle}  # fmt: skip
 
 
 def reference(taus: np.ndarray, settings: SQPSettings) -> tuple[np.ndarray, np.ndarray, dict]:

@@ -733,8 +733,9 @@ def _add_codegen(sub: _Commands) -> None:
         "--max-iterations",
         type=number(1, 1000, integer=True),
         default=None,
-        help="bake this iteration cap (the worst case: README 'Worst case on the target'; "
-        "3 with --max-evaluations 9 keeps a Cortex-M4F at 168 MHz under 100 us)",
+        help="bake this iteration cap (the worst case: docs/guides/firmware.md 'Worst case on "
+        "the target'; 5 with --max-evaluations 12 keeps a Cortex-M4F at 168 MHz under 100 us "
+        "and converges 99.9 %% of allocations)",
     )
     g.add_argument(
         "--max-evaluations",

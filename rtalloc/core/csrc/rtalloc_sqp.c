@@ -46,6 +46,15 @@
 #else
 #define RTALLOC_ROUNDING (8 * 2.220446049250313e-16)
 #endif
+/* Unroll the fixed-length loops of the per-iteration path (objective, Hessian, active-set
+ * solves) whatever the optimisation level: at -O2 or -Os GCC keeps them as loops, whose
+ * counters and branches cost the Cortex-M4F about a quarter of its instructions per
+ * allocation (bench/bench_wcet.py; docs/guides/firmware.md). */
+#if defined(__GNUC__)
+#define RT_UNROLL _Pragma("GCC unroll 16")
+#else
+#define RT_UNROLL
+#endif
 #define CLIP(v, a, b) ((v) < (a) ? (a) : ((v) > (b) ? (b) : (v)))
 
 static int is_finite(rt_real v) { return v == v && v - v == 0; }
@@ -86,16 +95,20 @@ void rtalloc_state_reset(rtalloc_state *st) {
 
 /* ---- the model (rtalloc.core.allocation_model) ------------------------------------------- */
 
-/* One evaluated iterate: f, s = tau - B, J = dB/dzeta (row-major 3x4), grad f. */
+/* One evaluated iterate: f, s = tau - B, J = dB/dzeta (row-major 3x4), grad f, and the sines
+ * and cosines of its angles (sin phi, cos phi, sin theta, cos theta, sin psi, cos psi), which the
+ * curvature at the same point reuses. */
 typedef struct {
-  rt_real f, s[3], J[12], grad[4];
+  rt_real f, s[3], J[12], grad[4], trig[6];
 } point;
 
-/* B(zeta) and J (eq 10): allocation_model.evaluate. */
-static void evaluate(const rtalloc_problem *p, const rt_real z[4], rt_real B[3], rt_real J[12]) {
+/* B(zeta) and J (eq 10): allocation_model.evaluate. yaw_trig: sin and cos of z[2] when the
+ * caller has them (a fixed yaw: the same for every iterate), else NULL. */
+static void evaluate(const rtalloc_problem *p, const rt_real z[4], const rt_real *yaw_trig,
+                     rt_real B[3], rt_real J[12], rt_real trig[6]) {
   rt_real sf = RSIN(z[0]), cf = RCOS(z[0]);
   rt_real st = RSIN(z[1]), ct = RCOS(z[1]);
-  rt_real sp = RSIN(z[2]), cp = RCOS(z[2]);
+  rt_real sp = yaw_trig ? yaw_trig[0] : RSIN(z[2]), cp = yaw_trig ? yaw_trig[1] : RCOS(z[2]);
   rt_real a = z[3] / p->mass, inv_m = (rt_real)1 / p->mass;
   rt_real nx = sp * sf + cp * st * cf;
   rt_real ny = -cp * sf + sp * st * cf;
@@ -115,17 +128,22 @@ static void evaluate(const rtalloc_problem *p, const rt_real z[4], rt_real B[3],
   J[9] = -st * cf * a;
   J[10] = 0;
   J[11] = nz * inv_m;
+  trig[0] = sf;
+  trig[1] = cf;
+  trig[2] = st;
+  trig[3] = ct;
+  trig[4] = sp;
+  trig[5] = cp;
 }
 
-/* C = sum_i s_i d2B_i/dzeta2, upper triangle row-major (C00 C01 C02 C03 C11 C12 C13 C22 C23
- * C33): allocation_model.curvature. */
-static void curvature(const rtalloc_problem *p, const rt_real z[4], const rt_real s[3],
+/* C = sum_i s_i d2B_i/dzeta2 at the evaluated point pt (its s and trig), upper triangle
+ * row-major (C00 C01 C02 C03 C11 C12 C13 C22 C23 C33): allocation_model.curvature. */
+static void curvature(const rtalloc_problem *p, const rt_real z[4], const point *pt,
                       rt_real C[10]) {
-  rt_real sf = RSIN(z[0]), cf = RCOS(z[0]);
-  rt_real st = RSIN(z[1]), ct = RCOS(z[1]);
-  rt_real sp = RSIN(z[2]), cp = RCOS(z[2]);
+  rt_real sf = pt->trig[0], cf = pt->trig[1], st = pt->trig[2], ct = pt->trig[3];
+  rt_real sp = pt->trig[4], cp = pt->trig[5];
   rt_real a = z[3] / p->mass, inv_m = (rt_real)1 / p->mass;
-  rt_real s1 = s[0], s2 = s[1], s3 = s[2];
+  rt_real s1 = pt->s[0], s2 = pt->s[1], s3 = pt->s[2];
   rt_real nx = sp * sf + cp * st * cf, ny = -cp * sf + sp * st * cf, nz = ct * cf;
   rt_real nx_f = sp * cf - cp * st * sf, nx_t = cp * ct * cf, nx_p = cp * sf - sp * st * cf;
   rt_real ny_f = -cp * cf - sp * st * sf, ny_t = sp * ct * cf, ny_p = nx;
@@ -147,16 +165,18 @@ static void curvature(const rtalloc_problem *p, const rt_real z[4], const rt_rea
   C[9] = 0;
 }
 
-/* f, s, J and grad f with the tie-break and the yaw preference: Objective.evaluate. */
+/* f, s, J and grad f with the tie-break and the yaw preference: Objective.evaluate (yaw_trig:
+ * as evaluate's). */
 static void objective(const rtalloc_problem *p, const rt_real tau[3], const rt_real z[4],
-                      const rt_real z0[4], point *pt) {
+                      const rt_real z0[4], const rt_real *yaw_trig, point *pt) {
   const rt_real *w = p->weight;
   rt_real B[3], d[4], *J = pt->J, *s = pt->s, e = z[2] - p->yaw_target;
   int j;
-  evaluate(p, z, B, J);
+  evaluate(p, z, yaw_trig, B, J, pt->trig);
   s[0] = tau[0] - B[0];
   s[1] = tau[1] - B[1];
   s[2] = tau[2] - B[2];
+  RT_UNROLL
   for (j = 0; j < 4; ++j) {
     d[j] = z[j] - z0[j];
     pt->grad[j] = w[j] * d[j] - (s[0] * J[j] + s[1] * J[4 + j] + s[2] * J[8 + j]);
@@ -172,6 +192,7 @@ static rt_real box_optimality(const rt_real z[4], const rt_real g[4], const rt_r
                               const rt_real hi[4]) {
   rt_real worst = 0;
   int j;
+  RT_UNROLL
   for (j = 0; j < 4; ++j) {
     rt_real v = z[j] - g[j];
     rt_real gap = RFABS(z[j] - CLIP(v, lo[j], hi[j]));
@@ -302,33 +323,20 @@ static void cholesky4_solve(const rt_real L[10], const rt_real b[4], rt_real x[4
   x[0] = (y0 - L[1] * x[1] - L[3] * x[2] - L[6] * x[3]) / L[0];
 }
 
-/* Solve the small SPD system A x = b (n <= 4, row-major n x n) by Cholesky; 0 if not PD. */
-static int solve_spd(int n, const rt_real *A, const rt_real *b, rt_real *x) {
-  rt_real L[16], y[4];
-  int i, j, k;
-  for (i = 0; i < n; ++i) {
-    for (j = 0; j <= i; ++j) {
-      rt_real acc = A[i * n + j];
-      for (k = 0; k < j; ++k) acc -= L[i * 4 + k] * L[j * 4 + k];
-      if (i == j) {
-        if (!(acc > 0)) return 0;
-        L[i * 4 + i] = RSQRT(acc);
-      } else {
-        L[i * 4 + j] = acc / L[j * 4 + j];
-      }
-    }
+/* The 4x4 system of the free components (free[i] != 0) with the others decoupled: A holds H's
+ * entries between free components, shift added on their diagonal, and the identity's rows and
+ * columns for the others. Its Cholesky factor is the free block's, entry for entry (the
+ * decoupled rows only subtract zeros), so cholesky4 and cholesky4_solve serve every active
+ * set without a solver for each size. */
+static void free_block(const rt_real H[16], const int free[4], rt_real shift, rt_real A[16]) {
+  int i, j;
+  RT_UNROLL
+  for (i = 0; i < 4; ++i) {
+    RT_UNROLL
+    for (j = 0; j < 4; ++j)
+      A[4 * i + j] = (free[i] && free[j]) ? H[4 * i + j] + (i == j ? shift : 0)
+                                          : (i == j ? (rt_real)1 : (rt_real)0);
   }
-  for (i = 0; i < n; ++i) {
-    rt_real acc = b[i];
-    for (k = 0; k < i; ++k) acc -= L[i * 4 + k] * y[k];
-    y[i] = acc / L[i * 4 + i];
-  }
-  for (i = n - 1; i >= 0; --i) {
-    rt_real acc = y[i];
-    for (k = i + 1; k < n; ++k) acc -= L[k * 4 + i] * x[k];
-    x[i] = acc / L[i * 4 + i];
-  }
-  return 1;
 }
 
 /* Smallest eigenpair of a symmetric n x n (n <= 4, row-major) by cyclic Jacobi rotations. */
@@ -381,6 +389,7 @@ static void smallest_eigenpair(int n, const rt_real *A, rt_real *value, rt_real 
 
 static void decouple(rt_real H[16], int j, rt_real diagonal) {
   int k;
+  RT_UNROLL
   for (k = 0; k < 4; ++k) H[4 * j + k] = H[4 * k + j] = 0;
   H[5 * j] = diagonal;
 }
@@ -388,6 +397,7 @@ static void decouple(rt_real H[16], int j, rt_real diagonal) {
 /* J'J + W (W: the weights, the yaw preference on psi): Objective.gauss_newton. */
 static void gauss_newton(const rtalloc_problem *p, const rt_real J[12], rt_real H[16]) {
   int a, b;
+  RT_UNROLL
   for (a = 0; a < 4; ++a)
     for (b = a; b < 4; ++b) {
       rt_real v = J[a] * J[b] + J[4 + a] * J[4 + b] + J[8 + a] * J[8 + b];
@@ -403,7 +413,8 @@ static void exact_hessian(const rtalloc_problem *p, const rt_real z[4], const po
   rt_real C[10];
   int k;
   gauss_newton(p, pt->J, H);
-  curvature(p, z, pt->s, C);
+  curvature(p, z, pt, C);
+  RT_UNROLL
   for (k = 0; k < 10; ++k) {
     H[row[k] * 4 + col[k]] -= C[k];
     if (row[k] != col[k]) H[col[k] * 4 + row[k]] -= C[k];
@@ -449,12 +460,16 @@ static int hessian_matrix(const rtalloc_problem *p, const rtalloc_settings *cfg,
   /* No curvature below the second-order check's threshold also counts as PD for skipping
    * that check: free yaw's flat direction is often a hair negative, which is not a saddle. */
   shift = curvature_threshold(H, all, 4);
+  RT_UNROLL
   for (j = 0; j < 16; ++j) Hs[j] = H[j];
+  RT_UNROLL
   for (j = 0; j < 4; ++j) Hs[5 * j] += shift;
   pd = cholesky4(Hs, L);
   /* Repair: decouple components held at a bound (GN diagonal), else Gauss-Newton. */
   gauss_newton(p, pt->J, gn);
+  RT_UNROLL
   for (j = 0; j < 16; ++j) Hs[j] = H[j];
+  RT_UNROLL
   for (j = 0; j < 4; ++j)
     if (is_binding(z, pt->grad, lo, hi, j)) {
       decouple(Hs, j, gn[5 * j]);
@@ -463,10 +478,12 @@ static int hessian_matrix(const rtalloc_problem *p, const rtalloc_settings *cfg,
   if (any && cholesky4(Hs, L)) {
     /* The exact curvature with only the holding bounds decoupled is PD: no saddle among the
      * other components either (ExactHessian.matrix). */
+    RT_UNROLL
     for (j = 0; j < 16; ++j) H[j] = Hs[j];
     *have_L = 1;
     return 1;
   }
+  RT_UNROLL
   for (j = 0; j < 16; ++j) H[j] = gn[j];
   *have_L = cholesky4(H, L);
   return pd;
@@ -478,18 +495,20 @@ static int hessian_matrix(const rtalloc_problem *p, const rtalloc_settings *cfg,
  * signed not to increase f to first order: saddle.saddle_escape. */
 static int saddle_escape(const rtalloc_problem *p, const rt_real z[4], const point *pt,
                          const rt_real lo[4], const rt_real hi[4], rt_real d[4]) {
-  rt_real H[16], block[16], zero[4] = {0, 0, 0, 0}, x[4], e[4] = {0, 0, 0, 0}, vec[4], value;
+  rt_real H[16], A[16], L[10], block[16], e[4] = {0, 0, 0, 0}, vec[4], value;
   rt_real shift, dot = 0, sign, reach = RT_INF;
-  int freeidx[4], nf = 0, i, j, big = 0;
-  for (j = 0; j < 4; ++j)
-    if (lo[j] < z[j] && z[j] < hi[j]) freeidx[nf++] = j;
+  int freeidx[4], is_free[4], nf = 0, i, j, big = 0;
+  for (j = 0; j < 4; ++j) {
+    is_free[j] = lo[j] < z[j] && z[j] < hi[j];
+    if (is_free[j]) freeidx[nf++] = j;
+  }
   if (nf < 2) return 0;
   exact_hessian(p, z, pt, H);
   shift = curvature_threshold(H, freeidx, nf);
+  free_block(H, is_free, shift, A);
+  if (cholesky4(A, L)) return 0; /* the free block, shifted, is PD: no saddle */
   for (i = 0; i < nf; ++i)
-    for (j = 0; j < nf; ++j)
-      block[i * nf + j] = H[freeidx[i] * 4 + freeidx[j]] + (i == j ? shift : 0);
-  if (solve_spd(nf, block, zero, x)) return 0;
+    for (j = 0; j < nf; ++j) block[i * nf + j] = A[freeidx[i] * 4 + freeidx[j]];
   smallest_eigenpair(nf, block, &value, vec);
   if (!(value < 0)) return 0;
   for (i = 0; i < nf; ++i) e[freeidx[i]] = vec[i];
@@ -521,8 +540,10 @@ static int interior_step(const rtalloc_problem *p, const rt_real L[10], const rt
   b[2] = p->fixed_yaw ? 0 : -g[2];
   b[3] = -g[3];
   cholesky4_solve(L, b, n);
+  RT_UNROLL
   for (j = 0; j < 4; ++j)
     if (!(j == 2 && p->fixed_yaw) && !(dl[j] < n[j] && n[j] < du[j])) return 0;
+  RT_UNROLL
   for (j = 0; j < 4; ++j) d[j] = n[j];
   return 1;
 }
@@ -532,25 +553,35 @@ static int interior_step(const rtalloc_problem *p, const rt_real L[10], const rt
  * outside its bounds (tol < 0: no check). qp.active_set._on_active_set. */
 static int on_active_set(const rt_real H[16], const rt_real q[4], const rt_real l[4],
                          const rt_real u[4], const int side[4], rt_real tol, rt_real x[4]) {
-  int free_idx[4], nf = 0, i, j;
-  rt_real A[16], rhs[4], sol[4];
+  int is_free[4], nf = 0, i, j;
+  rt_real A[16], L[10], rhs[4], sol[4];
+  RT_UNROLL
   for (i = 0; i < 4; ++i) {
     x[i] = side[i] < 0 ? l[i] : (side[i] > 0 ? u[i] : 0);
-    if (side[i] == 0) free_idx[nf++] = i;
+    is_free[i] = side[i] == 0;
+    nf += is_free[i];
   }
   if (nf == 0) return 1;
-  for (i = 0; i < nf; ++i) {
-    rt_real acc = q[free_idx[i]];
+  RT_UNROLL
+  for (i = 0; i < 4; ++i) {
+    rt_real acc = q[i];
+    if (!is_free[i]) {
+      rhs[i] = x[i];
+      continue;
+    }
+    RT_UNROLL
     for (j = 0; j < 4; ++j)
-      if (side[j] != 0) acc += H[free_idx[i] * 4 + j] * x[j];
+      if (!is_free[j]) acc += H[i * 4 + j] * x[j];
     rhs[i] = -acc;
-    for (j = 0; j < nf; ++j) A[i * nf + j] = H[free_idx[i] * 4 + free_idx[j]];
   }
-  if (!solve_spd(nf, A, rhs, sol)) return 0;
-  for (i = 0; i < nf; ++i) {
-    int k = free_idx[i];
-    if (tol >= 0 && !(l[k] - tol <= sol[i] && sol[i] <= u[k] + tol)) return 0;
-    x[k] = sol[i];
+  free_block(H, is_free, 0, A);
+  if (!cholesky4(A, L)) return 0;
+  cholesky4_solve(L, rhs, sol);
+  RT_UNROLL
+  for (i = 0; i < 4; ++i) {
+    if (!is_free[i]) continue;
+    if (tol >= 0 && !(l[i] - tol <= sol[i] && sol[i] <= u[i] + tol)) return 0;
+    x[i] = sol[i];
   }
   return 1;
 }
@@ -559,6 +590,7 @@ static int on_active_set(const rt_real H[16], const rt_real q[4], const rt_real 
 static rt_real qp_gradient(const rt_real H[16], const rt_real q[4], const rt_real x[4], int i) {
   rt_real g = q[i];
   int k;
+  RT_UNROLL
   for (k = 0; k < 4; ++k) g += H[i * 4 + k] * x[k];
   return g;
 }
@@ -569,6 +601,7 @@ static int solve_on_active_set(const rt_real H[16], const rt_real q[4], const rt
                                const rt_real u[4], const int side[4], rt_real tol, rt_real x[4]) {
   int i;
   if (!on_active_set(H, q, l, u, side, tol, x)) return 0;
+  RT_UNROLL
   for (i = 0; i < 4; ++i)
     if (side[i] != 0 && l[i] != u[i] &&
         (rt_real)side[i] * qp_gradient(H, q, x, i) > tol * (1 + RFABS(q[i])))
@@ -583,10 +616,12 @@ static int active_set_iteration(const rt_real H[16], const rt_real q[4], const r
                                 const rt_real u[4], const int side_in[4], rt_real tol,
                                 int passes, rt_real x[4], int side_out[4]) {
   int side[4], next[4], i, pass, same;
+  RT_UNROLL
   for (i = 0; i < 4; ++i) side[i] = l[i] == u[i] ? -1 : side_in[i];
   for (pass = 0; pass < passes; ++pass) {
     if (!on_active_set(H, q, l, u, side, -1, x)) return 0;
     same = 1;
+    RT_UNROLL
     for (i = 0; i < 4; ++i) {
       next[i] = side[i];
       if (l[i] == u[i]) continue;
@@ -599,12 +634,14 @@ static int active_set_iteration(const rt_real H[16], const rt_real q[4], const r
       same = same && next[i] == side[i];
     }
     if (same) {
+      RT_UNROLL
       for (i = 0; i < 4; ++i) {
         x[i] = CLIP(x[i], l[i], u[i]);
         side_out[i] = side[i];
       }
       return 1;
     }
+    RT_UNROLL
     for (i = 0; i < 4; ++i) side[i] = next[i];
   }
   return 0;
@@ -618,14 +655,17 @@ static int guess_active_set(const rtalloc_problem *p, const rtalloc_settings *cf
                             const rt_real lo[4], const rt_real hi[4], rt_real d[4]) {
   int binding[4], j, pass, any, same;
   rt_real x[4];
+  RT_UNROLL
   for (j = 0; j < 4; ++j)
     binding[j] = (z[j] <= lo[j] && g[j] > 0) ? -1 : ((z[j] >= hi[j] && g[j] < 0) ? 1 : 0);
   if (p->fixed_yaw) binding[2] = -1; /* the fixed yaw's step box is the point 0 */
   for (pass = 0; pass < 2; ++pass) {
     const int *side = pass == 0 ? st->side : binding;
     any = 0;
+    RT_UNROLL
     for (j = 0; j < 4; ++j) any = any || side[j] != 0;
     if (any && solve_on_active_set(H, g, dl, du, side, cfg->constraint_tolerance, x)) {
+      RT_UNROLL
       for (j = 0; j < 4; ++j) {
         st->side[j] = side[j];
         d[j] = CLIP(x[j], dl[j], du[j]);
@@ -634,6 +674,7 @@ static int guess_active_set(const rtalloc_problem *p, const rtalloc_settings *cf
     }
     if (pass == 1) break;
     same = 1;
+    RT_UNROLL
     for (j = 0; j < 4; ++j) same = same && st->side[j] == binding[j];
     if (any && same) break; /* the second guess is the first: already rejected */
   }
@@ -712,10 +753,12 @@ static int descent_step(int have_d, int escaping, const rt_real H[16], const rt_
     return 1;
   }
   if (have_d && *slope < 0) return 1;
+  RT_UNROLL
   for (j = 0; j < 16; ++j)
     if (RFABS(H[j]) > hmax) hmax = RFABS(H[j]);
   scale = (rt_real)1 / (hmax > (rt_real)1e-12 ? hmax : (rt_real)1e-12);
   *slope = 0;
+  RT_UNROLL
   for (j = 0; j < 4; ++j) {
     rt_real v = -scale * g[j];
     d[j] = CLIP(v, dl[j], du[j]);
@@ -755,17 +798,25 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
                    const rt_real hi[4], double deadline, const rt_real *start, rt_real z[4],
                    point *cur, counters *c, rt_real *optimality) {
   point trial;
-  rt_real H[16], L[10], d[4], dl[4], du[4], zt[4], f_start, last_step = RT_INF;
+  rt_real H[16], L[10], d[4], dl[4], du[4], zt[4], f_start, last_step = RT_INF, yaw_sc[2];
+  const rt_real *yaw_trig = 0;
   int j, stalls = 0, exact_pd = 0, valley_tried = 0;
+  if (p->fixed_yaw) { /* every iterate's yaw is p->yaw (its box is that point) */
+    yaw_sc[0] = RSIN(p->yaw);
+    yaw_sc[1] = RCOS(p->yaw);
+    yaw_trig = yaw_sc;
+  }
+  RT_UNROLL
   for (j = 0; j < 4; ++j) z[j] = z0[j];
-  objective(p, tau, z, z0, cur);
+  objective(p, tau, z, z0, yaw_trig, cur);
   f_start = cur->f;
   c->nfev = 1;
   if (start && (start[0] != z0[0] || start[1] != z0[1] || start[2] != z0[2] ||
                 start[3] != z0[3])) {
-    objective(p, tau, start, z0, &trial);
+    objective(p, tau, start, z0, yaw_trig, &trial);
     ++c->nfev;
     if (trial.f < cur->f) {
+      RT_UNROLL
       for (j = 0; j < 4; ++j) z[j] = start[j];
       *cur = trial;
     }
@@ -787,10 +838,11 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
        * lowers f (PythonSQPEngine._valley_jump). */
       valley_tried = 1;
       if (!p->fixed_yaw && valley_point(p, tau, z0, lo, hi, zt)) {
-        objective(p, tau, zt, z0, &trial);
+        objective(p, tau, zt, z0, yaw_trig, &trial);
         ++c->nfev;
         if (trial.f < cur->f) {
           last_step = 0;
+          RT_UNROLL
           for (j = 0; j < 4; ++j) {
             rt_real step = RFABS(zt[j] - z[j]);
             if (step > last_step) last_step = step;
@@ -805,6 +857,7 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
     }
     ++c->iterations;
     exact_pd = hessian_matrix(p, cfg, z, cur, lo, hi, H, L, &have_L);
+    RT_UNROLL
     for (j = 0; j < 4; ++j) {
       dl[j] = lo[j] - z[j];
       du[j] = hi[j] - z[j];
@@ -830,8 +883,9 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
                     ? RTALLOC_ROUNDING * RFABS(cur->f)
                     : 0;
     while (c->nfev < cfg->max_function_evaluations) {
+      RT_UNROLL
       for (j = 0; j < 4; ++j) zt[j] = CLIP(z[j] + alpha * d[j], lo[j], hi[j]);
-      objective(p, tau, zt, z0, &trial);
+      objective(p, tau, zt, z0, yaw_trig, &trial);
       ++c->nfev;
       if (trial.f <= cur->f + cfg->armijo * alpha * slope + allowance &&
           (slope < 0 || trial.f < cur->f)) {
@@ -846,12 +900,14 @@ static int iterate(const rtalloc_problem *p, const rtalloc_settings *cfg, rtallo
       return final_status(RTALLOC_STATUS_MAX_FUNCTION_EVALUATIONS, c, 1);
     }
     last_step = 0;
+    RT_UNROLL
     for (j = 0; j < 4; ++j) {
       rt_real step = RFABS(zt[j] - z[j]);
       if (step > last_step) last_step = step;
     }
     {
       rt_real f_prev = cur->f, opt_prev = *optimality;
+      RT_UNROLL
       for (j = 0; j < 4; ++j) z[j] = zt[j];
       *cur = trial;
       *optimality = box_optimality(z, cur->grad, lo, hi);

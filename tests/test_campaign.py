@@ -246,7 +246,10 @@ def test_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path: Path) -> None:
 
     sig, status = signal.SIGINT, 130
     spec = tmp_path / "spec.toml"
-    spec.write_text(SPEC.replace("cases = 4", "cases = 10").replace("batch = 2", "batch = 1"))
+    # The Python loop (0.1-0.3 s per 6 s flight): in the compiled loop all 20 flights took
+    # about 30 ms, over before the signal landed, and the test measured nothing.
+    spec.write_text(SPEC.replace("cases = 4", "cases = 10").replace("batch = 2", "batch = 1")
+                    .replace("duration = 6.0", 'duration = 6.0\nengine = "python"'))  # fmt: skip
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "rtalloc", "campaign", str(spec), "--out", str(out), "--quiet",
            "--workers", "1"]  # fmt: skip
@@ -312,3 +315,36 @@ def test_finished_batches_do_not_stay_in_the_workers_memory(tmp_path: Path) -> N
     # releasing them 1 (1, 1, 1), while the worker ran up to 7 batches ahead of the client: the
     # bound separates the two whatever the machine's load (a lag of up to 7 releases passes).
     assert held[-1] < len(held) // 2, held
+
+
+def test_the_scheduler_holds_a_window_of_the_campaign(tmp_path: Path) -> None:
+    """At most SUBMIT_WINDOW_PER_WORKER tasks per worker are in flight: every submitted task's
+    arguments live in the client and the scheduler until it ends, and submitting all of them at
+    once held them for the whole campaign. Counted in the embedded cluster's scheduler at
+    every batch, 16 one-flight tasks on one worker."""
+    from distributed import default_client
+
+    from rtalloc.campaign.runner import SUBMIT_WINDOW_PER_WORKER
+
+    spec = load_spec_text(
+        SPEC.replace("cases = 4", "cases = 8").replace("batch = 2", "batch = 1")
+        .replace("duration = 6.0", "duration = 2.0")
+    )  # fmt: skip
+    known: list[int] = []
+
+    def count(done: int, total: int) -> None:
+        known.append(
+            default_client().run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
+        )
+
+    summary = run_campaign(spec, tmp_path / "run", workers=1, progress=False, on_batch=count)
+    assert summary["flights"] == 16 and len(known) == 16
+    rows = pq.read_table(tmp_path / "run" / "flights.parquet").to_pylist()
+    assert sorted((r["case"], r["method"]) for r in rows) == sorted(
+        {(r["case"], r["method"]) for r in rows}
+    )  # every flight once
+    # Submitting all 16 at once, the scheduler knew 16, 15, 14, 12 ... at the batches
+    # (measured, the window removed); with it 4, 3, 3, 4 ...: SUBMIT_WINDOW_PER_WORKER plus
+    # the finished ones whose release is on its way.
+    print("tasks known to the scheduler at each batch:", known)
+    assert max(known) <= 2 * SUBMIT_WINDOW_PER_WORKER, known

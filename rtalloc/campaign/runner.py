@@ -18,7 +18,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -45,6 +45,10 @@ WORKER_MALLOC = {
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 64 << 20,
     "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 32 << 20,
 }
+#: Tasks in flight per worker: enough queued that no worker waits for the client to hand it
+#: the next task, few enough that the client and scheduler hold a window of the campaign, not
+#: all of it.
+SUBMIT_WINDOW_PER_WORKER = 4
 
 
 def embedded_cluster(n_workers: int) -> LocalCluster:
@@ -78,8 +82,9 @@ def plan(spec: CampaignSpec) -> list[tuple[dict[str, Any], str]]:
 
 def batches(
     flights: list[tuple[dict[str, Any], str]], size: int
-) -> list[list[tuple[dict[str, Any], str]]]:
-    return [flights[i : i + size] for i in range(0, len(flights), size)]
+) -> Iterator[list[tuple[dict[str, Any], str]]]:
+    """The flights in tasks of ``size``, in order."""
+    return (flights[i : i + size] for i in range(0, len(flights), size))
 
 
 def auto_batch(spec: CampaignSpec, workers: int) -> int:
@@ -88,9 +93,10 @@ def auto_batch(spec: CampaignSpec, workers: int) -> int:
     if spec.batch:
         return spec.batch
     duration = spec.duration or 100.0
-    # Measured per core (bench/bench_sim.py): the compiled loop about 1,000x real time, the
-    # Python loop about 30x.
-    speed = 30.0 if spec.engine == Engine.PYTHON.value or not native_available() else 1000.0
+    # Measured per core (bench/bench_campaign.py, 2026-12-23): a disturbed flight in the
+    # compiled loop about 4,000x real time, in the Python loop about 60x; the lower figures of
+    # slower days keep tasks short rather than long.
+    speed = 30.0 if spec.engine == Engine.PYTHON.value or not native_available() else 2000.0
     per_flight = duration / speed
     total = spec.cases * len(spec.methods)
     by_time = max(1, int(2.0 / per_flight))
@@ -181,13 +187,28 @@ def run_campaign(
             else:
                 client = Client(scheduler, timeout=30)
                 n_workers = max(1, len(client.scheduler_info().get("workers", {})))
-            size = auto_batch(spec, n_workers)
             spec_dict = asdict(spec)
-            futures = {
-                client.submit(fly_batch, spec_dict, b, pure=False): b for b in batches(todo, size)
-            }
+            pending = iter(batches(todo, auto_batch(spec, n_workers)))
+            futures: dict[Any, list[tuple[dict[str, Any], str]]] = {}
+
+            def submit_next() -> Any:
+                batch = next(pending, None)
+                if batch is None:
+                    return None
+                fut = client.submit(fly_batch, spec_dict, batch, pure=False)
+                futures[fut] = batch
+                return fut
+
+            # A bounded window of tasks in flight: every submitted task's arguments (the spec
+            # and its cases) live in the client and the scheduler until it ends; submitting all
+            # at once held them for the whole campaign (the client's peak at 100,000 flights:
+            # 1.15 GB then, 0.99 GB with the window; the rest is the plan and the summary).
+            for _ in range(SUBMIT_WINDOW_PER_WORKER * n_workers):
+                if submit_next() is None:
+                    break
+            done_futures = as_completed(list(futures))
             try:
-                for fut in as_completed(futures):
+                for fut in done_futures:
                     rows = fut.result()
                     # Dropped once written: a future held by the client keeps its result in
                     # the worker's memory (5 KB per flight, 25 MiB per worker per 5,000).
@@ -196,6 +217,9 @@ def run_campaign(
                     bar.add(len(rows))
                     if on_batch is not None:
                         on_batch(bar.done, total)
+                    following = submit_next()
+                    if following is not None:
+                        done_futures.add(following)
             except KeyboardInterrupt:
                 interrupted = True
                 for fut in futures:

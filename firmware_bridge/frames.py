@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as _mavlink2
 
+from rtalloc.core.rotation import quaternion_from_euler
+
 #: SET_ATTITUDE_TARGET / ATTITUDE_TARGET type_mask: the three body rates ignored, i.e.
 #: attitude and thrust used (the dialect's ATTITUDE_TARGET_TYPEMASK_* bits).
 IGNORE_BODY_RATES = (
@@ -54,21 +56,6 @@ def euler_world_to_ned(phi: float, theta: float, psi: float) -> tuple[float, flo
 def yaw_world_to_ned(psi: float) -> float:
     """The paper's heading ``psi`` (about z up) as a NED yaw (about z down)."""
     return -psi
-
-
-def quaternion_from_euler(
-    roll: float, pitch: float, yaw: float
-) -> tuple[float, float, float, float]:
-    """Unit quaternion ``(w, x, y, z)`` of ``Rz(yaw) Ry(pitch) Rx(roll)``."""
-    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
 
 
 def euler_from_quaternion(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:

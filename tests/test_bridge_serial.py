@@ -337,7 +337,9 @@ def test_a_router_that_lowers_the_streams_in_flight_fails_safe_at_once(tmp_path)
     # second is still above 8 Hz then: 0.75 s of 16.7 Hz).
     assert " s old (bound 0.25 s" in reason, reason
     age = float(reason.split("state ")[2].split(" s old")[0])
-    assert 0.25 < age < 0.25 + 2 * 0.02, reason
+    # The reason prints milliseconds: an age just past the bound reads "0.250" (CI run of
+    # 2026-12-23), so the printed value is at least the bound, not above it.
+    assert 0.25 <= age < 0.25 + 2 * 0.02, reason
     assert s["vehicle_state"] == "landed and disarmed"
     # Caught while climbing at about 0.5 m/s: the level hover that precedes LAND holds the
     # hover thrust without position feedback (the state is too old to use), so it coasts up

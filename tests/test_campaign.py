@@ -292,16 +292,21 @@ def test_embedded_workers_keep_flight_logs_in_the_heap() -> None:
     assert env["OPENBLAS_NUM_THREADS"] == "1"
 
 
+def sixteen_one_flight_tasks():
+    """SPEC with 8 cases of 2 s, one flight per task: 16 tasks."""
+    return load_spec_text(
+        SPEC.replace("cases = 4", "cases = 8").replace("batch = 2", "batch = 1")
+        .replace("duration = 6.0", "duration = 2.0")
+    )  # fmt: skip
+
+
 def test_finished_batches_do_not_stay_in_the_workers_memory(tmp_path: Path) -> None:
     """A future the client keeps holds its result in the worker: 5 KB per flight, 25 MiB per
     worker over the 10,000-flight campaign before the runner dropped each batch once written.
     Counted in the workers (their ``data``) at every batch, on the embedded cluster."""
     from distributed import default_client
 
-    spec = load_spec_text(
-        SPEC.replace("cases = 4", "cases = 8").replace("batch = 2", "batch = 1")
-        .replace("duration = 6.0", "duration = 2.0")
-    )  # fmt: skip
+    spec = sixteen_one_flight_tasks()
     held: list[int] = []
 
     def count(done: int, total: int) -> None:
@@ -326,10 +331,7 @@ def test_the_scheduler_holds_a_window_of_the_campaign(tmp_path: Path) -> None:
 
     from rtalloc.campaign.runner import SUBMIT_WINDOW_PER_WORKER
 
-    spec = load_spec_text(
-        SPEC.replace("cases = 4", "cases = 8").replace("batch = 2", "batch = 1")
-        .replace("duration = 6.0", "duration = 2.0")
-    )  # fmt: skip
+    spec = sixteen_one_flight_tasks()
     known: list[int] = []
 
     def count(done: int, total: int) -> None:

@@ -54,6 +54,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rtalloc.core.params import QuadParams
+from rtalloc.core.rotation import quaternion_from_euler
 
 #: Number of state entries.
 STATE_SIZE = 16
@@ -68,21 +69,6 @@ INTEGRATION_SIZE = 17
 #: The quaternion's and the body rates' slots in the integration state.
 QUATERNION = slice(6, 10)
 _TWO_PI = 2.0 * math.pi
-
-
-def quaternion_from_euler(
-    phi: float, theta: float, psi: float
-) -> tuple[float, float, float, float]:
-    """The unit quaternion ``(qw, qx, qy, qz)`` of ``R = Rz(psi) Ry(theta) Rx(phi)``."""
-    cf, sf = math.cos(0.5 * phi), math.sin(0.5 * phi)
-    ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
-    cp, sp = math.cos(0.5 * psi), math.sin(0.5 * psi)
-    return (
-        cf * ct * cp + sf * st * sp,
-        sf * ct * cp - cf * st * sp,
-        cf * st * cp + sf * ct * sp,
-        cf * ct * sp - sf * st * cp,
-    )
 
 
 def euler_from_quaternion(

@@ -81,10 +81,13 @@ def plan(spec: CampaignSpec) -> list[tuple[dict[str, Any], str]]:
 
 
 def batches(
-    flights: list[tuple[dict[str, Any], str]], size: int
+    spec: CampaignSpec, flights: list[tuple[int, str]], size: int
 ) -> Iterator[list[tuple[dict[str, Any], str]]]:
-    """The flights in tasks of ``size``, in order."""
-    return (flights[i : i + size] for i in range(0, len(flights), size))
+    """The flights ``(case index, method)`` in tasks of ``size``, in order, each case sampled
+    as its task is made (a case's parameters are about 3.7 KB as a dict: held for a whole
+    campaign of 100,000 flights they were 370 MB)."""
+    for k in range(0, len(flights), size):
+        yield [(spec.case(i), m) for i, m in flights[k : k + size]]
 
 
 def auto_batch(spec: CampaignSpec, workers: int) -> int:
@@ -169,7 +172,7 @@ def run_campaign(
         )
     stamp.write_text(json.dumps({"fingerprint": fingerprint, "spec": asdict(spec)}, default=str))
     done = {flight_key(r["case"], r["method"]) for r in read_parts(parts)}
-    todo = [(c, m) for c, m in plan(spec) if flight_key(c["case"], m) not in done]
+    todo = [(i, m) for i in range(spec.cases) for m in spec.methods if flight_key(i, m) not in done]
     total = spec.cases * len(spec.methods)
     n_workers = workers or os.cpu_count() or 1
     cluster = None
@@ -188,7 +191,7 @@ def run_campaign(
                 client = Client(scheduler, timeout=30)
                 n_workers = max(1, len(client.scheduler_info().get("workers", {})))
             spec_dict = asdict(spec)
-            pending = iter(batches(todo, auto_batch(spec, n_workers)))
+            pending = batches(spec, todo, auto_batch(spec, n_workers))
             futures: dict[Any, list[tuple[dict[str, Any], str]]] = {}
 
             def submit_next() -> Any:
@@ -202,7 +205,7 @@ def run_campaign(
             # A bounded window of tasks in flight: every submitted task's arguments (the spec
             # and its cases) live in the client and the scheduler until it ends; submitting all
             # at once held them for the whole campaign (the client's peak at 100,000 flights:
-            # 1.15 GB then, 0.99 GB with the window; the rest is the plan and the summary).
+            # 1.15 GB then, 0.99 GB with the window, most of the rest the summary's rows).
             for _ in range(SUBMIT_WINDOW_PER_WORKER * n_workers):
                 if submit_next() is None:
                     break

@@ -34,7 +34,7 @@ Ground contact: the vehicle starts landed at ``z = 0`` and cannot sink below it.
 cannot lift it (vertical thrust below the weight) it rests on its legs: level, with zero
 velocity and zero roll and pitch rate; yaw may still turn. A touchdown is inelastic.
 
-The hot path works on plain floats: for a 16-state system this is several times faster here than
+The hot path works on plain floats: for a 17-entry state this is several times faster here than
 numpy calls, and the plant is advanced at a kilohertz in the simulations. The compiled plant
 (``rtalloc_flight.c``) follows this code operation for operation.
 

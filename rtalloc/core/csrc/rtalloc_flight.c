@@ -38,7 +38,7 @@ static plant_t plant_of(const rtalloc_flight *f, rtalloc_flight_state *s) {
 
 #define TWO_PI (2.0 * M_PI)
 
-/* plant.quaternion_from_euler. */
+/* rtalloc.core.rotation.quaternion_from_euler. */
 static void quaternion_from_euler(double phi, double theta, double psi, double *q) {
   double cf = cos(0.5 * phi), sf = sin(0.5 * phi);
   double ct = cos(0.5 * theta), st = sin(0.5 * theta);

@@ -34,12 +34,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import queue
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -299,6 +302,59 @@ def cells_of(rows: list[dict]) -> list[dict]:
     return list(cells.values())
 
 
+#: The SITL instances of each side-by-side slot, used in turn: a port that was just closed is
+#: kept out of the next flight's way. PX4's onboard port is 14540 + its instance up to
+#: instance 9 only.
+SLOT_INSTANCES = ((5, 6), (7, 8), (1, 2), (3, 4))
+
+
+def fly_cells(args: argparse.Namespace, commit: str) -> list[dict]:
+    """Every flight of every cell, ``args.parallel`` at a time (each in its own SITL instances
+    and ports), in the cells' order; each row is printed and appended to
+    ``vs_autopilot.jsonl`` as it lands."""
+    plan = [cell for cell in _cells(args) for _ in range(args.flights)]
+    slots: queue.Queue[int] = queue.Queue()
+    for slot in range(args.parallel):
+        slots.put(slot)
+    turns = [0] * args.parallel
+    lock = threading.Lock()
+
+    def one(n: int, cell: tuple[str, float, str, float]) -> dict:
+        autopilot, ts, way, wind = cell
+        slot = slots.get()
+        try:
+            with lock:
+                turns[slot] += 1
+                instance = SLOT_INSTANCES[slot][turns[slot] % 2]
+            keep = None
+            if args.keep is not None:
+                keep = args.keep / f"{autopilot}-{ts:g}-{way}-{wind:g}-{n + 1}"
+            try:
+                row = fly(autopilot, ts, way, wind, instance, keep, args.tilt_max)
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException as exc:  # one flight's failure is its row (the rig's pytest.fail)
+                row = {"error": f"{type(exc).__name__}: {exc}"[:600], "exit": None}
+        finally:
+            slots.put(slot)
+        line = {"autopilot": autopilot, "time_scale": ts,
+                "way": way_label(way, args.tilt_max), "wind": wind} | row  # fmt: skip
+        with lock:
+            print(json.dumps(line), flush=True)
+            with (RESULTS / "vs_autopilot.jsonl").open("a") as f:  # kept whatever comes next
+                f.write(json.dumps({"commit": commit, **line}) + "\n")
+        return line
+
+    with ThreadPoolExecutor(max_workers=args.parallel) as pool:
+        futures = [pool.submit(one, n, cell) for n, cell in enumerate(plan)]
+        try:
+            lines = [f.result() for f in futures]
+        except KeyboardInterrupt:
+            pool.shutdown(wait=True, cancel_futures=True)  # the flights in the air land first
+            raise
+    return cells_of(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--flights", type=int, default=3, help="flights per cell")
@@ -312,6 +368,9 @@ def main() -> None:
                     help="only the wind cells (of --ways among sqp and autopilot)")  # fmt: skip
     ap.add_argument("--tilt-max", type=float, default=None,
                     help="the daemon's roll/pitch bound [deg] (default Table II's 14)")  # fmt: skip
+    ap.add_argument("--parallel", type=int, choices=range(1, len(SLOT_INSTANCES) + 1),
+                    default=1, metavar="N",
+                    help="flights side by side, each in its own SITL (default 1)")  # fmt: skip
     ap.add_argument("--keep", type=Path, default=None,
                     help="keep each flight's bridge.json and recording here")  # fmt: skip
     ap.add_argument(
@@ -329,28 +388,14 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True, cwd=HERE).stdout.strip()  # fmt: skip
     RESULTS.mkdir(exist_ok=True)
-    results = []
-    flown = 0
-    for autopilot, ts, way, wind in _cells(args):
-        label = way_label(way, args.tilt_max)
-        cell: dict[str, Any] = {"autopilot": autopilot, "time_scale": ts, "way": label,
-                                "wind": wind, "flights": []}  # fmt: skip
-        for _ in range(args.flights):
-            # PX4 SITL's onboard port is 14540 + its instance up to instance 9 only; two
-            # instances in turn keep a port that was just closed out of the next flight's way.
-            flown += 1
-            keep = None
-            if args.keep is not None:
-                keep = args.keep / f"{autopilot}-{ts:g}-{way}-{wind:g}-{flown}"
-            row = fly(autopilot, ts, way, wind, 5 + flown % 2, keep, args.tilt_max)
-            cell["flights"].append(row)
-            line = {k: cell[k] for k in ("autopilot", "time_scale", "way", "wind")} | row
-            print(json.dumps(line), flush=True)
-            with (RESULTS / "vs_autopilot.jsonl").open("a") as f:  # kept whatever comes next
-                f.write(json.dumps({"commit": commit, **line}) + "\n")
-        results.append(cell)
+    t0 = time.monotonic()
+    results = fly_cells(args, commit)
+    elapsed = time.monotonic() - t0
+    flights = sum(len(c["flights"]) for c in results)
     print(table(results))
-    out = {"machine": machine(), "commit": commit, "window_paper_s": WINDOW, "cells": results}
+    print(f"{flights} flights, {args.parallel} at a time: {elapsed / 60:.1f} min")
+    out = {"machine": machine(), "commit": commit, "window_paper_s": WINDOW,
+           "parallel": args.parallel, "elapsed_s": round(elapsed, 1), "cells": results}  # fmt: skip
     (RESULTS / "vs_autopilot.json").write_text(json.dumps(out, indent=2, default=float) + "\n")
     if any(math.isnan(r.get("rms_m", math.nan)) for c in results for r in c["flights"]):
         print("some flights have no tracking figure: see their 'error' or outcome")

@@ -9,6 +9,9 @@ generated or no compiler works, the install still succeeds, says so once, and
 ``engine="auto"`` uses the Python engine. ``-ffp-contract=off``: no fused multiply-adds, so the
 native engine's results are the same bits on x86-64 and aarch64 (the cross-engine tests compare
 them bit for bit).
+
+A second optional extension, ``firmware_bridge._framing_native``, is the bridge's MAVLink frame
+scan in C (``firmware_bridge/csrc/framing_native.c``); without it the bridge scans in Python.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from setuptools.command.build_ext import build_ext
 HERE = Path(__file__).resolve().parent
 CSRC = HERE / "rtalloc" / "core" / "csrc"
 NATIVE = "rtalloc.core.native._rtalloc_native"
+#: The MAVLink frame scan of firmware_bridge.framing, compiled (plain C, no workspace).
+FRAMING = "firmware_bridge._framing_native"
 #: Same code on every platform: no contraction of a*b+c into an FMA (gcc, clang).
 STRICT_FP = ["-ffp-contract=off"]
 
@@ -45,6 +50,9 @@ class BuildNative(build_ext):
     """Generate the OSQP workspace, then build the extension; any failure leaves it out."""
 
     def build_extension(self, ext: Extension) -> None:
+        if ext.name == FRAMING:
+            self._build_framing(ext)
+            return
         if ext.name != NATIVE:
             super().build_extension(ext)
             return
@@ -57,6 +65,14 @@ class BuildNative(build_ext):
             if os.environ.get("RTALLOC_REQUIRE_NATIVE"):  # CI: a failed build fails the install
                 raise RuntimeError(f"the native engine failed to build: {exc}") from exc
             _warn(f"the native engine was not built ({exc}); engine='auto' will use Python")
+
+    def _build_framing(self, ext: Extension) -> None:
+        try:
+            super().build_extension(ext)
+        except Exception as exc:  # optional: firmware_bridge.framing then scans in Python
+            if os.environ.get("RTALLOC_REQUIRE_NATIVE"):
+                raise RuntimeError(f"the compiled MAVLink scan failed to build: {exc}") from exc
+            _warn(f"the compiled MAVLink scan was not built ({exc}); the bridge scans in Python")
 
     def _add_workspace(self, ext: Extension) -> None:
         import numpy
@@ -98,4 +114,6 @@ native = Extension(
     optional=True,
 )
 
-setup(ext_modules=[native], cmdclass={"build_ext": BuildNative})
+framing = Extension(FRAMING, sources=["firmware_bridge/csrc/framing_native.c"], optional=True)
+
+setup(ext_modules=[native, framing], cmdclass={"build_ext": BuildNative})

@@ -4,11 +4,13 @@ The PX4 v1.15 SITL session of ``tests/data/px4-offboard-flight.pcap.gz`` (about 
 kinds of message, of which the daemon reads a few) is replayed over loopback UDP into a
 :class:`~firmware_bridge.link.MavLink`, tick by tick of the daemon's 50 Hz loop (the datagrams
 PX4 sent in each 20 ms of the capture), and each tick's ``poll()`` plus the
-:class:`~firmware_bridge.vehicle.StateFilter`'s digest of what it returned is timed. Two ways in
-one run, interleaved tick by tick so that the machine's noise falls on both alike: every frame
-decoded (as before), and only the ids the daemon reads decoded
-(:attr:`~firmware_bridge.link.MavLink.decode_ids`; the others CRC-checked, counted and logged).
-The counters of both are compared: they must be equal. Writes ``bench/results/receive.json``.
+:class:`~firmware_bridge.vehicle.StateFilter`'s digest of what it returned is timed. Three ways
+in one run, interleaved tick by tick so that the machine's noise falls on all alike: every frame
+decoded, only the ids the daemon reads decoded
+(:attr:`~firmware_bridge.link.MavLink.decode_ids`; the others CRC-checked, counted and logged),
+both with the Python frame scan (``framing.scan_python``), and the daemon's way: only the ids
+read decoded, with the compiled scan (``firmware_bridge._framing_native``). The counters of all
+three are compared: they must be equal. Writes ``bench/results/receive.json``.
 
     python bench/bench_receive.py [--repeat N]
 """
@@ -31,6 +33,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 from captures import PX4_PCAP, read_pcap  # noqa: E402  (the tests' capture reader)
 
+from firmware_bridge import framing  # noqa: E402
 from firmware_bridge.link import MavLink  # noqa: E402
 from firmware_bridge.vehicle import StateFilter  # noqa: E402
 
@@ -49,7 +52,10 @@ def _ticks() -> list[list[bytes]]:
 
 
 class _Side:
-    def __init__(self, decode_ids: frozenset[int] | None, clock: list[float]) -> None:
+    def __init__(
+        self, decode_ids: frozenset[int] | None, clock: list[float], compiled: bool
+    ) -> None:
+        self.compiled = compiled
         self.link = MavLink("udpin:127.0.0.1:0", 1, 191, kernel_filter=False)
         self.link.decode_ids = decode_ids
         self.state = StateFilter(lambda: clock[0])
@@ -60,6 +66,7 @@ class _Side:
     def tick(self, datagrams: list[bytes]) -> None:
         for d in datagrams:
             self.sender.sendto(d, self.addr)
+        framing._scanner = _COMPILED if self.compiled else None  # framing.scan's choice
         t = time.perf_counter()
         for m in self.link.poll(budget=1.0):
             self.state.digest(m, self.link.last_source)
@@ -70,18 +77,32 @@ class _Side:
         self.sender.close()
 
 
+#: The compiled scanner (the tick of a side that scans in Python sets framing's to None).
+_COMPILED = framing._scanner
+
+
 def run(repeat: int) -> dict:
+    if _COMPILED is None:
+        raise SystemExit("the compiled MAVLink scan (firmware_bridge._framing_native) is not built")
     ticks = _ticks()
     clock = [0.0]
-    every, wanted = _Side(None, clock), _Side(StateFilter.message_ids(), clock)
-    for _ in range(repeat):
-        for k, tick in enumerate(ticks):
-            clock[0] += TICK
-            pair = (every, wanted) if k % 2 else (wanted, every)
-            for side in pair:
-                side.tick(tick)
-    counters = {n: dict(s.link.counters) for n, s in (("every", every), ("wanted", wanted))}
-    for side in (every, wanted):
+    ids = StateFilter.message_ids()
+    sides = {
+        "every": _Side(None, clock, compiled=False),
+        "wanted": _Side(ids, clock, compiled=False),
+        "compiled": _Side(ids, clock, compiled=True),
+    }
+    order = list(sides.values())
+    try:
+        for _ in range(repeat):
+            for k, tick in enumerate(ticks):
+                clock[0] += TICK
+                for side in order[k % 3 :] + order[: k % 3]:  # each first in turn
+                    side.tick(tick)
+    finally:
+        framing._scanner = _COMPILED
+    counters = {n: dict(s.link.counters) for n, s in sides.items()}
+    for side in order:
         side.close()
 
     def row(side: _Side) -> dict:
@@ -92,7 +113,7 @@ def run(repeat: int) -> dict:
             "max_us": round(float(us.max()), 1),
         }
 
-    a, b = row(every), row(wanted)
+    a, b, c = (row(sides[n]) for n in ("every", "wanted", "compiled"))
     datagrams = sum(len(t) for t in ticks)
     return {
         "machine": machine(),
@@ -103,9 +124,11 @@ def run(repeat: int) -> dict:
         "datagrams_per_tick": round(datagrams / len(ticks), 1),
         "decode_every_frame": a,
         "decode_read_ids_only": b,
+        "decode_read_ids_only_compiled_scan": c,
         "p99_ratio": round(a["p99_us"] / b["p99_us"], 2),
-        "counters_equal": counters["every"] == counters["wanted"],
-        "counters": counters["wanted"],
+        "p99_ratio_compiled_scan": round(b["p99_us"] / c["p99_us"], 2),
+        "counters_equal": counters["every"] == counters["wanted"] == counters["compiled"],
+        "counters": counters["compiled"],
     }
 
 
@@ -117,11 +140,14 @@ def main() -> None:
     print(f"{r['machine']}; {r['ticks']} ticks, {r['datagrams_per_tick']} datagrams a tick")
     print("| receive path per 50 Hz tick | p50 [us] | p99 [us] | max [us] |")
     print("|---|---:|---:|---:|")
-    for name, key in (("every frame decoded", "decode_every_frame"),
-                      ("only the ids read decoded", "decode_read_ids_only")):  # fmt: skip
+    for name, key in (("every frame decoded, Python scan", "decode_every_frame"),
+                      ("only the ids read decoded, Python scan", "decode_read_ids_only"),
+                      ("only the ids read decoded, compiled scan",
+                       "decode_read_ids_only_compiled_scan")):  # fmt: skip
         x = r[key]
         print(f"| {name} | {x['p50_us']} | {x['p99_us']} | {x['max_us']} |")
-    print(f"p99 ratio {r['p99_ratio']}x; counters equal: {r['counters_equal']}")
+    print(f"p99 ratios: read ids only {r['p99_ratio']}x, then the compiled scan "
+          f"{r['p99_ratio_compiled_scan']}x; counters equal: {r['counters_equal']}")  # fmt: skip
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "receive.json").write_text(json.dumps(r, indent=2) + "\n")
     if not r["counters_equal"]:

@@ -31,7 +31,7 @@ import re
 import struct
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
@@ -206,9 +206,9 @@ class OutgoingExtra(mavlink2.MAVLink_message):
         return self._pack(mav, self._definition.extra, self._definition.pack(self._values))
 
 
-@dataclass(frozen=True, slots=True)
-class Frame:
-    """One CRC-valid frame found in a buffer: its bytes, id and header fields."""
+class Frame(NamedTuple):
+    """One CRC-valid frame found in a buffer: its bytes, id and header fields (a named tuple:
+    the compiled scan makes them without running Python code)."""
 
     data: bytes
     msg_id: int
@@ -286,7 +286,36 @@ def scan(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResul
     With ``final`` (a datagram) an incomplete candidate at the end is not a frame; otherwise
     (a byte stream) scanning stops there and :attr:`ScanResult.used` tells what to keep. At most
     ``work_factor * len(buf) + MAX_FRAME`` bytes are checksummed.
+
+    The compiled scan (``firmware_bridge._framing_native``) when it is built
+    (:data:`NATIVE_SCAN`), else :func:`scan_python`; the two give equal results (tested).
     """
+    if _scanner is None:
+        return scan_python(buf, final, work_factor)
+    return ScanResult(*_scanner.scan(buf, final, work_factor))
+
+
+_NOT_BUILT = "the compiled MAVLink scan (firmware_bridge._framing_native) is not built"
+
+
+def scan_native(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResult:
+    """:func:`scan` compiled; raises RuntimeError when ``firmware_bridge._framing_native`` is
+    not built."""
+    if _scanner is None:
+        raise RuntimeError(_NOT_BUILT)
+    return ScanResult(*_scanner.scan(buf, final, work_factor))
+
+
+def native_work() -> tuple[int, int]:
+    """``(bytes checksummed, candidate headers decoded)`` by the compiled scan so far (for the
+    tests of its work caps); raises RuntimeError when it is not built."""
+    if _scanner is None:
+        raise RuntimeError(_NOT_BUILT)
+    return _scanner.crc_bytes, _scanner.candidates
+
+
+def scan_python(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResult:
+    """:func:`scan` in Python: the reference of the compiled scan."""
     n = len(buf)
     whole = _whole_frame(buf, n)
     if whole is not None:  # the usual datagram: one valid frame, nothing else
@@ -441,3 +470,22 @@ class SignatureChecker:
             self.streams.popitem(last=False)
         self.newest = max(self.newest, ts)
         return None
+
+
+def _native_scanner() -> Any | None:
+    """The compiled scan with this side's CRC extras and lengths by id, or None (not built)."""
+    try:
+        from firmware_bridge._framing_native import Scanner
+    except ImportError:
+        return None
+    size = max(KNOWN_IDS) + 1
+    extra, lengths = bytearray(size), bytearray(size)
+    for mid, (crc, length) in KNOWN_IDS.items():
+        assert 0 < length <= 255, (mid, length)  # 0 marks an unknown id in the tables
+        extra[mid], lengths[mid] = crc, length
+    return Scanner(bytes(extra), bytes(lengths), Frame)
+
+
+_scanner = _native_scanner()
+#: True when :func:`scan` runs the compiled scan.
+NATIVE_SCAN = _scanner is not None

@@ -81,39 +81,71 @@ def test_replayed_signed_frames_are_refused_and_genuine_ones_pass() -> None:
     raw.close()
 
 
-def _count_crc(monkeypatch) -> list[int]:
-    work = [0]
-    real = framing.x25crc
+class _Work:
+    """The checksum work (bytes) and candidate headers of one scan implementation: the Python
+    reference counted through its helpers, the compiled scan by its own counters."""
 
-    def counting(buf):
-        work[0] += len(buf)
-        return real(buf)
+    def __init__(self, impl: str, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.impl = impl
+        self.crc = self.candidates = 0
+        if impl == "native":
+            self.scan = framing.scan_native
+            self._start = framing.native_work()
+            return
+        self.scan = framing.scan_python
+        real_crc, real_candidate = framing.x25crc, framing._candidate
 
-    monkeypatch.setattr(framing, "x25crc", counting)
-    return work
+        def counting_crc(buf):
+            self.crc += len(buf)
+            return real_crc(buf)
+
+        def counting_candidate(*a):
+            self.candidates += 1
+            return real_candidate(*a)
+
+        monkeypatch.setattr(framing, "x25crc", counting_crc)
+        monkeypatch.setattr(framing, "_candidate", counting_candidate)
+
+    def done(self) -> tuple[int, int]:
+        """``(bytes checksummed, candidate headers)`` since construction."""
+        if self.impl == "native":
+            crc, cand = framing.native_work()
+            return crc - self._start[0], cand - self._start[1]
+        return self.crc, self.candidates
 
 
-def test_start_marker_floods_cost_no_checksum_work(monkeypatch) -> None:
+#: Both scans: the Python reference and the compiled one (which fails here, never skips, when
+#: it was not built).
+SCANS = ("python", "native")
+
+
+@pytest.mark.parametrize("impl", SCANS)
+def test_start_marker_floods_cost_no_checksum_work(impl: str, monkeypatch) -> None:
     """Every byte a start marker (the 279 ms case): the header alone rejects each one."""
-    work = _count_crc(monkeypatch)
+    work = _Work(impl, monkeypatch)
     for marker in (b"\xfe", b"\xfd"):
-        res = framing.scan(marker * MAX_DATAGRAM, final=True)
+        res = work.scan(marker * MAX_DATAGRAM, final=True)
         assert res.frames == [] and res.bad >= 1
-    assert work[0] == 0
+    crc, candidates = work.done()
+    # The run is skipped whole to its last header's length: at most a dozen headers a flood,
+    # not one per byte (MAX_DATAGRAM each).
+    assert crc == 0 and candidates <= 24
 
 
-def test_crafted_headers_cost_at_most_linear_checksum_work(monkeypatch) -> None:
+@pytest.mark.parametrize("impl", SCANS)
+def test_crafted_headers_cost_at_most_linear_checksum_work(impl: str, monkeypatch) -> None:
     """The worst a forger can do: a plausible header every few bytes. CRC work stays within
     the cap (4 bytes per byte scanned), and a valid frame before the cap is still found."""
-    work = _count_crc(monkeypatch)
+    work = _Work(impl, monkeypatch)
     mav = mavlink2.MAVLink(None, 1, 1)
     good = bytes(mav.heartbeat_encode(2, 12, 0, 0, 3).pack(mav))
     # A v2 header of PARAM_EXT_VALUE (id 322, up to 149 payload bytes) every 12 bytes.
     fake = bytes([0xFD, 149, 0, 0, 0, 1, 1]) + (322).to_bytes(3, "little")
     blob = good + (fake + b"\x00" * 2) * 350
-    res = framing.scan(blob, final=True)
+    res = work.scan(blob, final=True)
     assert [f.data for f in res.frames] == [good]
-    assert work[0] <= 4 * len(blob) + framing.MAX_FRAME
+    crc, _ = work.done()
+    assert 0 < crc <= 4 * len(blob) + framing.MAX_FRAME
 
 
 def test_oversize_datagrams_are_dropped_unread(monkeypatch) -> None:
@@ -259,20 +291,18 @@ def test_tcp_client_never_blocks_and_reconnects_in_the_background() -> None:
     srv.close()
 
 
+@pytest.mark.parametrize("impl", SCANS)
 @pytest.mark.parametrize("pattern", [b"\xfe", b"\xfd", b"\xfe\xfd", b"\xfd\xfd\xfe"])
-def test_runs_of_start_markers_are_skipped_whole_and_a_frame_after_them_is_found(pattern) -> None:
+def test_runs_of_start_markers_are_skipped_whole_and_a_frame_after_them_is_found(
+    pattern: bytes, impl: str, monkeypatch
+) -> None:
     mav = mavlink2.MAVLink(None, 1, 1)
     good = bytes(mav.heartbeat_encode(2, 12, 0, 0, 3).pack(mav))
     blob = pattern * (1400 // len(pattern)) + good + pattern * 20
-    calls = []
-    real = framing._candidate
-    framing._candidate = lambda *a: (calls.append(1), real(*a))[1]
-    try:
-        res = framing.scan(blob, final=True)
-    finally:
-        framing._candidate = real
+    work = _Work(impl, monkeypatch)
+    res = work.scan(blob, final=True)
     assert [f.data for f in res.frames] == [good]
-    assert len(calls) < 60  # not one header decode per byte
+    assert work.done()[1] < 60  # not one header decode per byte
 
 
 @pytest.mark.parametrize("kernel_filter", [True, False])

@@ -183,6 +183,13 @@ def analyse(summary: dict, recorded: dict[str, np.ndarray], time_scale: float) -
     if not clock or clock.get("end") is None or clock["start"]["vehicle_s"] is None:
         return {**out, "error": "no trajectory clock (the flight did not start)"}
     traj = ScaledTrajectory(paper_trajectory(), time_scale, 1.0 / time_scale**2)
+    a, b = clock["start"], clock["end"]
+    if b.get("vehicle_s") is not None and b["trajectory_s"] > a["trajectory_s"]:
+        # Vehicle seconds per host second over the flight (lockstep SITLs run slower when the
+        # machine is busy: side-by-side flights would show it here).
+        out["vehicle_clock_rate"] = round(
+            (b["vehicle_s"] - a["vehicle_s"]) / (b["trajectory_s"] - a["trajectory_s"]), 4
+        )
     t = _trajectory_time(clock, pos[:, 0] * 1e-3)
     world = np.column_stack([pos[:, 1], -pos[:, 2], -pos[:, 3]])  # NED -> the paper's NWU
     origin, ref0 = np.array(clock["origin_world_m"]), np.array(clock["reference_origin_m"])

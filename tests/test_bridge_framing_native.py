@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge import framing
-from firmware_bridge.link import mavlink2
+from firmware_bridge.link import MavLink, mavlink2
 
 
 def _both(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> framing.ScanResult:
@@ -140,3 +140,52 @@ _PIECES = st.one_of(
 @given(st.lists(_PIECES, max_size=12), st.booleans(), st.integers(0, 5))
 def test_fuzzed_buffers_scan_alike(pieces: list[bytes], final: bool, work_factor: int) -> None:
     _both(b"".join(pieces), final, work_factor)
+
+
+def _through_the_link(tmp_path, name: str, compiled: bool, monkeypatch) -> tuple:
+    """The ArduCopter TCP session (both directions, in random chunks: the stream path) and the
+    PX4 UDP session (datagram by datagram) through one MavLink with a tlog, with one scan; the
+    link's counters and tables, the messages it returned and the tlog's frames."""
+    monkeypatch.setattr(framing, "_scanner", framing._native_scanner() if compiled else None)
+    tlog = tmp_path / f"{name}.tlog"
+    link = MavLink("udpin:127.0.0.1:0", 1, 191, tlog=tlog)
+    got = []
+    for p in read_pcap(PX4_PCAP):
+        if p.proto == 17:
+            got += [m.get_msgbuf() for m in link._digest(p.payload, final=True)]
+    rng = random.Random(3)
+    for stream in tcp_streams(read_pcap(ARDUPILOT_PCAP)):
+        data, k = stream.data, 0
+        while k < len(data):
+            step = rng.randint(1, 700)
+            link._stream.extend(data[k : k + step])
+            k += step
+            out: list = []
+            del link._stream[: link._digest_stream(out)]
+            got += [m.get_msgbuf() for m in out]
+    link.close()
+    frames = [f.data for f in framing.scan_python(_tlog_frames(tlog), final=True).frames]
+    tables = (link.frames_from, link.lost_from, link.loss_runs_from, link.rx_bytes_by_id)
+    return dict(link.counters), [dict(t) for t in tables], got, frames
+
+
+def _tlog_frames(path) -> bytes:
+    """The frames of a tlog without their 8-byte timestamps (the time of reading differs)."""
+    raw, out, k = path.read_bytes(), bytearray(), 0
+    while k < len(raw):
+        k += 8
+        n = framing.scan_python(raw[k : k + framing.MAX_FRAME], final=False).frames[0].data
+        out += n
+        k += len(n)
+    return bytes(out)
+
+
+def test_the_link_counts_logs_and_returns_alike_with_either_scan(tmp_path, monkeypatch) -> None:
+    """What the daemon sees of a whole session (counters, the per-sender and per-id tables, the
+    messages, the tlog) is the same whichever scan the link runs."""
+    python = _through_the_link(tmp_path, "python", False, monkeypatch)
+    compiled = _through_the_link(tmp_path, "compiled", True, monkeypatch)
+    assert compiled == python
+    counters, _, messages, logged = compiled
+    # Every frame received is returned (all decoded here) and logged, 37,404 of them.
+    assert counters["received"] == len(messages) == len(logged) > 37000

@@ -78,7 +78,7 @@ class _Side:
 
 
 #: The compiled scanner (the tick of a side that scans in Python sets framing's to None).
-_COMPILED = framing._scanner
+_COMPILED = framing._compiled
 
 
 def run(repeat: int) -> dict:
@@ -100,7 +100,7 @@ def run(repeat: int) -> dict:
                 for side in order[k % 3 :] + order[: k % 3]:  # each first in turn
                     side.tick(tick)
     finally:
-        framing._scanner = _COMPILED
+        framing._scanner = framing._compiled if framing.NATIVE_SCAN else None
     counters = {n: dict(s.link.counters) for n, s in sides.items()}
     for side in order:
         side.close()

@@ -7,16 +7,20 @@ serves every flight (as a vehicle flies again after landing). Writes
     python bench/bench_sitl_flights.py --autopilot px4 --flights 5 [--burners 2]
     python bench/bench_sitl_flights.py --autopilot ardupilot --flights 3
     python bench/bench_sitl_flights.py --autopilot px4 --flights 3 --rt-priority 50
+    python bench/bench_sitl_flights.py --autopilot px4 --flights 8 --compare-scan
 
 ``--rt-priority`` flies every other flight with the daemon at that SCHED_FIFO priority (and
 its memory locked), the others at normal priority, interleaved on the same booted autopilot so
-that both see the same machine; the rows say which.
+that both see the same machine; the rows say which. ``--compare-scan`` flies every other flight
+with the Python frame scan instead of the compiled one (``FIRMWARE_BRIDGE_SCAN=python``), the
+same way.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -29,17 +33,25 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 from autopilot_rig import start_arducopter, start_px4  # noqa: E402  (the tests' rig)
 
+from firmware_bridge.framing import SCAN_ENV  # noqa: E402
+
 RESULTS = HERE / "results"
 BURN = "import time\nwhile True:\n    sum(i * i for i in range(10000))\n"
 
 
-def _flight(url: str, flavor: str, logs: Path, time_scale: str, rt_priority: int = 0) -> dict:
+def _flight(
+    url: str, flavor: str, logs: Path, time_scale: str, rt_priority: int = 0, scan: str = "compiled"
+) -> dict:
     cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", url, "--flavor", flavor,
            "--time-scale", time_scale, "--log-dir", str(logs)]  # fmt: skip
     if rt_priority:
         cmd += ["--rt-priority", str(rt_priority), "--lock-memory"]
+    env = dict(os.environ)
+    env.pop(SCAN_ENV, None)
+    if scan == "python":
+        env[SCAN_ENV] = "python"
     t0 = time.monotonic()
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=400, env=env)
     s = json.loads((logs / "bridge.json").read_text())
     try:
         m = json.loads((logs / "metrics.json").read_text())["methods"]["bridge"]
@@ -48,6 +60,7 @@ def _flight(url: str, flavor: str, logs: Path, time_scale: str, rt_priority: int
     st, loop = s["state"], s["loop"] or {}
     return {
         "rt_priority": rt_priority,
+        "scan": scan,
         "exit": p.returncode,
         "outcome": s["outcome"],
         "vehicle_state": s["vehicle_state"],
@@ -75,6 +88,8 @@ def main() -> None:
     ap.add_argument("--time-scale", default="2")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="every other flight at this SCHED_FIFO priority (0: none)")  # fmt: skip
+    ap.add_argument("--compare-scan", action="store_true",
+                    help=f"every other flight with the Python frame scan ({SCAN_ENV})")  # fmt: skip
     args = ap.parse_args()
     burn = [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(args.burners)]
     rows = []
@@ -84,8 +99,9 @@ def main() -> None:
         try:
             for k in range(args.flights):
                 rt = args.rt_priority if k % 2 else 0
+                scan = "python" if args.compare_scan and k % 2 == 0 else "compiled"
                 rows.append(_flight(sitl.daemon_url, sitl.flavor, Path(tmp) / f"f{k}",
-                                    args.time_scale, rt))  # fmt: skip
+                                    args.time_scale, rt, scan))  # fmt: skip
                 print(json.dumps(rows[-1]), flush=True)
         finally:
             sitl.stop()
@@ -101,7 +117,8 @@ def main() -> None:
            "time_scale": args.time_scale, "rt_priority": args.rt_priority, "done": done,
            "flights": rows}  # fmt: skip
     name = (f"sitl_flights_{args.autopilot}{'_burners' if args.burners else ''}"
-            f"{'_rt' if args.rt_priority else ''}.json")  # fmt: skip
+            f"{'_rt' if args.rt_priority else ''}"
+            f"{'_scan' if args.compare_scan else ''}.json")  # fmt: skip
     (RESULTS / name).write_text(json.dumps(out, indent=2) + "\n")
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import os
 import re
 import struct
 from collections import OrderedDict
@@ -301,17 +302,17 @@ _NOT_BUILT = "the compiled MAVLink scan (firmware_bridge._framing_native) is not
 def scan_native(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResult:
     """:func:`scan` compiled; raises RuntimeError when ``firmware_bridge._framing_native`` is
     not built."""
-    if _scanner is None:
+    if _compiled is None:
         raise RuntimeError(_NOT_BUILT)
-    return ScanResult(*_scanner.scan(buf, final, work_factor))
+    return ScanResult(*_compiled.scan(buf, final, work_factor))
 
 
 def native_work() -> tuple[int, int]:
     """``(bytes checksummed, candidate headers decoded)`` by the compiled scan so far (for the
     tests of its work caps); raises RuntimeError when it is not built."""
-    if _scanner is None:
+    if _compiled is None:
         raise RuntimeError(_NOT_BUILT)
-    return _scanner.crc_bytes, _scanner.candidates
+    return _compiled.crc_bytes, _compiled.candidates
 
 
 def scan_python(buf: bytes | bytearray, final: bool, work_factor: int = 4) -> ScanResult:
@@ -472,6 +473,11 @@ class SignatureChecker:
         return None
 
 
+#: ``FIRMWARE_BRIDGE_SCAN=python`` in the environment: :func:`scan` runs the Python reference
+#: even where the compiled scan is built (to compare the two, or to rule the compiled one out).
+SCAN_ENV = "FIRMWARE_BRIDGE_SCAN"
+
+
 def _native_scanner() -> Any | None:
     """The compiled scan with this side's CRC extras and lengths by id, or None (not built)."""
     try:
@@ -487,5 +493,9 @@ def _native_scanner() -> Any | None:
 
 
 _scanner = _native_scanner()
+#: Where :func:`scan_native` finds the compiled scan (:data:`SCAN_ENV` does not turn it off).
+_compiled = _scanner
+if os.environ.get(SCAN_ENV, "").strip().lower() == "python":
+    _scanner = None
 #: True when :func:`scan` runs the compiled scan.
 NATIVE_SCAN = _scanner is not None

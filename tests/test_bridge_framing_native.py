@@ -9,7 +9,10 @@ it with ``RTALLOC_REQUIRE_NATIVE=1``)."""
 
 from __future__ import annotations
 
+import os
 import random
+import subprocess
+import sys
 
 from captures import ARDUPILOT_PCAP, PX4_PCAP, read_pcap, tcp_streams
 from hypothesis import given, settings
@@ -189,3 +192,16 @@ def test_the_link_counts_logs_and_returns_alike_with_either_scan(tmp_path, monke
     counters, _, messages, logged = compiled
     # Every frame received is returned (all decoded here) and logged, 37,404 of them.
     assert counters["received"] == len(messages) == len(logged) > 37000
+
+
+def test_the_environment_switch_runs_the_python_scan() -> None:
+    """``FIRMWARE_BRIDGE_SCAN=python``: ``scan`` is the reference; the compiled one stays at
+    hand for ``scan_native``."""
+    code = (
+        "from firmware_bridge import framing as f; "
+        "print(f.NATIVE_SCAN, f.scan_native(bytes(8), True).bad)"
+    )
+    for value, expect in (("python", "False 1"), ("", "True 1")):
+        env = {**os.environ, framing.SCAN_ENV: value}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+        assert out.stdout.split() == expect.split(), out.stderr

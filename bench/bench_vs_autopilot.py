@@ -24,6 +24,7 @@ Writes ``bench/results/vs_autopilot.json``, and each flight's row as it lands to
 ``bench/results/vs_autopilot.jsonl`` (appended).
 
     python bench/bench_vs_autopilot.py                       # the whole table, 3 flights a cell
+    python bench/bench_vs_autopilot.py --parallel 2          # the same, two flights side by side
     python bench/bench_vs_autopilot.py --flights 1 --autopilots px4 --time-scales 2
     python bench/bench_vs_autopilot.py --autopilots ardupilot --time-scales 1 --ways sqp \
         --wind '' --tilt-max 21       # the SQP with the autopilot's tilt instead of Table II's
@@ -87,6 +88,19 @@ def way_label(way: str, tilt_max: float | None) -> str:
     return way if tilt_max is None or way == "autopilot" else f"{way} (tilt {tilt_max:g} deg)"
 
 
+#: The SITLs of the flights in the air: stopped by their PIDs when the run is interrupted, even
+#: by a second Ctrl-C that cuts the wait for the flights to end.
+_LIVE: dict[int, Any] = {}
+_LIVE_LOCK = threading.Lock()
+
+
+def _stop_live() -> None:
+    with _LIVE_LOCK:
+        live = list(_LIVE.values())
+    for sitl in live:
+        sitl.stop()
+
+
 def _listening(url: str, timeout: float) -> bool:
     """A TCP URL's port listens (ArduCopter's serial 1 does only once serial 0 has a client:
     it boots then); a UDP one is taken as there."""
@@ -119,6 +133,8 @@ def fly(
         root = Path(tmp)
         start = start_px4 if autopilot == "px4" else start_arducopter
         sitl = start(root, instance=instance)
+        with _LIVE_LOCK:
+            _LIVE[id(sitl)] = sitl
         rec_out, logs = root / "recorded.npz", root / "logs"
         params = [] if wind == 0 else [f"SIM_WIND_SPD={wind:g}", "SIM_WIND_TURB=1"]
         cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", sitl.daemon_url,
@@ -147,6 +163,8 @@ def fly(
                 rec.send_signal(signal.SIGTERM)
                 rec.wait(30)
             sitl.stop()
+            with _LIVE_LOCK:
+                _LIVE.pop(id(sitl), None)
         if not started or not rec_out.exists():
             return {"error": "the recorder did not record", "exit": d.returncode}
         summary = json.loads((logs / "bridge.json").read_text())
@@ -315,11 +333,26 @@ def cells_of(rows: list[dict]) -> list[dict]:
 SLOT_INSTANCES = ((5, 6), (7, 8), (1, 2), (3, 4))
 
 
+#: A flight's wall time beyond the trajectory's own (100 s / time scale) [s], with the SITL's
+#: boot: PX4 about 10 s to "Ready for takeoff" and 14 s of set-up, take-off and landing;
+#: ArduCopter about 40 s for its EKF, then the same. Measured 2026-12-24 over the 60 flights of
+#: the whole table at --parallel 2 (59.2 min, against 59.8 estimated).
+OVERHEAD_S = {"px4": 24.0, "ardupilot": 50.0}
+
+
+def estimated_minutes(plan: list[tuple[str, float, str, float]], parallel: int) -> float:
+    """The run's expected wall time: each flight's trajectory and overhead, ``parallel`` at a
+    time."""
+    return sum(OVERHEAD_S[ap] + 100.0 / ts for ap, ts, _, _ in plan) / parallel / 60.0
+
+
 def fly_cells(args: argparse.Namespace, commit: str) -> list[dict]:
     """Every flight of every cell, ``args.parallel`` at a time (each in its own SITL instances
     and ports), in the cells' order; each row is printed and appended to
     ``vs_autopilot.jsonl`` as it lands."""
     plan = [cell for cell in _cells(args) for _ in range(args.flights)]
+    print(f"{len(plan)} flights, {args.parallel} at a time: about "
+          f"{estimated_minutes(plan, args.parallel):.0f} min", flush=True)  # fmt: skip
     slots: queue.Queue[int] = queue.Queue()
     for slot in range(args.parallel):
         slots.put(slot)
@@ -356,8 +389,13 @@ def fly_cells(args: argparse.Namespace, commit: str) -> list[dict]:
         futures = [pool.submit(one, n, cell) for n, cell in enumerate(plan)]
         try:
             lines = [f.result() for f in futures]
-        except KeyboardInterrupt:
-            pool.shutdown(wait=True, cancel_futures=True)  # the flights in the air land first
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            try:
+                pool.shutdown(wait=True)  # the flights in the air end first (their finally)
+            finally:
+                _stop_live()  # also after a second Ctrl-C: no SITL is left running
             raise
     return cells_of(lines)
 

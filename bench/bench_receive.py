@@ -83,7 +83,7 @@ _COMPILED = framing._compiled
 
 def run(repeat: int) -> dict:
     if _COMPILED is None:
-        raise SystemExit("the compiled MAVLink scan (firmware_bridge._framing_native) is not built")
+        raise SystemExit(framing._NOT_BUILT)
     ticks = _ticks()
     clock = [0.0]
     ids = StateFilter.message_ids()

@@ -180,12 +180,18 @@ def fly(
     return row
 
 
-def _trajectory_time(clock: dict, vehicle_s: np.ndarray) -> np.ndarray:
-    """The trajectory time of each vehicle time, from the flight's clock at its first and last
-    tick (the vehicle's clock may run at another rate than ours: lockstep simulation)."""
+def _vehicle_clock_rate(clock: dict) -> float:
+    """Vehicle seconds per host (trajectory) second over the flight, from its clock at the first
+    and the last tick: lockstep SITLs run slower than the host when the machine is busy."""
     a, b = clock["start"], clock["end"]
-    rate = (b["trajectory_s"] - a["trajectory_s"]) / (b["vehicle_s"] - a["vehicle_s"])
-    return a["trajectory_s"] + (vehicle_s - a["vehicle_s"]) * rate
+    return (b["vehicle_s"] - a["vehicle_s"]) / (b["trajectory_s"] - a["trajectory_s"])
+
+
+def _trajectory_time(clock: dict, vehicle_s: np.ndarray) -> np.ndarray:
+    """The trajectory time of each vehicle time (the vehicle's clock may run at another rate
+    than ours: :func:`_vehicle_clock_rate`)."""
+    a = clock["start"]
+    return a["trajectory_s"] + (vehicle_s - a["vehicle_s"]) / _vehicle_clock_rate(clock)
 
 
 def analyse(summary: dict, recorded: dict[str, np.ndarray], time_scale: float) -> dict:
@@ -198,16 +204,14 @@ def analyse(summary: dict, recorded: dict[str, np.ndarray], time_scale: float) -
     }
     clock = summary.get("trajectory_clock")
     pos = recorded["position"]
-    if not clock or clock.get("end") is None or clock["start"]["vehicle_s"] is None:
+    if (
+        not clock
+        or clock.get("end") is None
+        or None in (clock["start"]["vehicle_s"], clock["end"]["vehicle_s"])
+    ):
         return {**out, "error": "no trajectory clock (the flight did not start)"}
     traj = ScaledTrajectory(paper_trajectory(), time_scale, 1.0 / time_scale**2)
-    a, b = clock["start"], clock["end"]
-    if b.get("vehicle_s") is not None and b["trajectory_s"] > a["trajectory_s"]:
-        # Vehicle seconds per host second over the flight (lockstep SITLs run slower when the
-        # machine is busy: side-by-side flights would show it here).
-        out["vehicle_clock_rate"] = round(
-            (b["vehicle_s"] - a["vehicle_s"]) / (b["trajectory_s"] - a["trajectory_s"]), 4
-        )
+    out["vehicle_clock_rate"] = round(_vehicle_clock_rate(clock), 4)
     t = _trajectory_time(clock, pos[:, 0] * 1e-3)
     world = np.column_stack([pos[:, 1], -pos[:, 2], -pos[:, 3]])  # NED -> the paper's NWU
     origin, ref0 = np.array(clock["origin_world_m"]), np.array(clock["reference_origin_m"])
@@ -356,16 +360,15 @@ def fly_cells(args: argparse.Namespace, commit: str) -> list[dict]:
     slots: queue.Queue[int] = queue.Queue()
     for slot in range(args.parallel):
         slots.put(slot)
-    turns = [0] * args.parallel
-    lock = threading.Lock()
+    turns = [0] * args.parallel  # a slot's flights so far (only its holder touches it)
+    lock = threading.Lock()  # the printed and appended rows
 
     def one(n: int, cell: tuple[str, float, str, float]) -> dict:
         autopilot, ts, way, wind = cell
         slot = slots.get()
         try:
-            with lock:
-                turns[slot] += 1
-                instance = SLOT_INSTANCES[slot][turns[slot] % 2]
+            turns[slot] += 1
+            instance = SLOT_INSTANCES[slot][turns[slot] % 2]
             keep = None
             if args.keep is not None:
                 keep = args.keep / f"{autopilot}-{ts:g}-{way}-{wind:g}-{n + 1}"

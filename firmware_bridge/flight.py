@@ -55,9 +55,11 @@ M = mavlink2
 #: Height above the start that counts as airborne, and the reference climb that asks for it [m].
 _LIFTOFF_HEIGHT, _LIFTOFF_REF = 0.05, 0.10
 #: Before each tick, this long [s]: the flight log's chunk step and the receive queue drained
-#: (``Flight._prepare``), so that the tick (its own poll takes what came since) finds the
-#: state digested and its caches warm: on PX4's onboard link (about 24 kB/s) the receive path
-#: was most of a tick's compute, cold after the sleep, and a chunk step its p99.
+#: (``Flight._prepare``), then the links waited on and each arrival digested as it comes
+#: (``Session.receive_for``), so that the tick (its own poll takes what came in the loop's
+#: last spin) finds the state digested and its caches warm: on PX4's onboard link (about
+#: 24 kB/s) the receive path was most of a tick's compute, cold after the sleep, and a chunk
+#: step its p99.
 PREPARE_LEAD = 2.0e-3
 #: The row of a tick flown by the autopilot's own controller: no allocation.
 _NO_ALLOCATION = AllocationResult(
@@ -245,7 +247,7 @@ class Flight:
         loop = FixedRateLoop(
             cfg.rate, self._tick, spin_threshold=100e-6, start_delay=0.0,
             realtime_priority=cfg.rt_priority, cpu=cfg.cpu, measure_waits=True,
-            prepare=self._prepare, prepare_lead=PREPARE_LEAD,
+            prepare=self._prepare, prepare_lead=PREPARE_LEAD, idle=s.receive_for,
         )  # fmt: skip
         before = link_snapshot(s.link, s.now())
         self._note_clock("start")

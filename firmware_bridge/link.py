@@ -340,6 +340,10 @@ class MavLink:
             self._tlog_failed(exc)
 
     # -- receive --------------------------------------------------------------------------------
+    def fileno(self) -> int | None:
+        """The transport's descriptor to wait on for :meth:`poll` (None: none now)."""
+        return self.transport.fileno()
+
     def poll(self, budget: float = POLL_BUDGET) -> list[Any]:
         """The messages that arrived, within about ``budget`` seconds, never blocking."""
         out: list[Any] = []

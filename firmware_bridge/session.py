@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import time
 from collections import deque
 from collections.abc import Callable
@@ -21,7 +22,7 @@ from typing import Any
 from firmware_bridge import budget, frames
 from firmware_bridge.config import BridgeConfig
 from firmware_bridge.flavors import Flavor
-from firmware_bridge.link import MavLink, mavlink2
+from firmware_bridge.link import POLL_BUDGET, MavLink, mavlink2
 from firmware_bridge.setpoints import SetpointSender
 from firmware_bridge.vehicle import Commander, StateFilter
 from rtalloc.core.params import QuadParams
@@ -193,10 +194,11 @@ class Session:
         for msg_id, interval in self.stream_intervals():
             self.commander.send_command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
 
-    def poll(self) -> None:
-        """Receive and digest everything waiting on the links."""
+    def poll(self, budget: float = POLL_BUDGET) -> None:
+        """Receive and digest everything waiting on the links (within about ``budget``
+        seconds a link)."""
         v = self.vehicle
-        for msg in self.link.poll():
+        for msg in self.link.poll(budget):
             known = v.vehicle is not None
             v.digest(msg, self.link.last_source)
             if not known and v.vehicle is not None and v.vehicle_address is not None:
@@ -204,9 +206,37 @@ class Session:
         if v.timesync_requests:
             self._answer_timesync()
         if self.setpoint_link is not None:
-            for msg in self.setpoint_link.poll():
+            for msg in self.setpoint_link.poll(budget):
                 if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                     self._digest_setpoint(msg)
+
+    def receive_for(self, timeout: float) -> None:
+        """Wait ``timeout`` seconds on the links, digesting what arrives as it arrives
+        (:meth:`poll`, its budget the time left): the flight loop's wait between its prepare
+        and its tick (:class:`~rtalloc.rt.realtime.FixedRateLoop`'s ``idle``), so that the
+        tick's own poll finds only what came in its last moments (on PX4's onboard link the
+        slowest 1 % of ticks had taken a burst of about 9 datagrams each, against 0.7 for the
+        others, and the poll was half of their compute). Sleeps instead where there is nothing
+        to wait on (a link being reopened, a descriptor beyond ``select``'s range) or what woke
+        the wait gave nothing to read (a hang-up)."""
+        clock = time.perf_counter
+        end = clock() + timeout
+        links = [self.link] if self.setpoint_link is None else [self.link, self.setpoint_link]
+        while (left := end - clock()) > 0.0:
+            fds = [fd for fd in (link.fileno() for link in links) if fd is not None]
+            try:
+                ready = select.select(fds, [], [], left)[0] if fds else None
+            except (OSError, ValueError):  # closed under us, or beyond FD_SETSIZE
+                ready = None
+            if ready is None:
+                time.sleep(max(end - clock(), 0.0))
+                return
+            if ready:
+                before = sum(link.counters["rx_bytes"] for link in links)
+                self.poll(max(end - clock(), 0.0))
+                if sum(link.counters["rx_bytes"] for link in links) == before:
+                    time.sleep(max(end - clock(), 0.0))
+                    return
 
     def _answer_timesync(self) -> None:
         """Answer the vehicle's TIMESYNC requests at once, as MAVLink specifies (``tc1`` = our

@@ -141,6 +141,40 @@ def test_prepare_runs_its_lead_before_each_deadline_and_is_measured_apart() -> N
             FixedRateLoop(100.0, step, prepare=prepare, prepare_lead=lead)
 
 
+def test_idle_waits_from_prepare_to_the_step_and_the_loop_sleeps_what_it_leaves() -> None:
+    """The Python loop on a fake clock (no spin: a fake clock never moves while spun on):
+    ``idle`` is called after each prepare with the time up to the step (2 ms lead, 1 ms of
+    prepare: 1 ms), in place of the sleep. An idle that returns early leaves the rest to the
+    loop's sleep; one that runs past its timeout makes that step late, by as much; without a
+    prepare, ``idle`` is refused."""
+    clock = FakeClock()
+    timeouts: list[float] = []
+    calls: list[str] = []
+
+    def prepare() -> None:
+        calls.append("prepare")
+        clock.now += 0.001
+
+    def idle(timeout: float) -> None:
+        calls.append("idle")
+        timeouts.append(timeout)
+        clock.now += {2: 0.0001, 3: timeout + 0.0007}.get(len(timeouts), timeout)
+
+    def step(k: int, deadline: float) -> None:
+        calls.append("step")
+        clock.now += 0.002
+
+    loop = make_loop(clock, step, prepare=prepare, prepare_lead=0.002, idle=idle)
+    stats = loop.run(max_steps=4)
+    assert calls == ["prepare", "idle", "step"] * 4
+    np.testing.assert_allclose(timeouts, 0.001, atol=1e-12)
+    np.testing.assert_allclose(stats.lateness, [0, 0, 0.0007, 0], atol=1e-12)
+    np.testing.assert_allclose(stats.compute, 0.002, atol=1e-12)
+    assert any(abs(d - 0.0009) < 1e-12 for d in clock.sleeps)  # what the early idle left
+    with pytest.raises(ValueError, match="needs a prepare"):
+        FixedRateLoop(100.0, step, idle=idle)
+
+
 def test_the_thread_run_queue_wait_is_read_where_linux_says() -> None:
     """The real reader: a count that never goes down, and the loop's count within its misses."""
     w = RunQueueWait()

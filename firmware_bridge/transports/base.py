@@ -34,6 +34,11 @@ class Transport(Protocol):
         """Queue or send ``data`` without blocking; False when it was dropped."""
         ...
 
+    def fileno(self) -> int | None:
+        """The descriptor that turns readable when :meth:`receive` has bytes to give; None
+        while there is none to wait on (a connection or a device being reopened)."""
+        ...
+
     def close(self) -> None: ...
 
 

@@ -188,6 +188,9 @@ class SerialTransport:
             return
         self.backlog.consumed(n)
 
+    def fileno(self) -> int | None:
+        return None if self.port is None else int(self.port.fileno())
+
     def write(self, data: bytes) -> bool:
         self._service()
         if self.port is None or not self.backlog.add(data):

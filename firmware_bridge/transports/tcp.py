@@ -155,6 +155,11 @@ class TcpTransport:
         data = self.read()
         return (data, None) if data else None
 
+    def fileno(self) -> int | None:
+        if self.sock is None or self.connecting or self.parse_delay is not None:
+            return None  # nothing to read yet, or (the peer's staging) ready by the clock
+        return self.sock.fileno()
+
     def close(self) -> None:
         if self.sock is not None:
             self.sock.close()

@@ -142,6 +142,9 @@ class UdpTransport:
             return False
         return True
 
+    def fileno(self) -> int | None:
+        return self.sock.fileno()
+
     def close(self) -> None:
         self.sock.close()
 

@@ -270,6 +270,12 @@ class FixedRateLoop:
         finds the state digested and its caches warm).
     prepare_lead : float
         See ``prepare`` [s], 0 <= lead < one period.
+    idle : callable, optional
+        Called as ``idle(timeout)`` in place of the sleep from ``prepare`` to the step, with
+        ``timeout`` [s] up to the spin before the deadline; it may return early (the loop
+        sleeps what is left), and whatever it runs past ``timeout`` makes the step late. The
+        bridge waits on its links there and digests each arrival as it comes, so that the
+        step's own receive finds only what came in the spin. Needs ``prepare``.
     measure_waits : bool or callable
         Read the loop thread's run-queue wait (:class:`~rtalloc.rt.realtime.RunQueueWait`)
         at each wake-up and step end, and count the misses it explains
@@ -296,10 +302,13 @@ class FixedRateLoop:
         measure_waits: bool | Callable[[], float] = False,
         prepare: Callable[[], None] | None = None,
         prepare_lead: float = 0.0,
+        idle: Callable[[float], None] | None = None,
     ) -> None:
         check_loop_arguments(rate, spin_threshold, capacity)
         if not (math.isfinite(prepare_lead) and 0.0 <= prepare_lead < 1.0 / rate):
             raise ValueError(f"prepare_lead must be in [0, one period), got {prepare_lead!r}")
+        if idle is not None and prepare is None:
+            raise ValueError("idle waits between prepare and the step: it needs a prepare")
         if gc_mode not in ("freeze", "off"):
             raise ValueError(f"gc_mode must be 'freeze' or 'off', got {gc_mode!r}")
         self.rate = float(rate)
@@ -317,15 +326,20 @@ class FixedRateLoop:
         self.measure_waits = measure_waits
         self.prepare = prepare
         self.prepare_lead = float(prepare_lead)
+        self.idle = idle
         self.on_tick = on_tick
         if start_delay is not None and not (math.isfinite(start_delay) and start_delay >= 0.0):
             raise ValueError(f"start_delay must be finite and >= 0, got {start_delay!r}")
         self.start_delay = self.period if start_delay is None else float(start_delay)
 
-    def _wait_until(self, target: float) -> float:
+    def _wait_until(self, target: float, idle: Callable[[float], None] | None = None) -> float:
         clock = self.clock
         now = clock()
         remaining = target - now
+        if idle is not None and remaining > self.spin_threshold:
+            idle(remaining - self.spin_threshold)
+            now = clock()
+            remaining = target - now
         if remaining > self.spin_threshold:
             self.sleep(remaining - self.spin_threshold)
             now = clock()
@@ -381,7 +395,7 @@ class FixedRateLoop:
                     prepared[n % n_cap] = p
                     if p > prep_max:
                         prep_max = p
-                wake = self._wait_until(target)
+                wake = self._wait_until(target, self.idle)
                 if waits is not None:
                     w_wake = waits()
                 next_deadline = target + period

@@ -8,12 +8,15 @@ serves every flight (as a vehicle flies again after landing). Writes
     python bench/bench_sitl_flights.py --autopilot ardupilot --flights 3
     python bench/bench_sitl_flights.py --autopilot px4 --flights 3 --rt-priority 50
     python bench/bench_sitl_flights.py --autopilot px4 --flights 8 --compare-scan
+    python bench/bench_sitl_flights.py --autopilot px4 --flights 8 --compare-tree /tmp/old
 
 ``--rt-priority`` flies every other flight with the daemon at that SCHED_FIFO priority (and
 its memory locked), the others at normal priority, interleaved on the same booted autopilot so
 that both see the same machine; the rows say which. ``--compare-scan`` flies every other flight
 with the Python frame scan instead of the compiled one (``FIRMWARE_BRIDGE_SCAN=python``), the
-same way.
+same way. ``--compare-tree`` flies every other flight with the daemon of another source tree
+(``git worktree add /tmp/old <commit>``, then ``python setup.py build_ext --inplace`` in it),
+the same way: an A/B of two commits on one booted autopilot.
 """
 
 from __future__ import annotations
@@ -39,8 +42,20 @@ RESULTS = HERE / "results"
 BURN = "import time\nwhile True:\n    sum(i * i for i in range(10000))\n"
 
 
+def _tree_commit(tree: Path) -> str:
+    out = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"],
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    return out.stdout.strip()
+
+
 def _flight(
-    url: str, flavor: str, logs: Path, time_scale: str, rt_priority: int = 0, scan: str = "compiled"
+    url: str,
+    flavor: str,
+    logs: Path,
+    time_scale: str,
+    rt_priority: int = 0,
+    scan: str = "compiled",
+    tree: Path | None = None,
 ) -> dict:
     cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", url, "--flavor", flavor,
            "--time-scale", time_scale, "--log-dir", str(logs)]  # fmt: skip
@@ -50,6 +65,8 @@ def _flight(
     env.pop(SCAN_ENV, None)
     if scan == "python":
         env[SCAN_ENV] = "python"
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree)
     t0 = time.monotonic()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=400, env=env)
     s = json.loads((logs / "bridge.json").read_text())
@@ -61,6 +78,7 @@ def _flight(
     return {
         "rt_priority": rt_priority,
         "scan": scan,
+        "commit": _tree_commit(tree or HERE.parent),
         "exit": p.returncode,
         "outcome": s["outcome"],
         "vehicle_state": s["vehicle_state"],
@@ -90,7 +108,11 @@ def main() -> None:
                     help="every other flight at this SCHED_FIFO priority (0: none)")  # fmt: skip
     ap.add_argument("--compare-scan", action="store_true",
                     help=f"every other flight with the Python frame scan ({SCAN_ENV})")  # fmt: skip
+    ap.add_argument("--compare-tree", type=Path, default=None,
+                    help="every other flight with the daemon of this source tree")  # fmt: skip
     args = ap.parse_args()
+    if args.compare_tree is not None and not (args.compare_tree / "firmware_bridge").is_dir():
+        ap.error(f"--compare-tree {args.compare_tree}: no firmware_bridge package there")
     burn = [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(args.burners)]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -100,8 +122,9 @@ def main() -> None:
             for k in range(args.flights):
                 rt = args.rt_priority if k % 2 else 0
                 scan = "python" if args.compare_scan and k % 2 == 0 else "compiled"
+                tree = args.compare_tree if k % 2 == 0 else None
                 rows.append(_flight(sitl.daemon_url, sitl.flavor, Path(tmp) / f"f{k}",
-                                    args.time_scale, rt, scan))  # fmt: skip
+                                    args.time_scale, rt, scan, tree))  # fmt: skip
                 print(json.dumps(rows[-1]), flush=True)
         finally:
             sitl.stop()
@@ -118,7 +141,8 @@ def main() -> None:
            "flights": rows}  # fmt: skip
     name = (f"sitl_flights_{args.autopilot}{'_burners' if args.burners else ''}"
             f"{'_rt' if args.rt_priority else ''}"
-            f"{'_scan' if args.compare_scan else ''}.json")  # fmt: skip
+            f"{'_scan' if args.compare_scan else ''}"
+            f"{'_tree' if args.compare_tree else ''}.json")  # fmt: skip
     (RESULTS / name).write_text(json.dumps(out, indent=2) + "\n")
 
 

@@ -344,8 +344,11 @@ class MavLink:
         """The transport's descriptor to wait on for :meth:`poll` (None: none now)."""
         return self.transport.fileno()
 
-    def poll(self, budget: float = POLL_BUDGET) -> list[Any]:
-        """The messages that arrived, within about ``budget`` seconds, never blocking."""
+    def poll(self, budget: float = POLL_BUDGET, count_budget: bool = True) -> list[Any]:
+        """The messages that arrived, within about ``budget`` seconds, never blocking. A poll
+        that stops at its budget is counted (``poll_budget``: more came than one poll reads),
+        unless ``count_budget`` is False: a caller whose budget is its own deadline (the flight
+        loop's wait, whose end leaves the rest to the tick)."""
         out: list[Any] = []
         end = time.perf_counter() + budget
         t = self.transport
@@ -370,7 +373,8 @@ class MavLink:
                         t.heard(addr)  # only a sender of valid MAVLink gets replies
                     out.extend(msgs)
             if time.perf_counter() >= end:
-                self.counters["poll_budget"] += 1
+                if count_budget:
+                    self.counters["poll_budget"] += 1
                 break
         now = time.monotonic()
         if self._tlog is not None and now - self._tlog_flushed >= TLOG_FLUSH_PERIOD:

@@ -194,11 +194,11 @@ class Session:
         for msg_id, interval in self.stream_intervals():
             self.commander.send_command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
 
-    def poll(self, budget: float = POLL_BUDGET) -> None:
+    def poll(self, budget: float = POLL_BUDGET, count_budget: bool = True) -> None:
         """Receive and digest everything waiting on the links (within about ``budget``
-        seconds a link)."""
+        seconds a link; ``count_budget``: :meth:`MavLink.poll`'s)."""
         v = self.vehicle
-        for msg in self.link.poll(budget):
+        for msg in self.link.poll(budget, count_budget):
             known = v.vehicle is not None
             v.digest(msg, self.link.last_source)
             if not known and v.vehicle is not None and v.vehicle_address is not None:
@@ -206,7 +206,7 @@ class Session:
         if v.timesync_requests:
             self._answer_timesync()
         if self.setpoint_link is not None:
-            for msg in self.setpoint_link.poll(budget):
+            for msg in self.setpoint_link.poll(budget, count_budget):
                 if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                     self._digest_setpoint(msg)
 
@@ -233,7 +233,7 @@ class Session:
                 return
             if ready:
                 before = sum(link.counters["rx_bytes"] for link in links)
-                self.poll(max(end - clock(), 0.0))
+                self.poll(max(end - clock(), 0.0), count_budget=False)
                 if sum(link.counters["rx_bytes"] for link in links) == before:
                     time.sleep(max(end - clock(), 0.0))
                     return

@@ -34,9 +34,9 @@ def counting_polls(monkeypatch: pytest.MonkeyPatch, s: Session) -> list[float]:
     calls: list[float] = []
     poll = s.poll
 
-    def counted(budget: float = 0.004) -> None:
+    def counted(budget: float = 0.004, count_budget: bool = True) -> None:
         calls.append(budget)
-        poll(budget)
+        poll(budget, count_budget)
 
     monkeypatch.setattr(s, "poll", counted)
     return calls
@@ -106,6 +106,27 @@ def test_a_flood_from_another_sender_does_not_make_the_wait_spin(
         stop.set()
         th.join()
         flooder.close()
+        s.close()
+
+
+def test_the_wait_ending_amid_a_queue_leaves_the_rest_to_the_tick_uncounted() -> None:
+    """5,000 datagrams queued, a 1 ms wait: the wait reads some and stops at its end without
+    counting ``poll_budget`` (that counter says a poll could not keep up; the wait's end is
+    its own deadline); the next poll reads the rest."""
+    port = free_port()
+    s = session(f"udpin:127.0.0.1:{port}")
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for _ in range(5000):
+            raw.sendto(b"\x00junk", ("127.0.0.1", port))
+        s.receive_for(0.001)
+        first = s.link.counters["bad_frame"]
+        assert 0 < first < 5000
+        assert s.link.counters["poll_budget"] == 0
+        s.poll(10.0)
+        assert s.link.counters["bad_frame"] == 5000
+    finally:
+        raw.close()
         s.close()
 
 

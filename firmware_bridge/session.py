@@ -196,7 +196,7 @@ class Session:
 
     def poll(self, budget: float = POLL_BUDGET, count_budget: bool = True) -> None:
         """Receive and digest everything waiting on the links (within about ``budget``
-        seconds a link; ``count_budget``: :meth:`MavLink.poll`'s)."""
+        seconds a link; ``count_budget``: :meth:`~firmware_bridge.link.MavLink.poll`'s)."""
         v = self.vehicle
         for msg in self.link.poll(budget, count_budget):
             known = v.vehicle is not None

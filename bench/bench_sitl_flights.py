@@ -56,6 +56,7 @@ def _flight(
     rt_priority: int = 0,
     scan: str = "compiled",
     tree: Path | None = None,
+    commit: str = "",
 ) -> dict:
     cmd = [sys.executable, "-m", "firmware_bridge", "run", "--connect", url, "--flavor", flavor,
            "--time-scale", time_scale, "--log-dir", str(logs)]  # fmt: skip
@@ -78,7 +79,7 @@ def _flight(
     return {
         "rt_priority": rt_priority,
         "scan": scan,
-        "commit": _tree_commit(tree or HERE.parent),
+        "commit": commit,
         "exit": p.returncode,
         "outcome": s["outcome"],
         "vehicle_state": s["vehicle_state"],
@@ -113,6 +114,10 @@ def main() -> None:
     args = ap.parse_args()
     if args.compare_tree is not None and not (args.compare_tree / "firmware_bridge").is_dir():
         ap.error(f"--compare-tree {args.compare_tree}: no firmware_bridge package there")
+    if args.compare_tree is not None and args.compare_scan:
+        ap.error("--compare-tree and --compare-scan alternate the same flights: one at a time")
+    ours = _tree_commit(HERE.parent)
+    theirs = _tree_commit(args.compare_tree) if args.compare_tree is not None else ours
     burn = [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(args.burners)]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -124,7 +129,8 @@ def main() -> None:
                 scan = "python" if args.compare_scan and k % 2 == 0 else "compiled"
                 tree = args.compare_tree if k % 2 == 0 else None
                 rows.append(_flight(sitl.daemon_url, sitl.flavor, Path(tmp) / f"f{k}",
-                                    args.time_scale, rt, scan, tree))  # fmt: skip
+                                    args.time_scale, rt, scan, tree,
+                                    theirs if tree is not None else ours))  # fmt: skip
                 print(json.dumps(rows[-1]), flush=True)
         finally:
             sitl.stop()

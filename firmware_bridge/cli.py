@@ -122,6 +122,7 @@ def _run(args: argparse.Namespace) -> int:
         "rate": args.rate,
         "baud": None if args.baud is None else int(args.baud),
         "link_capacity": args.link_capacity,
+        "link_window": args.link_window,
         "hover_fraction": args.hover_fraction,
         "engine": args.engine,
         "allocator": args.allocator,
@@ -180,6 +181,7 @@ def _check(args: argparse.Namespace) -> int:
         "rate": args.rate,
         "baud": None if args.baud is None else int(args.baud),
         "link_capacity": args.link_capacity,
+        "link_window": args.link_window,
         "hover_fraction": args.hover_fraction,
     }
     cfg = (
@@ -206,6 +208,15 @@ def _add_link_options(p: argparse.ArgumentParser) -> None:
         metavar="BYTES_PER_S",
         help="what the link carries each way when it is slower than its port (a telemetry "
         "radio's air rate); a serial line carries baud/10",
+    )
+    p.add_argument(
+        "--link-window",
+        type=number(0.5, 600.0),
+        default=None,
+        metavar="SECONDS",
+        help="how long the link is measured before the verdict where its capacity is known "
+        "(default 2 s, up to 10 s while frames are lost); errors that come in bursts seconds "
+        "apart need longer than their spacing to show",
     )
     p.add_argument("--config", default=None, help="TOML file with [bridge] options")
     p.add_argument(

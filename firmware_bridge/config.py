@@ -53,6 +53,15 @@ class BridgeConfig:
         doc="bytes/s the link carries each way, where it is slower than its port (a radio's "
         "air rate); a serial line carries baud / 10; unset on UDP/TCP: no budget",
     )
+    link_window: float = option(
+        2.0,
+        0.5,
+        600.0,
+        doc="where the link's capacity is known, how long what the vehicle sends and the share "
+        "of its frames lost are measured before flying [s]; while frames are lost it goes on "
+        "up to 10 s (or this) for the runs they come in. Errors in bursts seconds apart need "
+        "a window longer than their spacing to show",
+    )
     udp_kernel_filter: bool = option(
         True,
         doc="udpin: once the vehicle is heard, connect the socket to it so the kernel drops "

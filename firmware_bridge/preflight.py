@@ -184,6 +184,7 @@ class Preflight:
             "vehicle_sends_bytes_per_s": round(b.vehicle_sends, 1),
             "frame_loss": round(b.frame_loss, 4),
             "loss_run_frames": round(b.loss_run, 2),
+            "measured_s": round(d.setup.link_measured_for, 2),
         }
         if not planned:
             r.reasons.append(f"link budget: {b.refusal}")
@@ -286,6 +287,7 @@ def format_report(r: Report) -> str:
             + f"; the vehicle sends {k['vehicle_sends_bytes_per_s'] / 1e3:.2f} kB/s on its own"
             f"; {k['frame_loss']:.1%} of its frames lost"
             + (f" (in runs of {k['loss_run_frames']:g})" if k["frame_loss"] else "")
+            + (f" over {k['measured_s']:g} s" if k["measured_s"] else "")
             + "; TIMESYNC round trip "
             f"{k.get('timesync_round_trip_ms')} ms; RADIO_STATUS {k.get('radio_status')}"
         )

@@ -26,11 +26,11 @@ from firmware_bridge.state_check import StateCheck
 log = logging.getLogger(__name__)
 M = mavlink2
 
-#: How long the vehicle's own traffic is measured for the link budget [s]; on a link that loses
-#: frames, longer, until :data:`LOSS_RUNS_WANTED` gaps were seen (losses come in runs, and the
-#: mean run is what the budget needs: a few gaps tell little), at most
-#: :data:`LOSS_WINDOW_MAX`.
-VEHICLE_SENDS_WINDOW, LOSS_WINDOW_MAX, LOSS_RUNS_WANTED = 2.0, 10.0, 10
+#: The vehicle's own traffic is measured for the link budget for ``link_window`` (2 s by
+#: default); on a link that loses frames, longer, until :data:`LOSS_RUNS_WANTED` gaps were seen
+#: (losses come in runs, and the mean run is what the budget needs: a few gaps tell little),
+#: at most :data:`LOSS_WINDOW_MAX` (or ``link_window`` where that is longer) [s].
+LOSS_WINDOW_MAX, LOSS_RUNS_WANTED = 10.0, 10
 
 
 class VehicleSetup:
@@ -41,6 +41,8 @@ class VehicleSetup:
         self.state = state
         #: Parameters changed for the flight: name -> (value before, type), put back at the end.
         self.restore: dict[str, tuple[float, int]] = {}
+        #: How long the link was measured for its budget [s] (0: not measured).
+        self.link_measured_for = 0.0
 
     def connect(self) -> bool:
         s = self.session
@@ -80,8 +82,8 @@ class VehicleSetup:
     def plan_link(self, measure: bool = False) -> bool:
         """The link budget (:mod:`firmware_bridge.budget`). Where the capacity is known (or
         ``measure``), what the vehicle sends on its own, the share of its frames lost and the
-        mean run they are lost in are measured for :data:`VEHICLE_SENDS_WINDOW`, longer on a
-        lossy link (up to :data:`LOSS_WINDOW_MAX`; elsewhere the loss since connecting is
+        mean run they are lost in are measured for ``link_window``, longer on a lossy link
+        (up to :data:`LOSS_WINDOW_MAX` or ``link_window``; elsewhere the loss since connecting is
         used); commands are then retried enough for the loss. False: refused (the outcome says
         why)."""
         s = self.session
@@ -92,20 +94,20 @@ class VehicleSetup:
         sends = frame_rate = 0.0
         got, lost, runs = (c[key] for c in counts)
         if link.capacity is not None or measure:
-            start = s.now()
+            start, longest = s.now(), max(LOSS_WINDOW_MAX, cfg.link_window)
 
             def measured() -> bool:
                 span, gaps = s.now() - start, link.loss_runs_from[key] - before[1][2]
-                enough = gaps == 0 or gaps >= LOSS_RUNS_WANTED or span >= LOSS_WINDOW_MAX
-                return span >= VEHICLE_SENDS_WINDOW and enough
+                enough = gaps == 0 or gaps >= LOSS_RUNS_WANTED or span >= longest
+                return span >= cfg.link_window and enough
 
-            s.wait_for(measured, LOSS_WINDOW_MAX + 1.0, "the vehicle's own traffic to be measured")
+            s.wait_for(measured, longest + 1.0, "the vehicle's own traffic to be measured")
             sent = sum(
                 n - before[0].get(i, 0)
                 for i, n in link.rx_bytes_by_id.items()
                 if i not in budget.ANSWERS
             )
-            span = max(s.now() - start, 1e-3)
+            span = self.link_measured_for = max(s.now() - start, 1e-3)
             sends = sent / span
             got, lost, runs = (c[key] - b for c, b in zip(counts, before[1], strict=True))
             frame_rate = (got + lost) / span

@@ -3,12 +3,13 @@ bytes each way at a baud rate (10 bits a byte, 8N1), the way a UART or a telemet
 
 ``a_path`` and ``b_path`` are stable paths (symlinks to the pseudo-terminals' slave ends) that
 the daemon and the SITL peer open as serial devices. Options: byte loss and bit errors (each
-byte independently, or in bursts of a mean length: :class:`ByteErrors`), a radio's air rate
-below the UART's (``air_rate``: the line carries that many bytes a second, whatever baud the
-two ends were told), a bounded buffer per direction (default 4 KiB, a flight controller's
-serial buffer: 0.7 s at 57,600 baud; bytes beyond it are lost, as a UART or a radio drops them),
-bytes injected into one direction (a router sharing the port), and :meth:`unplug` /
-:meth:`replug` (the master ends close, the paths vanish, then come back on new pseudo-terminals).
+byte independently, or in bursts of a mean length, or of a fixed length at a fixed spacing:
+:class:`ByteErrors`), a radio's air rate below the UART's (``air_rate``: the line carries that
+many bytes a second, whatever baud the two ends were told), a bounded buffer per direction
+(default 4 KiB, a flight controller's serial buffer: 0.7 s at 57,600 baud; bytes beyond it are
+lost, as a UART or a radio drops them), bytes injected into one direction (a router sharing
+the port), and :meth:`unplug` / :meth:`replug` (the master ends close, the paths vanish, then
+come back on new pseudo-terminals).
 """
 
 from __future__ import annotations
@@ -89,16 +90,31 @@ class ByteErrors:
     """Which bytes a line loses or flips: ``loss`` and ``bit_error`` are the shares of bytes
     (in the long run); with ``burst_bytes`` (mean length) they come in spells, as a radio fade
     or a noise burst on a wire makes them: a two-state chain per byte, every byte of a spell
-    hit (lost or flipped in the same proportion). Without it, each byte independently."""
+    hit (lost or flipped in the same proportion). Without it, each byte independently. With
+    ``periodic`` as well, the spells are exactly ``burst_bytes`` long and come at a fixed
+    spacing (``burst_bytes / share`` bytes from the start of one to the next, the first one
+    ending a spacing in), as interference from a periodic source makes them: a window of the
+    line as long as the spacing holds one whatever its phase, which a test can rely on."""
 
     def __init__(
-        self, loss: float, bit_error: float, rng: random.Random, burst_bytes: float | None = None
+        self,
+        loss: float,
+        bit_error: float,
+        rng: random.Random,
+        burst_bytes: float | None = None,
+        periodic: bool = False,
     ) -> None:
         self.loss, self.bit_error, self.rng = loss, bit_error, rng
         share = loss + bit_error
         if burst_bytes is not None and not (burst_bytes >= 1.0 and 0.0 <= share < 1.0):
             raise ValueError(f"burst_bytes {burst_bytes} needs >= 1 and a share below 1")
+        if periodic and (burst_bytes is None or share <= 0.0):
+            raise ValueError("periodic needs burst_bytes and a share above 0")
         self.burst = burst_bytes
+        # Periodic: byte i is hit when it is among the last `spell` of its `spacing`.
+        self._spell = round(burst_bytes) if periodic and burst_bytes else 0
+        self._spacing = round(self._spell / share) if self._spell else 0
+        self._index = 0
         # Into a spell after a good byte, out of it after a bad one: the spells' mean length
         # is burst_bytes and the share of bytes in them is loss + bit_error.
         self._leave = 1.0 / burst_bytes if burst_bytes else 1.0
@@ -117,6 +133,9 @@ class ByteErrors:
             if self.burst is None:
                 r = rng.random()
                 hit = r < share
+            elif self._spacing:
+                hit = self._index % self._spacing >= self._spacing - self._spell
+                r, self._index = rng.random() * share if hit else share, self._index + 1
             else:
                 self._bad = rng.random() >= self._leave if self._bad else rng.random() < self._enter
                 hit, r = self._bad, rng.random() * share
@@ -143,12 +162,14 @@ class PacedRelay:
         seed: int = 0,
         burst_bytes: float | None = None,
         air_rate: float | None = None,
+        periodic: bool = False,
     ) -> None:
         self.folder = folder
         self.rate = baud / 10.0 if air_rate is None else min(baud / 10.0, air_rate)
         self.rng = random.Random(seed)
         self.errors = {
-            key: ByteErrors(loss, bit_error, self.rng, burst_bytes) for key in ("a->b", "b->a")
+            key: ByteErrors(loss, bit_error, self.rng, burst_bytes, periodic)
+            for key in ("a->b", "b->a")
         }
         self.a_path, self.b_path = folder / "ttyA", folder / "ttyB"
         self.dirs = {"a->b": _Direction(buffer_bytes), "b->a": _Direction(buffer_bytes)}

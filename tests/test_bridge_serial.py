@@ -406,17 +406,24 @@ def test_a_radio_slower_than_its_uart_is_refused_on_the_states_age(tmp_path) -> 
 
 
 def test_a_line_whose_errors_come_in_bursts_is_refused_with_their_runs(tmp_path) -> None:
-    """2 % of the bytes flipped at 115,200 baud, in bursts of about 500 bytes (a frame is
-    about 50): about 1.1 % of the frames lost, which as independent loss would fly at 50 Hz;
-    in runs of 5 to 6 frames (measured) the state would be older than 0.25 s every few
-    seconds, and the budget refuses with the runs measured
-    (tests/test_bridge_serial_units.py checks the budget's chance against a line's). With
-    1 % in bursts of 250 bytes the runs measured 4.3 here and fewer on the CI machine, where
-    the flight was then planned: too close to the line for a test."""
-    code, r, mon = _check_over(tmp_path, 115200, bit_error=0.02, burst_bytes=500.0)
+    """2 % of the bytes flipped at 115,200 baud, in spells of 500 bytes (a frame is about 50)
+    that come every 25,000 bytes (periodic interference; about 10 s apart at what the peer
+    sends before its streams are asked for): 1.7 % of the frames lost in a 12 s window holding
+    one spell (measured; about twice that with two), which as independent loss would fly at
+    50 Hz; in one run of about 10 frames a spell, the state would be older than 0.25 s every
+    second or two, and the budget refuses with the runs measured
+    (tests/test_bridge_serial_units.py checks the budget's chance against a line's).
+
+    ``--link-window 12`` measures the line longer than the spells' spacing, so the window holds
+    one or two of them whatever its phase. With run's default 2 s it holds one only now and
+    then, and ``check`` then sees a clean line: random spells (a mean of one in 10 s) made this
+    test depend on where the window fell, and it failed on the CI machine when none fell in."""
+    code, r, mon = _check_over(tmp_path, 115200, "--link-window", "12", bit_error=0.02,
+                               burst_bytes=500.0, periodic=True)  # fmt: skip
     assert code == 1, r
     loss, run = r["link"]["frame_loss"], r["link"]["loss_run_frames"]
     assert 0.002 < loss < 0.1 and run > 2.0, r["link"]
+    assert 12.0 <= r["link"]["measured_s"] < 13.0, r["link"]
     independent = budget.plan(11520.0, 0.8, 50.0, 10.0, r["link"]["vehicle_sends_bytes_per_s"],
                               frame_loss=loss, max_state_age=0.25)  # fmt: skip
     assert independent.refusal is None  # the same share, independent: it would fly

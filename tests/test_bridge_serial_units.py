@@ -161,6 +161,30 @@ def _runs_of_missing(arrived: np.ndarray, n: int) -> float:
     return float(np.mean(in_a_row == n))
 
 
+def test_periodic_spells_fall_at_their_spacing_whatever_the_chunking() -> None:
+    """The rig's periodic spells (tests/serial_rig.py): 2 % of the bytes in spells of exactly
+    500, one every 25,000 bytes, the same bytes hit however the line's bytes are cut into
+    reads; so any 25,000 bytes in a row hold exactly 500 bad ones. A share of 0 and a
+    missing burst length are refused."""
+    from serial_rig import ByteErrors
+
+    data = bytes(100_000)
+    whole, _, flipped = ByteErrors(0.0, 0.02, random.Random(1), 500.0, True).garble(data)
+    chunked = ByteErrors(0.0, 0.02, random.Random(1), 500.0, True)
+    parts = [chunked.garble(data[i : i + 37])[0] for i in range(0, len(data), 37)]
+    assert b"".join(parts) == whole and flipped == 2000
+    bad = np.flatnonzero(np.frombuffer(whole, dtype=np.uint8))
+    assert bad[0] == 24_500 and bad[-1] == 99_999
+    assert np.array_equal(np.unique(bad // 25_000), np.arange(4))  # one spell per spacing
+    in_window = np.convolve(np.frombuffer(whole, dtype=np.uint8) != 0, np.ones(25_000), "valid")
+    assert in_window.min() == in_window.max() == 500
+    lost, _, _ = ByteErrors(0.01, 0.01, random.Random(1), 500.0, True).garble(data)
+    assert 98_000 < len(lost) < 99_000  # about half of each spell lost, the rest flipped
+    for bad_args in ((0.0, 0.0, 500.0), (0.0, 0.02, None)):
+        with pytest.raises(ValueError, match="periodic"):
+            ByteErrors(*bad_args[:2], random.Random(1), bad_args[2], True)
+
+
 def test_the_budget_weighs_losses_that_come_in_bursts() -> None:
     """The same share of bad bytes, in bursts of about 250 bytes (a fade; a frame is about 50),
     loses fewer frames but in runs: five state periods in a row without a sample (the state

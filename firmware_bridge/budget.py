@@ -96,6 +96,8 @@ class LinkBudget:
     #: Mean run of lost frames (1 / (1 - frame_loss) when losses are independent).
     loss_run: float = 1.0
     refusal: str | None = None
+    #: How long the link was measured for ``vehicle_sends`` and the loss [s] (0: not measured).
+    measured_for: float = 0.0
 
     @property
     def usable(self) -> float:

@@ -184,7 +184,7 @@ class Preflight:
             "vehicle_sends_bytes_per_s": round(b.vehicle_sends, 1),
             "frame_loss": round(b.frame_loss, 4),
             "loss_run_frames": round(b.loss_run, 2),
-            "measured_s": round(d.setup.link_measured_for, 2),
+            "measured_s": round(b.measured_for, 2),
         }
         if not planned:
             r.reasons.append(f"link budget: {b.refusal}")

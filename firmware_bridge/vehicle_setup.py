@@ -16,6 +16,7 @@ Every step returns False when it refuses, with the reason in the session's ``out
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 from firmware_bridge import budget
 from firmware_bridge.flavors import GUID_OPTIONS_RAW_THRUST
@@ -41,8 +42,6 @@ class VehicleSetup:
         self.state = state
         #: Parameters changed for the flight: name -> (value before, type), put back at the end.
         self.restore: dict[str, tuple[float, int]] = {}
-        #: How long the link was measured for its budget [s] (0: not measured).
-        self.link_measured_for = 0.0
 
     def connect(self) -> bool:
         s = self.session
@@ -91,7 +90,7 @@ class VehicleSetup:
         key = s.vehicle.vehicle or (0, 0)
         counts = (link.frames_from, link.lost_from, link.loss_runs_from)
         before = dict(link.rx_bytes_by_id), [c[key] for c in counts]
-        sends = frame_rate = 0.0
+        sends = frame_rate = span = 0.0
         got, lost, runs = (c[key] for c in counts)
         if link.capacity is not None or measure:
             start, longest = s.now(), max(LOSS_WINDOW_MAX, cfg.link_window)
@@ -107,16 +106,17 @@ class VehicleSetup:
                 for i, n in link.rx_bytes_by_id.items()
                 if i not in budget.ANSWERS
             )
-            span = self.link_measured_for = max(s.now() - start, 1e-3)
+            span = max(s.now() - start, 1e-3)
             sends = sent / span
             got, lost, runs = (c[key] - b for c, b in zip(counts, before[1], strict=True))
             frame_rate = (got + lost) / span
         loss = lost / (got + lost) if got + lost else 0.0
         run = lost / runs if runs else 1.0
-        s.budget = b = budget.plan(
+        planned = budget.plan(
             link.capacity, cfg.link_margin, cfg.rate, cfg.min_state_rate, sends, s.signed,
             loss, cfg.max_state_age, run, frame_rate,
         )  # fmt: skip
+        s.budget = b = replace(planned, measured_for=span)
         s.event(b.describe())
         attempts = budget.command_attempts(loss, cfg.command_attempts)
         if attempts > s.commander.attempts:

@@ -463,8 +463,10 @@ def test_behind_a_router_the_line_speed_is_given_by_link_capacity(tmp_path, capa
         assert code == 1, out[-2000:]
         assert s["outcome"].startswith("refusing to arm: state") and " old " in s["outcome"], s
         assert s["vehicle_state"] == "never armed"
+        assert s["link_budget"]["measured_for"] == 0.0  # no capacity: nothing to plan
     else:
         assert code == 0, out[-2000:]
         assert s["outcome"] == "trajectory done" and s["vehicle_state"] == "landed and disarmed"
         assert s["link_budget"]["capacity"] == 5760 and s["link_budget"]["refusal"] is None
+        assert 2.0 <= s["link_budget"]["measured_for"] <= 11.0  # run's window, in bridge.json
         assert s["link_budget"]["state_rate_hz"] < 50.0

@@ -135,7 +135,8 @@ class ByteErrors:
                 hit = r < share
             elif self._spacing:
                 hit = self._index % self._spacing >= self._spacing - self._spell
-                r, self._index = rng.random() * share if hit else share, self._index + 1
+                self._index += 1
+                r = rng.random() * share if hit else share
             else:
                 self._bad = rng.random() >= self._leave if self._bad else rng.random() < self._enter
                 hit, r = self._bad, rng.random() * share

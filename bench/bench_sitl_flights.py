@@ -43,7 +43,8 @@ BURN = "import time\nwhile True:\n    sum(i * i for i in range(10000))\n"
 
 
 def _tree_commit(tree: Path) -> str:
-    out = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"],
+    # "-dirty" when the tree has changes not committed (its flights are not HEAD's)
+    out = subprocess.run(["git", "-C", str(tree), "describe", "--always", "--dirty"],
                          capture_output=True, text=True, check=True)  # fmt: skip
     return out.stdout.strip()
 

@@ -101,7 +101,8 @@ def _sitl(args: argparse.Namespace) -> int:
         traffic=args.traffic,
     )
     peer = SitlPeer(args.connect, get_flavor(args.flavor), cfg)
-    print(f"SITL peer ({args.flavor}) on {', '.join(args.connect)}; Ctrl-C stops", flush=True)
+    bound = ", ".join(link.bound_url for link in peer.links)
+    print(f"SITL peer ({args.flavor}) on {bound}; Ctrl-C stops", flush=True)
     peer.run(duration=args.duration)
     print(json.dumps({"counters": peer.counters(), "targets": peer.targets_received}), flush=True)
     return 0

@@ -35,6 +35,10 @@ APM_LAND, APM_GUIDED_NOGPS = _ACM["LAND"], _ACM["GUIDED_NOGPS"]
 
 #: ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is raw thrust, not a climb rate.
 GUID_OPTIONS_RAW_THRUST = 8
+#: ArduPilot's length of a TIMESYNC frame in its receive-time estimate, PAYLOAD_SIZE(chan,
+#: TIMESYNC): the MAVLink 2 header and checksum (12 bytes) and the payload with its
+#: extensions (18 bytes), whatever the frame's trimmed length.
+TIMESYNC_NOMINAL_BYTES = 12 + 18
 #: Fault injection, as the real SITLs' SIM_* parameters: 1 stops LOCAL_POSITION_NED on every link.
 SIM_POS_BLOCK = "SIM_POS_BLOCK"
 #: Fault injection (ArduPilot SITL's name): the motors give this share of the commanded thrust.
@@ -114,6 +118,14 @@ class Flavor:
     unanswered_param_every: int
     #: SITL peer over ``tcpin``: hold received bytes this long and lose them on a disconnect.
     tcp_parse_delay: float | None
+    #: How much earlier than the reply its TIMESYNC ``tc1`` may be [s]: ArduPilot dates it at
+    #: the request's estimated arrival, the port's last read less the request's nominal
+    #: length and every byte buffered after it at the port's nominal baud; PX4 at the reply.
+    #: The daemon sends nothing right after a request (``Session._request_timesync``).
+    timesync_early: float
+    #: SITL peer: the nominal baud of that estimate (ArduPilot's SERIAL0_BAUD on SITL's TCP
+    #: port, where bytes do not arrive at any baud), or None (PX4: the time of the reply).
+    timesync_receive_baud: int | None
 
     def known_modes(self) -> set[int]:
         """The custom modes this flavor's SITL peer implements."""
@@ -292,6 +304,8 @@ PX4 = PX4Flavor(
     position_takeoff=False,
     unanswered_param_every=5,  # PX4 SITL left one request in five unanswered
     tcp_parse_delay=None,
+    timesync_early=0.0,
+    timesync_receive_baud=None,
 )
 
 ARDUPILOT = ArduPilotFlavor(
@@ -317,6 +331,10 @@ ARDUPILOT = ArduPilotFlavor(
     position_takeoff=True,
     unanswered_param_every=0,
     tcp_parse_delay=0.02,  # ArduCopter SITL drops unparsed bytes when the client disconnects
+    # receive_time_constraint_us(PAYLOAD_SIZE(TIMESYNC)): 30 bytes at SERIAL0_BAUD 115,200
+    # (measured on ArduCopter SITL over TCP: 150 bytes sent after a request moved it 13 ms)
+    timesync_early=TIMESYNC_NOMINAL_BYTES * 10 / 115_200,
+    timesync_receive_baud=115_200,
 )
 
 FLAVORS: dict[str, Flavor] = {"px4": PX4, "ardupilot": ARDUPILOT}

@@ -235,6 +235,17 @@ class MavLink:
         return t.local_address if isinstance(t, UdpTransport) else None
 
     @property
+    def bound_url(self) -> str:
+        """The connection string with the port the socket was given (``udpin:HOST:0`` asks the
+        kernel for a free one; this says which)."""
+        addr = self.local_address
+        kind, _, rest = self.url.partition(":")
+        if kind != "udpin" or addr is None:
+            return self.url
+        host, _, _ = rest.rpartition(":")
+        return f"{kind}:{host}:{addr[1]}"
+
+    @property
     def tcp(self) -> TcpTransport | None:
         t = self.transport
         return t if isinstance(t, TcpTransport) else None

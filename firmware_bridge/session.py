@@ -34,6 +34,9 @@ M = mavlink2
 ACCEL_ONLY_MASK = 0x3F
 #: Everything but the acceleration bits (64|128|256) and FORCE (512) may be set (yaw fields).
 _ACCEL_FIELDS = 0x1C0 | 0x200
+#: A setpoint sent within this long: a stream runs, and our TIMESYNC requests follow its
+#: setpoints (``Session._request_timesync``) [s].
+STREAMING = 0.1
 #: Service mode: a planner's setpoint is used for this long [s].
 SETPOINT_FRESH = 0.5
 #: Streams below this share of the planned rate are requested again, at most this often [s].
@@ -92,6 +95,7 @@ class Session:
         self.params = QuadParams(mass=cfg.mass)
         self.period = 1.0 / cfg.rate
         self.vehicle = StateFilter(self.now, cfg.max_distance, cfg.max_speed, self.event)
+        self.vehicle.clock.reply_early = flavor.timesync_early
         self.commander = Commander(
             self.link,
             self.vehicle,
@@ -103,6 +107,7 @@ class Session:
         self.setpoints = SetpointSender(
             self.link, self.vehicle, self.commander, self.params, self.counts, self.now
         )
+        self.setpoints.after_send = self._request_timesync
         #: Called with every new stage (the daemon rewrites bridge.json).
         self.on_stage: Callable[[str], None] = lambda _stage: None
         self.stage = "created"
@@ -152,16 +157,35 @@ class Session:
 
     # -- house-keeping --------------------------------------------------------------------------
     def heartbeat(self) -> None:
-        """Our HEARTBEAT at 1 Hz, our TIMESYNC requests when due, the streams kept up."""
+        """Our HEARTBEAT at 1 Hz, the streams kept up, and our TIMESYNC requests when due
+        while no setpoint stream runs (while one does, they follow its setpoints)."""
         now = self.now()
         if now - self._last_hb_sent >= 1.0:
             self.link.mav.heartbeat_send(
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE
             )
             self._last_hb_sent = now
+        self._maintain_streams(now)
+        if not self._setpoints_streaming(now):
+            self._request_timesync()
+
+    def _setpoints_streaming(self, now: float) -> bool:
+        """Whether setpoints go out (one did within :data:`STREAMING`, or :meth:`wait` is about
+        to stream level ones): our TIMESYNC requests then follow them. A stream of the own
+        descent's holds counts by what it sent (it sends none while the position is unknown)."""
+        if now - self.setpoints.sent_at <= max(STREAMING, 2.0 * self.period):
+            return True
+        return self.stream in ("idle", "level") and self.setpoints.hover_fraction is not None
+
+    def _request_timesync(self) -> None:
+        """Our TIMESYNC request when due, sent last: ArduPilot answers with the time it
+        estimates the request arrived, its last read less the request and every byte still
+        buffered after it at the port's nominal baud (SERIALn_BAUD, 115,200 on SITL's TCP
+        port), so bytes sent just after a request date the answer before the request left
+        (ArduCopter SITL over TCP: 150 bytes after it, 13 ms) and the daemon must refuse it."""
+        now = self.now()
         if self.vehicle.clock.due(now):
             self.link.mav.timesync_send(0, self.vehicle.clock.request(now))
-        self._maintain_streams(now)
 
     def stream_intervals(self) -> list[tuple[int, float]]:
         """(message id, interval [us]) of the streams the daemon asks for."""

@@ -76,6 +76,10 @@ class SetpointSender:
         #: In flight: the gaps between setpoints.
         self.gaps_in_flight = Histogram()
         self._last_at: float | None = None
+        #: When the last setpoint of any stage went out [s].
+        self.sent_at = -math.inf
+        #: Called after every setpoint (the session's TIMESYNC request follows it when due).
+        self.after_send: Callable[[], None] = lambda: None
         #: Position targets (:meth:`send_position`): the largest distance from the origin [m],
         #: speed [m/s] and acceleration [m/s^2] sent as asked.
         self.max_distance, self.max_speed, self.max_acceleration = 1.0e4, 50.0, 2.0 * 9.81
@@ -186,3 +190,5 @@ class SetpointSender:
             if self.stage == "flying":
                 self.gaps_in_flight.add(now - last)
         self._last_at = None if self.securing else now
+        self.sent_at = now
+        self.after_send()

@@ -153,9 +153,22 @@ class RateMeter:
 
 
 class VehicleClock:
-    """The vehicle's boot clock on ours (see the module docstring). Times in seconds."""
+    """The vehicle's boot clock on ours (see the module docstring). Times in seconds.
 
-    def __init__(self) -> None:
+    Parameters
+    ----------
+    reply_early : float
+        How much earlier than the reply was made its ``tc1`` may be [s]: ArduPilot dates it
+        at the request's estimated arrival, its last read less the request's nominal length
+        at the port's nominal baud (:attr:`firmware_bridge.flavors.Flavor.timesync_early`).
+        The reply's lower bound is taken as if the request had left that much earlier, so
+        the ages stay upper bounds.
+    """
+
+    def __init__(self, reply_early: float = 0.0) -> None:
+        if not (math.isfinite(reply_early) and 0.0 <= reply_early < 1.0):
+            raise ValueError(f"reply_early must lie in [0, 1) s, got {reply_early!r}")
+        self.reply_early = reply_early
         self.counts = {
             "timesync_requests": 0,
             "timesync_replies": 0,
@@ -243,7 +256,7 @@ class VehicleClock:
         sent = self._outstanding.pop(int(ts1), None)
         if sent is None:
             return False  # not an answer to an outstanding request of ours (or a replay)
-        self._pending.append(_Reply(int(tc1) * 1e-9, sent, now))
+        self._pending.append(_Reply(int(tc1) * 1e-9, sent - self.reply_early, now))
         return True
 
     def arrival(self, vehicle_s: float, now: float) -> None:
@@ -433,7 +446,8 @@ class VehicleClock:
 
     def round_trip(self) -> float:
         """The shortest TIMESYNC round trip in the window [s] (NaN without replies)."""
-        return min((r.received - r.sent for r in self._replies), default=math.nan)
+        rtt = min((r.received - r.sent for r in self._replies), default=math.nan)
+        return rtt - self.reply_early
 
     def age(self, vehicle_s: float, now: float) -> float:
         """Age now of a sample measured at ``vehicle_s`` (inf without any evidence)."""

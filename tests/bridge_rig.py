@@ -33,6 +33,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def started_peer_ports(proc: subprocess.Popen) -> tuple[int, int]:
+    """The ports a ``sitl`` process says it bound (first line), for its two links; 0 for a
+    link that does not listen. Fails with the process's stderr when it did not start."""
+    line = proc.stdout.readline()
+    if "SITL peer" not in line:
+        proc.kill()
+        _, err = proc.communicate()
+        raise AssertionError(f"the SITL peer did not start: {line!r}\nstderr: {err[-3000:]}")
+    urls = line.split(" on ", 1)[1].split(";", 1)[0].split(", ")
+    ports = [int(u.rpartition(":")[2]) if u.startswith("udpin:") else 0 for u in urls]
+    return ports[0], ports[1]
+
+
 def spawn(
     *args: str,
     preexec_fn: Callable[[], None] | None = None,
@@ -167,15 +180,16 @@ def rig(tmp_path: Path):
     monitors: list[Monitor] = []
 
     def peer(flavor: str, *extra: str, key: Path | None = None, daemon_in: int | None = None):
-        p1, p2 = free_port(), free_port()
-        first = f"udpout:127.0.0.1:{daemon_in}" if daemon_in else f"udpin:127.0.0.1:{p1}"
-        args = ["sitl", "--connect", first, "--connect", f"udpin:127.0.0.1:{p2}",
+        # Port 0: the peer binds free ports itself and names them (a port found free here
+        # could be taken by another worker's socket before the peer binds it).
+        first = f"udpout:127.0.0.1:{daemon_in}" if daemon_in else "udpin:127.0.0.1:0"
+        args = ["sitl", "--connect", first, "--connect", "udpin:127.0.0.1:0",
                 "--flavor", flavor, *extra]  # fmt: skip
         if key:
             args += ["--signing-key", str(key)]
         proc = spawn(*args)
         procs.append(proc)
-        assert "SITL peer" in proc.stdout.readline()
+        p1, p2 = started_peer_ports(proc)
         return proc, p1, p2
 
     def daemon(flavor: str, url: str, *extra: str, preexec_fn=None, env=None) -> subprocess.Popen:

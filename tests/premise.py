@@ -220,13 +220,23 @@ def too_many_excused(checks: list[dict[str, Any]]) -> bool:
     return sum(bool(c["excused"]) for c in checks) > MAX_EXCUSED_SHARE * len(checks)
 
 
-def bounded(name: str, within: bool, what: str) -> bool:
+def bounded(name: str, within: bool, what: str, fault: str | None = None) -> bool:
     """A bounded check: True when it is to be asserted (it held, or the flight got its CPU),
-    False when excused (it failed on a starved flight; recorded with the measurement)."""
+    False when excused (it failed on a starved flight; recorded with the measurement).
+
+    ``fault``: what a real autopilot reported of a fault of its own in the flight (PX4 SIH:
+    "No valid data from Baro 0", then its own failsafe), which excuses the check too, unless
+    the project's processes used :data:`CPU_CEILING` cores or more (then they may have starved
+    the autopilot into it)."""
     if within:
         record(name, False, what)
         return True
     verdict = starved()
+    if fault is not None and not verdict.starved:
+        excused = verdict.cores < CPU_CEILING
+        why = "the autopilot's own fault" if excused else "not excused by the autopilot's fault"
+        record(name, excused, f"{what}; {why}: {fault}; {verdict.detail}")
+        return not excused
     if not verdict.starved:
         record(name, False, f"{what}; {verdict.detail}")
         return True

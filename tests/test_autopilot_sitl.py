@@ -50,6 +50,11 @@ RMS_BOUND, MAX_BOUND = 0.5, 0.9
 #: State age in flight (the daemon's bound is 0.25 s): p99 [ms], at least two periods of the
 #: state stream (60 ms at 57,600 baud, where the budget plans it at 50/3 Hz).
 AGE_P99_MS = 100.0
+#: What PX4 SIH prints when its own simulated sensors stop (seen in 2 of about 16 clean-clone
+#: runs, right after take-off: "Preflight Fail: No valid data from Baro 0", Compass 0, then its
+#: own failsafe): a fault of the autopilot's own (tests/premise.py: unless the project's
+#: processes were the load).
+OWN_FAULT = "No valid data from"
 
 
 def _age_bound(s: dict) -> float:
@@ -103,16 +108,34 @@ def _assert_landed_and_disarmed(obs: Observer) -> None:
     assert obs.wait(lambda o: o.landed_state == MAV_LANDED_STATE_ON_GROUND, 10.0), obs.landed_state
 
 
-def _assert_paper_flight(code: int, out: str, logs: Path, obs: Observer) -> dict:
+def _own_fault(ap: Autopilot, since: int) -> str | None:
+    """The first line in which the autopilot reported a fault of its own since character
+    ``since`` of its console (None: none)."""
+    for line in ap.output()[since:].splitlines():
+        if OWN_FAULT in line:
+            return line.strip()
+    return None
+
+
+def _assert_paper_flight(
+    code: int, out: str, logs: Path, obs: Observer, fault: str | None = None
+) -> dict:
+    """The paper flight's outcome, tracking, setpoints and clock; ``fault``, one the autopilot
+    reported of its own (:func:`_own_fault`), may excuse the outcome and the tracking, never
+    the vehicle's safety (tests/premise.py)."""
     s = _summary(logs)
     done = code == 0 and s["outcome"] == "trajectory done"
     ending = f"exit {code}, {s['outcome']!r}, failsafe {s['failsafe_reason']!r}"
-    if not premise.bounded("SITL paper flight done", done, ending):
+    if not premise.bounded("SITL paper flight done", done, ending, fault):
         # Starved (the autopilot's own simulation late too): refused on the state's age, or
-        # a failsafe on it; never an unsafe setpoint, and the vehicle secured.
-        assert "state" in s["outcome"] or str(s["failsafe_reason"]).startswith("state"), s
-        assert s["vehicle_state"] in ("landed and disarmed", "never armed")
+        # a failsafe on it. The autopilot's own fault: whatever failsafe it led to. Either
+        # way never an unsafe setpoint, and the vehicle secured, as the autopilot says too.
+        if fault is None:
+            assert "state" in s["outcome"] or str(s["failsafe_reason"]).startswith("state"), s
+        assert s["vehicle_state"] in ("landed and disarmed", "never armed"), s
         assert s["counts"]["unsafe_setpoints"] == 0
+        if s["vehicle_state"] == "landed and disarmed":
+            _assert_landed_and_disarmed(obs)
         return s
     assert code == 0, out
     assert s["vehicle_state"] == "landed and disarmed"
@@ -120,17 +143,20 @@ def _assert_paper_flight(code: int, out: str, logs: Path, obs: Observer) -> dict
     _assert_landed_and_disarmed(obs)
     m = _metrics(logs)
     rms, worst = m["rms_position_error_norm_m"], max(m["max_abs_position_error_m"])
-    if premise.bounded(f"SITL RMS < {RMS_BOUND} m", rms < RMS_BOUND, f"{rms:.3f} m"):
+    if premise.bounded(f"SITL RMS < {RMS_BOUND} m", rms < RMS_BOUND, f"{rms:.3f} m", fault):
         assert rms < RMS_BOUND, rms
-    if premise.bounded(f"SITL max < {MAX_BOUND} m", worst < MAX_BOUND, f"{worst:.3f} m"):
+    if premise.bounded(f"SITL max < {MAX_BOUND} m", worst < MAX_BOUND, f"{worst:.3f} m", fault):
         assert worst < MAX_BOUND, m["max_abs_position_error_m"]
     assert m["samples_outside_bounds"] == 0
     st = s["state"]
     assert st["age_source"] == "timesync"
     # A lockstep simulation starved of its CPU stalls its clock, then runs ahead to catch up
     # (ArduPilot's SITL makes up to 0.1 s of lag): a step to the estimator, and replies that
-    # contradict the samples. With its CPU: no step, and at most 1 of 178 replies refused
-    # (ArduCopter's clock advances in simulation steps).
+    # contradict the samples. With its CPU: no step, and few replies refused. ArduPilot dates
+    # an answer at the request's estimated arrival, less every byte buffered after it at
+    # 115,200 baud: sent 2 ms before each setpoint, 20 of 200 requests got answers provably
+    # wrong beyond the daemon's allowance (a clean-clone run refused 4 of 170); sent right
+    # after it, 1 of 200 (bench/bench_timesync_dating.py, idle).
     steps = st["clock_steps"]
     if premise.bounded("SITL clock without a step", steps == 0, f"{steps} steps"):
         assert steps == 0, st
@@ -205,8 +231,9 @@ def test_px4_check_fly_and_sigterm_over_udp(autopilots: Rig, tmp_path: Path) -> 
     code, report = _check(ap, "--flavor", "px4")
     _assert_ready(code, report)
     logs = tmp_path / "paper"
+    since = len(ap.output())
     code, out = _finish(_run(ap, logs, "--time-scale", "2"), ap, 240)
-    s = _assert_paper_flight(code, out, logs, obs)
+    s = _assert_paper_flight(code, out, logs, obs, _own_fault(ap, since))
     # PX4's own TIMESYNC requests were answered, within its 10 ms acceptance window mostly.
     assert s["counts"]["timesync_answers"] > 20
     rtt = _answer_delays(logs / "bridge.tlog")

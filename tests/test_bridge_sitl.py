@@ -390,3 +390,37 @@ def test_ardupilot_tcp_link_loses_a_command_sent_just_before_closing() -> None:
     client_arms(0.2)  # waiting (for the ACK) before closing: it arrives
     assert peer.armed
     peer.links[0].close()
+
+
+@pytest.mark.parametrize("flavor", [ARDUPILOT, PX4], ids=["ardupilot", "px4"])
+def test_timesync_answers_are_dated_as_each_autopilot_dates_them(flavor) -> None:
+    """PX4 dates its TIMESYNC answer at the reply. ArduPilot dates it at the request's
+    estimated arrival: the read less the request's nominal 30 bytes and every byte read after
+    it, at SERIAL0_BAUD (115,200) whatever the link (measured on ArduCopter SITL over TCP:
+    150 bytes after a request moved its answer 13 ms earlier)."""
+    r = Rig(flavor)
+    r.tick(5)
+    enc = M.MAVLink(None, 1, 191)
+
+    def frame(msg) -> bytes:  # its own sequence number (a repeated one is a duplicate)
+        buf = msg.pack(enc)
+        enc.seq = (enc.seq + 1) % 256
+        return buf
+
+    setpoint = enc.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5)
+    three = b"".join(frame(setpoint) for _ in range(3))
+    dated = {}
+    for ts1, after in ((1111, b""), (2222, three)):
+        r.gcs.write(frame(enc.timesync_encode(0, ts1)) + after)
+        now = r.clock()
+        r.tick()
+        r.settle(0.05)
+        (answer,) = [m for m in r.take("TIMESYNC") if m.ts1 == ts1]
+        dated[ts1] = now - answer.tc1 * 1e-9
+    if flavor is PX4:
+        assert dated == pytest.approx({1111: 0.0, 2222: 0.0}, abs=1e-6)
+    else:
+        per_byte = 10 / 115_200
+        expected = {1111: 30 * per_byte, 2222: (30 + len(three)) * per_byte}
+        assert dated == pytest.approx(expected, abs=1e-6)
+        assert dated[2222] > 0.012  # as ArduCopter's 13 ms

@@ -47,6 +47,24 @@ def test_missed_ticks_are_excused_only_when_the_run_queue_wait_explains_each(mon
     assert not premise.ticks_missed("ticks", 6, 0)  # a starved flight, as bounded() excuses
 
 
+def test_an_autopilots_own_fault_excuses_unless_the_flight_was_the_load(monkeypatch) -> None:
+    """A check that failed on a flight in which the real autopilot reported a fault of its
+    own (PX4 SIH: "No valid data from Baro 0") is excused, recorded with the fault, when the
+    project's processes were not the load; asserted when they were, or when nothing was
+    reported (and the flight got its CPU); a check that held is asserted whatever was said."""
+    records: list[tuple[str, bool, str]] = []
+    monkeypatch.setattr(premise, "record", lambda *r: records.append(r))
+    fault = "Preflight Fail: No valid data from Baro 0"
+    monkeypatch.setattr(premise, "starved", lambda: premise.Verdict(False, "calm", cores=0.6))
+    assert not premise.bounded("done", False, "failsafe", fault)
+    assert records[-1][1] and fault in records[-1][2]
+    assert premise.bounded("done", False, "failsafe")  # no fault reported: asserted
+    assert premise.bounded("done", True, "done", fault)  # held: asserted
+    monkeypatch.setattr(premise, "starved", lambda: premise.Verdict(False, "busy", cores=1.5))
+    assert premise.bounded("done", False, "failsafe", fault)  # they were the load: asserted
+    assert not records[-1][1] and "not excused" in records[-1][2]
+
+
 def test_one_excused_check_in_ten_is_allowed_two_are_not() -> None:
     checks = [{"excused": False}] * 9 + [{"excused": True}]
     assert not too_many_excused(checks)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
+from firmware_bridge.flavors import ARDUPILOT
 from firmware_bridge.sitl.clock import ClockModel
 from firmware_bridge.state_age import VehicleClock
 
@@ -35,12 +36,16 @@ class Flight:
     queue: Callable[[float], float] = lambda t: 0.0  # downlink queue [s] at host time t
     forged: list[tuple[float, float]] = field(default_factory=list)  # (t, claimed ahead [s])
     seed: int = 0
+    #: The vehicle dates its answers this much before it makes them (ArduPilot: at the
+    #: request's estimated arrival), and the estimator allows for this much [s].
+    dated_early: float = 0.0
+    reply_early: float = 0.0
     #: out: host time, estimated age, true age of the newest sample at each tick
     rows: list[tuple[float, float, float]] = field(default_factory=list)
 
     def fly(self) -> VehicleClock:
         rng = np.random.default_rng(self.seed)
-        clock = VehicleClock()
+        clock = VehicleClock(self.reply_early)
         events: list[tuple[float, int, str, tuple[float, ...]]] = []
         n = 0
 
@@ -81,7 +86,8 @@ class Flight:
                 answered = t + self.up
                 while m.stalled(answered):
                     answered += 0.001
-                push(downlink(answered), "reply", ts1, int(m.vehicle(answered) * 1e9))
+                tc1 = m.vehicle(answered) - self.dated_early
+                push(downlink(answered), "reply", ts1, int(tc1 * 1e9))
             if newest is not None:
                 self.rows.append((t, clock.age(newest[1], t), t - newest[0]))
             t = round(t + TICK, 9)
@@ -101,6 +107,31 @@ BELOW, ABOVE = 0.0015, 0.005
 def _assert_upper_bound_within(f: Flight, err: np.ndarray) -> None:
     assert err.min() >= -BELOW, f"an age below the truth by {-err.min() * 1e3:.2f} ms"
     assert err.max() <= f.up + f.jitter + ABOVE, f"an age above by {err.max() * 1e3:.2f} ms"
+
+
+def test_answers_dated_before_the_request_left_are_allowed_for() -> None:
+    """ArduPilot dates its answer at the request's estimated arrival, 2.6 ms before it (its
+    nominal 30 bytes at 115,200 baud) on a link where bytes take no time (SITL's TCP port), so
+    a fast answer claims a time before the request left. With the flavor's allowance
+    (``reply_early``) the ages stay upper bounds and no answer is refused; without it they
+    read younger than the truth."""
+    early = ARDUPILOT.timesync_early
+    assert early == pytest.approx(30 * 10 / 115_200)
+    fast = {"up": 0.0005, "jitter": 0.0005, "dated_early": early, "duration": 30.0}
+    f = Flight(ClockModel(1.0), reply_early=early, **fast)
+    clock = f.fly()
+    _assert_upper_bound_within(f, f.errors())
+    assert clock.counts["timesync_refused"] == 0 and clock.synced
+    assert clock.round_trip() == pytest.approx(0.0065, abs=0.001)  # up + down, not + early
+    bare = Flight(ClockModel(1.0), **fast)
+    bare.fly()
+    assert bare.errors().min() < -BELOW
+
+
+@pytest.mark.parametrize("early", [-0.001, math.nan, math.inf, 1.0])
+def test_an_allowance_outside_0_to_1_s_is_refused(early: float) -> None:
+    with pytest.raises(ValueError, match="reply_early"):
+        VehicleClock(early)
 
 
 @pytest.mark.parametrize("rate", [0.95, 0.988, 1.0, 1.012, 1.05])

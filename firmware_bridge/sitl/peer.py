@@ -22,6 +22,7 @@ from firmware_bridge.flavors import (
     SIM_ENGINE_MUL,
     SIM_LAND_REFUSE,
     SIM_POS_BLOCK,
+    TIMESYNC_NOMINAL_BYTES,
     Flavor,
 )
 from firmware_bridge.link import MavLink, mavlink2
@@ -182,6 +183,7 @@ class SitlPeer:
         self._n_phys = round(self.period / physics_dt)
         #: (time, state) after each inner-loop step, as long as the estimator's latency asks.
         self._history: deque[tuple[float, list[float]]] = deque()
+        self._bytes_after = 0  # of the read being handled, after the current message
         if cfg.initial_yaw:
             x0 = [0.0] * 12
             x0[8] = cfg.initial_yaw
@@ -367,7 +369,18 @@ class SitlPeer:
         # Answer requests (tc1 = 0) with the boot clock in ns, the clock of time_boot_ms, as
         # ArduPilot and PX4 do: the daemon aligns the state's time stamps with it.
         if int(msg.tc1) == 0 and self.config.answer_timesync:
-            link.mav.timesync_send(int(self.vehicle_time() * 1e9), int(msg.ts1))
+            tc1 = self.vehicle_time() - self._timesync_dated_back()
+            link.mav.timesync_send(int(tc1 * 1e9), int(msg.ts1))
+
+    def _timesync_dated_back(self) -> float:
+        """How far before now the answer is dated [s]: PX4 dates it now; ArduPilot at the
+        request's estimated arrival, the read less the request's nominal length and the bytes
+        read after it at the port's nominal baud (a serial link's own baud)."""
+        baud = self.flavor.timesync_receive_baud
+        if baud is None:
+            return 0.0
+        baud = self.config.baud or baud
+        return (TIMESYNC_NOMINAL_BYTES + self._bytes_after) * 10.0 / baud
 
     def _on_command_long(self, link: MavLink, msg: Any) -> None:
         result = self._command(link, int(msg.command), msg)
@@ -506,7 +519,11 @@ class SitlPeer:
         if self.config.vehicle_clock.stalled(self.now()):
             return not self._stop
         for link in self.links:
-            for msg in link.poll():
+            msgs = link.poll()
+            # Bytes of this read after each message (ArduPilot's TIMESYNC answer counts them).
+            self._bytes_after = sum(len(m.get_msgbuf()) for m in msgs)
+            for msg in msgs:
+                self._bytes_after -= len(msg.get_msgbuf())
                 self.handle(link, msg)
         now = self.now()
         self.control_step(now)

@@ -9,8 +9,10 @@ rate taken as 1, the error grows with the flight's length. Two kinds of evidence
 
 * **TIMESYNC** (the daemon sends ``tc1 = 0, ts1 = our time``; the vehicle answers with
   ``tc1`` = its time at the reply): the reply was made after we sent and before we received it,
-  so ``s - rate c <= offset <= r - rate c``. The lower bound makes every age an **upper bound**:
-  a queue on the downlink (a saturated radio) shows in full, whatever it was since the start.
+  so ``s - rate c <= offset <= r - rate c`` (ArduPilot dates ``tc1`` at the request's estimated
+  arrival, up to ``reply_early`` before it). The lower bound makes every age an **upper
+  bound**: a queue on the downlink (a saturated radio) shows in full, whatever it was since
+  the start.
   The rate is the median of the slopes between the window's replies at least
   :data:`RATE_SPAN` apart, on their send times (which a downlink queue does not move).
 * **Arrivals**: a sample arrives after it was measured, so ``offset <= a - rate v``. Samples

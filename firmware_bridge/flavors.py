@@ -39,6 +39,8 @@ GUID_OPTIONS_RAW_THRUST = 8
 #: TIMESYNC): the MAVLink 2 header and checksum (12 bytes) and the payload with its
 #: extensions (18 bytes), whatever the frame's trimmed length.
 TIMESYNC_NOMINAL_BYTES = 12 + 18
+#: ArduPilot SITL's SERIAL0_BAUD default, the nominal baud of its TCP port.
+SITL_SERIAL0_BAUD = 115_200
 #: Fault injection, as the real SITLs' SIM_* parameters: 1 stops LOCAL_POSITION_NED on every link.
 SIM_POS_BLOCK = "SIM_POS_BLOCK"
 #: Fault injection (ArduPilot SITL's name): the motors give this share of the commanded thrust.
@@ -333,8 +335,8 @@ ARDUPILOT = ArduPilotFlavor(
     tcp_parse_delay=0.02,  # ArduCopter SITL drops unparsed bytes when the client disconnects
     # receive_time_constraint_us(PAYLOAD_SIZE(TIMESYNC)): 30 bytes at SERIAL0_BAUD 115,200
     # (measured on ArduCopter SITL over TCP: 150 bytes sent after a request moved it 13 ms)
-    timesync_early=TIMESYNC_NOMINAL_BYTES * 10 / 115_200,
-    timesync_receive_baud=115_200,
+    timesync_early=TIMESYNC_NOMINAL_BYTES * 10 / SITL_SERIAL0_BAUD,
+    timesync_receive_baud=SITL_SERIAL0_BAUD,
 )
 
 FLAVORS: dict[str, Flavor] = {"px4": PX4, "ardupilot": ARDUPILOT}

@@ -520,10 +520,13 @@ class SitlPeer:
             return not self._stop
         for link in self.links:
             msgs = link.poll()
-            # Bytes of this read after each message (ArduPilot's TIMESYNC answer counts them).
-            self._bytes_after = sum(len(m.get_msgbuf()) for m in msgs)
+            # Bytes of this read after each message (ArduPilot's TIMESYNC answer counts them;
+            # PX4's does not, and they are not counted).
+            counted = self.flavor.timesync_receive_baud is not None
+            self._bytes_after = sum(len(m.get_msgbuf()) for m in msgs) if counted else 0
             for msg in msgs:
-                self._bytes_after -= len(msg.get_msgbuf())
+                if counted:
+                    self._bytes_after -= len(msg.get_msgbuf())
                 self.handle(link, msg)
         now = self.now()
         self.control_step(now)

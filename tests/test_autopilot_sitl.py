@@ -37,6 +37,7 @@ from serial_rig import PacedRelay
 from firmware_bridge.arming import climb_end
 from firmware_bridge.flavors import PX4
 from firmware_bridge.link import MavLink
+from firmware_bridge.securing import LANDED_BY_DAEMON
 from rtalloc.sim.trajectory import load_waypoints
 
 # One xdist group with the serial flights: a real autopilot's simulation takes most of a core,
@@ -132,9 +133,12 @@ def _assert_paper_flight(
         # way never an unsafe setpoint, and the vehicle secured, as the autopilot says too.
         if fault is None:
             assert "state" in s["outcome"] or str(s["failsafe_reason"]).startswith("state"), s
-        assert s["vehicle_state"] in ("landed and disarmed", "never armed"), s
+        # Landed by the autopilot, or by the daemon when it refused LAND (PX4 SIH without its
+        # sensors: "Switching to Land is currently not available").
+        landed = ("landed and disarmed", LANDED_BY_DAEMON)
+        assert s["vehicle_state"] in (*landed, "never armed"), s
         assert s["counts"]["unsafe_setpoints"] == 0
-        if s["vehicle_state"] == "landed and disarmed":
+        if s["vehicle_state"] in landed:
             _assert_landed_and_disarmed(obs)
         return s
     assert code == 0, out
@@ -283,7 +287,7 @@ def test_px4_refusing_land_is_flown_down_by_the_daemon(autopilots: Rig, tmp_path
     if not _armed(code, s, "SITL LAND-refused flight armed"):
         return
     assert code == 0, out
-    assert s["vehicle_state"] == "landed by the daemon (LAND refused) and disarmed", s["events"]
+    assert s["vehicle_state"] == LANDED_BY_DAEMON, s["events"]
     assert relay.refused >= 1 and s["counts"]["own_descents"] == 1
     assert s["counts"]["unsafe_setpoints"] == 0
     _assert_landed_and_disarmed(obs)
